@@ -1,0 +1,1 @@
+"""Warp kernels (installed as ``o2g_warp.kernels``): funcs, structs and kernels only."""

@@ -1,0 +1,223 @@
+"""Typed stage configuration: dataclasses, TOML presets and ``--set key=value`` overrides.
+
+Each stage owns one dataclass (registered in :data:`SECTIONS`); a preset file
+(``o2g_warp/presets/<name>.toml``) holds one table per stage. Resolution order: dataclass
+defaults, then the preset's table, then an optional user TOML file, then command-line
+overrides. Unknown presets, keys and ill-typed values raise :class:`ConfigError`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import os
+import tomllib
+import types
+import typing
+from pathlib import Path
+from typing import Any, TypeVar
+
+from o2g_warp.errors import ConfigError
+
+PRESET_DIR = Path(__file__).with_name("presets")
+
+SECTIONS: dict[str, str] = {
+    "synth": "o2g_warp.synth.config:SynthConfig",
+    "cameras": "o2g_warp.sat.config:CamerasConfig",
+    "mvs": "o2g_warp.mvs.config:MVSConfig",
+    "geometry": "o2g_warp.geometry.config:GeometryConfig",
+    "texture": "o2g_warp.texture.config:TextureConfig",
+    "export": "o2g_warp.export_config:ExportConfig",
+    "eval": "o2g_warp.evaluation:EvalConfig",
+    "train-restorer": "o2g_warp.restorer.config:RestorerConfig",
+}
+"""Stage name -> ``module:Class`` of its config dataclass (imported lazily)."""
+
+T = TypeVar("T")
+
+
+def presets() -> list[str]:
+    """Names of the shipped presets."""
+    return sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
+
+
+def section_class(section: str) -> type:
+    """The config dataclass of a stage."""
+    try:
+        mod_name, cls_name = SECTIONS[section].split(":")
+    except KeyError:
+        raise ConfigError(f"unknown config section {section!r}; known: "
+                          f"{', '.join(sorted(SECTIONS))}") from None
+    return getattr(importlib.import_module(mod_name), cls_name)  # type: ignore[no-any-return]
+
+
+def load_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Read a TOML file; errors name the file and the line."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{p}: config file not found")
+    try:
+        return tomllib.loads(p.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{p}: malformed TOML ({e})") from e
+
+
+def load_preset(name: str) -> dict[str, Any]:
+    """The raw tables of a preset.
+
+    Raises:
+        ConfigError: Unknown preset name.
+    """
+    path = PRESET_DIR / f"{name}.toml"
+    if not path.is_file():
+        raise ConfigError(f"unknown preset {name!r}; known: {', '.join(presets())}")
+    return load_toml(path)
+
+
+def parse_value(text: str) -> Any:
+    """Parse a command-line value as a TOML literal; bare words stay strings."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if tp is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, where)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(errors[0] if errors else f"{where}: bad value {value!r}")
+    if origin in (tuple, list):
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(args) != len(value):
+                raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
+            return tuple(_coerce(v, a, where) for v, a in zip(value, args, strict=True))
+        inner = args[0] if args else Any
+        seq = [_coerce(v, inner, where) for v in value]
+        return tuple(seq) if origin is tuple else seq
+    if origin is typing.Literal:
+        if value not in args:
+            raise ConfigError(f"{where}: {value!r} is not one of {', '.join(map(repr, args))}")
+        return value
+    if dataclasses.is_dataclass(tp) and isinstance(tp, type):
+        if isinstance(value, tp):
+            return value
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a table, got {value!r}")
+        return from_mapping(tp, value, where)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{where}: expected true or false, got {value!r}")
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise ConfigError(f"{where}: expected an integer, got {value!r}")
+    if tp is float:
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            return float(value)
+        raise ConfigError(f"{where}: expected a number, got {value!r}")
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise ConfigError(f"{where}: expected a string, got {value!r}")
+    return value
+
+
+def from_mapping(cls: type[T], data: dict[str, Any], where: str) -> T:
+    """Build dataclass ``cls`` from a mapping, checking keys and types.
+
+    Args:
+        cls: A dataclass type.
+        data: Keys to set; missing keys keep their defaults.
+        where: Prefix for error messages (section name).
+
+    Returns:
+        The instance.
+
+    Raises:
+        ConfigError: Unknown key or ill-typed value.
+    """
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        if key not in fields:
+            raise ConfigError(f"unknown config key {where}.{key}; known: "
+                              f"{', '.join(sorted(fields))}")
+        kwargs[key] = _coerce(value, hints[key], f"{where}.{key}")
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{where}: {e}") from e
+
+
+def apply_override(tables: dict[str, Any], section: str, assignment: str) -> None:
+    """Apply one ``key=value`` (or ``section.key=value``) override in place.
+
+    Args:
+        tables: Raw tables by section (modified).
+        section: Default section for keys without a dot.
+        assignment: ``key=value``; dotted keys address nested tables or other sections.
+    """
+    if "=" not in assignment:
+        raise ConfigError(f"override {assignment!r} is not of the form key=value")
+    key, text = assignment.split("=", 1)
+    parts = key.strip().split(".")
+    if parts[0] in SECTIONS and len(parts) > 1:
+        section, parts = parts[0], parts[1:]
+    node = tables.setdefault(section, {})
+    for p in parts[:-1]:
+        node = node.setdefault(p, {})
+    node[parts[-1]] = parse_value(text.strip())
+
+
+def resolve(section: str, preset: str = "demo", config_file: str | None = None,
+            overrides: typing.Sequence[str] = ()) -> Any:
+    """Resolved config of one stage.
+
+    Args:
+        section: Stage name (key of :data:`SECTIONS`).
+        preset: Preset name.
+        config_file: Optional user TOML file with the same tables as a preset.
+        overrides: ``key=value`` strings.
+
+    Returns:
+        The stage's config dataclass instance.
+    """
+    tables = load_preset(preset)
+    if config_file:
+        for sec, tab in load_toml(config_file).items():
+            if sec not in SECTIONS:
+                raise ConfigError(f"{config_file}: unknown section [{sec}]")
+            tables.setdefault(sec, {}).update(tab)
+    for o in overrides:
+        apply_override(tables, section, o)
+    return from_mapping(section_class(section), tables.get(section, {}), section)
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain dict of a config dataclass (for manifests and printing)."""
+    return dataclasses.asdict(cfg)
+
+
+def format_config(section: str, cfg: Any) -> str:
+    """The resolved config as TOML-like text, for printing at stage start."""
+    lines = [f"[{section}]"]
+    for k, v in to_dict(cfg).items():
+        lines.append(f"{k} = {v!r}")
+    return "\n".join(lines)

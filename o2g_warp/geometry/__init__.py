@@ -1,0 +1,1 @@
+"""o2g_warp.geometry."""

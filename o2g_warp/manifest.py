@@ -1,0 +1,149 @@
+"""Stage manifests: what a stage ran with, and whether it must run again.
+
+A stage's ``manifest.json`` is written last, atomically, after all its outputs. It holds the
+resolved config, a SHA-256 digest of every input file, software versions and wall time per
+step. A stage whose manifest matches the current config and input digests is skipped unless
+forced; a stage interrupted before its manifest was written runs again from the start.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import platform
+import resource
+import sys
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from o2g_warp.atomic import write_json
+
+_VERSIONED = ("o2g-warp", "warp-lang", "numpy", "torch", "onnxruntime", "trimesh", "xatlas",
+              "usd-core", "pycolmap", "kornia")
+
+
+def software_versions() -> dict[str, str]:
+    """Versions of Python and the packages that shape results."""
+    out = {"python": platform.python_version()}
+    for name in _VERSIONED:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def file_digest(path: str | os.PathLike[str], chunk: int = 1 << 20) -> str:
+    """SHA-256 of a file, hex."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def digest_inputs(paths: Iterable[str | os.PathLike[str]], root: Path) -> dict[str, str]:
+    """Digests of files and of every file under folders, keyed by path relative to ``root``."""
+    out: dict[str, str] = {}
+    for p in map(Path, paths):
+        files = sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else [p]
+        for q in files:
+            if q.name.startswith("."):
+                continue
+            try:
+                key = str(q.resolve().relative_to(root))
+            except ValueError:
+                key = str(q.resolve())
+            out[key] = file_digest(q) if q.exists() else "missing"
+    return out
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process and its finished children (MiB)."""
+    self_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    child_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    scale = 1.0 / 1024 if sys.platform != "darwin" else 1.0 / (1024 * 1024)
+    return max(self_kb, child_kb) * scale
+
+
+@dataclass
+class StageRecord:
+    """A stage run being recorded.
+
+    Attributes:
+        stage: Stage name.
+        stage_dir: Output folder.
+        config: Resolved config as a plain dict.
+        inputs: Input digests.
+        steps: Wall time (s) per named step.
+        extra: Results worth keeping (counts, metrics).
+    """
+
+    stage: str
+    stage_dir: Path
+    config: dict[str, Any]
+    inputs: dict[str, str]
+    steps: dict[str, float] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
+    started: float = field(default_factory=time.time)
+
+    @contextlib.contextmanager
+    def step(self, name: str) -> Iterator[None]:
+        """Time a named step."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.steps[name] = self.steps.get(name, 0.0) + time.perf_counter() - t0
+
+    def write(self) -> Path:
+        """Write ``manifest.json`` (call after all outputs exist)."""
+        path = self.stage_dir / "manifest.json"
+        write_json(path, {
+            "stage": self.stage,
+            "config": self.config,
+            "inputs": self.inputs,
+            "versions": software_versions(),
+            "steps_s": {k: round(v, 4) for k, v in self.steps.items()},
+            "wall_s": round(time.time() - self.started, 3),
+            "peak_rss_mb": round(peak_rss_mb(), 1),
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "extra": self.extra,
+        })
+        return path
+
+
+def read_manifest(stage_dir: Path) -> dict[str, Any] | None:
+    """The stage's manifest, or ``None`` when missing or unreadable."""
+    path = stage_dir / "manifest.json"
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))  # type: ignore[no-any-return]
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def _normalise(obj: Any) -> Any:
+    return json.loads(json.dumps(obj, default=str))
+
+
+def up_to_date(stage_dir: Path, config: dict[str, Any], inputs: dict[str, str],
+               outputs: Iterable[Path] = ()) -> bool:
+    """Whether a finished run with the same config and inputs exists and its outputs remain."""
+    m = read_manifest(stage_dir)
+    if m is None:
+        return False
+    if m.get("config") != _normalise(config) or m.get("inputs") != _normalise(inputs):
+        return False
+    return all(Path(o).exists() for o in outputs)
+
+
+def begin(stage: str, stage_dir: Path, config: dict[str, Any],
+          input_paths: Iterable[str | os.PathLike[str]], root: Path) -> StageRecord:
+    """Start recording a stage run (digests its inputs now)."""
+    return StageRecord(stage, stage_dir, _normalise(config), digest_inputs(input_paths, root))

@@ -76,9 +76,10 @@ class PinholeCamera:
         if self.K[0, 0] <= 0 or self.K[1, 1] <= 0:
             raise InputError(source, f"camera {self.name!r} has non-positive focal length")
         err = np.abs(self.R @ self.R.T - np.eye(3)).max()
-        if err > 1e-6 or np.linalg.det(self.R) < 0:
+        det = float(np.linalg.det(self.R))
+        if err > 1e-6 or det < 0:
             raise InputError(source, f"camera {self.name!r}: R is not a rotation "
-                                     f"(|R R^T - I| = {err:.2e}, det = {np.linalg.det(self.R):.3f})")
+                                     f"(|R R^T - I| = {err:.2e}, det = {det:.3f})")
 
     # Basic quantities --------------------------------------------------------------------
     @property
@@ -228,7 +229,8 @@ class PinholeCamera:
     # NeRF frames -------------------------------------------------------------------------
     def to_nerf_frame(self) -> dict[str, Any]:
         """NeRF-style frame: ``fl_x, fl_y, cx, cy, w, h`` and a camera-to-world
-        ``transform_matrix`` with OpenGL camera axes (x right, y up, z backward)."""
+        ``transform_matrix`` with OpenGL camera axes (x right, y up, z backward).
+        """
         c2w = np.eye(4)
         c2w[:3, :3] = self.R.T @ _CV_TO_GL
         c2w[:3, 3] = self.center

@@ -15,7 +15,8 @@ from o2g_warp.workspace import Workspace
 
 def add_common(parser: argparse.ArgumentParser, workspace_flag: str = "--workspace") -> None:
     """Add ``-w/--workspace`` (or another flag), ``--preset``, ``--config``, ``--set``,
-    ``--force`` and ``--quiet``."""
+    ``--force`` and ``--quiet``.
+    """
     if workspace_flag == "--out":
         parser.add_argument("--out", "-o", dest="workspace", required=True, type=Path,
                             help="workspace folder to create or update")

@@ -187,6 +187,13 @@ class Workspace:
         """Intermediate pseudo-view renders and restored targets."""
         return self.root / "texture" / "views"
 
+    @property
+    def texture_test_views_dir(self) -> Path:
+        """Renders of the held-out test cameras: ``refined/`` and ``base/`` (PNG, same names
+        as ``gt/test/images``).
+        """
+        return self.root / "texture" / "test_views"
+
     # export -------------------------------------------------------------------------------
     @property
     def export_dir(self) -> Path:

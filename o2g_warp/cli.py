@@ -15,6 +15,7 @@ from o2g_warp import __version__
 from o2g_warp.errors import O2GError
 
 COMMANDS: dict[str, tuple[str, str]] = {
+    "import": ("import_scene", "bring a COLMAP model or a Skyfall-GS scene into a workspace"),
     "synth": ("synth", "render a procedural city into a workspace (images, cameras, GT)"),
     "cameras": ("cameras", "RPC/pinhole cameras -> local frame, fitted pinholes, COLMAP model"),
     "mvs": ("mvs", "multi-view stereo: per-view depth maps and a fused point cloud"),

@@ -7,12 +7,15 @@ or is ``None`` for synthetic scenes, which then live in the ENU frame only.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from o2g_warp.atomic import write_json
 from o2g_warp.errors import InputError
@@ -92,3 +95,126 @@ class GeoFrame:
             raise InputError(p, "aoi needs 4 values and z_range 2")
         g.validate(p)
         return g
+
+
+# Frame transforms (WGS84) ------------------------------------------------------------------
+# Geodetic <-> ECEF go through pyproj (EPSG:4979 <-> EPSG:4978); ECEF <-> local ENU is the
+# rotation of the tangent plane at the origin, written out here. All float64, metres/degrees.
+
+
+@functools.cache
+def _geodetic_ecef_transformers() -> tuple[Any, Any]:
+    from pyproj import Transformer
+
+    fwd = Transformer.from_crs("EPSG:4979", "EPSG:4978", always_xy=True)
+    inv = Transformer.from_crs("EPSG:4978", "EPSG:4979", always_xy=True)
+    return fwd, inv
+
+
+def geodetic_to_ecef(lon_deg: Any, lat_deg: Any, alt_m: Any) -> np.ndarray:
+    """WGS84 geodetic coordinates to Earth-centred Earth-fixed.
+
+    Args:
+        lon_deg: (...) longitude (degrees).
+        lat_deg: (...) latitude (degrees).
+        alt_m: (...) ellipsoidal height (metres).
+
+    Returns:
+        (..., 3) ECEF metres.
+    """
+    lon, lat, alt = np.broadcast_arrays(*(np.asarray(v, np.float64)
+                                          for v in (lon_deg, lat_deg, alt_m)))
+    x, y, z = _geodetic_ecef_transformers()[0].transform(lon, lat, alt)
+    return np.stack([np.asarray(x), np.asarray(y), np.asarray(z)], -1)
+
+
+def ecef_to_geodetic(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Inverse of :func:`geodetic_to_ecef`.
+
+    Args:
+        xyz: (..., 3) ECEF metres.
+
+    Returns:
+        (lon_deg, lat_deg, alt_m), each (...).
+    """
+    p = np.asarray(xyz, np.float64)
+    lon, lat, alt = _geodetic_ecef_transformers()[1].transform(p[..., 0], p[..., 1], p[..., 2])
+    return np.asarray(lon), np.asarray(lat), np.asarray(alt)
+
+
+def enu_rotation(lat_deg: float, lon_deg: float) -> np.ndarray:
+    """(3, 3) rotation whose rows are the East, North and Up unit vectors in ECEF."""
+    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
+    sl, cl, sp, cp = math.sin(lon), math.cos(lon), math.sin(lat), math.cos(lat)
+    return np.array([[-sl, cl, 0.0],
+                     [-sp * cl, -sp * sl, cp],
+                     [cp * cl, cp * sl, sp]])
+
+
+def ecef_to_enu(xyz: np.ndarray, frame: GeoFrame) -> np.ndarray:
+    """ECEF points to the frame's local ENU coordinates.
+
+    Args:
+        xyz: (..., 3) ECEF metres.
+        frame: Origin of the local frame.
+
+    Returns:
+        (..., 3) ENU metres (x east, y north, z up).
+    """
+    origin = geodetic_to_ecef(frame.lon_deg, frame.lat_deg, frame.alt_m)
+    return (np.asarray(xyz, np.float64) - origin) @ enu_rotation(frame.lat_deg,
+                                                                 frame.lon_deg).T
+
+
+def enu_to_ecef(enu: np.ndarray, frame: GeoFrame) -> np.ndarray:
+    """Inverse of :func:`ecef_to_enu`: (..., 3) ENU metres to (..., 3) ECEF metres."""
+    origin = geodetic_to_ecef(frame.lon_deg, frame.lat_deg, frame.alt_m)
+    return np.asarray(enu, np.float64) @ enu_rotation(frame.lat_deg, frame.lon_deg) + origin
+
+
+def geodetic_to_enu(lon_deg: Any, lat_deg: Any, alt_m: Any, frame: GeoFrame) -> np.ndarray:
+    """Geodetic (degrees, metres) to (..., 3) local ENU metres."""
+    return ecef_to_enu(geodetic_to_ecef(lon_deg, lat_deg, alt_m), frame)
+
+
+def enu_to_geodetic(enu: np.ndarray, frame: GeoFrame
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(..., 3) local ENU metres to (lon_deg, lat_deg, alt_m), each (...)."""
+    return ecef_to_geodetic(enu_to_ecef(enu, frame))
+
+
+def utm_epsg_for(lat_deg: float, lon_deg: float) -> int:
+    """EPSG code of the WGS84 UTM zone holding a point (326xx north, 327xx south).
+
+    The Norway and Svalbard exceptions are ignored: a zone off by one is still a valid
+    metric CRS for DSM output.
+    """
+    if not -80.0 <= lat_deg <= 84.0:
+        raise ValueError(f"latitude {lat_deg} is outside the UTM range [-80, 84]")
+    zone = math.floor((lon_deg + 180.0) / 6.0) % 60 + 1
+    return (32600 if lat_deg >= 0 else 32700) + zone
+
+
+def enu_to_crs(enu: np.ndarray, frame: GeoFrame, epsg: int | None = None) -> np.ndarray:
+    """Local ENU points to a metric CRS (default: the frame's EPSG) with ellipsoidal height.
+
+    Args:
+        enu: (..., 3) ENU metres.
+        frame: The local frame.
+        epsg: Target CRS; ``None`` uses ``frame.epsg``.
+
+    Returns:
+        (..., 3) easting, northing, ellipsoidal height (metres).
+
+    Raises:
+        ValueError: When neither ``epsg`` nor ``frame.epsg`` is set.
+    """
+    from pyproj import Transformer
+
+    code = frame.epsg if epsg is None else epsg
+    if code is None:
+        raise ValueError("the frame has no CRS (synthetic scene); pass epsg")
+    lon, lat, alt = enu_to_geodetic(enu, frame)
+    tr = Transformer.from_crs("EPSG:4979", f"EPSG:{int(code)}", always_xy=True)
+    e, n = tr.transform(lon, lat)
+    return np.stack([np.asarray(e), np.asarray(n), alt], -1)

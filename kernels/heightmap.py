@@ -1,0 +1,161 @@
+"""Top-down height-map rasterizer of a triangle mesh (supplement eqs. A3-A4), Warp kernels.
+
+A mesh in tile-normalised coordinates [-1, 1]^3 is projected onto an R x R grid of the
+xy plane; pixel (u, v) has its centre at x = -1 + (2u + 1) / R, y = -1 + (2v + 1) / R
+(u along x, v along y, the indexing of eq. A1). Per pixel the top surface is found in two
+non-differentiable passes (``raster_zbuffer`` keeps the largest height with ``atomic_max``,
+``raster_resolve`` records which triangle produced it) and one differentiable pass
+(``raster_interpolate``) re-evaluates the barycentric height and the face normal of the
+winning triangle from the vertices, so Warp's tape carries gradients to the vertices without
+differentiating through the max.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+EMPTY_TRI = -1
+"""Triangle id of a pixel that no triangle covers."""
+
+
+@wp.func
+def to_pixel(p: wp.vec3, res: float) -> wp.vec2:
+    """Eq. A3: normalised (x, y) in [-1, 1] to continuous pixel coordinates in [0, R]."""
+    return wp.vec2((p[0] + 1.0) * 0.5 * res, (p[1] + 1.0) * 0.5 * res)
+
+
+@wp.func
+def edge_fn(a: wp.vec2, b: wp.vec2, p: wp.vec2) -> float:
+    """Twice the signed area of triangle (a, b, p)."""
+    return (b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0])
+
+
+@wp.func
+def tri_pixel_height(a: wp.vec2, b: wp.vec2, c: wp.vec2, za: float, zb: float, zc: float,
+                     p: wp.vec2, area: float) -> wp.vec2:
+    """Barycentric height at ``p`` and a coverage flag (1 inside or on an edge, else 0)."""
+    w0 = edge_fn(b, c, p) / area
+    w1 = edge_fn(c, a, p) / area
+    w2 = 1.0 - w0 - w1
+    eps = -1.0e-6
+    inside = 0.0
+    if w0 >= eps and w1 >= eps and w2 >= eps:
+        inside = 1.0
+    return wp.vec2(w0 * za + w1 * zb + w2 * zc, inside)
+
+
+@wp.kernel
+def raster_zbuffer(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
+                   res: int, min_area: float, zbuf: wp.array2d(dtype=float)):
+    """Pass 1, one thread per triangle: the largest covering height per pixel.
+
+    Args:
+        verts: (V,) vertices, normalised coordinates.
+        tris: (3F,) vertex indices.
+        res: Grid size R.
+        min_area: Triangles whose doubled projected area (pixels^2) is below this are skipped
+            (vertical facades cover no pixel centre).
+        zbuf: (R, R) output, initialised to a very low value by the caller.
+    """
+    f = wp.tid()
+    ia = tris[3 * f]
+    ib = tris[3 * f + 1]
+    ic = tris[3 * f + 2]
+    rf = float(res)
+    a = to_pixel(verts[ia], rf)
+    b = to_pixel(verts[ib], rf)
+    c = to_pixel(verts[ic], rf)
+    area = edge_fn(a, b, c)
+    if wp.abs(area) < min_area:
+        return
+    u0 = wp.max(int(wp.ceil(wp.min(a[0], wp.min(b[0], c[0])) - 0.5)), 0)
+    u1 = wp.min(int(wp.floor(wp.max(a[0], wp.max(b[0], c[0])) - 0.5)), res - 1)
+    v0 = wp.max(int(wp.ceil(wp.min(a[1], wp.min(b[1], c[1])) - 0.5)), 0)
+    v1 = wp.min(int(wp.floor(wp.max(a[1], wp.max(b[1], c[1])) - 0.5)), res - 1)
+    for u in range(u0, u1 + 1):
+        for v in range(v0, v1 + 1):
+            p = wp.vec2(float(u) + 0.5, float(v) + 0.5)
+            hz = tri_pixel_height(a, b, c, verts[ia][2], verts[ib][2], verts[ic][2], p, area)
+            if hz[1] > 0.5:
+                wp.atomic_max(zbuf, u, v, hz[0])
+
+
+@wp.kernel
+def raster_resolve(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
+                   res: int, min_area: float, zbuf: wp.array2d(dtype=float),
+                   tri_id: wp.array2d(dtype=wp.int32)):
+    """Pass 2, one thread per triangle: record the triangle whose height equals the z-buffer.
+
+    The height is recomputed with the same arithmetic as pass 1, so equality is exact; where
+    two triangles tie (a shared edge) either one is kept, both give the same height.
+
+    Args:
+        verts: (V,) vertices.
+        tris: (3F,) vertex indices.
+        res: Grid size R.
+        min_area: As in :func:`raster_zbuffer`.
+        zbuf: (R, R) heights from pass 1.
+        tri_id: (R, R) output, initialised to ``EMPTY_TRI``.
+    """
+    f = wp.tid()
+    ia = tris[3 * f]
+    ib = tris[3 * f + 1]
+    ic = tris[3 * f + 2]
+    rf = float(res)
+    a = to_pixel(verts[ia], rf)
+    b = to_pixel(verts[ib], rf)
+    c = to_pixel(verts[ic], rf)
+    area = edge_fn(a, b, c)
+    if wp.abs(area) < min_area:
+        return
+    u0 = wp.max(int(wp.ceil(wp.min(a[0], wp.min(b[0], c[0])) - 0.5)), 0)
+    u1 = wp.min(int(wp.floor(wp.max(a[0], wp.max(b[0], c[0])) - 0.5)), res - 1)
+    v0 = wp.max(int(wp.ceil(wp.min(a[1], wp.min(b[1], c[1])) - 0.5)), 0)
+    v1 = wp.min(int(wp.floor(wp.max(a[1], wp.max(b[1], c[1])) - 0.5)), res - 1)
+    for u in range(u0, u1 + 1):
+        for v in range(v0, v1 + 1):
+            p = wp.vec2(float(u) + 0.5, float(v) + 0.5)
+            hz = tri_pixel_height(a, b, c, verts[ia][2], verts[ib][2], verts[ic][2], p, area)
+            if hz[1] > 0.5 and hz[0] >= zbuf[u, v]:
+                tri_id[u, v] = f
+
+
+@wp.kernel
+def raster_interpolate(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
+                       tri_id: wp.array2d(dtype=wp.int32), res: int, empty_height: float,
+                       height: wp.array2d(dtype=float), normal: wp.array2d(dtype=wp.vec3)):
+    """Pass 3, one thread per pixel, differentiable: height and unit normal of the top surface.
+
+    The normal is the face normal of the winning triangle, oriented to point up (+z).
+    Uncovered pixels get ``empty_height`` and the normal (0, 0, 1).
+
+    Args:
+        verts: (V,) vertices (gradients flow to them).
+        tris: (3F,) vertex indices.
+        tri_id: (R, R) winning triangle per pixel from pass 2.
+        res: Grid size R.
+        empty_height: Height written where no triangle covers the pixel.
+        height: (R, R) output heights (normalised z).
+        normal: (R, R) output unit normals.
+    """
+    u, v = wp.tid()
+    f = tri_id[u, v]
+    if f < 0:
+        height[u, v] = empty_height
+        normal[u, v] = wp.vec3(0.0, 0.0, 1.0)
+        return
+    pa = verts[tris[3 * f]]
+    pb = verts[tris[3 * f + 1]]
+    pc = verts[tris[3 * f + 2]]
+    rf = float(res)
+    a = to_pixel(pa, rf)
+    b = to_pixel(pb, rf)
+    c = to_pixel(pc, rf)
+    area = edge_fn(a, b, c)
+    p = wp.vec2(float(u) + 0.5, float(v) + 0.5)
+    hz = tri_pixel_height(a, b, c, pa[2], pb[2], pc[2], p, area)
+    height[u, v] = hz[0]
+    n = wp.cross(pb - pa, pc - pa)
+    if n[2] < 0.0:
+        n = -n
+    normal[u, v] = wp.normalize(n)

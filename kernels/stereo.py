@@ -1,0 +1,284 @@
+"""Warp kernels of plane-sweep stereo over world height planes.
+
+Pipeline per reference view: warp each neighbour image onto the reference through one
+homography per height plane (:func:`warp_planes`), windowed NCC against the reference
+(:func:`ncc_cost`), accumulation over neighbours (:func:`accumulate_cost`,
+:func:`finalise_cost`), semi-global aggregation along scanlines (:func:`sgm_path`),
+winner-take-all with parabolic sub-hypothesis refinement (:func:`wta_refine`), and the
+multi-view geometric consistency check of depth maps (:func:`depth_consistency`).
+
+Conventions: images are indexed ``[row, col]``; the continuous pixel coordinate of pixel
+centre ``(col, row)`` is ``(col + 0.5, row + 0.5)``. Cost volumes are ``(D, H, W)`` with
+``D`` the number of height hypotheses. Invalid warped samples hold :data:`INVALID` (< 0;
+images are in [0, 1]).
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+INVALID = wp.constant(-1.0)
+"""Marker of a warped sample that fell outside the source image."""
+
+NO_COST = wp.constant(-1.0)
+"""Marker of a cost without any valid observation."""
+
+
+@wp.func
+def sample_bilinear(img: wp.array2d(dtype=float), u: float, v: float) -> float:
+    """Bilinear sample at continuous pixel coordinate (u, v); INVALID outside the centres."""
+    h = img.shape[0]
+    w = img.shape[1]
+    x = u - 0.5
+    y = v - 0.5
+    if x < 0.0 or y < 0.0 or x > float(w - 1) or y > float(h - 1):
+        return INVALID
+    x0 = wp.min(int(x), w - 2)
+    y0 = wp.min(int(y), h - 2)
+    x0 = wp.max(x0, 0)
+    y0 = wp.max(y0, 0)
+    fx = x - float(x0)
+    fy = y - float(y0)
+    x1 = wp.min(x0 + 1, w - 1)
+    y1 = wp.min(y0 + 1, h - 1)
+    a = img[y0, x0] * (1.0 - fx) + img[y0, x1] * fx
+    b = img[y1, x0] * (1.0 - fx) + img[y1, x1] * fx
+    return a * (1.0 - fy) + b * fy
+
+
+@wp.kernel
+def warp_planes(src: wp.array2d(dtype=float), homographies: wp.array(dtype=wp.mat33),
+                out: wp.array3d(dtype=float)):
+    """Warp ``src`` onto the reference grid, one homography per plane.
+
+    Launch dim (D, H, W). ``homographies[k]`` maps homogeneous reference pixel coordinates
+    to source pixel coordinates for plane ``k``. ``out`` (D, H, W): warped intensities or
+    INVALID.
+    """
+    k, i, j = wp.tid()
+    p = homographies[k] @ wp.vec3(float(j) + 0.5, float(i) + 0.5, 1.0)
+    if p[2] <= 1.0e-12:
+        out[k, i, j] = INVALID
+        return
+    out[k, i, j] = sample_bilinear(src, p[0] / p[2], p[1] / p[2])
+
+
+@wp.kernel
+def ncc_cost(ref: wp.array2d(dtype=float), ref_mean: wp.array2d(dtype=float),
+             ref_std: wp.array2d(dtype=float), warped: wp.array3d(dtype=float), radius: int,
+             min_std: float, out: wp.array3d(dtype=float)):
+    """Windowed NCC cost ``1 - ncc`` in [0, 2] of a warped source against the reference.
+
+    Launch dim (D, H, W). ``ref_mean``/``ref_std`` are the reference window statistics over
+    the same (2 radius + 1)^2 window (population std, window clipped at the border).
+    Windows with an INVALID sample or a standard deviation below ``min_std`` (either image)
+    give NO_COST.
+    """
+    k, i, j = wp.tid()
+    h = ref.shape[0]
+    w = ref.shape[1]
+    sr = ref_std[i, j]
+    if sr < min_std:
+        out[k, i, j] = NO_COST
+        return
+    s1 = float(0.0)
+    s2 = float(0.0)
+    s12 = float(0.0)
+    n = float(0.0)
+    for di in range(-radius, radius + 1):
+        ii = i + di
+        if ii < 0 or ii >= h:
+            continue
+        for dj in range(-radius, radius + 1):
+            jj = j + dj
+            if jj < 0 or jj >= w:
+                continue
+            b = warped[k, ii, jj]
+            if b < 0.0:
+                out[k, i, j] = NO_COST
+                return
+            s1 += b
+            s2 += b * b
+            s12 += ref[ii, jj] * b
+            n += 1.0
+    mb = s1 / n
+    vb = wp.max(s2 / n - mb * mb, 0.0)
+    sb = wp.sqrt(vb)
+    if sb < min_std:
+        out[k, i, j] = NO_COST
+        return
+    ncc = (s12 / n - ref_mean[i, j] * mb) / (sr * sb)
+    out[k, i, j] = 1.0 - wp.clamp(ncc, -1.0, 1.0)
+
+
+@wp.kernel
+def accumulate_cost(cost: wp.array3d(dtype=float), trunc: float,
+                    total: wp.array3d(dtype=float), count: wp.array3d(dtype=float)):
+    """Add one neighbour's cost, truncated at ``trunc``, to ``total`` and ``count``.
+
+    Launch dim (D, H, W); NO_COST entries are skipped.
+    """
+    k, i, j = wp.tid()
+    c = cost[k, i, j]
+    if c >= 0.0:
+        total[k, i, j] = total[k, i, j] + wp.min(c, trunc)
+        count[k, i, j] = count[k, i, j] + 1.0
+
+
+@wp.kernel
+def finalise_cost(total: wp.array3d(dtype=float), count: wp.array3d(dtype=float),
+                  trunc: float, out: wp.array3d(dtype=float)):
+    """Mean cost over neighbours; ``trunc`` where no neighbour observed the hypothesis."""
+    k, i, j = wp.tid()
+    n = count[k, i, j]
+    if n > 0.0:
+        out[k, i, j] = total[k, i, j] / n
+    else:
+        out[k, i, j] = trunc
+
+
+@wp.kernel
+def sgm_path(cost: wp.array3d(dtype=float), guide: wp.array2d(dtype=float),
+             starts: wp.array(dtype=wp.vec2i), step_i: int, step_j: int, p1: float,
+             p2: float, edge: float, scratch: wp.array3d(dtype=float),
+             total: wp.array3d(dtype=float)):
+    """One semi-global matching direction; adds the path costs to ``total``.
+
+    Launch dim (number of paths,). Path ``t`` starts at ``starts[t]`` = (row, col) and
+    walks by (step_i, step_j) until it leaves the image. Recurrence per pixel p::
+
+        L(p, d) = C(p, d) + min(L(q, d), L(q, d +- 1) + p1, min_e L(q, e) + p2') - min_e L(q, e)
+
+    with q the previous pixel and ``p2' = p1 + (p2 - p1) / (1 + |I(p) - I(q)| / edge)``
+    (smaller jump penalty across intensity edges). ``scratch`` (paths, 2, D) holds the
+    previous and current L.
+    """
+    t = wp.tid()
+    nd = cost.shape[0]
+    h = cost.shape[1]
+    w = cost.shape[2]
+    i = starts[t][0]
+    j = starts[t][1]
+    cur = int(0)
+    prev_min = float(0.0)
+    for d in range(nd):
+        c = cost[d, i, j]
+        scratch[t, cur, d] = c
+        total[d, i, j] = total[d, i, j] + c
+    prev_min = float(1.0e30)
+    for d in range(nd):
+        prev_min = wp.min(prev_min, scratch[t, cur, d])
+    qi = i
+    qj = j
+    i += step_i
+    j += step_j
+    while i >= 0 and i < h and j >= 0 and j < w:
+        prv = cur
+        cur = 1 - cur
+        grad = wp.abs(guide[i, j] - guide[qi, qj])
+        pen2 = p1 + (p2 - p1) / (1.0 + grad / edge)
+        new_min = float(1.0e30)
+        for d in range(nd):
+            best = scratch[t, prv, d]
+            if d > 0:
+                best = wp.min(best, scratch[t, prv, d - 1] + p1)
+            if d < nd - 1:
+                best = wp.min(best, scratch[t, prv, d + 1] + p1)
+            best = wp.min(best, prev_min + pen2)
+            val = cost[d, i, j] + best - prev_min
+            scratch[t, cur, d] = val
+            total[d, i, j] = total[d, i, j] + val
+            new_min = wp.min(new_min, val)
+        prev_min = new_min
+        qi = i
+        qj = j
+        i += step_i
+        j += step_j
+
+
+@wp.kernel
+def wta_refine(agg: wp.array3d(dtype=float), raw: wp.array3d(dtype=float),
+               count: wp.array3d(dtype=float), out_index: wp.array2d(dtype=float),
+               out_cost: wp.array2d(dtype=float), out_views: wp.array2d(dtype=float)):
+    """Winner-take-all over hypotheses with a parabola through the three costs at the minimum.
+
+    Launch dim (H, W). ``out_index``: sub-hypothesis index of the minimum of ``agg``
+    (fractional; -1 where no hypothesis had an observation). ``out_cost``: ``raw`` cost
+    at the chosen integer hypothesis. ``out_views``: number of neighbours that observed it.
+    """
+    i, j = wp.tid()
+    nd = agg.shape[0]
+    best = float(1.0e30)
+    kb = int(-1)
+    for d in range(nd):
+        if count[d, i, j] > 0.0:
+            a = agg[d, i, j]
+            if a < best:
+                best = a
+                kb = d
+    if kb < 0:
+        out_index[i, j] = -1.0
+        out_cost[i, j] = 2.0
+        out_views[i, j] = 0.0
+        return
+    off = float(0.0)
+    if kb > 0 and kb < nd - 1:
+        cm = agg[kb - 1, i, j]
+        cp = agg[kb + 1, i, j]
+        den = cm - 2.0 * best + cp
+        if den > 1.0e-9:
+            off = wp.clamp(0.5 * (cm - cp) / den, -0.5, 0.5)
+    out_index[i, j] = float(kb) + off
+    out_cost[i, j] = raw[kb, i, j]
+    out_views[i, j] = count[kb, i, j]
+
+
+@wp.kernel
+def depth_consistency(ref_depth: wp.array2d(dtype=float), ref_rays: wp.mat33,
+                      ref_center: wp.vec3, ref_proj: wp.mat33, ref_proj_t: wp.vec3,
+                      src_depth: wp.array2d(dtype=float), src_rays: wp.mat33,
+                      src_center: wp.vec3, src_proj: wp.mat33, src_proj_t: wp.vec3,
+                      max_reproj_px: float, max_depth_m: float,
+                      count: wp.array2d(dtype=float), xyz_sum: wp.array2d(dtype=wp.vec3)):
+    """Forward-backward check of a reference depth map against one source depth map.
+
+    Launch dim (H, W) of the reference. Depths are camera z in metres (<= 0: invalid).
+    ``*_rays`` = R^T K^-1 (pixel -> world direction with unit camera z), ``*_center`` the
+    camera centre, ``*_proj``/``*_proj_t`` = K R and K t. A reference point X is projected
+    into the source, lifted with the source depth there to X', and X' projected back;
+    when the round trip lands within ``max_reproj_px`` pixels and the depths along the
+    source ray agree within ``max_depth_m``, ``count`` += 1 and ``xyz_sum`` += X'.
+    """
+    i, j = wp.tid()
+    d = ref_depth[i, j]
+    if d <= 0.0:
+        return
+    u = float(j) + 0.5
+    v = float(i) + 0.5
+    x = ref_center + d * (ref_rays @ wp.vec3(u, v, 1.0))
+    ps = src_proj @ x + src_proj_t
+    if ps[2] <= 1.0e-9:
+        return
+    us = ps[0] / ps[2]
+    vs = ps[1] / ps[2]
+    hs = src_depth.shape[0]
+    ws = src_depth.shape[1]
+    if us < 0.0 or vs < 0.0 or us >= float(ws) or vs >= float(hs):
+        return
+    cj = int(us)
+    ci = int(vs)
+    ds = src_depth[ci, cj]
+    if ds <= 0.0:
+        return
+    if wp.abs(ds - ps[2]) > max_depth_m:
+        return
+    xs = src_center + ds * (src_rays @ wp.vec3(float(cj) + 0.5, float(ci) + 0.5, 1.0))
+    pr = ref_proj @ xs + ref_proj_t
+    if pr[2] <= 1.0e-9:
+        return
+    du = pr[0] / pr[2] - u
+    dv = pr[1] / pr[2] - v
+    if du * du + dv * dv > max_reproj_px * max_reproj_px:
+        return
+    count[i, j] = count[i, j] + 1.0
+    xyz_sum[i, j] = xyz_sum[i, j] + xs

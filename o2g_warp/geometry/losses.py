@@ -1,0 +1,85 @@
+"""Loss terms of the geometry optimisation (eqs. A4-A6) as small functions over Warp arrays.
+
+Each function launches its kernels from :mod:`o2g_warp.kernels.mesh_losses` and returns a
+fresh one-element ``wp.array`` holding the term; called inside a ``wp.Tape`` the terms are
+differentiable w.r.t. the rendered heights, normals and mesh vertices.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from o2g_warp import warp_util
+from o2g_warp.kernels import mesh_losses as mk
+
+TV_EPS = 1.0e-10
+"""Added under the square root of the normal TV (keeps the gradient at zero finite)."""
+
+
+def _scalar(requires_grad: bool) -> wp.array:
+    return wp.zeros(1, dtype=float, device=warp_util.device(), requires_grad=requires_grad)
+
+
+def height_loss(pred: wp.array, target: wp.array, valid: wp.array, num_valid: int) -> wp.array:
+    """L_H (eq. A4): mean |pred - target| over valid cells.
+
+    Args:
+        pred: (R, R) float rendered heights.
+        target: (R, R) float target heights.
+        valid: (R, R) uint8 validity mask of the target.
+        num_valid: |Omega| (number of valid cells, > 0).
+
+    Returns:
+        (1,) float array.
+    """
+    loss = _scalar(pred.requires_grad)
+    wp.launch(mk.height_l1, dim=pred.shape,
+              inputs=[pred, target, valid, 1.0 / max(int(num_valid), 1)], outputs=[loss],
+              device=warp_util.device())
+    return loss
+
+
+def laplacian_loss(verts: wp.array, tris: wp.array) -> wp.array:
+    """Uniform Laplacian (eq. A5): mean squared distance of a vertex to its 1-ring mean.
+
+    Args:
+        verts: (V,) wp.vec3 vertices.
+        tris: (3F,) wp.int32 indices.
+
+    Returns:
+        (1,) float array.
+    """
+    device = warp_util.device()
+    n = verts.shape[0]
+    loss = _scalar(verts.requires_grad)
+    if n == 0 or tris.shape[0] == 0:
+        return loss
+    nf = tris.shape[0] // 3
+    count = wp.zeros(n, dtype=float, device=device)
+    wp.launch(mk.laplacian_count, dim=nf, inputs=[tris], outputs=[count], device=device,
+              record_tape=False)
+    nsum = wp.zeros(n, dtype=wp.vec3, device=device, requires_grad=verts.requires_grad)
+    wp.launch(mk.laplacian_accumulate, dim=nf, inputs=[verts, tris], outputs=[nsum],
+              device=device)
+    wp.launch(mk.laplacian_loss, dim=n, inputs=[verts, nsum, count, 1.0 / n],
+              outputs=[loss], device=device)
+    return loss
+
+
+def normal_tv_loss(normal: wp.array, tri_id: wp.array, eps: float = TV_EPS) -> wp.array:
+    """Normal-map total variation (eq. A6) over covered neighbouring pixel pairs.
+
+    Args:
+        normal: (R, R) wp.vec3 unit normals.
+        tri_id: (R, R) int32 triangle per pixel (-1 = uncovered).
+        eps: Added under the square root.
+
+    Returns:
+        (1,) float array.
+    """
+    r = normal.shape[0]
+    loss = _scalar(normal.requires_grad)
+    wp.launch(mk.normal_tv, dim=normal.shape,
+              inputs=[normal, tri_id, 1.0 / (r * max(r - 1, 1)), float(eps)], outputs=[loss],
+              device=warp_util.device())
+    return loss

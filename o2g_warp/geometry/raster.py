@@ -1,0 +1,96 @@
+"""Height-map rendering of a mesh onto the R x R supervision grid (eqs. A3-A4), op API.
+
+:func:`rasterize_heightmap` runs the three passes of :mod:`o2g_warp.kernels.heightmap`.
+Call it inside a ``wp.Tape`` to get gradients of the height and normal maps w.r.t. the
+vertices: only the last pass is recorded as differentiable, the first two only choose
+which triangle each pixel shows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from o2g_warp import warp_util
+from o2g_warp.kernels import heightmap as hk
+
+EMPTY_HEIGHT = -1.0
+"""Normalised height written to pixels no triangle covers (the tile floor)."""
+
+
+@dataclass
+class HeightMap:
+    """A rendered height map.
+
+    Attributes:
+        height: (R, R) float heights, normalised z; ``EMPTY_HEIGHT`` where uncovered.
+        normal: (R, R) vec3 unit normals pointing up.
+        tri_id: (R, R) int32 triangle per pixel, -1 where uncovered.
+    """
+
+    height: wp.array
+    normal: wp.array
+    tri_id: wp.array
+
+    def numpy(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(height (R,R), normal (R,R,3), tri_id (R,R))`` as NumPy arrays."""
+        return self.height.numpy(), self.normal.numpy(), self.tri_id.numpy()
+
+
+def rasterize_heightmap(verts: wp.array, tris: wp.array, res: int,
+                        empty_height: float = EMPTY_HEIGHT,
+                        requires_grad: bool | None = None) -> HeightMap:
+    """Render the top surface of a mesh onto an R x R grid over [-1, 1]^2.
+
+    Args:
+        verts: (V,) wp.vec3 vertices in normalised coordinates.
+        tris: (3F,) wp.int32 vertex indices.
+        res: Grid size R (pixel (u, v) centred at x = -1 + (2u+1)/R, y = -1 + (2v+1)/R).
+        empty_height: Height of uncovered pixels.
+        requires_grad: Whether the outputs carry gradients (default: ``verts.requires_grad``).
+
+    Returns:
+        The :class:`HeightMap`.
+    """
+    device = warp_util.device()
+    if requires_grad is None:
+        requires_grad = bool(verts.requires_grad)
+    num_tris = tris.shape[0] // 3
+    zbuf = wp.full((res, res), -1.0e30, dtype=float, device=device)
+    tri_id = wp.full((res, res), hk.EMPTY_TRI, dtype=wp.int32, device=device)
+    min_area = 1.0e-9
+    if num_tris > 0:
+        wp.launch(hk.raster_zbuffer, dim=num_tris, inputs=[verts, tris, res, min_area],
+                  outputs=[zbuf], device=device, record_tape=False)
+        wp.launch(hk.raster_resolve, dim=num_tris, inputs=[verts, tris, res, min_area, zbuf],
+                  outputs=[tri_id], device=device, record_tape=False)
+    height = wp.zeros((res, res), dtype=float, device=device, requires_grad=requires_grad)
+    normal = wp.zeros((res, res), dtype=wp.vec3, device=device, requires_grad=requires_grad)
+    wp.launch(hk.raster_interpolate, dim=(res, res),
+              inputs=[verts, tris, tri_id, res, float(empty_height)],
+              outputs=[height, normal], device=device)
+    return HeightMap(height, normal, tri_id)
+
+
+def rasterize_numpy(vertices: np.ndarray, faces: np.ndarray, res: int,
+                    empty_height: float = EMPTY_HEIGHT) -> tuple[np.ndarray, np.ndarray]:
+    """Forward-only convenience wrapper for NumPy meshes.
+
+    Args:
+        vertices: (V, 3) normalised vertices.
+        faces: (F, 3) int vertex indices.
+        res: Grid size R.
+        empty_height: Height of uncovered pixels.
+
+    Returns:
+        ``(height (R, R) float32, covered (R, R) bool)``.
+    """
+    warp_util.init()
+    device = warp_util.device()
+    v = wp.array(np.ascontiguousarray(vertices, np.float32), dtype=wp.vec3, device=device)
+    f = wp.array(np.ascontiguousarray(faces, np.int32).reshape(-1), dtype=wp.int32,
+                 device=device)
+    hm = rasterize_heightmap(v, f, res, empty_height, requires_grad=False)
+    return hm.height.numpy(), hm.tri_id.numpy() >= 0

@@ -1,0 +1,96 @@
+"""Configuration of the ``mvs`` stage (plane-sweep stereo, consistency, fusion)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class MVSConfig:
+    """Settings of ``o2g mvs``.
+
+    Attributes:
+        image_scale: Resize factor applied to images and cameras before matching (1 = full).
+        max_views: Use at most this many reference views (0 = all training views).
+        num_neighbours: Source views per reference view.
+        min_angle_deg: Smallest triangulation angle of a usable neighbour (degrees).
+        max_angle_deg: Largest triangulation angle of a usable neighbour (degrees).
+        preferred_angle_deg: Triangulation angle that scores best (degrees).
+        min_overlap: Smallest fraction of the reference footprint a neighbour must see.
+        max_incidence_deg: Largest off-nadir angle of any used view (degrees).
+        num_planes: Height hypotheses (0 = automatic from ``px_per_plane``).
+        px_per_plane: Automatic mode: parallax in pixels between adjacent height planes in
+            the neighbour with the largest parallax.
+        max_planes: Upper bound of the automatic plane count.
+        z_margin_m: Added below and above the scene's ``z_range`` (metres).
+        ncc_radius: NCC window half size (window = 2 r + 1 pixels).
+        min_std: Windows with an intensity standard deviation below this are untextured.
+        cost_trunc: Per-neighbour cost ``1 - NCC`` is truncated at this value (occlusions).
+        sgm_paths: Semi-global aggregation paths: 0 (off), 4 or 8.
+        sgm_p1: Penalty of a one-plane height change between neighbouring pixels.
+        sgm_p2: Penalty of a larger height change (lowered across intensity edges).
+        sgm_edge: Intensity step at which the large-jump penalty halves.
+        min_confidence: Smallest NCC at the chosen height for a pixel to be kept.
+        min_views_seen: Smallest number of neighbours that observed the chosen height.
+        min_consistent: Geometric consistency: other views' depth maps that must agree.
+        max_reproj_px: Consistency: round-trip reprojection error bound (pixels).
+        max_depth_m: Consistency: depth disagreement bound along the source ray (metres).
+        voxel_m: Fusion voxel size (metres; 0 = half the median GSD).
+        outlier_k: Statistical outlier removal: neighbours per point (0 = off).
+        outlier_std: Drop points whose mean neighbour distance exceeds mean + this * std.
+        normal_k: Neighbours for PCA normals.
+        dsm_cell_m: DSM picture cell size (metres; 0 = median GSD).
+        min_points: A fused cloud with fewer points is an error, not a result.
+        min_external_overlap: External input: smallest fraction of points inside the
+            cameras' footprint.
+        threads: Reference views processed at once (each launch runs on one core).
+    """
+
+    image_scale: float = 1.0
+    max_views: int = 0
+    num_neighbours: int = 4
+    min_angle_deg: float = 2.0
+    max_angle_deg: float = 40.0
+    preferred_angle_deg: float = 12.0
+    min_overlap: float = 0.3
+    max_incidence_deg: float = 60.0
+    num_planes: int = 0
+    px_per_plane: float = 1.0
+    max_planes: int = 192
+    z_margin_m: float = 2.0
+    ncc_radius: int = 3
+    min_std: float = 0.005
+    cost_trunc: float = 1.0
+    sgm_paths: int = 8
+    sgm_p1: float = 0.03
+    sgm_p2: float = 0.3
+    sgm_edge: float = 0.05
+    min_confidence: float = 0.3
+    min_views_seen: int = 1
+    min_consistent: int = 1
+    max_reproj_px: float = 1.0
+    max_depth_m: float = 1.5
+    voxel_m: float = 0.0
+    outlier_k: int = 16
+    outlier_std: float = 2.5
+    normal_k: int = 12
+    dsm_cell_m: float = 0.0
+    min_points: int = 100
+    min_external_overlap: float = 0.5
+    threads: int = 2
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.image_scale <= 4.0:
+            raise ValueError(f"image_scale must be in (0, 4], got {self.image_scale}")
+        if self.num_neighbours < 1:
+            raise ValueError("num_neighbours must be >= 1")
+        if self.sgm_paths not in (0, 4, 8):
+            raise ValueError(f"sgm_paths must be 0, 4 or 8, got {self.sgm_paths}")
+        if self.ncc_radius < 1:
+            raise ValueError("ncc_radius must be >= 1")
+        if self.num_planes < 0 or self.num_planes == 1:
+            raise ValueError("num_planes must be 0 (automatic) or >= 2")
+        if self.threads < 1:
+            raise ValueError("threads must be >= 1")
+        if not self.min_angle_deg < self.max_angle_deg:
+            raise ValueError("min_angle_deg must be below max_angle_deg")

@@ -1,0 +1,113 @@
+"""Configuration of ``o2g train-restorer``: paired data, network, training, export."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class RestorerConfig:
+    """Settings of the restorer training stage (section ``[train-restorer]``).
+
+    Paired data: each city (seed ``seed_base + i``, disjoint from benchmark and test
+    scenes, which use seeds below 10 000) is rendered from oblique low-altitude views at
+    full detail (target) and reduced detail (input, then degraded on the fly).
+
+    Attributes:
+        seed_base: Seed of the first training city; city ``i`` uses ``seed_base + i``.
+        n_cities: Cities rendered for training.
+        n_heldout_cities: Further cities (after the training ones) kept for evaluation.
+        views_per_city: Oblique views rendered per city.
+        extent_m: Side of each synthetic city (metres).
+        altitude_m: Camera height range (metres) at the paper's scale (400-600 m).
+        reference_extent_m: City size the paper's altitudes refer to; altitudes are scaled
+            by ``extent_m / reference_extent_m`` to fit the synthetic city.
+        pitch_deg: Camera pitch range below the horizon (degrees; paper 45-60).
+        fov_deg: Horizontal field of view of the views (degrees).
+        width: Render width (pixels).
+        height: Render height (pixels).
+        render_threads: Threads of the renderer.
+        blur_sigma: Range of the Gaussian blur sigma (pixels) of the degradation.
+        smear_prob: Probability of smeared facades (blur along image vertical on
+            near-vertical surfaces).
+        smear_len: Range of the smear length (pixels).
+        color_shift: Maximum per-channel gain deviation (fraction), bias and gamma change.
+        seam_prob: Probability of texture seams (colour steps along random lines).
+        noise_sigma: Maximum Gaussian noise sigma (intensity units).
+        width_ch: Network width (channels at full resolution).
+        enc_blocks: Blocks per encoder level.
+        mid_blocks: Blocks at the coarsest level.
+        dec_blocks: Blocks per decoder level.
+        steps: Maximum optimiser steps.
+        time_budget_min: Wall-clock training budget (minutes); training stops at whichever
+            of ``steps`` and the budget comes first. 0 = no time limit.
+        batch_size: Crops per step.
+        crop: Crop side (pixels) of each training sample.
+        lr: Peak learning rate of AdamW (cosine decay to 1 % after warm-up).
+        weight_decay: AdamW weight decay.
+        warmup_steps: Linear warm-up steps.
+        charbonnier_eps: Epsilon of the Charbonnier loss (intensity units).
+        ssim_weight: Weight of ``1 - SSIM`` in the loss.
+        ssim_window: SSIM window size (pixels, odd).
+        train_threads: PyTorch intra-op threads for training.
+        eval_every: Steps between held-out evaluations.
+        seed: Seed of weight initialisation, crops and degradations.
+        exporter: ONNX exporter path (``dynamo`` or ``legacy``).
+        opset: ONNX opset.
+        install: Copy the exported model onto the shipped ``o2g_warp/models/restorer.onnx``.
+    """
+
+    seed_base: int = 10_000
+    n_cities: int = 6
+    n_heldout_cities: int = 1
+    views_per_city: int = 8
+    extent_m: float = 200.0
+    altitude_m: tuple[float, float] = (400.0, 600.0)
+    reference_extent_m: float = 1000.0
+    pitch_deg: tuple[float, float] = (45.0, 60.0)
+    fov_deg: float = 50.0
+    width: int = 256
+    height: int = 192
+    render_threads: int = 2
+    blur_sigma: tuple[float, float] = (0.6, 2.5)
+    smear_prob: float = 0.5
+    smear_len: tuple[int, int] = (3, 11)
+    color_shift: float = 0.08
+    seam_prob: float = 0.5
+    noise_sigma: float = 0.02
+    width_ch: int = 16
+    enc_blocks: tuple[int, ...] = (1, 1, 2)
+    mid_blocks: int = 2
+    dec_blocks: tuple[int, ...] = (1, 1, 1)
+    steps: int = 4000
+    time_budget_min: float = 35.0
+    batch_size: int = 8
+    crop: int = 96
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    warmup_steps: int = 100
+    charbonnier_eps: float = 1e-3
+    ssim_weight: float = 0.2
+    ssim_window: int = 7
+    train_threads: int = 1
+    eval_every: int = 250
+    seed: int = 0
+    exporter: str = "dynamo"
+    opset: int = 18
+    install: bool = False
+
+    def __post_init__(self) -> None:
+        if self.n_cities < 1 or self.views_per_city < 1 or self.n_heldout_cities < 0:
+            raise ValueError("n_cities and views_per_city must be >= 1, n_heldout_cities >= 0")
+        if self.width < 16 or self.height < 16:
+            raise ValueError(f"render size {self.width}x{self.height} is below 16 pixels")
+        if self.crop < 16 or self.crop > min(self.width, self.height):
+            raise ValueError(f"crop {self.crop} must lie in [16, min(width, height)]")
+        if self.ssim_window < 3 or self.ssim_window % 2 == 0:
+            raise ValueError(f"ssim_window must be odd and >= 3, got {self.ssim_window}")
+        if self.exporter not in ("dynamo", "legacy"):
+            raise ValueError(f"exporter must be 'dynamo' or 'legacy', got {self.exporter!r}")
+        for name in ("altitude_m", "pitch_deg", "blur_sigma", "smear_len"):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise ValueError(f"{name} range {lo}..{hi} is reversed")

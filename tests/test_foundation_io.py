@@ -1,0 +1,140 @@
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from o2g_warp import atomic, manifest
+from o2g_warp.errors import InputError
+from o2g_warp.geo import GeoFrame
+from o2g_warp.images import read_image
+from o2g_warp.pointcloud import PointCloud, read_points, write_ply
+from o2g_warp.views import ViewMeta, load_views, save_views
+
+
+def test_atomic_failure_leaves_nothing(tmp_path) -> None:
+    target = tmp_path / "out.json"
+    with pytest.raises(RuntimeError), atomic.atomic_path(target) as tmp:
+        tmp.write_text("partial")
+        raise RuntimeError("boom")
+    assert list(tmp_path.iterdir()) == []
+    atomic.write_json(target, {"a": np.arange(3)})
+    assert json.loads(target.read_text()) == {"a": [0, 1, 2]}
+
+
+def test_atomic_dir_replaces_whole(tmp_path) -> None:
+    d = tmp_path / "d"
+    with atomic.atomic_dir(d) as tmp:
+        (tmp / "a").write_text("1")
+    with pytest.raises(ValueError), atomic.atomic_dir(d) as tmp:
+        (tmp / "b").write_text("2")
+        raise ValueError
+    assert [p.name for p in d.iterdir()] == ["a"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]
+
+
+def test_point_cloud_round_trip(tmp_path) -> None:
+    rng = np.random.default_rng(0)
+    pc = PointCloud(rng.normal(size=(100, 3)) * 1e3,
+                    rng.integers(0, 256, (100, 3)).astype(np.uint8),
+                    rng.normal(size=(100, 3)).astype(np.float32))
+    write_ply(tmp_path / "p.ply", pc)
+    back = read_points(tmp_path / "p.ply")
+    assert np.array_equal(back.xyz, pc.xyz) and np.array_equal(back.rgb, pc.rgb)
+    assert np.array_equal(back.normals, pc.normals)
+
+
+def test_las_read(tmp_path) -> None:
+    import laspy
+
+    las = laspy.create(point_format=3, file_version="1.2")
+    las.header.scales = [0.01, 0.01, 0.01]
+    xyz = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.5]])
+    las.x, las.y, las.z = xyz.T
+    las.red = np.array([65535, 0])
+    las.green = np.array([0, 65535])
+    las.blue = np.array([0, 0])
+    las.write(tmp_path / "a.las")
+    pc = read_points(tmp_path / "a.las")
+    assert np.allclose(pc.xyz, xyz)
+    assert pc.rgb is not None and pc.rgb[0, 0] == 255 and pc.rgb[1, 1] == 255
+
+
+def test_point_cloud_errors(tmp_path) -> None:
+    with pytest.raises(InputError, match="not found"):
+        read_points(tmp_path / "none.ply")
+    with pytest.raises(InputError, match="empty"):
+        write_ply(tmp_path / "e.ply", PointCloud(np.zeros((0, 3))))
+    assert not (tmp_path / "e.ply").exists()
+    with pytest.raises(InputError, match="NaN"):
+        write_ply(tmp_path / "n.ply", PointCloud(np.array([[0, 0, np.nan]])))
+    write_ply(tmp_path / "t.ply", PointCloud(np.ones((50, 3))))
+    raw = (tmp_path / "t.ply").read_bytes()
+    (tmp_path / "t.ply").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(InputError, match="t.ply"):
+        read_points(tmp_path / "t.ply")
+    (tmp_path / "x.xyz").write_text("1 2 3")
+    with pytest.raises(InputError, match="unsupported"):
+        read_points(tmp_path / "x.xyz")
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.binary(max_size=400))
+def test_ply_parser_on_garbage(tmp_path_factory, data: bytes) -> None:
+    p = tmp_path_factory.mktemp("g") / "g.ply"
+    p.write_bytes(b"ply\nformat binary_little_endian 1.0\n" + data)
+    try:
+        read_points(p)
+    except InputError as e:
+        assert "g.ply" in str(e)
+
+
+def test_geo_frame(tmp_path) -> None:
+    g = GeoFrame(30.3, -81.7, 5.0, 32617, (-1, -2, 3, 4), (0, 50))
+    g.save(tmp_path / "geo.json")
+    assert GeoFrame.load(tmp_path / "geo.json") == g
+    with pytest.raises(InputError, match="aoi"):
+        GeoFrame(aoi=(1, 0, 0, 1)).save(tmp_path / "bad.json")
+    assert not (tmp_path / "bad.json").exists()
+    (tmp_path / "m.json").write_text('{"lat_deg": 1}')
+    with pytest.raises(InputError, match="m.json"):
+        GeoFrame.load(tmp_path / "m.json")
+
+
+def test_views(tmp_path) -> None:
+    v = {"a.png": ViewMeta("train", 45.0, 120.0, "2015-01-01", 0.3, {"k": 1})}
+    save_views(tmp_path / "v.json", v)
+    assert load_views(tmp_path / "v.json") == v
+    (tmp_path / "b.json").write_text('{"views": {"a": {"bogus": 1}}}')
+    with pytest.raises(InputError, match="b.json"):
+        load_views(tmp_path / "b.json")
+
+
+def test_read_image_depths(tmp_path) -> None:
+    from PIL import Image
+
+    Image.fromarray(np.full((4, 5), 65535, np.uint16)).save(tmp_path / "a.png")
+    im = read_image(tmp_path / "a.png")
+    assert im.shape == (4, 5, 3) and im.dtype == np.float32 and np.allclose(im, 1)
+    (tmp_path / "b.png").write_bytes(b"\x89PNG broken")
+    with pytest.raises(InputError, match="b.png"):
+        read_image(tmp_path / "b.png")
+
+
+def test_manifest_skip_logic(tmp_path) -> None:
+    inp = tmp_path / "in.txt"
+    inp.write_text("x")
+    out = tmp_path / "stage"
+    rec = manifest.begin("mvs", out, {"a": 1}, [inp], tmp_path)
+    with rec.step("work"):
+        (out / "result").parent.mkdir(parents=True, exist_ok=True)
+        (out / "result").write_text("r")
+    rec.write()
+    digests = manifest.digest_inputs([inp], tmp_path)
+    assert manifest.up_to_date(out, {"a": 1}, digests, [out / "result"])
+    assert not manifest.up_to_date(out, {"a": 2}, digests, [out / "result"])
+    inp.write_text("y")
+    assert not manifest.up_to_date(out, {"a": 1}, manifest.digest_inputs([inp], tmp_path))
+    m = manifest.read_manifest(out)
+    assert m is not None and "work" in m["steps_s"] and m["versions"]["warp-lang"]

@@ -1,1 +1,1 @@
-"""o2g_warp.engine."""
+"""Tile engine: content-addressed tile tasks run on Dask distributed."""

@@ -1,0 +1,147 @@
+"""Run tile tasks on Dask distributed: a local cluster (one single-threaded worker process
+per core) or an existing scheduler (``--scheduler tcp://host:8786``).
+
+A worker lost mid-tile has its task rescheduled by Dask on another worker; tiles that fail
+for a reason in their input are reported by id while the rest finish and are kept.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import os
+import sys
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+
+from tqdm import tqdm
+
+from o2g_warp.engine.tasks import TileResult, TileTask, format_failure, run_tile
+from o2g_warp.errors import O2GError
+
+
+class TileFailures(O2GError):
+    """Some tiles failed; the others finished and were kept.
+
+    Attributes:
+        results: Every tile's result, failed ones included.
+    """
+
+    def __init__(self, results: Sequence[TileResult]) -> None:
+        self.results = list(results)
+        bad = [r for r in results if r.status == "failed"]
+        super().__init__(f"{len(bad)} of {len(results)} tiles failed: "
+                         + "; ".join(r.error for r in bad))
+
+
+@dataclass
+class EngineConfig:
+    """How tiles are run.
+
+    Attributes:
+        engine: "dask" (local cluster or ``scheduler``) or "inline" (this process, in order;
+            for debugging and reference runs).
+        scheduler: Address of an existing Dask scheduler; empty starts a local cluster.
+        workers: Worker processes of the local cluster (one thread each).
+        retries: Extra attempts per tile after an unexpected error.
+        warmup: ``"module:function"`` each worker calls once at start (e.g. to compile
+            Warp kernels), or empty.
+        dashboard: Start the Dask dashboard on the local cluster.
+    """
+
+    engine: str = "dask"
+    scheduler: str = ""
+    workers: int = 2
+    retries: int = 2
+    warmup: str = ""
+    dashboard: bool = False
+
+
+def _warm(name: str) -> None:
+    mod, _, fn = name.partition(":")
+    getattr(importlib.import_module(mod), fn)()
+
+
+@contextlib.contextmanager
+def client_for(cfg: EngineConfig) -> Iterator[object]:
+    """A connected ``distributed.Client`` (and its local cluster, if one was started)."""
+    from distributed import Client, LocalCluster
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    class _Warmup(WorkerPlugin):  # type: ignore[misc]
+        def __init__(self, name: str) -> None:
+            self.name = name
+
+        def setup(self, worker: object) -> None:
+            _warm(self.name)
+
+    cluster = None
+    if cfg.scheduler:
+        client = Client(cfg.scheduler, timeout="30s")
+    else:
+        cluster = LocalCluster(n_workers=max(1, cfg.workers), threads_per_worker=1,
+                               processes=True,
+                               dashboard_address=":0" if cfg.dashboard else None,
+                               host="127.0.0.1", silence_logs=40)
+        client = Client(cluster)
+    try:
+        if cfg.dashboard or cfg.scheduler:
+            link = getattr(client, "dashboard_link", None)
+            if link:
+                print(f"dask dashboard: {link}", file=sys.stderr)
+        if cfg.warmup:
+            client.register_plugin(_Warmup(cfg.warmup), name=f"o2g-warmup-{cfg.warmup}")
+        yield client
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def run_tiles(tasks: Sequence[TileTask], cfg: EngineConfig | None = None,
+              desc: str = "tiles", raise_on_failure: bool = True) -> list[TileResult]:
+    """Run tile tasks and return their results in the order given.
+
+    Args:
+        tasks: Tasks with unique tile ids.
+        cfg: Engine settings (default: local Dask cluster with two workers).
+        desc: Label of the progress bar.
+        raise_on_failure: Raise :class:`TileFailures` after all tiles ended if any failed.
+
+    Returns:
+        One result per task.
+    """
+    cfg = cfg or EngineConfig()
+    ids = [t.tile_id for t in tasks]
+    if len(set(ids)) != len(ids):
+        raise ValueError("tile ids must be unique")
+    results: dict[str, TileResult] = {}
+    bar = tqdm(total=len(tasks), desc=desc, unit="tile", file=sys.stderr,
+               disable=not tasks or os.environ.get("O2G_NO_PROGRESS") == "1")
+    if cfg.engine == "inline":
+        if cfg.warmup:
+            _warm(cfg.warmup)
+        for t in tasks:
+            results[t.tile_id] = run_tile(t)
+            bar.update()
+    elif cfg.engine == "dask":
+        from distributed import as_completed
+
+        with client_for(cfg) as client:
+            futures = {client.submit(run_tile, t, key=f"tile-{t.tile_id}-{t.key()}",  # type: ignore[attr-defined]
+                                     retries=cfg.retries, pure=False): t for t in tasks}
+            for fut in as_completed(list(futures)):
+                t = futures[fut]
+                try:
+                    results[t.tile_id] = fut.result()
+                except Exception as e:  # the tile's own error after all retries
+                    results[t.tile_id] = TileResult(t.tile_id, "failed",
+                                                    error=format_failure(e, t))
+                bar.update()
+    else:
+        raise ValueError(f"unknown engine {cfg.engine!r} (dask or inline)")
+    bar.close()
+    ordered = [results[i] for i in ids]
+    if raise_on_failure and any(r.status == "failed" for r in ordered):
+        raise TileFailures(ordered)
+    return ordered

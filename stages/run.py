@@ -1,17 +1,124 @@
-"""o2g run: not built yet in this version."""
+"""o2g run: every stage in order on one workspace, then a summary table.
+
+Synthetic scene (default): synth -> mvs -> geometry -> texture -> export -> eval.
+Real scene (``--real DIR`` with ``images/`` and ``rpc_ba/`` or ``rpc_raw/``, as DFC2019
+JAX_068): cameras -> mvs -> geometry -> texture -> export -> eval.
+Each stage runs in its own process (so its manifest records its own peak memory) and is
+skipped when its inputs and config are unchanged. Overrides address a stage's table:
+``--set geometry.steps=200``.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
 
-from o2g_warp.errors import StageNotBuiltError
+from o2g_warp import config as cfgmod
+from o2g_warp.errors import ConfigError, O2GError
+from o2g_warp.workspace import Workspace
+
+SYNTH_CHAIN = ("synth", "mvs", "geometry", "texture", "export", "eval")
+REAL_CHAIN = ("cameras", "mvs", "geometry", "texture", "export", "eval")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of this stage (none until it is built)."""
-    parser.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    """Options of ``o2g run``."""
+    parser.add_argument("--out", "-o", dest="workspace", type=Path, required=True,
+                        help="workspace folder")
+    parser.add_argument("--preset", default="demo",
+                        help=f"config preset ({', '.join(cfgmod.presets())}); default demo")
+    parser.add_argument("--config", default=None, help="TOML file with per-stage tables")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="STAGE.KEY=VALUE", help="override a stage's config key")
+    parser.add_argument("--real", type=Path, default=None, metavar="DIR",
+                        help="real scene folder (images/ + rpc_ba/ or rpc_raw/) instead of synth")
+    parser.add_argument("--only", default="", help="comma-separated stages to run (default all)")
+    parser.add_argument("--force", action="store_true", help="re-run every stage")
+
+
+def _stage_argv(stage: str, args: argparse.Namespace) -> list[str]:
+    ws = str(args.workspace)
+    argv = [stage, "--preset", args.preset, "--quiet"]
+    if stage in ("synth", "cameras"):
+        argv += ["--out", ws]
+    else:
+        argv += ["--workspace", ws]
+    if stage == "cameras":
+        real: Path = args.real
+        rpc = real / "rpc_ba" if (real / "rpc_ba").is_dir() else real / "rpc_raw"
+        argv += ["--images", str(real / "images"), "--rpc", str(rpc)]
+    if args.config:
+        argv += ["--config", args.config]
+    for o in args.overrides:
+        argv += ["--set", o]
+    if args.force:
+        argv.append("--force")
+    return argv
+
+
+def _summary(ws: Workspace, chain: tuple[str, ...], started: float) -> str:
+    rows = [("stage", "wall s", "peak MiB", "status")]
+    for st in chain:
+        m_path = ws.manifest(st)
+        try:
+            m = json.loads(m_path.read_text())
+            fresh = m_path.stat().st_mtime >= started
+            rows.append((st, f"{m.get('wall_s', 0):.1f}", f"{m.get('peak_rss_mb', 0):.0f}",
+                         "ran" if fresh else "up to date (skipped)"))
+        except (OSError, json.JSONDecodeError):
+            rows.append((st, "-", "-", "no manifest"))
+    w = [max(len(r[i]) for r in rows) for i in range(4)]
+    lines = ["  ".join(c.ljust(w[i]) for i, c in enumerate(r)) for r in rows]
+    lines.insert(1, "  ".join("-" * x for x in w))
+    try:
+        metrics = json.loads(ws.eval_metrics.read_text())
+        lines.append("")
+        lines.append("metrics (eval/metrics.json):")
+        for k, v in _flatten(metrics).items():
+            if isinstance(v, int | float):
+                lines.append(f"  {k:<40s} {v:.4g}")
+    except (OSError, json.JSONDecodeError):
+        pass
+    return "\n".join(lines)
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out: dict = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
 
 
 def main(args: argparse.Namespace) -> int:
-    """Refuse plainly: this stage is not implemented yet."""
-    raise StageNotBuiltError("stage 'run' is not built in this version")
+    """Run the chain, stopping at the first failing stage."""
+    for o in args.overrides:
+        head = o.split("=", 1)[0]
+        if "." not in head or head.split(".")[0] not in cfgmod.SECTIONS:
+            raise ConfigError(f"override {o!r}: o2g run needs STAGE.KEY=VALUE")
+    cfgmod.load_preset(args.preset)
+    chain = REAL_CHAIN if args.real is not None else SYNTH_CHAIN
+    if args.only:
+        wanted = [s.strip() for s in args.only.split(",") if s.strip()]
+        unknown = [s for s in wanted if s not in chain]
+        if unknown:
+            raise ConfigError(f"--only: unknown stages {unknown}; chain is {', '.join(chain)}")
+        chain = tuple(s for s in chain if s in wanted)
+    ws = Workspace(args.workspace)
+    started = time.time()
+    for i, stage in enumerate(chain, 1):
+        print(f"\n== [{i}/{len(chain)}] o2g {stage}", file=sys.stderr, flush=True)
+        cmd = [sys.executable, "-m", "o2g_warp.cli", *_stage_argv(stage, args)]
+        rc = subprocess.call(cmd)
+        if rc != 0:
+            raise O2GError(f"stage {stage} failed (exit {rc}); fix the cause and re-run: "
+                           "finished stages are skipped")
+    print("\n" + _summary(ws, chain, started))
+    return 0

@@ -110,7 +110,7 @@ def save_npy(path: str | os.PathLike[str], array: np.ndarray) -> None:
 def save_npz(path: str | os.PathLike[str], **arrays: np.ndarray) -> None:
     """Save arrays as a compressed ``.npz`` atomically."""
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        np.savez_compressed(f, **arrays)
+        np.savez_compressed(f, **arrays)  # type: ignore[arg-type]
 
 
 def save_image(path: str | os.PathLike[str], image: np.ndarray) -> None:

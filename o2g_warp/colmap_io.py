@@ -53,8 +53,8 @@ def write_model(sparse_dir: str | os.PathLike[str], cameras: Sequence[PinholeCam
             raise InputError(sparse_dir, "points must be a finite (N, 3) array")
         cols = (np.full((len(pts), 3), 128, np.uint8) if colors is None
                 else np.asarray(colors, np.uint8).reshape(len(pts), 3))
-        for p, c in zip(pts, cols, strict=True):
-            rec.add_point3D(p, pycolmap.Track(), c)
+        for p, col in zip(pts, cols, strict=True):
+            rec.add_point3D(p, pycolmap.Track(), col)
     with atomic_dir(sparse_dir) as tmp:
         rec.write_binary(str(tmp))
 

@@ -65,7 +65,7 @@ def _read_ply(p: Path) -> PointCloud:
         raise InputError(p, f"cannot parse PLY ({type(e).__name__}: {e})") from e
     if isinstance(geom, trimesh.Scene):
         raise InputError(p, "PLY holds a scene, expected one point cloud or mesh")
-    xyz = np.asarray(geom.vertices, np.float64)
+    xyz = np.asarray(geom.vertices, np.float64)  # type: ignore[attr-defined]
     rgb = None
     normals = None
     raw = geom.metadata.get("_ply_raw", {}).get("vertex", {}).get("data")

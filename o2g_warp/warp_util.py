@@ -11,7 +11,7 @@ import warp as wp
 @functools.cache
 def init() -> str:
     """Initialise Warp once, quietly; returns the device name (``O2G_DEVICE``, default cpu)."""
-    wp.config.quiet = True
+    wp.config.quiet = True  # type: ignore[attr-defined]
     wp.init()
     return os.environ.get("O2G_DEVICE", "cpu")
 

@@ -104,7 +104,7 @@ def main(args: argparse.Namespace) -> int:
         if "." not in head or head.split(".")[0] not in cfgmod.SECTIONS:
             raise ConfigError(f"override {o!r}: o2g run needs STAGE.KEY=VALUE")
     cfgmod.load_preset(args.preset)
-    chain = REAL_CHAIN if args.real is not None else SYNTH_CHAIN
+    chain: tuple[str, ...] = REAL_CHAIN if args.real is not None else SYNTH_CHAIN
     if args.only:
         wanted = [s.strip() for s in args.only.split(",") if s.strip()]
         unknown = [s for s in wanted if s not in chain]

@@ -210,13 +210,30 @@ def corner_normals(vertices: np.ndarray, faces: np.ndarray, crease_deg: float = 
         f = face_of_corner[c]
         keep = np.einsum("ij,ij->i", fn[f], fn[g]) >= cos_t - 1e-9
         keep |= f == g
-        w = fn[g[keep]] * area[g[keep], None]
-        np.add.at(out, c[keep], w)
+        ck, gk = c[keep] - lo, g[keep]
+        for axis in range(3):
+            out[lo:hi, axis] += np.bincount(ck, weights=fn[gk, axis] * area[gk],
+                                            minlength=hi - lo)
         lo = hi
     length = np.linalg.norm(out, axis=1)
     fallback = fn[face_of_corner]
     out = np.where(length[:, None] > 0, out / np.maximum(length, 1e-300)[:, None], fallback)
     return out.reshape(-1, 3, 3).astype(np.float32)
+
+
+def check_writable(folder: str | os.PathLike[str]) -> None:
+    """Create ``folder`` if needed and check that files can be written in it.
+
+    Raises:
+        InputError: Naming the folder when it cannot be created or written.
+    """
+    d = Path(folder)
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(d, f"cannot create the output folder ({e.strerror})") from e
+    if not os.access(d, os.W_OK | os.X_OK):
+        raise InputError(d, "output folder is not writable")
 
 
 def bounds(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

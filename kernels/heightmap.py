@@ -159,3 +159,67 @@ def raster_interpolate(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.i
     if n[2] < 0.0:
         n = -n
     normal[u, v] = wp.normalize(n)
+
+
+@wp.kernel
+def face_normals(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
+                 normals: wp.array(dtype=wp.vec3)):
+    """Unit face normal per triangle, oriented up (+z), differentiable.
+
+    Args:
+        verts: (V,) vertices.
+        tris: (3F,) vertex indices.
+        normals: (F,) output.
+    """
+    f = wp.tid()
+    pa = verts[tris[3 * f]]
+    n = wp.cross(verts[tris[3 * f + 1]] - pa, verts[tris[3 * f + 2]] - pa)
+    if n[2] < 0.0:
+        n = -n
+    ln = wp.length(n)
+    if ln > 0.0:
+        normals[f] = n / ln
+    else:
+        normals[f] = wp.vec3(0.0, 0.0, 1.0)
+
+
+@wp.kernel
+def height_l1_fused(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
+                    tri_id: wp.array2d(dtype=wp.int32), target: wp.array2d(dtype=float),
+                    valid: wp.array2d(dtype=wp.uint8), res: int, empty_height: float,
+                    inv_count: float, loss: wp.array(dtype=float)):
+    """Eq. A4 straight from the mesh: ``loss += inv_count |h(u, v) - target(u, v)|``.
+
+    ``h`` is the barycentric height of the pixel's winning triangle (as in
+    :func:`raster_interpolate`), ``empty_height`` where none covers it; only valid target
+    cells are visited, so the height map itself is never stored on the tape.
+
+    Args:
+        verts: (V,) vertices (gradients flow to them).
+        tris: (3F,) vertex indices.
+        tri_id: (R, R) winning triangle per pixel.
+        target: (R, R) target heights.
+        valid: (R, R) 1 where the target holds points.
+        res: Grid size R.
+        empty_height: Height of uncovered pixels.
+        inv_count: 1 / |Omega|.
+        loss: (1,) accumulator.
+    """
+    u, v = wp.tid()
+    if valid[u, v] == wp.uint8(0):
+        return
+    f = tri_id[u, v]
+    h = empty_height
+    if f >= 0:
+        pa = verts[tris[3 * f]]
+        pb = verts[tris[3 * f + 1]]
+        pc = verts[tris[3 * f + 2]]
+        rf = float(res)
+        a = to_pixel(pa, rf)
+        b = to_pixel(pb, rf)
+        c = to_pixel(pc, rf)
+        hz = tri_pixel_height(a, b, c, pa[2], pb[2], pc[2], wp.vec2(float(u) + 0.5,
+                                                                     float(v) + 0.5),
+                              edge_fn(a, b, c))
+        h = hz[0]
+    wp.atomic_add(loss, 0, wp.abs(h - target[u, v]) * inv_count)

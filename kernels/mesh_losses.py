@@ -113,7 +113,7 @@ def normal_tv(normal: wp.array2d(dtype=wp.vec3), covered: wp.array2d(dtype=wp.in
     r = normal.shape[0]
     if covered[u, v] < 0:
         return
-    acc = float(0.0)
+    acc = wp.float32(0.0)
     if u + 1 < r:
         if covered[u + 1, v] >= 0:
             acc += _tv_pair(normal[u, v], normal[u + 1, v], eps)
@@ -121,3 +121,56 @@ def normal_tv(normal: wp.array2d(dtype=wp.vec3), covered: wp.array2d(dtype=wp.in
         if covered[u, v + 1] >= 0:
             acc += _tv_pair(normal[u, v], normal[u, v + 1], eps)
     wp.atomic_add(loss, 0, acc * inv_pairs)
+
+
+@wp.kernel
+def weighted_total(lh: wp.array(dtype=float), lap: wp.array(dtype=float),
+                   nrm: wp.array(dtype=float), reg: wp.array(dtype=float), w_lap: float,
+                   w_nrm: float, w_reg: float, total: wp.array(dtype=float)):
+    """``total = L_H + w_lap L_Lap + w_nrm L_Nrm + w_reg L_reg`` (one thread).
+
+    Args:
+        lh: (1,) height loss.
+        lap: (1,) Laplacian loss.
+        nrm: (1,) normal TV loss.
+        reg: (1,) extractor regulariser.
+        w_lap: Laplacian weight.
+        w_nrm: Normal TV weight.
+        w_reg: Regulariser weight.
+        total: (1,) output.
+    """
+    total[0] = lh[0] + w_lap * lap[0] + w_nrm * nrm[0] + w_reg * reg[0]
+
+
+@wp.kernel
+def normal_tv_faces(face_n: wp.array(dtype=wp.vec3), tri_id: wp.array2d(dtype=wp.int32),
+                    inv_pairs: float, eps: float, loss: wp.array(dtype=float)):
+    """Eq. A6 from face normals: the rendered normal map is the winning face's normal, so a
+    neighbour pair differs only where the pixels show different triangles.
+
+    Same value as :func:`normal_tv` on the rendered normal map, less the constant
+    ``sqrt(eps)`` of pairs inside one triangle; gradients flow to ``face_n``.
+
+    Args:
+        face_n: (F,) unit face normals.
+        tri_id: (R, R) winning triangle per pixel (negative = empty).
+        inv_pairs: 1 / (R (R - 1)).
+        eps: Added under the square root.
+        loss: (1,) accumulator.
+    """
+    u, v = wp.tid()
+    r = tri_id.shape[0]
+    f = tri_id[u, v]
+    if f < 0:
+        return
+    acc = wp.float32(0.0)
+    if u + 1 < r:
+        g = tri_id[u + 1, v]
+        if g >= 0 and g != f:
+            acc += _tv_pair(face_n[f], face_n[g], eps)
+    if v + 1 < r:
+        g = tri_id[u, v + 1]
+        if g >= 0 and g != f:
+            acc += _tv_pair(face_n[f], face_n[g], eps)
+    if acc > 0.0:
+        wp.atomic_add(loss, 0, acc * inv_pairs)

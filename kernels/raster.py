@@ -73,7 +73,8 @@ def inv_depth(bs: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3) -> float:
 @wp.func
 def pixel_bbox(a: wp.vec3, b: wp.vec3, c: wp.vec3, w: int, y_lo: int, y_hi: int) -> wp.vec4i:
     """Inclusive pixel range (x0, x1, y0, y1) whose centres may lie in the triangle,
-    clipped to columns 0..w-1 and rows y_lo..y_hi-1 (empty when x0 > x1 or y0 > y1)."""
+    clipped to columns 0..w-1 and rows y_lo..y_hi-1 (empty when x0 > x1 or y0 > y1).
+    """
     big = 1.0e8
     xmin = wp.clamp(wp.min(wp.min(a[0], b[0]), c[0]) - 0.5, -1.0, big)
     xmax = wp.clamp(wp.max(wp.max(a[0], b[0]), c[0]) - 0.5, -1.0, big)
@@ -133,7 +134,8 @@ def raster_bary(proj: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.vec3i),
                 face_id: wp.array2d(dtype=wp.int32), bary: wp.array2d(dtype=wp.vec3),
                 depth: wp.array2d(dtype=float)):
     """Pass 3, one thread per pixel: perspective-correct barycentrics and depth of the
-    visible face; empty pixels get face id -1, zero barycentrics and depth 0."""
+    visible face; empty pixels get face id -1, zero barycentrics and depth 0.
+    """
     y, x = wp.tid()
     f = face_id[y, x]
     if f == NO_FACE:
@@ -156,7 +158,8 @@ def interpolate_attr(attr: wp.array2d(dtype=float), faces: wp.array(dtype=wp.vec
                      face_id: wp.array2d(dtype=wp.int32), bary: wp.array2d(dtype=wp.vec3),
                      out: wp.array3d(dtype=float)):
     """Per pixel and channel: barycentric blend of per-vertex attributes ``attr`` (V, C)
-    into ``out`` (H, W, C); empty pixels get 0."""
+    into ``out`` (H, W, C); empty pixels get 0.
+    """
     y, x, ch = wp.tid()
     f = face_id[y, x]
     if f < 0:
@@ -192,7 +195,8 @@ def sample_texture(tex: wp.array2d(dtype=wp.vec3), uv: wp.array2d(dtype=wp.vec2)
                    face_id: wp.array2d(dtype=wp.int32), gain: wp.array(dtype=wp.vec3),
                    bias: wp.array(dtype=wp.vec3), view: int, out: wp.array2d(dtype=wp.vec3)):
     """Per pixel: ``gain[view] * bilinear(tex, uv) + bias[view]`` where a face is visible,
-    0 elsewhere. Differentiable w.r.t. ``tex``, ``gain`` and ``bias``."""
+    0 elsewhere. Differentiable w.r.t. ``tex``, ``gain`` and ``bias``.
+    """
     y, x = wp.tid()
     if face_id[y, x] < 0:
         out[y, x] = wp.vec3(0.0)

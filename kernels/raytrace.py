@@ -103,6 +103,32 @@ def grid_mask(x: float, period: float, frac: float) -> float:
 
 
 @wp.func
+def roof_color(obj: int) -> wp.vec3:
+    """Flat-roof colour of a building: gravel, concrete, bitumen or white membrane."""
+    h = hash01(obj, 1, 77)
+    c = wp.vec3(0.72, 0.72, 0.7)
+    if h < 0.3:
+        c = wp.vec3(0.45, 0.45, 0.44)
+    elif h < 0.55:
+        c = wp.vec3(0.58, 0.57, 0.53)
+    elif h < 0.8:
+        c = wp.vec3(0.3, 0.31, 0.32)
+    return c
+
+
+@wp.func
+def tile_color(obj: int) -> wp.vec3:
+    """Pitched-roof colour of a building: terracotta, brown tiles or slate."""
+    h = hash01(obj, 2, 78)
+    c = wp.vec3(0.3, 0.3, 0.33)
+    if h < 0.5:
+        c = wp.vec3(0.55, 0.22, 0.14)
+    elif h < 0.8:
+        c = wp.vec3(0.4, 0.22, 0.15)
+    return c
+
+
+@wp.func
 def material_albedo(mat: int, obj: int, uv: wp.vec2, p: wp.vec3, n: wp.vec3,
                     base: wp.vec3, prm: wp.vec4, detail: float) -> wp.vec3:
     """Linear albedo of a surface point.
@@ -162,7 +188,7 @@ def material_albedo(mat: int, obj: int, uv: wp.vec2, p: wp.vec3, n: wp.vec3,
         if row == 0:
             win = grid_mask(uv[0], pitch, 0.85) * grid_mask(uv[1] - 0.1 * floor_h, floor_h, 0.7)
         lit = hash01(col, row, obj)
-        glass = wp.vec3(0.07, 0.1, 0.14) + wp.vec3(0.25, 0.2, 0.1) * wp.step(lit - 0.85)
+        glass = wp.vec3(0.07, 0.1, 0.14) + wp.vec3(0.25, 0.2, 0.1) * (1.0 - wp.step(lit - 0.85))
         band = 1.0 - 0.12 * (1.0 - grid_mask(uv[1], floor_h, 0.9))
         wall = base * band
         fine = win
@@ -171,15 +197,16 @@ def material_albedo(mat: int, obj: int, uv: wp.vec2, p: wp.vec3, n: wp.vec3,
         g = fbm(uv * 0.2, obj) * 0.06 * detail
         c = wall * (1.0 - w) + glass * w + wp.vec3(g, g, g)
     elif mat == MAT_ROOF_FLAT:
+        c = roof_color(obj)
         g = fbm(wp.vec2(p[0], p[1]) * 0.25 * freq, obj) * 0.5 + 0.5
         stain = fbm(wp.vec2(p[0], p[1]) * 0.05, obj + 7) * 0.5 + 0.5
-        c = base * (0.8 + 0.3 * g) * (0.85 + 0.15 * stain)
+        c = c * (0.8 + 0.3 * g) * (0.85 + 0.15 * stain)
     elif mat == MAT_ROOF_TILES:
         # uv = (along the ridge, up the slope).
         stripes = 0.8 + 0.2 * grid_mask(uv[1], 0.4, 0.7)
         stripes = detail * stripes + (1.0 - detail) * 0.94
         g = fbm(uv * 0.5 * freq, obj) * 0.5 + 0.5
-        c = base * stripes * (0.85 + 0.3 * g)
+        c = tile_color(obj) * stripes * (0.85 + 0.3 * g)
     elif mat == MAT_METAL:
         ribs = 0.85 + 0.15 * grid_mask(uv[0], 0.6, 0.5)
         ribs = detail * ribs + (1.0 - detail) * 0.925
@@ -314,7 +341,8 @@ def dsm_kernel(mesh: wp.uint64, x0: float, y0: float, gsd: float, nx: int, z_top
                max_t: float, out_z: wp.array(dtype=wp.float32),
                out_face: wp.array(dtype=wp.int32)):
     """Top-down first-hit height per DSM cell; cell (r, c) centre is
-    (x0 + (c + 0.5) gsd, y0 - (r + 0.5) gsd), row 0 at the north edge. NaN where no hit."""
+    (x0 + (c + 0.5) gsd, y0 - (r + 0.5) gsd), row 0 at the north edge. NaN where no hit.
+    """
     i = wp.tid()
     r = i // nx
     c = i % nx
@@ -333,15 +361,36 @@ def escape_kernel(mesh: wp.uint64, points: wp.array(dtype=wp.vec3),
                   normals: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3),
                   eps: float, max_t: float, out_open: wp.array(dtype=wp.int32)):
     """Count the directions (of ``dirs``, in the normal's hemisphere) along which a point
-    sees open sky; points enclosed by geometry (inside solids) get 0."""
+    sees open sky or the front side of a surface. Points enclosed by a closed, outward
+    oriented solid only see back faces and get 0.
+    """
     i = wp.tid()
     n = normals[i]
     o = points[i] + n * eps
-    count = int(0)
+    count = int(0)  # noqa: UP018, RUF046 (a mutable Warp loop variable)
     for k in range(dirs.shape[0]):
         d = dirs[k]
         if wp.dot(d, n) > 0.0:
             q = wp.mesh_query_ray(mesh, o, d, max_t)
             if not q.result:
                 count += 1
+            elif wp.dot(q.normal, d) < 0.0:
+                count += 1
     out_open[i] = count
+
+
+@wp.kernel
+def hit_uv_kernel(mesh: wp.uint64, corner_uv: wp.array(dtype=wp.vec2),
+                  origins: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3), max_t: float,
+                  out_uv: wp.array(dtype=wp.vec2)):
+    """Material coordinates interpolated at the first hit (the renderer's convention:
+    corner 0 weight u, corner 1 weight v, corner 2 weight 1 - u - v); NaN on a miss.
+    """
+    i = wp.tid()
+    q = wp.mesh_query_ray(mesh, origins[i], wp.normalize(dirs[i]), max_t)
+    if q.result:
+        f = q.face
+        out_uv[i] = (corner_uv[3 * f] * q.u + corner_uv[3 * f + 1] * q.v
+                     + corner_uv[3 * f + 2] * (1.0 - q.u - q.v))
+    else:
+        out_uv[i] = wp.vec2(wp.nan, wp.nan)

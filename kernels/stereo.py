@@ -13,6 +13,9 @@ centre ``(col, row)`` is ``(col + 0.5, row + 0.5)``. Cost volumes are ``(D, H, W
 images are in [0, 1]).
 """
 
+# Warp needs typed constructors (float(0.0), int(0)) for variables mutated in loops.
+# ruff: noqa: UP018, RUF046
+
 from __future__ import annotations
 
 import warp as wp
@@ -203,20 +206,23 @@ def wta_refine(agg: wp.array3d(dtype=float), raw: wp.array3d(dtype=float),
     """Winner-take-all over hypotheses with a parabola through the three costs at the minimum.
 
     Launch dim (H, W). ``out_index``: sub-hypothesis index of the minimum of ``agg``
-    (fractional; -1 where no hypothesis had an observation). ``out_cost``: ``raw`` cost
+    (fractional; -1 where no hypothesis had an observation). Hypotheses nobody observed
+    (untextured reference windows) still take part: aggregation fills them from their
+    surroundings. ``out_cost``: ``raw`` cost
     at the chosen integer hypothesis. ``out_views``: number of neighbours that observed it.
     """
     i, j = wp.tid()
     nd = agg.shape[0]
     best = float(1.0e30)
     kb = int(-1)
+    seen = float(0.0)
     for d in range(nd):
-        if count[d, i, j] > 0.0:
-            a = agg[d, i, j]
-            if a < best:
-                best = a
-                kb = d
-    if kb < 0:
+        seen = wp.max(seen, count[d, i, j])
+        a = agg[d, i, j]
+        if a < best:
+            best = a
+            kb = d
+    if seen <= 0.0:
         out_index[i, j] = -1.0
         out_cost[i, j] = 2.0
         out_views[i, j] = 0.0

@@ -4,15 +4,36 @@ from __future__ import annotations
 
 import functools
 import os
+import sys
+import tempfile
 
 import warp as wp
+
+_NO_DRIVER = "Could not find or load the NVIDIA CUDA driver"
 
 
 @functools.cache
 def init() -> str:
-    """Initialise Warp once, quietly; returns the device name (``O2G_DEVICE``, default cpu)."""
-    wp.config.quiet = True  # type: ignore[attr-defined]
-    wp.init()
+    """Initialise Warp once, quietly; returns the device name (``O2G_DEVICE``, default cpu).
+
+    On machines without a GPU, Warp's native library prints a CUDA-driver warning on every
+    start; that one line is dropped, anything else it prints is passed on.
+    """
+    wp.config.log_level = wp.LOG_WARNING  # type: ignore[attr-defined]
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile(mode="w+b") as cap:
+        os.dup2(cap.fileno(), 2)
+        try:
+            wp.init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        cap.seek(0)
+        text = cap.read().decode("utf-8", "replace")
+    rest = "".join(line for line in text.splitlines(True) if _NO_DRIVER not in line)
+    if rest:
+        sys.stderr.write(rest)
     return os.environ.get("O2G_DEVICE", "cpu")
 
 

@@ -108,6 +108,21 @@ class Workspace:
         """Synthetic scene description (preset, seed, bounds, evaluation region)."""
         return self.gt_dir / "scene.json"
 
+    @property
+    def gt_preview(self) -> Path:
+        """Overview picture of a synthetic scene (DSM, ids, a few views)."""
+        return self.gt_dir / "preview.png"
+
+    @property
+    def gt_test_depth_dir(self) -> Path:
+        """Ground-truth depth of the held-out test views (``<image stem>.npy``)."""
+        return self.gt_test_dir / "depth"
+
+    @property
+    def eval_figures_dir(self) -> Path:
+        """Pictures referenced by the evaluation report."""
+        return self.root / "eval" / "figures"
+
     # Stage folders ------------------------------------------------------------------------
     def stage_dir(self, stage: str) -> Path:
         """Output folder of a stage.
@@ -128,6 +143,22 @@ class Workspace:
     def manifest(self, stage: str) -> Path:
         """``manifest.json`` of a stage."""
         return self.stage_dir(stage) / "manifest.json"
+
+    # cameras ------------------------------------------------------------------------------
+    @property
+    def cameras_report(self) -> Path:
+        """Fit and bundle-adjustment report of the cameras stage (JSON)."""
+        return self.root / "cameras" / "report.json"
+
+    @property
+    def cameras_fit_png(self) -> Path:
+        """Picture of the pinhole fit errors and tie-point errors."""
+        return self.root / "cameras" / "fit_errors.png"
+
+    @property
+    def cameras_rpc_dir(self) -> Path:
+        """RPC models as used (Sat-NeRF JSON, ``<image stem>.json``, pixel frame of images/)."""
+        return self.root / "cameras" / "rpc"
 
     # mvs ----------------------------------------------------------------------------------
     @property
@@ -166,6 +197,30 @@ class Workspace:
         """DSM of the mesh (GeoTIFF where the scene has a CRS)."""
         return self.root / "geometry" / "dsm.tif"
 
+    @property
+    def geometry_dsm_npz(self) -> Path:
+        """DSM of the mesh for scenes without a CRS (``.npz``: dsm, origin, gsd, valid)."""
+        return self.root / "geometry" / "dsm.npz"
+
+    @property
+    def geometry_pictures_dir(self) -> Path:
+        """Pictures of the geometry stage (mesh render, height error, loss curves)."""
+        return self.root / "geometry" / "pictures"
+
+    @property
+    def geometry_baselines_dir(self) -> Path:
+        """Ablation meshes (naive marching cubes, Z-SDF with marching cubes) and their table."""
+        return self.root / "geometry" / "baselines"
+
+    def geometry_baseline_mesh(self, name: str) -> Path:
+        """Mesh of one ablation variant (``mc128``, ``mc256``, ``zsdf_mc``), PLY."""
+        return self.geometry_baselines_dir / f"{name}.ply"
+
+    @property
+    def geometry_baselines_table(self) -> Path:
+        """Ablation table (Markdown) of F1 and Chamfer against the ground truth."""
+        return self.geometry_baselines_dir / "table.md"
+
     # texture ------------------------------------------------------------------------------
     @property
     def texture_image(self) -> Path:
@@ -194,6 +249,22 @@ class Workspace:
         """
         return self.root / "texture" / "test_views"
 
+    @property
+    def texture_mtl(self) -> Path:
+        """Material file of the textured OBJ (refers to ``texture.png``)."""
+        return self.root / "texture" / "mesh.mtl"
+
+    @property
+    def texture_metrics(self) -> Path:
+        """Texture-stage measurements (JSON): PSNR/SSIM of base and refined renders of the
+        test views where ground truth exists, timings, losses."""
+        return self.root / "texture" / "metrics.json"
+
+    @property
+    def texture_pictures_dir(self) -> Path:
+        """Pictures of the texture stage (atlas, loss curves, test-view comparisons)."""
+        return self.root / "texture" / "pictures"
+
     # export -------------------------------------------------------------------------------
     @property
     def export_dir(self) -> Path:
@@ -208,6 +279,31 @@ class Workspace:
     def export_glb(self) -> Path:
         """Binary glTF with embedded texture."""
         return self.export_dir / "city.glb"
+
+    @property
+    def export_texture(self) -> Path:
+        """Texture copied beside the USD stage (referenced by a relative asset path)."""
+        return self.export_dir / "texture.png"
+
+    @property
+    def export_tiles_dir(self) -> Path:
+        """Per-tile USD layers, loaded as payloads (``tile_0000.usdc`` ...)."""
+        return self.export_dir / "city_tiles"
+
+    @property
+    def export_validation(self) -> Path:
+        """Validator findings on every written USD file and the GLB check (JSON)."""
+        return self.export_dir / "validation.json"
+
+    @property
+    def export_blender_report(self) -> Path:
+        """What Blender saw when importing the USD and the GLB (JSON)."""
+        return self.export_dir / "blender_check.json"
+
+    @property
+    def export_blender_preview(self) -> Path:
+        """Small Cycles render of the USD as imported by Blender (PNG)."""
+        return self.export_dir / "blender_preview.png"
 
     # eval ---------------------------------------------------------------------------------
     @property
@@ -224,6 +320,47 @@ class Workspace:
     def eval_report_html(self) -> Path:
         """The same report as HTML."""
         return self.root / "eval" / "report.html"
+
+    # train-restorer (its workspace is a training run folder, not a scene) -----------------
+    @property
+    def restorer_dir(self) -> Path:
+        """Output folder of ``o2g train-restorer`` (holds its ``manifest.json``)."""
+        return self.root / "restorer"
+
+    @property
+    def restorer_data_dir(self) -> Path:
+        """Rendered training pairs, one ``city_<seed>.npz`` per city."""
+        return self.restorer_dir / "data"
+
+    @property
+    def restorer_checkpoint(self) -> Path:
+        """Resumable training state (model, optimiser, step, history)."""
+        return self.restorer_dir / "checkpoint.pt"
+
+    @property
+    def restorer_onnx(self) -> Path:
+        """The exported restorer (ONNX)."""
+        return self.restorer_dir / "restorer.onnx"
+
+    @property
+    def restorer_metrics(self) -> Path:
+        """Held-out metrics and run facts (JSON)."""
+        return self.restorer_dir / "metrics.json"
+
+    @property
+    def restorer_loss_png(self) -> Path:
+        """Loss curve and held-out PSNR picture."""
+        return self.restorer_dir / "loss_curve.png"
+
+    @property
+    def restorer_samples_png(self) -> Path:
+        """Held-out input / restored / target picture."""
+        return self.restorer_dir / "samples.png"
+
+    @property
+    def restorer_model_card(self) -> Path:
+        """Model card of the exported restorer (Markdown)."""
+        return self.restorer_dir / "MODEL_CARD.md"
 
     def exists(self) -> bool:
         """Whether the workspace has a scene (``sparse/`` and ``images/``)."""

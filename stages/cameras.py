@@ -1,17 +1,71 @@
-"""o2g cameras: not built yet in this version."""
+"""o2g cameras: satellite RPC cameras -> local ENU frame, fitted pinholes, COLMAP model.
+
+Reads Sat-NeRF JSON camera files (``--rpc``) or the RPC tags of GeoTIFF images, fits a
+pinhole camera per image over the scene volume, optionally bundle-adjusts them on SIFT tie
+points, and writes a scene workspace (``images/``, ``sparse/``, ``geo.json``,
+``views.json``, ``cameras/report.json``).
+
+Example::
+
+    o2g cameras --images ../shared/data/jax068/images --rpc ../shared/data/jax068/rpc_ba
+        --out /tmp/ws_jax   (one line)
+"""
 
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
-from o2g_warp.errors import StageNotBuiltError
+from o2g_warp import config as cfgmod
+from o2g_warp import manifest, stage_common
+from o2g_warp.workspace import Workspace
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of this stage (none until it is built)."""
-    parser.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    """Options of this stage."""
+    stage_common.add_common(parser, workspace_flag="--out")
+    parser.add_argument("--images", required=True, type=Path,
+                        help="folder with the satellite images")
+    parser.add_argument("--rpc", type=Path, default=None,
+                        help="folder with Sat-NeRF .json camera files (default: read the "
+                             "RPC tags of the GeoTIFF images)")
+    parser.add_argument("--bundle", choices=("auto", "on", "off"), default=None,
+                        help="bundle adjustment (default: the config's, 'auto' = on for "
+                             "raw RPCs)")
 
 
 def main(args: argparse.Namespace) -> int:
-    """Refuse plainly: this stage is not implemented yet."""
-    raise StageNotBuiltError("stage 'cameras' is not built in this version")
+    """Build the workspace and print a summary."""
+    from o2g_warp.sat.scene import build_workspace
+
+    if args.bundle is not None:
+        args.overrides = [*args.overrides, f"bundle={args.bundle}"]
+    cfg = stage_common.resolve_config(args, "cameras")
+    ws = Workspace(args.workspace)
+    inputs = [args.images] + ([args.rpc] if args.rpc is not None else [])
+    outputs = [ws.images_dir, ws.sparse_dir, ws.geo_json, ws.views_json, ws.cameras_report]
+    if stage_common.should_skip(ws, "cameras", cfg, inputs, outputs, args.force):
+        return 0
+    rec = manifest.begin("cameras", ws.stage_dir("cameras"), cfgmod.to_dict(cfg), inputs,
+                         ws.root)
+    with rec.step("build"):
+        res = build_workspace(args.images, args.rpc, ws, cfg, progress=not args.quiet)
+    fits = res.fits
+    rec.extra.update({
+        "images": len(res.cameras), "tie_points": res.n_points,
+        "fit_worst_mean_px": max(f.mean_px for f in fits),
+        "fit_worst_max_px": max(f.max_px for f in fits),
+        "bundle": None if res.bundle is None else {"before": res.bundle.before,
+                                                   "after": res.bundle.after},
+        "epsg": res.frame.epsg, "aoi": list(res.frame.aoi)})
+    rec.write()
+    msg = (f"o2g cameras: {ws.root}: {len(res.cameras)} cameras, fit error mean <= "
+           f"{max(f.mean_px for f in fits):.4f} px, max <= {max(f.max_px for f in fits):.4f} px")
+    if res.bundle is not None and res.bundle.n_points:
+        msg += (f"; {res.bundle.n_points} tie points, reprojection mean "
+                f"{res.bundle.before['mean']:.3f} -> {res.bundle.after['mean']:.3f} px")
+    print(msg + f" ({sum(rec.steps.values()):.1f} s)", file=sys.stderr)
+    for note in res.notes:
+        print(f"o2g cameras: note: {note}", file=sys.stderr)
+    return 0

@@ -1,17 +1,48 @@
-"""o2g eval: not built yet in this version."""
+"""o2g eval: metrics of a reconstruction against the workspace's ground truth, with a report.
+
+Example::
+
+    o2g eval --workspace /tmp/ws_test --preset test
+"""
 
 from __future__ import annotations
 
 import argparse
+import sys
 
-from o2g_warp.errors import StageNotBuiltError
+from o2g_warp import config as cfgmod
+from o2g_warp import manifest, stage_common
+from o2g_warp.workspace import Workspace
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of this stage (none until it is built)."""
-    parser.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    """Options of this stage."""
+    stage_common.add_common(parser)
 
 
 def main(args: argparse.Namespace) -> int:
-    """Refuse plainly: this stage is not implemented yet."""
-    raise StageNotBuiltError("stage 'eval' is not built in this version")
+    """Evaluate what the workspace holds and write ``eval/metrics.json`` and ``report.md``."""
+    from o2g_warp.evaluation import evaluate
+
+    cfg = stage_common.resolve_config(args, "eval")
+    ws = Workspace(args.workspace)
+    inputs = [p for p in (ws.gt_meta, ws.gt_points, ws.gt_dsm, ws.geometry_mesh,
+                          ws.texture_test_views_dir, ws.mvs_depth_dir) if p.exists()]
+    outputs = [ws.eval_metrics, ws.eval_report_md]
+    if stage_common.should_skip(ws, "eval", cfg, inputs, outputs, args.force):
+        return 0
+    ws.stage_dir("eval").mkdir(parents=True, exist_ok=True)
+    rec = manifest.begin("eval", ws.stage_dir("eval"), cfgmod.to_dict(cfg), inputs, ws.root)
+    with rec.step("evaluate"):
+        res = evaluate(ws, cfg)
+    g = res["geometry"]
+    summary = "geometry skipped" if "skipped" in g else (
+        f"CD {g['chamfer_m']:.3f} m, F1@d_tau {g['f1_d_tau']['f1']:.3f}, "
+        f"DSM MAE {g['dsm']['mae']:.3f} m")
+    for variant, m in res["images"].items():
+        if m.get("mean_psnr") is not None:
+            summary += f", {variant} PSNR {m['mean_psnr']:.2f} dB"
+    rec.extra["summary"] = summary
+    rec.write()
+    print(f"o2g eval: {summary}; report {ws.eval_report_md}", file=sys.stderr)
+    return 0

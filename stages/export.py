@@ -1,17 +1,58 @@
-"""o2g export: not built yet in this version."""
+"""o2g export: the textured (or untextured) city as USD (usdc/usda/usdz) and glTF/GLB.
+
+Reads ``geometry/atlas.npz`` (or ``geometry/mesh.ply``), ``texture/texture.png``, the
+cameras of ``sparse/`` and ``gt/test/cameras.json`` and ``geo.json``; writes ``export/``
+(``city.usdc``, ``city.usdz``, ``city.glb``, ``texture.png``, ``validation.json``). Every USD
+output is checked with pxr's validators; an error fails the stage. ``--blender`` also
+imports the results into Blender (``bpy``) and renders a small preview.
+"""
 
 from __future__ import annotations
 
 import argparse
+import sys
 
-from o2g_warp.errors import StageNotBuiltError
+from o2g_warp import manifest, stage_common
+from o2g_warp.exporting import export_workspace
+from o2g_warp.workspace import Workspace
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of this stage (none until it is built)."""
-    parser.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    """Options of ``o2g export``."""
+    stage_common.add_common(parser)
+    parser.add_argument("--blender", action="store_true",
+                        help="also check the outputs in Blender (bpy) and render a preview "
+                             "(same as --set blender_check=true)")
 
 
 def main(args: argparse.Namespace) -> int:
-    """Refuse plainly: this stage is not implemented yet."""
-    raise StageNotBuiltError("stage 'export' is not built in this version")
+    """Run the export stage on one workspace."""
+    ws = Workspace(args.workspace)
+    if args.blender:
+        args.overrides = [*args.overrides, "blender_check=true"]
+    cfg = stage_common.resolve_config(args, "export")
+    inputs = [p for p in (ws.geometry_atlas, ws.geometry_mesh, ws.texture_image,
+                          ws.texture_base_image, ws.sparse_dir, ws.gt_test_cameras, ws.geo_json)
+              if p.exists()]
+    expected = [ws.export_glb if f == "glb" else ws.export_usd(f) for f in cfg.formats]
+    if stage_common.should_skip(ws, "export", cfg, inputs, expected, args.force):
+        return 0
+    from o2g_warp import config as cfgmod
+
+    rec = manifest.begin("export", ws.export_dir, cfgmod.to_dict(cfg), inputs, ws.root)
+    result = export_workspace(ws, cfg, step=rec.step)
+    rec.extra.update(counts=result.counts, outputs={k: str(v.relative_to(ws.root))
+                                                    for k, v in result.outputs.items()},
+                     validation=result.validation, notes=result.notes)
+    if result.blender is not None:
+        rec.extra["blender"] = {k: v for k, v in result.blender.items() if k != "problems"}
+    rec.write()
+    c = result.counts
+    n_warn = sum(len(v.get("warnings", [])) for v in result.validation.values())
+    print(f"o2g export: {c.get('n_tiles', 0)} tiles, {c.get('n_points', 0)} points, "
+          f"{c.get('n_faces', 0)} faces, {c.get('n_cameras', 0)} cameras -> "
+          f"{', '.join(p.name for p in result.outputs.values())} in {ws.export_dir} "
+          f"(validation: 0 errors, {n_warn} warnings"
+          f"{'; Blender check passed' if result.blender is not None else ''})",
+          file=sys.stderr)
+    return 0

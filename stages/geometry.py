@@ -1,17 +1,57 @@
-"""o2g geometry: not built yet in this version."""
+"""o2g geometry: Z-Monotonic SDF per tile with FlexiCubes -> one watertight mesh, UV atlas, DSM.
+
+Reads mvs/points.ply and geo.json of a workspace; optimises every tile (tile work units in
+geometry/tiles/<id>/, two at a time), merges them into geometry/mesh.ply (world ENU metres,
+watertight), charts geometry/atlas.npz with xatlas, writes the DSM (geometry/dsm.tif with a
+CRS, geometry/dsm.npz without) and pictures (geometry/pictures/).
+"""
 
 from __future__ import annotations
 
 import argparse
+import sys
 
-from o2g_warp.errors import StageNotBuiltError
+from o2g_warp import config as cfgmod
+from o2g_warp import manifest, stage_common
+from o2g_warp.workspace import Workspace
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of this stage (none until it is built)."""
-    parser.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    """Common options and ``--baselines``."""
+    stage_common.add_common(parser)
+    parser.add_argument("--baselines", action="store_true",
+                        help="also build the ablation meshes (naive MC-128/256, Z-SDF with "
+                             "marching cubes) and their F1/Chamfer table (needs gt/)")
 
 
 def main(args: argparse.Namespace) -> int:
-    """Refuse plainly: this stage is not implemented yet."""
-    raise StageNotBuiltError("stage 'geometry' is not built in this version")
+    """Run the stage; returns the exit status."""
+    from o2g_warp.geometry.pipeline import run_baselines, run_geometry
+
+    ws = Workspace(args.workspace)
+    cfg = stage_common.resolve_config(args, "geometry")
+    inputs = [ws.mvs_points, ws.geo_json]
+    outputs = [ws.geometry_mesh]
+    if cfg.atlas:
+        outputs.append(ws.geometry_atlas)
+    if args.baselines:
+        outputs.append(ws.geometry_baselines_table)
+    if stage_common.should_skip(ws, "geometry", cfg, [p for p in inputs if p.exists()],
+                                outputs, args.force):
+        return 0
+    rec = manifest.begin("geometry", ws.stage_dir("geometry"), cfgmod.to_dict(cfg),
+                         [p for p in inputs if p.exists()], ws.root)
+    result = run_geometry(ws, cfg, progress=not args.quiet, timer=rec.step)
+    rec.extra.update(result)
+    if args.baselines:
+        with rec.step("baselines"):
+            rec.extra["baselines"] = run_baselines(ws, cfg, progress=not args.quiet)
+        print(ws.geometry_baselines_table.read_text(encoding="utf-8"), file=sys.stderr)
+    rec.write()
+    secs = sum(t.get("seconds", 0.0) for t in result["tiles"])
+    skipped = sum(bool(t.get("skipped")) for t in result["tiles"])
+    print(f"o2g geometry: {len(result['tiles'])} tiles ({skipped} reused, {secs:.0f} s "
+          f"optimising) -> {ws.geometry_mesh} ({result['faces']} faces, "
+          f"watertight={result['watertight']}), DSM {result['dsm']}, median height error "
+          f"{result['median_abs_height_error_m']:.2f} m", file=sys.stderr)
+    return 0

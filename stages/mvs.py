@@ -1,17 +1,55 @@
-"""o2g mvs: not built yet in this version."""
+"""o2g mvs: plane-sweep multi-view stereo over height planes -> fused point cloud.
+
+Reads the COLMAP model, the training images and geo.json of a workspace; writes per-view
+depth maps (mvs/depth/<stem>.npz), the fused cloud with colours and normals
+(mvs/points.ply) and a DSM picture (mvs/dsm.png). --points FILE (PLY/LAS/LAZ) or
+--depths DIR (<image stem>.npz with 'depth' in metres) replace our own matching.
+"""
 
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
-from o2g_warp.errors import StageNotBuiltError
+from o2g_warp import config as cfgmod
+from o2g_warp import manifest, stage_common
+from o2g_warp.workspace import Workspace
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of this stage (none until it is built)."""
-    parser.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    """Common options plus the external-input door."""
+    stage_common.add_common(parser)
+    src = parser.add_mutually_exclusive_group()
+    src.add_argument("--points", type=Path, default=None, metavar="FILE",
+                     help="external point cloud (PLY/LAS/LAZ, scene ENU metres) to use")
+    src.add_argument("--depths", type=Path, default=None, metavar="DIR",
+                     help="external depth maps <image stem>.npz ('depth', metres) to fuse")
 
 
 def main(args: argparse.Namespace) -> int:
-    """Refuse plainly: this stage is not implemented yet."""
-    raise StageNotBuiltError("stage 'mvs' is not built in this version")
+    """Run the stage; returns the exit status."""
+    from o2g_warp.mvs.pipeline import run_mvs
+
+    ws = Workspace(args.workspace)
+    cfg = stage_common.resolve_config(args, "mvs")
+    inputs = [ws.sparse_dir, ws.images_dir, ws.geo_json, ws.views_json]
+    if args.points is not None:
+        inputs.append(args.points)
+    if args.depths is not None:
+        inputs.append(args.depths)
+    inputs = [p for p in inputs if p.exists()]
+    outputs = [ws.mvs_points, ws.mvs_dsm_png]
+    if stage_common.should_skip(ws, "mvs", cfg, inputs, outputs, args.force):
+        return 0
+    rec = manifest.begin("mvs", ws.stage_dir("mvs"), cfgmod.to_dict(cfg), inputs, ws.root)
+    with rec.step("mvs"):
+        result = run_mvs(ws, cfg, points=args.points, depths=args.depths,
+                         progress=not args.quiet)
+    rec.extra.update({k: v for k, v in result.stats.items() if k != "per_view"})
+    rec.extra["per_view"] = result.stats.get("per_view", {})
+    rec.write()
+    print(f"o2g mvs: {len(result.cloud)} points -> {ws.mvs_points} "
+          f"({len(result.depth_maps)} depth maps, DSM picture {ws.mvs_dsm_png}, "
+          f"{100 * result.stats.get('dsm_fill', 0):.0f}% of the aoi filled)", file=sys.stderr)
+    return 0

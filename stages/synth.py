@@ -1,17 +1,45 @@
-"""o2g synth: not built yet in this version."""
+"""o2g synth: render a procedural city into a scene workspace (images, cameras, ground truth).
+
+Example::
+
+    o2g synth --preset test --out /tmp/ws_test
+"""
 
 from __future__ import annotations
 
 import argparse
+import sys
 
-from o2g_warp.errors import StageNotBuiltError
+from o2g_warp import config as cfgmod
+from o2g_warp import manifest, stage_common
+from o2g_warp.workspace import Workspace
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of this stage (none until it is built)."""
-    parser.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    """Options of this stage."""
+    stage_common.add_common(parser, workspace_flag="--out")
 
 
 def main(args: argparse.Namespace) -> int:
-    """Refuse plainly: this stage is not implemented yet."""
-    raise StageNotBuiltError("stage 'synth' is not built in this version")
+    """Generate the city, render the views and write the workspace."""
+    from o2g_warp.synth.scene import write_workspace
+
+    cfg = stage_common.resolve_config(args, "synth")
+    ws = Workspace(args.workspace)
+    outputs = [ws.images_dir, ws.sparse_dir, ws.geo_json, ws.views_json, ws.gt_mesh,
+               ws.gt_points, ws.gt_dsm, ws.gt_test_cameras, ws.gt_meta]
+    if stage_common.should_skip(ws, "synth", cfg, [], outputs, args.force):
+        return 0
+    ws.stage_dir("synth").mkdir(parents=True, exist_ok=True)
+    rec = manifest.begin("synth", ws.stage_dir("synth"), cfgmod.to_dict(cfg), [], ws.root)
+    write_workspace(cfg, ws.root, record=rec, progress=True, preset_name=args.preset)
+    import json
+
+    meta = json.loads(ws.gt_meta.read_text(encoding="utf-8"))
+    rec.extra.update({"preset": args.preset, **meta["counts"]})
+    rec.write()
+    c = meta["counts"]
+    print(f"o2g synth: {ws.root}: {c['train_views']} satellite views, {c['test_views']} test "
+          f"views, {c['buildings']} buildings, {c['faces']} faces, {c['gt_points']} GT points "
+          f"({sum(rec.steps.values()):.1f} s)", file=sys.stderr)
+    return 0

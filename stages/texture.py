@@ -1,17 +1,56 @@
-"""o2g texture: not built yet in this version."""
+"""o2g texture: texture by differentiable rendering, refined with the restorer.
+
+Reads geometry/atlas.npz (mesh with UVs), the COLMAP model in sparse/, images/ and
+views.json. Paints a base texture from the satellite views (back-projection, then Adam on
+MSE + SSIM with a per-image gain and bias), refines it against restored renders of pseudo
+drone views (restorer through onnxruntime, 2 rounds by default) and writes
+texture/texture_base.png, texture/texture.png, texture/mesh.obj + mesh.mtl, the pseudo views
+and restored targets (texture/views/), renders of gt/test cameras
+(texture/test_views/{base,refined}/), texture/metrics.json and texture/pictures/.
+"""
 
 from __future__ import annotations
 
 import argparse
+import sys
 
-from o2g_warp.errors import StageNotBuiltError
+from o2g_warp import config as cfgmod
+from o2g_warp import manifest, stage_common
+from o2g_warp.workspace import Workspace
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of this stage (none until it is built)."""
-    parser.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    """Common options only."""
+    stage_common.add_common(parser)
 
 
 def main(args: argparse.Namespace) -> int:
-    """Refuse plainly: this stage is not implemented yet."""
-    raise StageNotBuiltError("stage 'texture' is not built in this version")
+    """Run the stage; returns the exit status."""
+    from o2g_warp.restorer.runtime import DEFAULT_MODEL
+    from o2g_warp.texture.pipeline import run_texture
+
+    ws = Workspace(args.workspace)
+    cfg = stage_common.resolve_config(args, "texture")
+    model = cfg.restorer_model or str(DEFAULT_MODEL)
+    inputs = [p for p in (ws.geometry_atlas, ws.sparse_dir, ws.images_dir, ws.views_json,
+                          ws.gt_test_cameras) if p.exists()]
+    from pathlib import Path
+
+    if Path(model).is_file():
+        inputs.append(Path(model))
+    outputs = [ws.texture_image, ws.texture_base_image, ws.texture_mesh, ws.texture_metrics]
+    if stage_common.should_skip(ws, "texture", cfg, inputs, outputs, args.force):
+        return 0
+    rec = manifest.begin("texture", ws.stage_dir("texture"), cfgmod.to_dict(cfg), inputs,
+                         ws.root)
+    summary = run_texture(ws, cfg, progress=not args.quiet, timer=rec.step)
+    rec.extra.update(summary)
+    rec.write()
+    line = (f"o2g texture: {summary['satellite_views']} satellite + {summary['pseudo_views']} "
+            f"pseudo views, {cfg.texture_size}^2 texture -> {ws.texture_image}")
+    for alt, kinds in summary["test_views"].get("by_altitude", {}).items():
+        b, r = kinds["base"], kinds["refined"]
+        line += (f"\n  test {alt} m: PSNR base {b['psnr']:.2f} -> refined {r['psnr']:.2f} dB, "
+                 f"SSIM {b['ssim']:.3f} -> {r['ssim']:.3f}")
+    print(line, file=sys.stderr)
+    return 0

@@ -1,17 +1,50 @@
-"""o2g train-restorer: not built yet in this version."""
+"""o2g train-restorer: render paired views, train the single-step restorer, export to ONNX.
+
+The workspace (``-w``) is a training run folder: pairs are cached in ``restorer/data/``,
+training resumes from ``restorer/checkpoint.pt`` after an interruption, and the run leaves
+``restorer/restorer.onnx``, ``metrics.json``, ``MODEL_CARD.md``, ``loss_curve.png`` and
+``samples.png``. ``--set install=true`` also replaces the shipped model
+(``o2g_warp/models/restorer.onnx``) and its model card.
+
+Example::
+
+    o2g train-restorer -w runs/restorer --preset demo
+"""
 
 from __future__ import annotations
 
 import argparse
+import sys
 
-from o2g_warp.errors import StageNotBuiltError
+from o2g_warp import config as cfgmod
+from o2g_warp import manifest, stage_common
+from o2g_warp.workspace import Workspace
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of this stage (none until it is built)."""
-    parser.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    """Common options (the workspace is the run folder)."""
+    stage_common.add_common(parser)
 
 
 def main(args: argparse.Namespace) -> int:
-    """Refuse plainly: this stage is not implemented yet."""
-    raise StageNotBuiltError("stage 'train-restorer' is not built in this version")
+    """Run the stage; returns the exit status."""
+    from o2g_warp.restorer.train import run_training
+
+    cfg = stage_common.resolve_config(args, "train-restorer")
+    ws = Workspace(args.workspace)
+    outputs = [ws.restorer_onnx, ws.restorer_metrics, ws.restorer_model_card]
+    if not args.force and manifest.up_to_date(ws.restorer_dir, cfgmod.to_dict(cfg), {},
+                                              outputs):
+        print("o2g train-restorer: up to date (config unchanged); --force to re-run",
+              file=sys.stderr)
+        return 0
+    rec = manifest.begin("train-restorer", ws.restorer_dir, cfgmod.to_dict(cfg), [], ws.root)
+    metrics = run_training(cfg, ws, quiet=args.quiet, on_step=rec.step)
+    rec.extra.update(metrics)
+    rec.write()
+    ho = metrics["heldout"]
+    print(f"o2g train-restorer: {metrics['data']['train_pairs']} training pairs, "
+          f"{metrics['training']['steps']} steps; held-out PSNR {ho['input_psnr']:.2f} -> "
+          f"{ho['restored_psnr']:.2f} dB, SSIM {ho['input_ssim']:.4f} -> "
+          f"{ho['restored_ssim']:.4f}; model {ws.restorer_onnx}")
+    return 0

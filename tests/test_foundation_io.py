@@ -138,3 +138,17 @@ def test_manifest_skip_logic(tmp_path) -> None:
     assert not manifest.up_to_date(out, {"a": 1}, manifest.digest_inputs([inp], tmp_path))
     m = manifest.read_manifest(out)
     assert m is not None and "work" in m["steps_s"] and m["versions"]["warp-lang"]
+
+
+def test_atomic_outputs_get_default_permissions(tmp_path) -> None:
+    import os
+
+    mask = os.umask(0o022)
+    try:
+        atomic.write_text(tmp_path / "a.txt", "x")
+        with atomic.atomic_dir(tmp_path / "d") as d:
+            (d / "f").write_text("y")
+    finally:
+        os.umask(mask)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
+    assert (tmp_path / "d").stat().st_mode & 0o777 == 0o755

@@ -60,7 +60,6 @@ def test_laplacian_matches_uniform_reference_on_closed_mesh():
     f = wp.array(faces.reshape(-1).astype(np.int32), dtype=wp.int32)
     val = _lap(v, f)
     assert abs(val - _lap_reference(v, faces)) < 1e-5 * max(1.0, val)
-    # A flat regular grid interior has zero Laplacian: check the loss can be ~0 too.
     vw = wp.array(v.astype(np.float32), dtype=wp.vec3, requires_grad=True)
     tape = wp.Tape()
     with tape:
@@ -120,3 +119,76 @@ def test_normal_tv_value_and_gradient():
     mask = np.ones(n.shape, bool)
     mask[2:5, 2:5] = False
     np.testing.assert_allclose(grad[mask], num[mask], atol=3e-3 * np.abs(num).max())
+
+
+def _mesh(n=5, seed=4):
+    rng = np.random.default_rng(seed)
+    xs = np.linspace(-0.95, 0.95, n)
+    gx, gy = np.meshgrid(xs, xs, indexing="ij")
+    step = xs[1] - xs[0]
+    gx = gx + rng.uniform(-0.25, 0.25, gx.shape) * step
+    gy = gy + rng.uniform(-0.25, 0.25, gy.shape) * step
+    v = np.stack([gx, gy, rng.uniform(-0.5, 0.5, gx.shape)], -1).reshape(-1, 3)
+    f = []
+    for i in range(n - 1):
+        for j in range(n - 1):
+            a, b, c, d = i * n + j, (i + 1) * n + j, (i + 1) * n + j + 1, i * n + j + 1
+            f += [(a, b, c), (a, c, d)]
+    return v, np.array(f, np.int32)
+
+
+def test_mesh_forms_of_height_and_tv_losses_match_rendered_maps_and_fd():
+    from o2g_warp.geometry.raster import rasterize_heightmap, top_triangles
+
+    warp_util.init()
+    v, f = _mesh()
+    r = 24
+    rng = np.random.default_rng(5)
+    # Targets below or above every surface height keep |h - t| away from its kink for the
+    # finite differences; the sign differs per pixel.
+    target = np.where(rng.random((r, r)) > 0.5, rng.uniform(-1.0, -0.6, (r, r)),
+                      rng.uniform(0.6, 1.0, (r, r))).astype(np.float32)
+    valid = (rng.random((r, r)) > 0.3).astype(np.uint8)
+    n = int(valid.sum())
+    fw = wp.array(f.reshape(-1), dtype=wp.int32)
+    tw, vw_ = wp.array(target, dtype=float), wp.array(valid)
+
+    def both(vn: np.ndarray, tri=None):
+        vw = wp.array(vn.astype(np.float32), dtype=wp.vec3, requires_grad=True)
+        tri = top_triangles(vw, fw, r) if tri is None else tri
+        tape = wp.Tape()
+        with tape:
+            lh = losses.height_loss_mesh(vw, fw, tri, tw, vw_, n)
+            ln = losses.normal_tv_loss_mesh(vw, fw, tri)
+        return vw, tape, lh, ln, tri
+
+    vw, tape, lh, ln, tri = both(v)
+    # Against the rendered maps.
+    hm = rasterize_heightmap(wp.array(v.astype(np.float32), dtype=wp.vec3), fw, r)
+    ref_h = losses.height_loss(hm.height, tw, vw_, n)
+    ref_n = losses.normal_tv_loss(hm.normal, hm.tri_id)
+    tri_np = hm.tri_id.numpy()
+    same = ((tri_np[1:] == tri_np[:-1]) & (tri_np[1:] >= 0)).sum() + \
+        ((tri_np[:, 1:] == tri_np[:, :-1]) & (tri_np[:, 1:] >= 0)).sum()
+    assert abs(_scalar(lh) - _scalar(ref_h)) < 1e-5
+    const = same * np.sqrt(losses.TV_EPS) / (r * (r - 1))
+    assert abs(_scalar(ln) + const - _scalar(ref_n)) < 1e-5
+    assert _scalar(ln) > 1e-3
+    # Gradients against central differences with the triangle ids held fixed.
+    for loss in (lh, ln):
+        vw.grad.zero_()
+        tape.backward(loss)
+        grad = vw.grad.numpy().astype(np.float64)
+        tape.zero()
+        num = np.zeros_like(v)
+        which = 0 if loss is lh else 1
+        eps = 1e-3
+        for i in range(len(v)):
+            for c in range(3):
+                vp, vm = v.copy(), v.copy()
+                vp[i, c] += eps
+                vm[i, c] -= eps
+                num[i, c] = (_scalar(both(vp, tri)[2 + which])
+                             - _scalar(both(vm, tri)[2 + which])) / (2 * eps)
+        assert np.abs(num).max() > 1e-3
+        np.testing.assert_allclose(grad, num, atol=3e-2 * np.abs(num).max())

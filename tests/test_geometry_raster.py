@@ -1,4 +1,4 @@
-"""Height-map rasterizer: forward against a NumPy reference, gradients against finite differences."""
+"""Height-map rasterizer: NumPy reference forward, finite-difference gradients."""
 
 from __future__ import annotations
 

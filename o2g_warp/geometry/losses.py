@@ -10,6 +10,7 @@ from __future__ import annotations
 import warp as wp
 
 from o2g_warp import warp_util
+from o2g_warp.kernels import heightmap as hk
 from o2g_warp.kernels import mesh_losses as mk
 
 TV_EPS = 1.0e-10
@@ -82,4 +83,60 @@ def normal_tv_loss(normal: wp.array, tri_id: wp.array, eps: float = TV_EPS) -> w
     wp.launch(mk.normal_tv, dim=normal.shape,
               inputs=[normal, tri_id, 1.0 / (r * max(r - 1, 1)), float(eps)], outputs=[loss],
               device=warp_util.device())
+    return loss
+
+
+def height_loss_mesh(verts: wp.array, tris: wp.array, tri_id: wp.array, target: wp.array,
+                     valid: wp.array, num_valid: int, empty_height: float = -1.0) -> wp.array:
+    """L_H (eq. A4) evaluated straight from the mesh and the per-pixel top triangles.
+
+    Same value and gradient as rendering the height map and calling :func:`height_loss`,
+    without the height map on the tape (one per-pixel kernel instead of two).
+
+    Args:
+        verts: (V,) wp.vec3 vertices.
+        tris: (3F,) wp.int32 indices.
+        tri_id: (R, R) int32 top triangle per pixel (:func:`raster.top_triangles`).
+        target: (R, R) float target heights.
+        valid: (R, R) uint8 validity mask.
+        num_valid: |Omega|.
+        empty_height: Height of uncovered pixels.
+
+    Returns:
+        (1,) float array.
+    """
+    loss = _scalar(verts.requires_grad)
+    wp.launch(hk.height_l1_fused, dim=tri_id.shape,
+              inputs=[verts, tris, tri_id, target, valid, tri_id.shape[0], float(empty_height),
+                      1.0 / max(int(num_valid), 1)], outputs=[loss], device=warp_util.device())
+    return loss
+
+
+def normal_tv_loss_mesh(verts: wp.array, tris: wp.array, tri_id: wp.array,
+                        eps: float = TV_EPS) -> wp.array:
+    """Normal TV (eq. A6) of the rendered normal map, computed from face normals.
+
+    Equals :func:`normal_tv_loss` on the rendered normal map minus ``sqrt(eps)`` per pair of
+    pixels inside one triangle (a constant); the gradient is the same.
+
+    Args:
+        verts: (V,) wp.vec3 vertices.
+        tris: (3F,) wp.int32 indices.
+        tri_id: (R, R) int32 top triangle per pixel.
+        eps: Added under the square root.
+
+    Returns:
+        (1,) float array.
+    """
+    device = warp_util.device()
+    nf = tris.shape[0] // 3
+    loss = _scalar(verts.requires_grad)
+    if nf == 0:
+        return loss
+    fn = wp.zeros(nf, dtype=wp.vec3, device=device, requires_grad=verts.requires_grad)
+    wp.launch(hk.face_normals, dim=nf, inputs=[verts, tris], outputs=[fn], device=device)
+    r = tri_id.shape[0]
+    wp.launch(mk.normal_tv_faces, dim=tri_id.shape,
+              inputs=[fn, tri_id, 1.0 / (r * max(r - 1, 1)), float(eps)], outputs=[loss],
+              device=device)
     return loss

@@ -28,20 +28,54 @@ class HeightMap:
         height: (R, R) float heights, normalised z; ``EMPTY_HEIGHT`` where uncovered.
         normal: (R, R) vec3 unit normals pointing up.
         tri_id: (R, R) int32 triangle per pixel, -1 where uncovered.
+        zbuf: (R, R) float top height of the first pass (internal; kept for reuse).
     """
 
     height: wp.array
     normal: wp.array
     tri_id: wp.array
+    zbuf: wp.array | None = None
 
     def numpy(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(height (R,R), normal (R,R,3), tri_id (R,R))`` as NumPy arrays."""
         return self.height.numpy(), self.normal.numpy(), self.tri_id.numpy()
 
 
+def top_triangles(verts: wp.array, tris: wp.array, res: int,
+                  zbuf: wp.array | None = None, tri_id: wp.array | None = None) -> wp.array:
+    """Passes 1-2 only: the triangle each pixel shows from above (not differentiable).
+
+    Args:
+        verts: (V,) wp.vec3 vertices in normalised coordinates.
+        tris: (3F,) wp.int32 vertex indices.
+        res: Grid size R.
+        zbuf: Optional (R, R) float scratch buffer to reuse.
+        tri_id: Optional (R, R) int32 output buffer to reuse.
+
+    Returns:
+        (R, R) int32 triangle ids, -1 where uncovered.
+    """
+    device = warp_util.device()
+    if zbuf is None:
+        zbuf = wp.empty((res, res), dtype=float, device=device)
+    if tri_id is None:
+        tri_id = wp.empty((res, res), dtype=wp.int32, device=device)
+    zbuf.fill_(-1.0e30)
+    tri_id.fill_(hk.EMPTY_TRI)
+    num_tris = tris.shape[0] // 3
+    if num_tris > 0:
+        min_area = 1.0e-9
+        wp.launch(hk.raster_zbuffer, dim=num_tris, inputs=[verts, tris, res, min_area],
+                  outputs=[zbuf], device=device, record_tape=False)
+        wp.launch(hk.raster_resolve, dim=num_tris, inputs=[verts, tris, res, min_area, zbuf],
+                  outputs=[tri_id], device=device, record_tape=False)
+    return tri_id
+
+
 def rasterize_heightmap(verts: wp.array, tris: wp.array, res: int,
                         empty_height: float = EMPTY_HEIGHT,
-                        requires_grad: bool | None = None) -> HeightMap:
+                        requires_grad: bool | None = None,
+                        out: HeightMap | None = None) -> HeightMap:
     """Render the top surface of a mesh onto an R x R grid over [-1, 1]^2.
 
     Args:
@@ -50,6 +84,8 @@ def rasterize_heightmap(verts: wp.array, tris: wp.array, res: int,
         res: Grid size R (pixel (u, v) centred at x = -1 + (2u+1)/R, y = -1 + (2v+1)/R).
         empty_height: Height of uncovered pixels.
         requires_grad: Whether the outputs carry gradients (default: ``verts.requires_grad``).
+        out: Buffers of an earlier call with the same ``res`` to reuse (an optimisation loop
+            renders every step); their contents are overwritten.
 
     Returns:
         The :class:`HeightMap`.
@@ -57,21 +93,19 @@ def rasterize_heightmap(verts: wp.array, tris: wp.array, res: int,
     device = warp_util.device()
     if requires_grad is None:
         requires_grad = bool(verts.requires_grad)
-    num_tris = tris.shape[0] // 3
-    zbuf = wp.full((res, res), -1.0e30, dtype=float, device=device)
-    tri_id = wp.full((res, res), hk.EMPTY_TRI, dtype=wp.int32, device=device)
-    min_area = 1.0e-9
-    if num_tris > 0:
-        wp.launch(hk.raster_zbuffer, dim=num_tris, inputs=[verts, tris, res, min_area],
-                  outputs=[zbuf], device=device, record_tape=False)
-        wp.launch(hk.raster_resolve, dim=num_tris, inputs=[verts, tris, res, min_area, zbuf],
-                  outputs=[tri_id], device=device, record_tape=False)
-    height = wp.zeros((res, res), dtype=float, device=device, requires_grad=requires_grad)
-    normal = wp.zeros((res, res), dtype=wp.vec3, device=device, requires_grad=requires_grad)
+    if out is not None and out.height.shape == (res, res) and out.zbuf is not None:
+        zbuf, height, normal = out.zbuf, out.height, out.normal
+        tri_id = top_triangles(verts, tris, res, zbuf, out.tri_id)
+    else:
+        zbuf = wp.empty((res, res), dtype=float, device=device)
+        tri_id = top_triangles(verts, tris, res, zbuf)
+        height = wp.zeros((res, res), dtype=float, device=device, requires_grad=requires_grad)
+        normal = wp.zeros((res, res), dtype=wp.vec3, device=device,
+                          requires_grad=requires_grad)
     wp.launch(hk.raster_interpolate, dim=(res, res),
               inputs=[verts, tris, tri_id, res, float(empty_height)],
               outputs=[height, normal], device=device)
-    return HeightMap(height, normal, tri_id)
+    return HeightMap(height, normal, tri_id, zbuf)
 
 
 def rasterize_numpy(vertices: np.ndarray, faces: np.ndarray, res: int,

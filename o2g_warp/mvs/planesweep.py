@@ -161,7 +161,7 @@ def auto_planes(ref: PinholeCamera, sources: Sequence[PinholeCamera],
             p = Hs @ centre
             uv = p[:, :2] / p[:, 2:]
             parallax = max(parallax, float(np.linalg.norm(uv[1] - uv[0])))
-        n = int(math.ceil(parallax / cfg.px_per_plane)) + 1
+        n = math.ceil(parallax / cfg.px_per_plane) + 1
         n = int(np.clip(n, 8, cfg.max_planes))
     return Planes(z_lo, (z_hi - z_lo) / (n - 1), n)
 
@@ -304,8 +304,8 @@ class PlaneSweep:
         """
         h, w = height.shape
         A = ray_matrix(self.camera)
-        uv1 = np.stack(np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-                       + [np.ones((h, w))], axis=-1)
+        u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+        uv1 = np.stack([u, v, np.ones((h, w))], axis=-1)
         dz = uv1 @ A[2]
         with np.errstate(invalid="ignore", divide="ignore"):
             return (height - self.camera.center[2]) / dz

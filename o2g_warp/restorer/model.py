@@ -54,22 +54,29 @@ class NetSpec:
 class LayerNorm2d(nn.Module):
     """Layer norm over channels at each pixel (purely local).
 
+    The channel means are 1x1 convolutions with weights 1/C: on the CPU that is several
+    times faster than a strided reduction over dim 1 of an NCHW tensor, forward and backward.
+
     Args:
         channels: C.
         eps: Added to the variance.
     """
 
+    avg: torch.Tensor
+
     def __init__(self, channels: int, eps: float = 1e-6) -> None:
         super().__init__()
         self.weight = nn.Parameter(torch.ones(1, channels, 1, 1))
         self.bias = nn.Parameter(torch.zeros(1, channels, 1, 1))
+        self.register_buffer("avg", torch.full((1, channels, 1, 1), 1.0 / channels),
+                             persistent=False)
         self.eps = eps
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, C, H, W) -> (B, C, H, W)."""
-        mu = x.mean(dim=1, keepdim=True)
-        var = (x - mu).pow(2).mean(dim=1, keepdim=True)
-        return (x - mu) / torch.sqrt(var + self.eps) * self.weight + self.bias
+        xc = x - F.conv2d(x, self.avg)
+        var = F.conv2d(xc * xc, self.avg)
+        return xc * torch.rsqrt(var + self.eps) * self.weight + self.bias
 
 
 class SimpleGate(nn.Module):

@@ -127,6 +127,8 @@ class Restorer:
         so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         so.log_severity_level = 3
+        # No busy-waiting between ops: the pipeline shares the cores with Warp launches.
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             self.session = ort.InferenceSession(str(self.model_path), so,
                                                 providers=["CPUExecutionProvider"])
@@ -213,7 +215,7 @@ class Restorer:
         if not np.all(np.isfinite(arr)):
             raise ValueError("images contain NaN or Inf")
         x = np.clip(arr.astype(np.float32), 0.0, 1.0).transpose(0, 3, 1, 2)
-        n, _, h, w = x.shape
+        h, w = x.shape[2:]
         if self.tile == 0 or (h <= self.tile and w <= self.tile):
             y = self.run_nchw(np.ascontiguousarray(x))
         else:
@@ -223,7 +225,7 @@ class Restorer:
         return out[0] if single else out
 
     def _tiled(self, x: np.ndarray) -> np.ndarray:
-        n, c, h, w = x.shape
+        n, _, h, w = x.shape
         gy = tile_grid(h, self.tile, self.overlap, self.align)
         gx = tile_grid(w, self.tile, self.overlap, self.align)
         pad = ((0, 0), (0, 0), (0, gy.padded - h), (0, gx.padded - w))

@@ -241,11 +241,12 @@ class _TextureFn(torch.autograd.Function):
             gw = wp.from_torch(gain_d, dtype=wp.vec3, requires_grad=True, grad=grads[1])
             bw = wp.from_torch(bias_d, dtype=wp.vec3, requires_grad=True, grad=grads[2])
             out = wp.zeros((h, w), dtype=wp.vec3, device=dev, requires_grad=True)
+            inputs = [tw, uv_w, fid_w, gw, bw, int(view)]
+            wp.launch(rk.sample_texture, dim=(h, w), inputs=inputs, outputs=[out], device=dev)
+            # Warp allows one active ``with tape`` per process; views run in worker threads,
+            # so each records its launch on its own tape explicitly.
             tape = wp.Tape()
-            with tape:
-                wp.launch(rk.sample_texture, dim=(h, w),
-                          inputs=[tw, uv_w, fid_w, gw, bw, int(view)], outputs=[out],
-                          device=dev)
+            tape.record_launch(rk.sample_texture, (h, w), 0, inputs, [out], dev, 256)
             ctx.tape, ctx.out, ctx.grads = tape, out, grads
             ctx.keep = (tw, gw, bw, tex_d, gain_d, bias_d)
         else:
@@ -262,7 +263,8 @@ class _TextureFn(torch.autograd.Function):
         g = wp.from_torch(grad_out.contiguous(), dtype=wp.vec3)
         ctx.tape.backward(grads={ctx.out: g})
         tex_g, gain_g, bias_g = ctx.grads
-        ctx.tape.reset()
+        # Drop the tape without Tape.reset(): that would zero the gradients handed back.
+        ctx.tape = ctx.out = ctx.keep = None
         return tex_g, gain_g, bias_g, None, None, None
 
 

@@ -1,0 +1,134 @@
+"""Cost-volume throughput of the plane sweep: Warp (1 and 2 threads) vs the PyTorch twin.
+
+One reference and one source image, D height planes: warp through the plane homographies,
+then windowed NCC. Throughput = H * W * D / seconds (pixel-hypotheses per second). Both
+implementations compute the same cost (checked here against each other).
+
+    python benchmarks/bench_mvs.py --size 512 --planes 64 --radius 3 --repeat 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import threading
+import time
+
+import numpy as np
+import torch
+import warp as wp
+
+from o2g_warp import warp_util
+from o2g_warp.cameras import PinholeCamera
+from o2g_warp.kernels import stereo as K
+from o2g_warp.mvs.planesweep import box_stats, plane_homographies
+from o2g_warp.mvs.torch_ref import ncc_cost_torch, warp_planes_torch
+
+
+def setup(size: int, planes: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    ref = PinholeCamera.look_at((0, 0, 600), (0, 0, 0), (0, 1, 0), 20.0, size, size, "r")
+    src = PinholeCamera.look_at((90, 20, 600), (0, 0, 0), (0, 1, 0), 20.0, size, size, "s")
+    from scipy.ndimage import gaussian_filter
+
+    img_r = gaussian_filter(rng.random((size, size)), 1.0).astype(np.float32)
+    img_s = gaussian_filter(rng.random((size, size)), 1.0).astype(np.float32)
+    H = plane_homographies(ref, src, np.linspace(-5, 60, planes)).astype(np.float32)
+    return img_r, img_s, H
+
+
+class WarpCost:
+    """Warp cost volume split over ``threads`` plane chunks (one launch pair per chunk)."""
+
+    def __init__(self, ref, src, H, radius, threads):
+        warp_util.init()
+        self.dev = warp_util.device()
+        wp.load_module(K, device=self.dev)
+        mean, std = box_stats(ref, radius)
+        f = lambda a: wp.array(np.ascontiguousarray(a, np.float32), dtype=float, device=self.dev)  # noqa: E731
+        self.ref, self.mean, self.std, self.src = f(ref), f(mean), f(std), f(src)
+        self.radius = radius
+        chunks = np.array_split(np.arange(len(H)), threads)
+        self.parts = []
+        for c in chunks:
+            shape = (len(c), ref.shape[0], ref.shape[1])
+            self.parts.append((wp.array(H[c], dtype=wp.mat33, device=self.dev),
+                               wp.empty(shape, dtype=float, device=self.dev),
+                               wp.empty(shape, dtype=float, device=self.dev)))
+
+    def run_part(self, k):
+        h, warped, cost = self.parts[k]
+        wp.launch(K.warp_planes, dim=warped.shape, inputs=[self.src, h, warped], device=self.dev)
+        wp.launch(K.ncc_cost, dim=cost.shape, inputs=[self.ref, self.mean, self.std, warped,
+                                                      self.radius, 0.005, cost], device=self.dev)
+
+    def __call__(self):
+        if len(self.parts) == 1:
+            self.run_part(0)
+            return
+        ts = [threading.Thread(target=self.run_part, args=(k,)) for k in range(len(self.parts))]
+        for t in ts:
+            t.start()
+        for t in ts:
+            t.join()
+
+    def result(self):
+        return np.concatenate([p[2].numpy() for p in self.parts])
+
+
+def best_time(fn, repeat):
+    fn()  # warm-up (compilation, allocator)
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--size", type=int, default=512)
+    ap.add_argument("--planes", type=int, default=64)
+    ap.add_argument("--radius", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=3)
+    a = ap.parse_args()
+    ref, src, H = setup(a.size, a.planes)
+    work = a.size * a.size * a.planes
+    print(f"# cost volume {a.size}x{a.size} x {a.planes} planes, NCC window "
+          f"{2 * a.radius + 1}x{2 * a.radius + 1}; {platform.processor() or platform.machine()}, "
+          f"{os.cpu_count()} cores, torch {torch.__version__}, warp {wp.__version__}")
+    rows = []
+    results = {}
+    for threads in (1, 2):
+        wc = WarpCost(ref, src, H, a.radius, threads)
+        t = best_time(wc, a.repeat)
+        results[f"warp{threads}"] = wc.result()
+        rows.append((f"Warp CPU, {threads} thread(s)", t))
+    rt, st, ht = (torch.from_numpy(x) for x in (ref, src, H))
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+
+        def tfn():
+            with torch.no_grad():
+                w = warp_planes_torch(st, ht, a.size, a.size)
+                results["torch"] = ncc_cost_torch(rt, w, a.radius, 0.005).numpy()
+
+        rows.append((f"PyTorch (vectorised), {threads} thread(s)", best_time(tfn, a.repeat)))
+    g, w = results["warp2"], results["torch"]
+    both = (g >= 0) & (w >= 0)
+    agree = float(np.mean((g >= 0) == (w >= 0)))
+    err = float(np.abs(g[both] - w[both]).max()) if both.any() else float("nan")
+    print(f"# agreement: defined-mask {100 * agree:.2f}%, max |cost diff| {err:.2e}")
+    print("| implementation | time (s) | Mpix*hyp/s |")
+    print("|---|---:|---:|")
+    for name, t in rows:
+        print(f"| {name} | {t:.3f} | {work / t / 1e6:.1f} |")
+    best_torch = min(t for n, t in rows if n.startswith("PyTorch"))
+    for name, t in rows[:2]:
+        print(f"# {name}: {best_torch / t:.2f}x the best PyTorch figure")
+
+
+if __name__ == "__main__":
+    main()

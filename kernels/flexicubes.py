@@ -1,0 +1,464 @@
+"""Warp kernels of FlexiCubes extraction: topology (no gradient) and differentiable positions.
+
+Grid: ``res`` cubes per axis, corner ``(i, j, k)`` at ``-1 + 2 (i, j, k) / res`` with flat
+index ``(i (res + 1) + j)(res + 1) + k``; cube ``(i, j, k)`` has flat index
+``(i res + j) res + k``. Local corner and edge numbering as in ``o2g_warp.geometry.fc_tables``.
+
+Weights enter raw and are mapped as in FlexiCubes (scale 0.99):
+``beta = 1 + 0.99 tanh(b)``, ``alpha = 1 + 0.99 tanh(a)``,
+``gamma = 0.005 + 0.99 sigmoid(c)``; raw 0 is the neutral weight (dual marching cubes).
+"""
+
+# Warp needs typed constructors (float(0.0), int(0)) for locals that are reassigned.
+# ruff: noqa: UP018, RUF046
+
+from __future__ import annotations
+
+import warp as wp
+
+WEIGHT_SCALE = wp.constant(0.99)
+
+
+@wp.func
+def corner_flat(i: int, j: int, k: int, res: int) -> int:
+    """Flat index of grid corner (i, j, k)."""
+    r1 = res + 1
+    return (i * r1 + j) * r1 + k
+
+
+@wp.func
+def local_corner(e: int, upper: int) -> wp.vec3i:
+    """Offset (dx, dy, dz) of the lower (upper = 0) or upper corner of local edge e."""
+    axis = e / 4
+    m = e - axis * 4
+    p = m / 2
+    q = m - p * 2
+    off = wp.vec3i(0, 0, 0)
+    if axis == 0:
+        off = wp.vec3i(upper, p, q)
+    elif axis == 1:
+        off = wp.vec3i(p, upper, q)
+    else:
+        off = wp.vec3i(p, q, upper)
+    return off
+
+
+@wp.func
+def local_index(off: wp.vec3i) -> int:
+    """Local corner number 4 dx + 2 dy + dz."""
+    return 4 * off[0] + 2 * off[1] + off[2]
+
+
+@wp.func
+def map_beta_alpha(raw: float) -> float:
+    """Edge / corner weight from its raw parameter: 1 + 0.99 tanh(raw)."""
+    return 1.0 + WEIGHT_SCALE * wp.tanh(raw)
+
+
+@wp.func
+def map_gamma(raw: float) -> float:
+    """Quad-split weight from its raw parameter: 0.005 + 0.99 sigmoid(raw)."""
+    return (1.0 - WEIGHT_SCALE) * 0.5 + WEIGHT_SCALE / (1.0 + wp.exp(-raw))
+
+
+@wp.kernel
+def sign_bits(sdf: wp.array(dtype=float), res: int, words: int,
+              bits: wp.array2d(dtype=wp.uint32)):
+    """Inside bits (s < 0) of each corner column: bit k of ``bits[col, k // 32]``."""
+    col = wp.tid()
+    base = col * (res + 1)
+    for w in range(words):
+        m = wp.uint32(0)
+        for b in range(32):
+            k = w * 32 + b
+            if k <= res:
+                if sdf[base + k] < 0.0:
+                    m = m | (wp.uint32(1) << wp.uint32(b))
+        bits[col, w] = m
+
+
+@wp.func
+def active_word(bits: wp.array2d(dtype=wp.uint32), c00: int, c01: int, c10: int, c11: int,
+                w: int, words: int, res: int) -> wp.uint32:
+    """Bit k set when cube k of a cube column (corner columns c00 .. c11) has a sign change.
+
+    A cube is inactive when its 8 corners agree: all four columns inside (or all outside)
+    at both level k and level k + 1.
+    """
+    one = wp.uint32(1)
+    a = bits[c00, w] & bits[c01, w] & bits[c10, w] & bits[c11, w]
+    o = bits[c00, w] | bits[c01, w] | bits[c10, w] | bits[c11, w]
+    an = wp.uint32(0)
+    on = wp.uint32(0)
+    if w + 1 < words:
+        an = bits[c00, w + 1] & bits[c01, w + 1] & bits[c10, w + 1] & bits[c11, w + 1]
+        on = bits[c00, w + 1] | bits[c01, w + 1] | bits[c10, w + 1] | bits[c11, w + 1]
+    a1 = (a >> one) | (an << wp.uint32(31))
+    o1 = (o >> one) | (on << wp.uint32(31))
+    act = ~((a & a1) | (~o & ~o1))
+    nb = res - w * 32
+    if nb <= 0:
+        act = wp.uint32(0)
+    elif nb < 32:
+        act = act & ((one << wp.uint32(nb)) - one)
+    return act
+
+
+@wp.func
+def bit_at(bits: wp.array2d(dtype=wp.uint32), col: int, k: int) -> int:
+    """Inside bit of corner column ``col`` at height k."""
+    return int((bits[col, k >> 5] >> wp.uint32(k & 31)) & wp.uint32(1))
+
+
+@wp.func
+def cube_config(bits: wp.array2d(dtype=wp.uint32), c00: int, c01: int, c10: int, c11: int,
+                k: int) -> int:
+    """8-bit configuration of cube k of a cube column from the corner-column bits."""
+    return (bit_at(bits, c00, k) | (bit_at(bits, c00, k + 1) << 1)
+            | (bit_at(bits, c01, k) << 2) | (bit_at(bits, c01, k + 1) << 3)
+            | (bit_at(bits, c10, k) << 4) | (bit_at(bits, c10, k + 1) << 5)
+            | (bit_at(bits, c11, k) << 6) | (bit_at(bits, c11, k + 1) << 7))
+
+
+@wp.kernel
+def count_columns(bits: wp.array2d(dtype=wp.uint32), res: int, words: int,
+                  num_patches: wp.array(dtype=wp.int32),
+                  crossing_count: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.vec3i)):
+    """Per column of cubes (ci, cj): (active cubes, dual vertices, vertex-edge pairs).
+
+    Whole 32-cube words without a sign change are skipped with a few bit operations.
+    """
+    col = wp.tid()
+    ci = col / res
+    cj = col - ci * res
+    r1 = res + 1
+    c00 = ci * r1 + cj
+    c10 = c00 + r1
+    na = int(0)
+    nv = int(0)
+    npairs = int(0)
+    for w in range(words):
+        act = active_word(bits, c00, c00 + 1, c10, c10 + 1, w, words, res)
+        if act != wp.uint32(0):
+            for b in range(32):
+                if ((act >> wp.uint32(b)) & wp.uint32(1)) != wp.uint32(0):
+                    cfg = cube_config(bits, c00, c00 + 1, c10, c10 + 1, w * 32 + b)
+                    n = num_patches[cfg]
+                    if n > 0:
+                        na += 1
+                        nv += n
+                        npairs += crossing_count[cfg]
+    counts[col] = wp.vec3i(na, nv, npairs)
+
+
+@wp.kernel
+def emit_columns(bits: wp.array2d(dtype=wp.uint32), res: int, words: int,
+                 num_patches: wp.array(dtype=wp.int32), edge_patch: wp.array2d(dtype=wp.int32),
+                 offsets: wp.array(dtype=wp.vec3i), active: wp.array(dtype=wp.int32),
+                 config: wp.array(dtype=wp.int32), vert_offset: wp.array(dtype=wp.int32),
+                 pair_cube: wp.array(dtype=wp.int32), pair_edge: wp.array(dtype=wp.int32),
+                 pair_vert: wp.array(dtype=wp.int32), vert_edges: wp.array(dtype=float)):
+    """Second pass: list the active cubes, their configuration and first dual vertex, and one
+    (cube, edge, vertex) *pair* per crossing edge of each cube.
+
+    ``config`` and ``vert_offset`` are dense per cube but only written (and only valid) at
+    active cubes. ``vert_edges[v]`` counts the crossing edges of dual vertex v.
+    """
+    col = wp.tid()
+    o = offsets[col]
+    if o[0] < 0:
+        return
+    ci = col / res
+    cj = col - ci * res
+    r1 = res + 1
+    c00 = ci * r1 + cj
+    c10 = c00 + r1
+    a = o[0]
+    v = o[1]
+    q = o[2]
+    for w in range(words):
+        act = active_word(bits, c00, c00 + 1, c10, c10 + 1, w, words, res)
+        if act != wp.uint32(0):
+            for b in range(32):
+                if ((act >> wp.uint32(b)) & wp.uint32(1)) != wp.uint32(0):
+                    ck = w * 32 + b
+                    cfg = cube_config(bits, c00, c00 + 1, c10, c10 + 1, ck)
+                    n = num_patches[cfg]
+                    if n > 0:
+                        c = (ci * res + cj) * res + ck
+                        active[a] = c
+                        config[c] = cfg
+                        vert_offset[c] = v
+                        for p in range(n):
+                            vert_edges[v + p] = 0.0
+                        for e in range(12):
+                            pe = edge_patch[cfg, e]
+                            if pe >= 0:
+                                pair_cube[q] = c
+                                pair_edge[q] = e
+                                pair_vert[q] = v + pe
+                                vert_edges[v + pe] = vert_edges[v + pe] + 1.0
+                                q += 1
+                        a += 1
+                        v += n
+
+
+@wp.func
+def crosses(cfg: int, e: int) -> bool:
+    """True when local edge e of a cube with configuration cfg has a sign change."""
+    l0 = local_index(local_corner(e, 0))
+    l1 = local_index(local_corner(e, 1))
+    return ((cfg >> l0) & 1) != ((cfg >> l1) & 1)
+
+
+@wp.func
+def owned_edge_interior(axis: int, ci: int, cj: int, ck: int, res: int) -> bool:
+    """True when the cube's owned edge along ``axis`` (local m = 3) has 4 cubes in the grid."""
+    ok = True
+    if axis == 0:
+        ok = cj <= res - 2 and ck <= res - 2
+    elif axis == 1:
+        ok = ci <= res - 2 and ck <= res - 2
+    else:
+        ok = ci <= res - 2 and cj <= res - 2
+    return ok
+
+
+@wp.kernel
+def count_quads(active: wp.array(dtype=wp.int32), config: wp.array(dtype=wp.int32), res: int,
+                quad_count: wp.array(dtype=wp.int32)):
+    """Quads owned by each active cube: its crossing edges with local m = 3 (0 .. 3).
+
+    Every interior grid edge is the m = 3 edge of exactly one cube, which emits its quad.
+    """
+    a = wp.tid()
+    c = active[a]
+    ci = c / (res * res)
+    rem = c - ci * res * res
+    cj = rem / res
+    ck = rem - cj * res
+    cfg = config[c]
+    n = int(0)
+    for axis in range(3):
+        if crosses(cfg, 4 * axis + 3) and owned_edge_interior(axis, ci, cj, ck, res):
+            n += 1
+    quad_count[a] = n
+
+
+@wp.func
+def ring_cube(axis: int, slot: int, ci: int, cj: int, ck: int, res: int) -> wp.vec2i:
+    """Cube flat index and local edge of position ``slot`` (0 .. 3) around an owned edge.
+
+    The four cubes are listed counter-clockwise seen from the +axis end of the edge.
+    """
+    # (offset along the first other axis, along the second, local m) per slot
+    d0 = int(0)
+    d1 = int(0)
+    m = int(3)
+    if axis == 1:
+        # CCW about +y runs z -> x: slots (z-, x-), (z+, x-), (z+, x+), (z-, x+)
+        if slot == 1:
+            d1 = 1
+            m = 2
+        elif slot == 2:
+            d0 = 1
+            d1 = 1
+            m = 0
+        elif slot == 3:
+            d0 = 1
+            m = 1
+    else:
+        # CCW about +x runs y -> z and about +z runs x -> y: (-, -), (+, -), (+, +), (-, +)
+        if slot == 1:
+            d0 = 1
+            m = 1
+        elif slot == 2:
+            d0 = 1
+            d1 = 1
+            m = 0
+        elif slot == 3:
+            d1 = 1
+            m = 2
+    qi = ci
+    qj = cj
+    qk = ck
+    if axis == 0:
+        qj = cj + d0
+        qk = ck + d1
+    elif axis == 1:
+        qi = ci + d0
+        qk = ck + d1
+    else:
+        qi = ci + d0
+        qj = cj + d1
+    return wp.vec2i((qi * res + qj) * res + qk, 4 * axis + m)
+
+
+@wp.kernel
+def write_quads(active: wp.array(dtype=wp.int32), config: wp.array(dtype=wp.int32),
+                sdf: wp.array(dtype=float), res: int, quad_offset: wp.array(dtype=wp.int32),
+                vert_offset: wp.array(dtype=wp.int32), edge_patch: wp.array2d(dtype=wp.int32),
+                quads: wp.array(dtype=wp.vec4i), quad_cubes: wp.array(dtype=wp.vec4i)):
+    """Emit each owned crossing edge's quad, oriented CCW seen from the +s (outside) side."""
+    a = wp.tid()
+    c = active[a]
+    ci = c / (res * res)
+    rem = c - ci * res * res
+    cj = rem / res
+    ck = rem - cj * res
+    cfg = config[c]
+    o = quad_offset[a]
+    for axis in range(3):
+        e = 4 * axis + 3
+        if crosses(cfg, e) and owned_edge_interior(axis, ci, cj, ck, res):
+            vs = wp.vec4i()
+            cs = wp.vec4i()
+            for slot in range(4):
+                rc = ring_cube(axis, slot, ci, cj, ck, res)
+                q = rc[0]
+                vs[slot] = vert_offset[q] + edge_patch[config[q], rc[1]]
+                cs[slot] = q
+            # lower end inside: the surface faces +axis, the CCW ring is already outward
+            lo = local_corner(e, 0)
+            if sdf[corner_flat(ci + lo[0], cj + lo[1], ck + lo[2], res)] >= 0.0:
+                vs = wp.vec4i(vs[0], vs[3], vs[2], vs[1])
+                cs = wp.vec4i(cs[0], cs[3], cs[2], cs[1])
+            quads[o] = vs
+            quad_cubes[o] = cs
+            o += 1
+
+
+@wp.func
+def crossing_point(sdf: wp.array(dtype=float), alpha: wp.array2d(dtype=float), use_alpha: int,
+                   c: int, ci: int, cj: int, ck: int, e: int, res: int) -> wp.vec3:
+    """Zero crossing on local edge e with alpha-weighted SDF values (FlexiCubes eq. 2)."""
+    o0 = local_corner(e, 0)
+    o1 = local_corner(e, 1)
+    s0 = sdf[corner_flat(ci + o0[0], cj + o0[1], ck + o0[2], res)]
+    s1 = sdf[corner_flat(ci + o1[0], cj + o1[1], ck + o1[2], res)]
+    if use_alpha != 0:
+        s0 = s0 * map_beta_alpha(alpha[c, local_index(o0)])
+        s1 = s1 * map_beta_alpha(alpha[c, local_index(o1)])
+    h = 2.0 / float(res)
+    x0 = wp.vec3(-1.0 + h * float(ci + o0[0]), -1.0 + h * float(cj + o0[1]),
+                 -1.0 + h * float(ck + o0[2]))
+    x1 = wp.vec3(-1.0 + h * float(ci + o1[0]), -1.0 + h * float(cj + o1[1]),
+                 -1.0 + h * float(ck + o1[2]))
+    return (x0 * s1 - x1 * s0) / (s1 - s0)
+
+
+@wp.kernel
+def pair_crossings(sdf: wp.array(dtype=float), res: int, pair_cube: wp.array(dtype=wp.int32),
+                   pair_edge: wp.array(dtype=wp.int32), pair_vert: wp.array(dtype=wp.int32),
+                   beta: wp.array2d(dtype=float), use_beta: int, alpha: wp.array2d(dtype=float),
+                   use_alpha: int, ue: wp.array(dtype=wp.vec3), num: wp.array(dtype=wp.vec3),
+                   den: wp.array(dtype=float)):
+    """Per (cube, crossing edge) pair: its crossing point, and its beta-weighted share of
+    the dual vertex: ``num[v] += beta u_e``, ``den[v] += beta``.
+    """
+    i = wp.tid()
+    c = pair_cube[i]
+    e = pair_edge[i]
+    ci = c / (res * res)
+    rem = c - ci * res * res
+    cj = rem / res
+    ck = rem - cj * res
+    u = crossing_point(sdf, alpha, use_alpha, c, ci, cj, ck, e, res)
+    ue[i] = u
+    b = float(1.0)
+    if use_beta != 0:
+        b = map_beta_alpha(beta[c, e])
+    v = pair_vert[i]
+    wp.atomic_add(num, v, b * u)
+    wp.atomic_add(den, v, b)
+
+
+@wp.kernel
+def vertex_divide(num: wp.array(dtype=wp.vec3), den: wp.array(dtype=float),
+                  vertices: wp.array(dtype=wp.vec3)):
+    """Dual vertex = sum beta u_e / sum beta."""
+    v = wp.tid()
+    vertices[v] = num[v] / den[v]
+
+
+@wp.kernel
+def pair_distances(ue: wp.array(dtype=wp.vec3), pair_vert: wp.array(dtype=wp.int32),
+                   vertices: wp.array(dtype=wp.vec3), vert_edges: wp.array(dtype=float),
+                   dist: wp.array(dtype=float), dmean: wp.array(dtype=float)):
+    """``d_e = |u_e - v|`` per pair, and the per-vertex mean of d (atomic)."""
+    i = wp.tid()
+    v = pair_vert[i]
+    d = wp.length(ue[i] - vertices[v])
+    dist[i] = d
+    wp.atomic_add(dmean, v, d / vert_edges[v])
+
+
+@wp.kernel
+def pair_deviation(dist: wp.array(dtype=float), pair_vert: wp.array(dtype=wp.int32),
+                   dmean: wp.array(dtype=float), inv_pairs: float, reg: wp.array(dtype=float)):
+    """FlexiCubes L_dev: ``reg += |d_e - mean_v(d)| / pairs``."""
+    i = wp.tid()
+    wp.atomic_add(reg, 0, wp.abs(dist[i] - dmean[pair_vert[i]]) * inv_pairs)
+
+
+@wp.kernel
+def quad_centres(vertices: wp.array(dtype=wp.vec3), quads: wp.array(dtype=wp.vec4i),
+                 quad_cubes: wp.array(dtype=wp.vec4i), gamma: wp.array(dtype=float),
+                 use_gamma: int, first: int, out: wp.array(dtype=wp.vec3)):
+    """Training-mode split vertex of each quad: gamma-weighted blend of its two diagonals.
+
+    ``out[first + q] = (g02 (v0 + v2) / 2 + g13 (v1 + v3) / 2) / (g02 + g13)``.
+    """
+    q = wp.tid()
+    vs = quads[q]
+    g02 = float(1.0)
+    g13 = float(1.0)
+    if use_gamma != 0:
+        cs = quad_cubes[q]
+        g02 = map_gamma(gamma[cs[0]]) * map_gamma(gamma[cs[2]])
+        g13 = map_gamma(gamma[cs[1]]) * map_gamma(gamma[cs[3]])
+    d02 = (vertices[vs[0]] + vertices[vs[2]]) * 0.5
+    d13 = (vertices[vs[1]] + vertices[vs[3]]) * 0.5
+    out[first + q] = (d02 * g02 + d13 * g13) / (g02 + g13)
+
+
+@wp.kernel
+def split_quads_train(quads: wp.array(dtype=wp.vec4i), first: int,
+                      tris: wp.array(dtype=wp.int32)):
+    """Four triangles per quad around its split vertex ``first + q`` (orientation kept)."""
+    q = wp.tid()
+    vs = quads[q]
+    m = first + q
+    for t in range(4):
+        tris[12 * q + 3 * t] = vs[t]
+        tris[12 * q + 3 * t + 1] = vs[(t + 1) % 4]
+        tris[12 * q + 3 * t + 2] = m
+
+
+@wp.kernel
+def split_quads_infer(quads: wp.array(dtype=wp.vec4i), quad_cubes: wp.array(dtype=wp.vec4i),
+                      gamma: wp.array(dtype=float), use_gamma: int,
+                      tris: wp.array(dtype=wp.int32)):
+    """Two triangles per quad, cut along the diagonal with the larger gamma product."""
+    q = wp.tid()
+    vs = quads[q]
+    g02 = float(1.0)
+    g13 = float(1.0)
+    if use_gamma != 0:
+        cs = quad_cubes[q]
+        g02 = map_gamma(gamma[cs[0]]) * map_gamma(gamma[cs[2]])
+        g13 = map_gamma(gamma[cs[1]]) * map_gamma(gamma[cs[3]])
+    if g02 >= g13:
+        tris[6 * q + 0] = vs[0]
+        tris[6 * q + 1] = vs[1]
+        tris[6 * q + 2] = vs[2]
+        tris[6 * q + 3] = vs[0]
+        tris[6 * q + 4] = vs[2]
+        tris[6 * q + 5] = vs[3]
+    else:
+        tris[6 * q + 0] = vs[0]
+        tris[6 * q + 1] = vs[1]
+        tris[6 * q + 2] = vs[3]
+        tris[6 * q + 3] = vs[1]
+        tris[6 * q + 4] = vs[2]
+        tris[6 * q + 5] = vs[3]

@@ -1,0 +1,354 @@
+"""The eval stage: geometry, DSM, depth and novel-view metrics of a workspace vs its GT.
+
+Geometry: points sampled uniformly by area on ``geometry/mesh.ply`` inside the evaluation box
+(from ``gt/scene.json``) against ``gt/points.ply``: Chamfer (metres and normalised units),
+precision / recall / F1 at the paper's d_tau = 0.036 normalised units and at metric
+thresholds. Normalisation: the evaluation box mapped to [-1, 1] by its longest horizontal
+half side (``scale_m`` metres per unit), so d_tau is ``0.036 * scale_m`` metres.
+DSM: the mesh rasterised top-down (ray cast) on the GT DSM grid, registered by a horizontal
+shift search and a median vertical offset, water masked. Depth: mesh depth per training view
+(and MVS depth when present) vs GT depth. Images: PSNR / SSIM of the test-view renders in
+``texture/test_views/{refined,base}`` vs ``gt/test/images``, skipped (and said so) when absent.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from o2g_warp import atomic, metrics
+from o2g_warp.errors import InputError
+from o2g_warp.workspace import Workspace
+
+
+@dataclass
+class EvalConfig:
+    """Settings of ``o2g eval``.
+
+    Attributes:
+        points_per_m2: Density of points sampled on the reconstructed mesh.
+        max_points: Cap on sampled points (each cloud is subsampled to it).
+        d_tau: F1 threshold in normalised units (paper: 0.036).
+        scale_m: Metres per normalised unit; 0 takes ``scale_m`` of ``gt/scene.json`` (the
+            evaluation box's longest half side).
+        taus_m: Extra metric F1 thresholds (metres).
+        dsm_max_shift_m: Horizontal registration search radius (metres).
+        seed: Sampling seed.
+        report_views: Number of test views shown in the report.
+        threads: KD-tree and render threads.
+    """
+
+    points_per_m2: float = 4.0
+    max_points: int = 2_000_000
+    d_tau: float = 0.036
+    scale_m: float = 0.0
+    taus_m: list[float] = field(default_factory=lambda: [0.5, 1.0, 2.0])
+    dsm_max_shift_m: float = 2.0
+    seed: int = 0
+    report_views: int = 4
+    threads: int = 2
+
+
+def _load_meta(ws: Workspace) -> dict[str, Any]:
+    if not ws.gt_meta.is_file():
+        raise InputError(ws.gt_meta, "no ground truth in this workspace (run o2g synth)")
+    try:
+        return json.loads(ws.gt_meta.read_text(encoding="utf-8"))  # type: ignore[no-any-return]
+    except json.JSONDecodeError as e:
+        raise InputError(ws.gt_meta, f"not valid JSON ({e})") from e
+
+
+def _load_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    import trimesh
+
+    try:
+        mesh = trimesh.load(path, process=False, force="mesh")
+    except Exception as e:
+        raise InputError(path, f"cannot read mesh ({e})") from e
+    v = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), np.float64)
+    f = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), np.int64)
+    if len(f) == 0:
+        raise InputError(path, "mesh has no faces")
+    if not np.all(np.isfinite(v)):
+        raise InputError(path, "mesh has NaN or Inf vertices")
+    return v, f
+
+
+def _cap(x: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    return x if len(x) <= n else x[rng.choice(len(x), n, replace=False)]
+
+
+def geometry_metrics(ws: Workspace, cfg: EvalConfig, meta: dict[str, Any]
+                     ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Point-cloud and DSM metrics of ``ws.geometry_mesh``.
+
+    Returns:
+        The metrics dict and arrays for the figures (``dsm_gt``, ``dsm_pred``, ``dsm_err``).
+    """
+    from o2g_warp.pointcloud import read_points
+    from o2g_warp.synth.groundtruth import face_normals_areas, faces_in_box, sample_surface
+    from o2g_warp.synth.render import RayCaster
+
+    reg = meta["eval_region"]
+    box = (reg["xmin"], reg["ymin"], reg["xmax"], reg["ymax"])
+    scale = cfg.scale_m or float(meta.get("normalisation", {}).get(
+        "scale_m", metrics.normalisation_scale(box)))
+    v, f = _load_mesh(ws.geometry_mesh)
+    rng = np.random.default_rng(cfg.seed)
+    sub = faces_in_box(v, f, box)
+    if len(sub) == 0:
+        raise InputError(ws.geometry_mesh, f"mesh has no faces inside the evaluation box {box}")
+    _, area = face_normals_areas(v, f[sub])
+    n = min(round(float(cfg.points_per_m2 * area.sum())), 4 * cfg.max_points)
+    pts, _ = sample_surface(v, f, max(n, 1), rng, sub)
+    inside = ((pts[:, 0] >= box[0]) & (pts[:, 0] <= box[2]) & (pts[:, 1] >= box[1])
+              & (pts[:, 1] <= box[3]) & (pts[:, 2] >= reg["zmin"] - 10.0)
+              & (pts[:, 2] <= reg["zmax"] + 10.0))
+    pred = _cap(pts[inside], cfg.max_points, rng)
+    gt = _cap(read_points(ws.gt_points).xyz, cfg.max_points, rng)
+    if len(pred) == 0:
+        raise InputError(ws.geometry_mesh, "no sampled mesh point lies in the evaluation box")
+    ch = metrics.chamfer(pred, gt, cfg.threads)
+    tau_m = cfg.d_tau * scale
+    out: dict[str, Any] = {
+        "normalisation": {"scale_m": scale,
+                          "definition": "evaluation box longest half side" if not cfg.scale_m
+                          else "set by eval.scale_m"},
+        "n_pred_points": len(pred), "n_gt_points": len(gt),
+        "chamfer_m": ch["chamfer"], "accuracy_m": ch["accuracy"],
+        "completeness_m": ch["completeness"], "accuracy_median_m": ch["accuracy_median"],
+        "completeness_median_m": ch["completeness_median"],
+        "chamfer_norm": ch["chamfer"] / scale, "accuracy_norm": ch["accuracy"] / scale,
+        "completeness_norm": ch["completeness"] / scale,
+        "f1_d_tau": {**metrics.precision_recall_f1(pred, gt, tau_m, cfg.threads),
+                     "d_tau": cfg.d_tau, "tau_m": tau_m},
+        "f1_metric": {f"{t:g}m": metrics.precision_recall_f1(pred, gt, t, cfg.threads)
+                      for t in cfg.taus_m},
+    }
+    d = np.load(ws.gt_dsm)
+    gsd = float(d["gsd"])
+    x0, y0 = (float(x) for x in d["origin"])
+    rc = RayCaster(v, f)
+    z_top = float(max(v[:, 2].max(), reg["zmax"])) + 100.0
+    pred_dsm, _ = rc.dsm(x0, y0, gsd, d["dsm"].shape, z_top=z_top)
+    de = metrics.dsm_errors(pred_dsm, d["dsm"], gsd,
+                            max_shift_px=round(cfg.dsm_max_shift_m / gsd), valid=d["valid"],
+                            water=d["water"])
+    err = de.pop("error")
+    out["dsm"] = de
+    return out, {"dsm_gt": d["dsm"], "dsm_pred": pred_dsm, "dsm_err": err, "caster": rc}
+
+
+def depth_metrics(ws: Workspace, caster: Any | None) -> dict[str, Any]:
+    """Depth errors per training view: reconstructed mesh depth and, when present, MVS depth."""
+    from o2g_warp import colmap_io
+
+    if not ws.gt_depth_dir.is_dir() or not ws.sparse_dir.is_dir():
+        return {"skipped": "no GT depth or no COLMAP model"}
+    cams, _, _ = colmap_io.read_model(ws.sparse_dir)
+    out: dict[str, Any] = {"mesh": {}, "mvs": {}}
+    for cam in cams:
+        stem = Path(cam.name).stem
+        gp = ws.gt_depth_dir / f"{stem}.npy"
+        if not gp.is_file():
+            continue
+        gt = np.load(gp)
+        if caster is not None:
+            o, dirs = cam.pixel_rays()
+            t, _, _ = caster.cast(o.reshape(-1, 3), dirs.reshape(-1, 3))
+            z = (t * (dirs.reshape(-1, 3) @ cam.forward)).reshape(gt.shape)
+            out["mesh"][cam.name] = metrics.depth_errors(z, gt)
+        mp = ws.mvs_depth_dir / f"{stem}.npz"
+        if mp.is_file():
+            with np.load(mp) as z:
+                if "depth" in z and z["depth"].shape == gt.shape:
+                    out["mvs"][cam.name] = metrics.depth_errors(z["depth"], gt)
+    for key in ("mesh", "mvs"):
+        vals = [m["mae"] for m in out[key].values() if math.isfinite(m["mae"])]
+        out[f"{key}_mean_mae_m"] = float(np.mean(vals)) if vals else None
+    return out
+
+
+def image_metrics(ws: Workspace, cfg: EvalConfig
+                  ) -> tuple[dict[str, Any], dict[str, list[tuple[str, np.ndarray, np.ndarray]]]]:
+    """PSNR / SSIM of test-view renders per variant (``refined``, ``base``)."""
+    from o2g_warp.images import read_image
+
+    out: dict[str, Any] = {}
+    shown: dict[str, list[tuple[str, np.ndarray, np.ndarray]]] = {}
+    gts = sorted(ws.gt_test_images_dir.glob("*.png")) if ws.gt_test_images_dir.is_dir() else []
+    for variant in ("refined", "base"):
+        d = ws.texture_test_views_dir / variant
+        if not d.is_dir():
+            out[variant] = {"skipped": f"{d} not found (run o2g texture)"}
+            continue
+        per: dict[str, Any] = {}
+        shown[variant] = []
+        for g in tqdm(gts, desc=f"eval: {variant} views", file=sys.stderr, leave=False):
+            p = d / g.name
+            if not p.is_file():
+                continue
+            ref = read_image(g)
+            img = read_image(p)
+            if img.shape != ref.shape:
+                per[g.name] = {"error": f"size {img.shape} != {ref.shape}"}
+                continue
+            per[g.name] = {"psnr": metrics.psnr(img, ref), "ssim": metrics.ssim(img, ref)}
+            if len(shown[variant]) < cfg.report_views:
+                shown[variant].append((g.name, ref, img))
+        ok = [m for m in per.values() if "psnr" in m]
+        out[variant] = {"views": per, "n": len(ok), "n_missing": len(gts) - len(per),
+                        "mean_psnr": float(np.mean([m["psnr"] for m in ok])) if ok else None,
+                        "mean_ssim": float(np.mean([m["ssim"] for m in ok])) if ok else None}
+    return out, shown
+
+
+def _figures(ws: Workspace, geo_arrays: dict[str, np.ndarray] | None,
+             shown: dict[str, list[tuple[str, np.ndarray, np.ndarray]]]) -> list[tuple[str, str]]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figs: list[tuple[str, str]] = []
+    fd = ws.eval_figures_dir
+    if geo_arrays is not None:
+        gt, pr, err = geo_arrays["dsm_gt"], geo_arrays["dsm_pred"], geo_arrays["dsm_err"]
+        lo, hi = float(np.nanmin(gt)), float(np.nanmax(gt))
+        fig, ax = plt.subplots(1, 3, figsize=(13, 4.2))
+        for a, img, title in ((ax[0], gt, "GT DSM (m)"), (ax[1], pr, "mesh DSM (m)")):
+            im = a.imshow(img, vmin=lo, vmax=hi, cmap="viridis")
+            a.set_title(title)
+            fig.colorbar(im, ax=a, fraction=0.046)
+        im = ax[2].imshow(err, vmin=-5, vmax=5, cmap="RdBu_r")
+        ax[2].set_title("registered error (m)")
+        fig.colorbar(im, ax=ax[2], fraction=0.046)
+        for a in ax:
+            a.set_xticks([])
+            a.set_yticks([])
+        fig.tight_layout()
+        with atomic.atomic_path(fd / "dsm.png") as tmp:
+            fig.savefig(tmp, dpi=100)
+        plt.close(fig)
+        figs.append(("DSM: ground truth, reconstruction, error", "figures/dsm.png"))
+    for variant, items in shown.items():
+        if not items:
+            continue
+        fig, ax = plt.subplots(len(items), 3, figsize=(12, 2.6 * len(items)), squeeze=False)
+        for k, (name, ref, img) in enumerate(items):
+            ax[k, 0].imshow(ref)
+            ax[k, 0].set_title(f"GT {name}", fontsize=8)
+            ax[k, 1].imshow(img)
+            ax[k, 1].set_title(variant, fontsize=8)
+            ax[k, 2].imshow(np.abs(img - ref).mean(-1), vmin=0, vmax=0.5, cmap="magma")
+            ax[k, 2].set_title("|error|", fontsize=8)
+            for a in ax[k]:
+                a.set_xticks([])
+                a.set_yticks([])
+        fig.tight_layout()
+        with atomic.atomic_path(fd / f"views_{variant}.png") as tmp:
+            fig.savefig(tmp, dpi=90)
+        plt.close(fig)
+        figs.append((f"Test views ({variant}): GT, render, error", f"figures/views_{variant}.png"))
+    return figs
+
+
+def _fmt(x: Any, nd: int = 3) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) \
+        else f"{x:.{nd}f}"
+
+
+def _report(res: dict[str, Any], figs: list[tuple[str, str]]) -> str:
+    lines = ["# Evaluation report", ""]
+    g = res.get("geometry", {})
+    if "skipped" in g:
+        lines += ["## Geometry", "", f"Skipped: {g['skipped']}", ""]
+    else:
+        f1 = g["f1_d_tau"]
+        lines += ["## Geometry (mesh samples vs GT points)", "",
+                  f"Normalisation: the evaluation box mapped to [-1, 1] by its longest "
+                  f"half side, {g['normalisation']['scale_m']:.1f} m per unit; d_tau = "
+                  f"{f1['d_tau']} units = {f1['tau_m']:.2f} m.", "",
+                  "| metric | metres | normalised |", "|---|---|---|",
+                  f"| Chamfer (mean of both) | {_fmt(g['chamfer_m'])} | "
+                  f"{_fmt(g['chamfer_norm'], 4)} |",
+                  f"| accuracy (pred -> GT) | {_fmt(g['accuracy_m'])} | "
+                  f"{_fmt(g['accuracy_norm'], 4)} |",
+                  f"| completeness (GT -> pred) | {_fmt(g['completeness_m'])} | "
+                  f"{_fmt(g['completeness_norm'], 4)} |", "",
+                  "| threshold | precision | recall | F1 |", "|---|---|---|---|",
+                  f"| d_tau = {f1['d_tau']} ({f1['tau_m']:.2f} m) | {_fmt(f1['precision'])} | "
+                  f"{_fmt(f1['recall'])} | {_fmt(f1['f1'])} |"]
+        for k, m in g["f1_metric"].items():
+            lines.append(f"| {k} | {_fmt(m['precision'])} | {_fmt(m['recall'])} | "
+                         f"{_fmt(m['f1'])} |")
+        d = g["dsm"]
+        lines += ["", "DSM after registration (shift search, median vertical offset, water "
+                  "masked):", "",
+                  f"MAE {_fmt(d['mae'])} m, RMSE {_fmt(d['rmse'])} m, median |e| "
+                  f"{_fmt(d['median_abs'])} m, NMAD {_fmt(d['nmad'])} m, within 1 m "
+                  f"{_fmt(d['within_1m'])}, completeness {_fmt(d['completeness'])}, shift "
+                  f"{d['shift_m']} m (east, north), vertical offset {_fmt(d['z_offset'])} m.",
+                  ""]
+    dep = res.get("depth", {})
+    if dep.get("mesh_mean_mae_m") is not None or dep.get("mvs_mean_mae_m") is not None:
+        lines += ["## Depth per training view", "",
+                  f"Mean MAE: mesh {_fmt(dep.get('mesh_mean_mae_m'))} m, MVS "
+                  f"{_fmt(dep.get('mvs_mean_mae_m'))} m.", ""]
+    lines += ["## Novel views (held-out test cameras)", ""]
+    for variant, m in res.get("images", {}).items():
+        if "skipped" in m:
+            lines.append(f"- {variant}: skipped: {m['skipped']}")
+        else:
+            lines.append(f"- {variant}: {m['n']} views, PSNR {_fmt(m['mean_psnr'], 2)} dB, "
+                         f"SSIM {_fmt(m['mean_ssim'])}" +
+                         (f" ({m['n_missing']} views missing)" if m["n_missing"] else ""))
+    lines += ["", "LPIPS is not reported: it needs pretrained AlexNet weights, which are not "
+              "shipped.", ""]
+    for title, path in figs:
+        lines += [f"### {title}", "", f"![{title}]({path})", ""]
+    return "\n".join(lines)
+
+
+def evaluate(ws: Workspace, cfg: EvalConfig) -> dict[str, Any]:
+    """Compute all available metrics and write ``eval/metrics.json`` and ``eval/report.md``.
+
+    Args:
+        ws: Workspace with ground truth (``o2g synth``).
+        cfg: Settings.
+
+    Returns:
+        The metrics written to ``metrics.json``.
+    """
+    meta = _load_meta(ws)
+    res: dict[str, Any] = {"scene": {"preset": meta.get("preset"), "seed": meta.get("seed"),
+                                     "eval_region": meta["eval_region"]}}
+    geo_arrays = None
+    if ws.geometry_mesh.is_file():
+        res["geometry"], geo_arrays = geometry_metrics(ws, cfg, meta)
+    else:
+        res["geometry"] = {"skipped": f"{ws.geometry_mesh} not found (run o2g geometry)"}
+    res["depth"] = depth_metrics(ws, geo_arrays["caster"] if geo_arrays else None)
+    res["images"], shown = image_metrics(ws, cfg)
+    figs = _figures(ws, geo_arrays, shown)
+    atomic.write_json(ws.eval_metrics, _finite(res))
+    atomic.write_text(ws.eval_report_md, _report(res, figs))
+    return res
+
+
+def _finite(obj: Any) -> Any:
+    """Replace non-finite floats by None (strict JSON)."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, float | np.floating) and not math.isfinite(float(obj)):
+        return None
+    return obj

@@ -1,0 +1,56 @@
+"""Configuration of the export stage (``[export]`` table of the presets)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+FORMATS = ("usdc", "usda", "usdz", "glb")
+"""Output formats the export stage writes."""
+
+
+@dataclass
+class ExportConfig:
+    """What ``o2g export`` writes and checks.
+
+    Attributes:
+        formats: Subset of ``usdc``, ``usda``, ``usdz``, ``glb``. ``usdz`` packages the
+            first of ``usdc``/``usda`` written (a ``usdc`` is written for it if neither is
+            asked for).
+        payloads: One USD layer per tile, loaded as a payload (large cities open unloaded).
+        texture: ``auto`` (refined texture, else the base texture, else untextured),
+            ``refined``/``base`` (that texture, an error when missing) or ``none``.
+        cameras: Export the satellite cameras of ``sparse/``.
+        test_cameras: Export the held-out test cameras of ``gt/test/cameras.json``.
+        crease_deg: Normals are smoothed across edges flatter than this (degrees).
+        validate: Run pxr's validators on every USD output; errors fail the stage.
+        fail_on_warnings: Treat validator warnings as errors too.
+        blender_check: Import the USD and GLB into Blender (``bpy``) and render a
+            preview; fails when bpy is missing or what Blender sees differs from ours.
+        preview_size: (width, height) of the Blender preview (pixels).
+        preview_samples: Cycles samples per pixel of the preview.
+    """
+
+    formats: tuple[str, ...] = ("usdc", "usdz", "glb")
+    payloads: bool = False
+    texture: Literal["auto", "refined", "base", "none"] = "auto"
+    cameras: bool = True
+    test_cameras: bool = True
+    crease_deg: float = 40.0
+    validate: bool = True
+    fail_on_warnings: bool = False
+    blender_check: bool = False
+    preview_size: tuple[int, int] = (160, 120)
+    preview_samples: int = 8
+
+    def __post_init__(self) -> None:
+        bad = [f for f in self.formats if f not in FORMATS]
+        if bad or not self.formats:
+            raise ValueError(f"formats must be a non-empty subset of {FORMATS}, got "
+                             f"{list(self.formats)}")
+        if len(set(self.formats)) != len(self.formats):
+            raise ValueError(f"formats lists a format twice: {list(self.formats)}")
+        if not 0.0 <= self.crease_deg <= 180.0:
+            raise ValueError(f"crease_deg must be in [0, 180], got {self.crease_deg}")
+        if min(self.preview_size) < 8 or self.preview_samples < 1:
+            raise ValueError("preview_size needs >= 8 pixels a side and preview_samples >= 1")

@@ -1,0 +1,76 @@
+"""Configuration of the geometry stage (``[geometry]`` table of the presets)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+
+@dataclass
+class GeometryConfig:
+    """Settings of ``o2g geometry``; the defaults are the paper's (supplement B.2).
+
+    Attributes:
+        grid_res: Learnable height grid G x G per tile (paper: 256).
+        k: Sharpness of the Z-SDF's tanh (paper: 80, normalised units).
+        extract_res: Extraction grid, cubes per axis (paper: 128 for FlexiCubes).
+        raster_res: Height-map supervision grid R x R (paper: 1024).
+        steps: Adam steps per tile (paper: 2000).
+        lr: Adam learning rate (paper: 0.01).
+        w_lap: Weight of the uniform Laplacian (paper: 0.5).
+        w_nrm: Weight of the normal-map TV (paper: 0.01).
+        w_reg: Weight of the FlexiCubes regulariser (paper: 0.1).
+        extractor: "flexicubes" (the method) or "mc" (the ablation: Warp's marching cubes,
+            differentiable through its edge interpolation, no per-cube weights).
+        learn_weights: Optimise the FlexiCubes weights (beta, alpha, gamma) with the heights.
+        init: Initial heights: "target" (the cell maximum of the height target, holes filled
+            from the nearest valid cell) or "flat" (the median target height everywhere).
+        tiles: Divisions per axis; the scene is split into tiles x tiles work units (paper: 4
+            divisions, i.e. 2 x 2).
+        overlap: Extra margin around each tile, as a fraction of the tile's core size per side.
+        z_pad: Padding of the scene's z range on both sides, as a fraction of its extent.
+        workers: Tiles optimised at the same time (separate processes).
+        merge_res: Cubes per axis and tile of the merged global extraction (0 = extract_res).
+        atlas: Build the UV atlas (xatlas).
+        atlas_workers: Processes charting sub-meshes in parallel.
+        dsm_gsd_m: Ground sampling distance of the output DSM (metres).
+        log_every: Record the loss every this many steps.
+        seed: Seed of anything random (none in the default path; kept for the record).
+    """
+
+    grid_res: int = 256
+    k: float = 80.0
+    extract_res: int = 128
+    raster_res: int = 1024
+    steps: int = 2000
+    lr: float = 0.01
+    w_lap: float = 0.5
+    w_nrm: float = 0.01
+    w_reg: float = 0.1
+    extractor: Literal["flexicubes", "mc"] = "flexicubes"
+    learn_weights: bool = True
+    init: Literal["target", "flat"] = "target"
+    tiles: int = 2
+    overlap: float = 0.125
+    z_pad: float = 0.05
+    workers: int = 2
+    merge_res: int = 0
+    atlas: bool = True
+    atlas_workers: int = 2
+    dsm_gsd_m: float = 0.5
+    log_every: int = 10
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("grid_res", "extract_res", "raster_res", "tiles", "workers",
+                     "atlas_workers", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.steps < 0:
+            raise ValueError(f"steps must be >= 0, got {self.steps}")
+        if not 0.0 <= self.overlap < 0.5:
+            raise ValueError(f"overlap must be in [0, 0.5), got {self.overlap}")
+        if self.lr <= 0 or self.k <= 0 or self.dsm_gsd_m <= 0:
+            raise ValueError("lr, k and dsm_gsd_m must be positive")
+        if self.merge_res < 0:
+            raise ValueError(f"merge_res must be >= 0, got {self.merge_res}")

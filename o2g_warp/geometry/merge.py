@@ -1,0 +1,216 @@
+"""One watertight world-space mesh from the optimised tiles, with no seams.
+
+Scheme (tested in ``tests/test_geometry_merge.py``): the tiles' Z-SDFs are blended into one
+global field with a partition of unity and the surface is extracted once on a global grid.
+
+- Weights: tile t has ``w_t(x, y) = r_x(x) r_y(y)``; along each axis ``r`` is 1 on the core
+  shrunk by the overlap margin m, falls linearly to 0 across ``[edge - m, edge + m]`` and
+  stays 1 up to the scene border where the tile has no neighbour. Neighbouring ramps sum
+  to one, so the weights are a partition of unity and the field is continuous across tiles.
+- Every tile uses the same z normalisation (the scene's padded z range) and the same cell
+  size, so the tiles' SDF values are comparable and their blend is still monotone in z.
+- The global grid has the tiles' extraction spacing; one layer of air (+1) is padded on
+  every side, so the solid under the surface is closed and marching cubes gives a
+  watertight mesh (flat bottom at the padded floor, vertical skirts at the scene border).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from o2g_warp import warp_util
+from o2g_warp.geometry.targets import Box
+from o2g_warp.geometry.tiles import TileSpec
+
+
+@dataclass
+class MergedMesh:
+    """The merged mesh.
+
+    Attributes:
+        vertices: (V, 3) float64 world metres.
+        faces: (F, 3) int32.
+        face_tile: (F,) int32 index (into the tile list) of the tile whose core holds each
+            face's centroid.
+        grid_shape: (nx, ny, nz) corner counts of the global grid (before padding).
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    face_tile: np.ndarray
+    grid_shape: tuple[int, int, int]
+
+
+def _ramp(x: np.ndarray, lo: float, hi: float, m: float, open_lo: bool,
+          open_hi: bool) -> np.ndarray:
+    """1D partition-of-unity weight of one tile's core [lo, hi] with margin m."""
+    w = np.ones_like(x)
+    if m <= 0.0:
+        inside = np.ones_like(x, dtype=bool)
+        if not open_lo:
+            inside &= x >= lo
+        if not open_hi:
+            inside &= x < hi
+        return inside.astype(np.float64)
+    if not open_lo:
+        w = np.minimum(w, np.clip((x - (lo - m)) / (2 * m), 0.0, 1.0))
+    if not open_hi:
+        w = np.minimum(w, np.clip(((hi + m) - x) / (2 * m), 0.0, 1.0))
+    return w
+
+
+def tile_weights(tiles: Sequence[TileSpec], x: np.ndarray, y: np.ndarray,
+                 n: int) -> np.ndarray:
+    """Blend weights of every tile on the xy grid.
+
+    Args:
+        tiles: Tiles of an n x n split.
+        x: (A,) x coordinates (metres).
+        y: (B,) y coordinates.
+        n: Divisions per axis.
+
+    Returns:
+        (T, A, B) float64 weights that sum to one at every (x, y).
+    """
+    out = np.zeros((len(tiles), len(x), len(y)))
+    for t, s in enumerate(tiles):
+        mx = s.core[0] - s.box.lo[0]
+        my = s.core[1] - s.box.lo[1]
+        wx = _ramp(x, s.core[0], s.core[2], mx, s.ix == 0, s.ix == n - 1)
+        wy = _ramp(y, s.core[1], s.core[3], my, s.iy == 0, s.iy == n - 1)
+        out[t] = wx[:, None] * wy[None, :]
+    return out
+
+
+def global_field(tiles: Sequence[TileSpec], heights: Sequence[np.ndarray], k: float,
+                 res: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The blended Z-SDF on the global grid.
+
+    Args:
+        tiles: The n x n tiles.
+        heights: (G, G) optimised heights per tile (normalised).
+        k: Z-SDF sharpness.
+        res: Cubes per axis of one tile's box (sets the spacing).
+        n: Divisions per axis.
+
+    Returns:
+        ``(field (nx, ny, nz) float32, x (nx,), y (ny,), z (nz,))`` world coordinates.
+    """
+    from o2g_warp.geometry.zsdf import ZSDF
+
+    warp_util.init()
+    device = warp_util.device()
+    b0 = tiles[0].box
+    dx = (b0.hi[0] - b0.lo[0]) / res
+    dy = (b0.hi[1] - b0.lo[1]) / res
+    xmin = min(s.core[0] for s in tiles)
+    xmax = max(s.core[2] for s in tiles)
+    ymin = min(s.core[1] for s in tiles)
+    ymax = max(s.core[3] for s in tiles)
+    nx = int(np.ceil((xmax - xmin) / dx - 1e-9)) + 1
+    ny = int(np.ceil((ymax - ymin) / dy - 1e-9)) + 1
+    x = np.linspace(xmin, xmax, nx)
+    y = np.linspace(ymin, ymax, ny)
+    z = np.linspace(b0.lo[2], b0.hi[2], res + 1)
+    w = tile_weights(tiles, x, y, n)
+    field = np.zeros((nx, ny, res + 1), np.float64)
+    for t, (s, h) in enumerate(zip(tiles, heights, strict=True)):
+        ia, ib = np.nonzero(w[t] > 0.0)
+        if ia.size == 0:
+            continue
+        zs = ZSDF(grid_res=h.shape[0], k=k)
+        hw = wp.array(np.ascontiguousarray(h, np.float32), dtype=float, device=device)
+        pts = np.empty((ia.size, res + 1, 3), np.float64)
+        pts[..., 0] = x[ia][:, None]
+        pts[..., 1] = y[ib][:, None]
+        pts[..., 2] = z[None, :]
+        pn = s.box.normalise(pts.reshape(-1, 3)).astype(np.float32)
+        vals = zs.evaluate_points(hw, wp.array(pn, dtype=wp.vec3, device=device)).numpy()
+        field[ia, ib, :] += w[t][ia, ib][:, None] * vals.reshape(ia.size, res + 1)
+    return field.astype(np.float32), x, y, z
+
+
+def extract_closed(field: np.ndarray, x: np.ndarray, y: np.ndarray,
+                   z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Marching cubes of the field padded with one layer of air: a watertight mesh.
+
+    Args:
+        field: (nx, ny, nz) SDF, negative inside.
+        x: (nx,) uniform world x of the nodes; y, z likewise.
+        y: (ny,) world y.
+        z: (nz,) world z.
+
+    Returns:
+        ``(vertices (V, 3) float64 world, faces (F, 3) int32)``.
+    """
+    from warp.geometry import IsoSurfaceMarchingCubes
+
+    warp_util.init()
+    pad = np.pad(field.astype(np.float32), 1, constant_values=1.0)
+    d = [a[1] - a[0] for a in (x, y, z)]
+    lo = (float(x[0] - d[0]), float(y[0] - d[1]), float(z[0] - d[2]))
+    hi = (float(x[-1] + d[0]), float(y[-1] + d[1]), float(z[-1] + d[2]))
+    fw = wp.array(pad, dtype=float, device=warp_util.device())
+    verts, tris = IsoSurfaceMarchingCubes.extract(fw, 0.0, lower=lo, upper=hi)
+    v = verts.numpy().astype(np.float64)
+    f = tris.numpy().reshape(-1, 3).astype(np.int32)
+    return v, f
+
+
+def face_tiles(vertices: np.ndarray, faces: np.ndarray, tiles: Sequence[TileSpec],
+               n: int) -> np.ndarray:
+    """Index of the tile whose core holds each face's centroid (border faces clamp in).
+
+    Args:
+        vertices: (V, 3) world vertices.
+        faces: (F, 3) indices.
+        tiles: The n x n tiles, x-major (index ``ix * n + iy``).
+        n: Divisions per axis.
+
+    Returns:
+        (F,) int32.
+    """
+    c = vertices[faces].mean(1)
+    x0 = min(s.core[0] for s in tiles)
+    y0 = min(s.core[1] for s in tiles)
+    sx = tiles[0].core[2] - tiles[0].core[0]
+    sy = tiles[0].core[3] - tiles[0].core[1]
+    ix = np.clip(np.floor((c[:, 0] - x0) / sx), 0, n - 1).astype(np.int64)
+    iy = np.clip(np.floor((c[:, 1] - y0) / sy), 0, n - 1).astype(np.int64)
+    lookup = {(s.ix, s.iy): t for t, s in enumerate(tiles)}
+    table = np.array([[lookup[(i, j)] for j in range(n)] for i in range(n)], np.int32)
+    return table[ix, iy]
+
+
+def merge_tiles(tiles: Sequence[TileSpec], heights: Sequence[np.ndarray], k: float, res: int,
+                n: int) -> MergedMesh:
+    """Blend the tiles' fields and extract one watertight world mesh.
+
+    Args:
+        tiles: The n x n tiles.
+        heights: Optimised (G, G) heights per tile.
+        k: Z-SDF sharpness.
+        res: Cubes per axis of a tile box in the global grid.
+        n: Divisions per axis.
+
+    Returns:
+        The :class:`MergedMesh`.
+    """
+    if len(tiles) != n * n or len(heights) != n * n:
+        raise ValueError(f"expected {n * n} tiles, got {len(tiles)} specs / {len(heights)} grids")
+    for s, h in zip(tiles, heights, strict=True):
+        if not np.all(np.isfinite(h)):
+            raise ValueError(f"tile {s.tid}: heights contain NaN or Inf")
+    field, x, y, z = global_field(tiles, heights, k, res, n)
+    v, f = extract_closed(field, x, y, z)
+    return MergedMesh(v, f, face_tiles(v, f, tiles, n), field.shape)
+
+
+def scene_box(tiles: Sequence[TileSpec]) -> Box:
+    """The world box covering every tile's core in xy and the padded z range."""
+    return Box((min(s.core[0] for s in tiles), min(s.core[1] for s in tiles), tiles[0].box.lo[2]),
+               (max(s.core[2] for s in tiles), max(s.core[3] for s in tiles), tiles[0].box.hi[2]))

@@ -1,0 +1,216 @@
+"""The geometry stage as a library call: cloud -> tiles -> optimised Z-SDFs -> one mesh, UVs, DSM.
+
+:func:`run_geometry` reads ``ws.mvs_points`` and ``geo.json`` and writes
+``ws.geometry_mesh`` (PLY, world ENU metres, watertight), ``ws.geometry_atlas``,
+``ws.geometry_dsm`` (GeoTIFF with a CRS) or ``ws.geometry_dsm_npz`` (without) and pictures.
+Tile work units live in ``ws.geometry_tiles_dir`` and are reused when unchanged, so an
+interrupted run picks up with the tiles it had finished.
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from o2g_warp.atomic import atomic_path
+from o2g_warp.errors import InputError
+from o2g_warp.geo import GeoFrame
+from o2g_warp.geometry import dsm as dsm_mod
+from o2g_warp.geometry import pictures
+from o2g_warp.geometry.atlas import build_atlas
+from o2g_warp.geometry.config import GeometryConfig
+from o2g_warp.geometry.merge import MergedMesh, merge_tiles
+from o2g_warp.geometry.targets import check_points
+from o2g_warp.geometry.tiles import (
+    OUTPUT_NPZ,
+    TileSpec,
+    load_tile_output,
+    plan_tiles,
+    run_tiles,
+    write_tile_input,
+)
+from o2g_warp.pointcloud import read_points
+from o2g_warp.workspace import Workspace
+
+StepTimer = Callable[[str], AbstractContextManager[Any]]
+
+
+def _no_timer(_: str) -> AbstractContextManager[Any]:
+    return nullcontext()
+
+
+def load_inputs(ws: Workspace) -> tuple[np.ndarray, GeoFrame]:
+    """The MVS points (world metres) and the geo frame, validated.
+
+    Raises:
+        InputError: Missing files, empty cloud, NaN coordinates, or no point in the AOI.
+    """
+    if not ws.mvs_points.is_file():
+        raise InputError(ws.mvs_points, "MVS point cloud not found (run `o2g mvs` first)")
+    frame = GeoFrame.load(ws.geo_json)
+    pc = read_points(ws.mvs_points)
+    xyz = check_points(pc.xyz, ws.mvs_points)
+    x0, y0, x1, y1 = frame.aoi
+    inside = (xyz[:, 0] >= x0) & (xyz[:, 0] <= x1) & (xyz[:, 1] >= y0) & (xyz[:, 1] <= y1)
+    if not inside.any():
+        lo, hi = xyz.min(0), xyz.max(0)
+        raise InputError(ws.mvs_points, f"no point lies inside the AOI {frame.aoi} of "
+                                        f"{ws.geo_json.name}: the cloud spans x {lo[0]:.1f}.."
+                                        f"{hi[0]:.1f}, y {lo[1]:.1f}..{hi[1]:.1f} m")
+    return xyz, frame
+
+
+def mesh_to_world_ply(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Write a binary PLY mesh atomically."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    with atomic_path(path) as tmp:
+        mesh.export(tmp, file_type="ply", encoding="binary")
+
+
+def point_height_grid(xyz: np.ndarray, bounds: tuple[float, float, float, float],
+                      gsd: float, shape: tuple[int, int]) -> np.ndarray:
+    """Max point height per DSM cell (north-up, NaN where no point), for the error map."""
+    h, w = shape
+    col = np.floor((xyz[:, 0] - bounds[0]) / gsd).astype(np.int64)
+    row = np.floor((bounds[3] - xyz[:, 1]) / gsd).astype(np.int64)
+    ok = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    out = np.full(h * w, -np.inf)
+    np.maximum.at(out, row[ok] * w + col[ok], xyz[ok, 2])
+    out[~np.isfinite(out)] = np.nan
+    return out.reshape(h, w)
+
+
+def optimise_and_merge(xyz: np.ndarray, frame: GeoFrame, cfg: GeometryConfig, tiles_dir: Path,
+                       source: Path | None = None, progress: bool = True,
+                       timer: StepTimer = _no_timer) -> tuple[MergedMesh, list[dict], list[Path]]:
+    """Tile work units -> optimised tiles (``cfg.workers`` at a time) -> one merged mesh.
+
+    Args:
+        xyz: (N, 3) world points.
+        frame: Scene frame (aoi, z_range).
+        cfg: Settings.
+        tiles_dir: Folder of the tile work units (stale tiles in it are removed).
+        source: The point-cloud file (for messages).
+        progress: Progress bars.
+        timer: Step timer.
+
+    Returns:
+        ``(merged mesh, tile summaries, tile folders)``.
+    """
+    with timer("tile_inputs"):
+        tiles = plan_tiles(frame.aoi, frame.z_range, cfg.tiles, cfg.overlap, cfg.z_pad)
+        dirs = []
+        for s in tiles:
+            d = tiles_dir / s.tid
+            write_tile_input(d, s, xyz, cfg, source)
+            dirs.append(d)
+        for old in tiles_dir.iterdir():
+            if old.is_dir() and old not in dirs:
+                shutil.rmtree(old)
+    with timer("optimise"):
+        summaries = run_tiles(dirs, workers=cfg.workers, progress=progress)
+    with timer("merge"):
+        specs: list[TileSpec] = []
+        heights = []
+        for d in dirs:
+            spec, h = load_tile_output(d)
+            specs.append(spec)
+            heights.append(h)
+        merged = merge_tiles(specs, heights, cfg.k, cfg.merge_res or cfg.extract_res, cfg.tiles)
+    return merged, summaries, dirs
+
+
+def run_geometry(ws: Workspace, cfg: GeometryConfig, progress: bool = True,
+                 timer: StepTimer = _no_timer) -> dict[str, Any]:
+    """Run the whole geometry stage on a workspace.
+
+    Args:
+        ws: The workspace.
+        cfg: Settings.
+        progress: Progress bars on stderr.
+        timer: ``timer(name)`` returns a context manager timing a named step (e.g.
+            ``StageRecord.step``).
+
+    Returns:
+        Summary for the manifest: tile summaries, mesh counts, watertightness, atlas fill,
+        DSM path and median height error (metres).
+    """
+    import trimesh
+
+    with timer("load"):
+        xyz, frame = load_inputs(ws)
+    merged, summaries, dirs = optimise_and_merge(xyz, frame, cfg, ws.geometry_tiles_dir,
+                                                 ws.mvs_points, progress, timer)
+    with timer("write_mesh"):
+        mesh_to_world_ply(ws.geometry_mesh, merged.vertices, merged.faces)
+        tm = trimesh.Trimesh(merged.vertices, merged.faces, process=False)
+        watertight = bool(tm.is_watertight)
+    out: dict[str, Any] = {"tiles": summaries, "vertices": len(merged.vertices),
+                           "faces": len(merged.faces), "watertight": watertight,
+                           "grid": list(merged.grid_shape)}
+    if cfg.atlas:
+        with timer("atlas"):
+            at = build_atlas(merged.vertices, merged.faces, merged.face_tile,
+                             workers=cfg.atlas_workers)
+            at.save(str(ws.geometry_atlas))
+            out["atlas_vertices"] = len(at.vertices)
+            out["atlas_fill"] = round(at.utilization, 4)
+    with timer("dsm"):
+        out.update(_write_dsm(ws, frame, merged, xyz, cfg))
+    with timer("pictures"):
+        hist = []
+        for d in dirs:
+            with np.load(d / OUTPUT_NPZ) as z:
+                hist.append((d.name, {k[len("history_"):]: z[k] for k in z.files
+                                      if k.startswith("history_")}))
+        pictures.save_loss_curves(ws.geometry_pictures_dir / "losses.png", hist)
+    return out
+
+
+def _write_dsm(ws: Workspace, frame: GeoFrame, merged: MergedMesh, xyz: np.ndarray,
+               cfg: GeometryConfig) -> dict[str, Any]:
+    """DSM file and pictures; height error against the cloud in the ENU frame."""
+    from o2g_warp.geo import enu_to_crs
+
+    x0, y0, x1, y1 = frame.aoi
+    enu = dsm_mod.rasterize_dsm(merged.vertices, merged.faces, cfg.dsm_gsd_m, (x0, y0, x1, y1))
+    info: dict[str, Any] = {}
+    if frame.epsg is not None:
+        v = enu_to_crs(merged.vertices, frame)
+        crs = dsm_mod.rasterize_dsm(v, merged.faces, cfg.dsm_gsd_m)
+        dsm_mod.write_geotiff(ws.geometry_dsm, crs, int(frame.epsg))
+        info["dsm"] = str(ws.geometry_dsm.relative_to(ws.root))
+    else:
+        dsm_mod.write_npz(ws.geometry_dsm_npz, enu)
+        info["dsm"] = str(ws.geometry_dsm_npz.relative_to(ws.root))
+    pts = point_height_grid(xyz, (x0, y0, x1, y1), cfg.dsm_gsd_m, enu.dsm.shape)
+    err = np.abs(enu.dsm - pts)
+    finite = err[np.isfinite(err)]
+    info["median_abs_height_error_m"] = float(np.median(finite)) if finite.size else None
+    info["mean_abs_height_error_m"] = float(finite.mean()) if finite.size else None
+    pictures.save_mesh_render(ws.geometry_pictures_dir / "mesh_render.png", enu.dsm, enu.gsd)
+    pictures.save_error_map(ws.geometry_pictures_dir / "height_error.png", err)
+    return info
+
+
+def run_baselines(ws: Workspace, cfg: GeometryConfig, progress: bool = True) -> dict[str, Any]:
+    """The ablation table on a workspace whose geometry stage has run (needs ``gt/``).
+
+    Returns:
+        ``{variant: metrics}`` (see :func:`o2g_warp.geometry.baselines.compare`).
+    """
+    import trimesh
+
+    from o2g_warp.geometry.baselines import compare
+
+    xyz, frame = load_inputs(ws)
+    mesh = trimesh.load(ws.geometry_mesh, process=False)
+    ours = (np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
+    return compare(ws, cfg, ours, xyz, frame, progress=progress)

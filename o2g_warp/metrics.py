@@ -1,0 +1,262 @@
+"""Evaluation metrics: point-cloud Chamfer and F1, DSM errors with registration, PSNR, SSIM,
+depth errors.
+
+Conventions: point clouds are (N, 3) arrays in metres; ``pred`` is the reconstruction and
+``gt`` the ground truth. Accuracy is the distance from each predicted point to its nearest
+GT point, completeness the reverse; Chamfer is their mean. Images are (H, W, 3) float arrays
+in [0, 1]; masks are (H, W) bool, true where a pixel counts.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from o2g_warp.errors import InputError
+
+
+def _points(x: np.ndarray, name: str) -> np.ndarray:
+    a = np.asarray(x, np.float64)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise InputError(None, f"{name} has shape {a.shape}, expected (N, 3)")
+    if len(a) == 0:
+        raise InputError(None, f"{name} is empty")
+    if not np.all(np.isfinite(a)):
+        raise InputError(None, f"{name} contains NaN or Inf")
+    return a
+
+
+def nearest_distances(src: np.ndarray, dst: np.ndarray, workers: int = 2) -> np.ndarray:
+    """Distance from every point of ``src`` to its nearest neighbour in ``dst``.
+
+    Args:
+        src: (N, 3) points.
+        dst: (M, 3) points.
+        workers: Threads of the KD-tree query.
+
+    Returns:
+        (N,) float64 distances (metres).
+    """
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(_points(dst, "dst")).query(_points(src, "src"), k=1, workers=workers)
+    return np.asarray(d, np.float64)
+
+
+def chamfer(a: np.ndarray, b: np.ndarray, workers: int = 2) -> dict[str, float]:
+    """Chamfer distance between a predicted cloud ``a`` and a reference cloud ``b``.
+
+    Args:
+        a: (N, 3) predicted points.
+        b: (M, 3) reference points.
+        workers: KD-tree threads.
+
+    Returns:
+        ``accuracy`` (mean a->b), ``completeness`` (mean b->a), ``chamfer`` (their mean),
+        ``accuracy_median``, ``completeness_median`` (all in the input units), ``n_a``, ``n_b``.
+    """
+    dab = nearest_distances(a, b, workers)
+    dba = nearest_distances(b, a, workers)
+    acc, comp = float(dab.mean()), float(dba.mean())
+    return {"accuracy": acc, "completeness": comp, "chamfer": 0.5 * (acc + comp),
+            "accuracy_median": float(np.median(dab)),
+            "completeness_median": float(np.median(dba)), "n_a": len(dab), "n_b": len(dba)}
+
+
+def precision_recall_f1(pred: np.ndarray, gt: np.ndarray, tau: float, workers: int = 2
+                        ) -> dict[str, float]:
+    """Precision, recall and F-score at distance threshold ``tau``.
+
+    Precision: fraction of predicted points within ``tau`` of the GT; recall: fraction of
+    GT points within ``tau`` of the prediction; F1 their harmonic mean (0 when both are 0).
+
+    Args:
+        pred: (N, 3) predicted points.
+        gt: (M, 3) GT points.
+        tau: Threshold, same units as the points (> 0).
+        workers: KD-tree threads.
+
+    Returns:
+        ``precision``, ``recall``, ``f1``, ``tau``.
+    """
+    if not tau > 0:
+        raise ValueError(f"tau must be positive, got {tau}")
+    p = float(np.mean(nearest_distances(pred, gt, workers) < tau))
+    r = float(np.mean(nearest_distances(gt, pred, workers) < tau))
+    f = 0.0 if p + r == 0 else 2 * p * r / (p + r)
+    return {"precision": p, "recall": r, "f1": f, "tau": float(tau)}
+
+
+def normalisation_scale(box: tuple[float, float, float, float]) -> float:
+    """Metres per normalised unit for an evaluation box (xmin, ymin, xmax, ymax): the
+    longest horizontal half side, so the box maps to [-1, 1] along its longest axis.
+    The paper's threshold d_tau = 0.036 is ``0.036 * scale`` metres.
+    """
+    return 0.5 * max(box[2] - box[0], box[3] - box[1])
+
+
+def dsm_errors(pred: np.ndarray, gt: np.ndarray, gsd: float = 1.0, max_shift_px: int = 3,
+               valid: np.ndarray | None = None, water: np.ndarray | None = None,
+               vertical: str = "median") -> dict[str, Any]:
+    """DSM altitude errors after registration (horizontal shift search + vertical offset).
+
+    For each integer shift (dy, dx) in ``[-max_shift_px, max_shift_px]^2`` the prediction is
+    sampled at ``(r + dy, c + dx)``; the vertical offset is the median (or mean) of
+    ``pred - gt`` over cells valid in both and not water; the shift with the lowest MAE
+    after removing the offset wins (the usual satellite-DSM protocol).
+
+    Args:
+        pred: (H, W) predicted heights (metres); NaN = nodata.
+        gt: (H, W) GT heights on the same grid; NaN = nodata.
+        gsd: Cell size (metres), used to report the shift in metres.
+        max_shift_px: Search radius (cells).
+        valid: Optional (H, W) bool mask of GT cells to evaluate.
+        water: Optional (H, W) bool mask of water cells (excluded).
+        vertical: "median" or "mean" vertical offset.
+
+    Returns:
+        ``mae``, ``rmse``, ``median_abs``, ``nmad`` (metres), ``z_offset`` (metres, removed
+        from pred), ``shift_px`` (dy, dx), ``shift_m`` (east, north), ``completeness``
+        (share of evaluated GT cells with a prediction), ``within_1m`` (share of compared
+        cells with |error| < 1 m), ``n`` (cells compared) and ``error`` ((H, W) float32
+        signed error map of the best shift, NaN where not compared).
+    """
+    P = np.asarray(pred, np.float64)
+    G = np.asarray(gt, np.float64)
+    if P.shape != G.shape or P.ndim != 2:
+        raise InputError(None, f"DSM shapes differ or are not 2-D: {P.shape} vs {G.shape}")
+    if vertical not in ("median", "mean"):
+        raise ValueError(f"vertical must be 'median' or 'mean', got {vertical!r}")
+    H, W = G.shape
+    base = np.isfinite(G)
+    if valid is not None:
+        base &= np.asarray(valid, bool)
+    if water is not None:
+        base &= ~np.asarray(water, bool)
+    k = int(max_shift_px)
+    Pp = np.pad(P, k, constant_values=np.nan)
+    best: dict[str, Any] | None = None
+    for dy in range(-k, k + 1):
+        for dx in range(-k, k + 1):
+            S = Pp[k + dy:k + dy + H, k + dx:k + dx + W]
+            m = base & np.isfinite(S)
+            if m.sum() == 0:
+                continue
+            diff = S[m] - G[m]
+            off = float(np.median(diff) if vertical == "median" else diff.mean())
+            mae = float(np.abs(diff - off).mean())
+            if best is None or mae < best["mae"] - 1e-12:
+                best = {"mae": mae, "dy": dy, "dx": dx, "off": off, "S": S, "m": m}
+    n_eval = int(base.sum())
+    if best is None:
+        return {"mae": math.nan, "rmse": math.nan, "median_abs": math.nan, "nmad": math.nan,
+                "z_offset": math.nan, "shift_px": [0, 0], "shift_m": [0.0, 0.0],
+                "completeness": 0.0, "within_1m": 0.0, "n": 0,
+                "error": np.full(G.shape, np.nan, np.float32)}
+    m = best["m"]
+    e = best["S"][m] - G[m] - best["off"]
+    err = np.full(G.shape, np.nan, np.float32)
+    err[m] = e
+    med = float(np.median(e))
+    return {"mae": float(np.abs(e).mean()), "rmse": float(np.sqrt(np.mean(e**2))),
+            "median_abs": float(np.median(np.abs(e))),
+            "nmad": float(1.4826 * np.median(np.abs(e - med))),
+            "z_offset": best["off"], "shift_px": [best["dy"], best["dx"]],
+            "shift_m": [best["dx"] * gsd, -best["dy"] * gsd],
+            "completeness": float(m.sum() / max(n_eval, 1)),
+            "within_1m": float(np.mean(np.abs(e) < 1.0)), "n": int(m.sum()), "error": err}
+
+
+def _images(img: np.ndarray, ref: np.ndarray, mask: np.ndarray | None
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    a = np.asarray(img, np.float64)
+    b = np.asarray(ref, np.float64)
+    if a.shape != b.shape or a.ndim not in (2, 3):
+        raise InputError(None, f"image shapes differ: {a.shape} vs {b.shape}")
+    if a.ndim == 2:
+        a, b = a[..., None], b[..., None]
+    m = np.ones(a.shape[:2], bool) if mask is None else np.asarray(mask, bool)
+    if m.shape != a.shape[:2]:
+        raise InputError(None, f"mask shape {m.shape} does not match image {a.shape[:2]}")
+    return a, b, m
+
+
+def psnr(img: np.ndarray, ref: np.ndarray, mask: np.ndarray | None = None,
+         data_range: float = 1.0) -> float:
+    """Peak signal-to-noise ratio (dB) over the masked pixels.
+
+    Args:
+        img: (H, W, C) or (H, W) image.
+        ref: Reference of the same shape.
+        mask: Optional (H, W) bool.
+        data_range: Peak value (1 for [0, 1] images).
+
+    Returns:
+        PSNR in dB (``inf`` for identical images, NaN for an empty mask).
+    """
+    a, b, m = _images(img, ref, mask)
+    if not m.any():
+        return math.nan
+    mse = float(np.mean((a[m] - b[m]) ** 2))
+    return math.inf if mse == 0 else 10.0 * math.log10(data_range**2 / mse)
+
+
+def ssim(img: np.ndarray, ref: np.ndarray, mask: np.ndarray | None = None,
+         window: int = 11) -> float:
+    """Structural similarity (Gaussian window, kornia), averaged over the masked pixels.
+
+    Args:
+        img: (H, W, C) or (H, W) image in [0, 1].
+        ref: Reference of the same shape.
+        mask: Optional (H, W) bool; the SSIM map is averaged where true.
+        window: Gaussian window size (odd).
+
+    Returns:
+        Mean SSIM (1 for identical images, NaN for an empty mask).
+    """
+    import kornia
+    import torch
+
+    a, b, m = _images(img, ref, mask)
+    if not m.any():
+        return math.nan
+    ta = torch.from_numpy(a.transpose(2, 0, 1)[None].astype(np.float32))
+    tb = torch.from_numpy(b.transpose(2, 0, 1)[None].astype(np.float32))
+    with torch.no_grad():
+        smap = kornia.metrics.ssim(ta, tb, window, max_val=1.0, padding="same")
+    s = smap[0].mean(0).numpy()
+    return float(s[m].mean())
+
+
+def depth_errors(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None
+                 ) -> dict[str, float]:
+    """Depth map errors over pixels finite in both (and in ``mask``).
+
+    Args:
+        pred: (H, W) predicted depth (metres); NaN, inf or <= 0 = no prediction.
+        gt: (H, W) GT depth (metres); inf = sky.
+        mask: Optional (H, W) bool.
+
+    Returns:
+        ``mae``, ``rmse``, ``median_abs`` (metres), ``abs_rel``, ``within_1m``,
+        ``completeness`` (share of finite GT pixels with a prediction) and ``n``.
+    """
+    p = np.asarray(pred, np.float64)
+    g = np.asarray(gt, np.float64)
+    if p.shape != g.shape:
+        raise InputError(None, f"depth shapes differ: {p.shape} vs {g.shape}")
+    gv = np.isfinite(g) & (g > 0)
+    if mask is not None:
+        gv &= np.asarray(mask, bool)
+    m = gv & np.isfinite(p) & (p > 0)
+    if not m.any():
+        return {"mae": math.nan, "rmse": math.nan, "median_abs": math.nan,
+                "abs_rel": math.nan, "within_1m": 0.0, "completeness": 0.0, "n": 0}
+    e = p[m] - g[m]
+    return {"mae": float(np.abs(e).mean()), "rmse": float(np.sqrt(np.mean(e**2))),
+            "median_abs": float(np.median(np.abs(e))),
+            "abs_rel": float(np.mean(np.abs(e) / g[m])),
+            "within_1m": float(np.mean(np.abs(e) < 1.0)),
+            "completeness": float(m.sum() / max(gv.sum(), 1)), "n": int(m.sum())}

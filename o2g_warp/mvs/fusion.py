@@ -1,0 +1,191 @@
+"""Depth-map filtering and fusion into one coloured point cloud with normals.
+
+1. Geometric consistency: a pixel survives when at least ``min_consistent`` other depth
+   maps agree (forward-backward reprojection, :func:`o2g_warp.kernels.stereo.depth_consistency`);
+   its point becomes the mean of its own and the agreeing views' points.
+2. Voxel merge: points in one voxel are averaged (position, colour).
+3. Statistical outlier removal on the mean distance to the k nearest neighbours.
+4. PCA normals, oriented up (towards the sky, where satellites look from).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import warp as wp
+from scipy.spatial import cKDTree
+
+from o2g_warp import warp_util
+from o2g_warp.kernels import stereo as K
+from o2g_warp.mvs.planesweep import DepthMap, ray_matrix
+from o2g_warp.pointcloud import PointCloud
+
+
+def consistency(ref: DepthMap, others: Sequence[DepthMap], max_reproj_px: float,
+                max_depth_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Count the depth maps that agree with each reference pixel.
+
+    Args:
+        ref: Reference depth map.
+        others: Depth maps to check against (any resolution).
+        max_reproj_px: Round-trip reprojection bound (reference pixels).
+        max_depth_m: Depth agreement bound along the other view's ray (metres).
+
+    Returns:
+        count: (H, W) int32 number of agreeing maps.
+        mean_xyz: (H, W, 3) float64 mean of the reference point and the agreeing points
+            (NaN where the reference pixel is invalid).
+    """
+    warp_util.init()
+    dev = warp_util.device()
+    h, w = ref.depth.shape
+    count = wp.zeros((h, w), dtype=float, device=dev)
+    xyz_sum = wp.zeros((h, w), dtype=wp.vec3, device=dev)
+    rc = ref.camera
+    ref_args = [wp.mat33(*ray_matrix(rc).ravel()), wp.vec3(*rc.center),
+                wp.mat33(*(rc.K @ rc.R).ravel()), wp.vec3(*(rc.K @ rc.t))]
+    ref_depth = wp.array(np.ascontiguousarray(ref.depth, np.float32), dtype=float, device=dev)
+    for o in others:
+        oc = o.camera
+        wp.launch(K.depth_consistency, dim=(h, w),
+                  inputs=[ref_depth, *ref_args,
+                          wp.array(np.ascontiguousarray(o.depth, np.float32), dtype=float,
+                                   device=dev),
+                          wp.mat33(*ray_matrix(oc).ravel()), wp.vec3(*oc.center),
+                          wp.mat33(*(oc.K @ oc.R).ravel()), wp.vec3(*(oc.K @ oc.t)),
+                          float(max_reproj_px), float(max_depth_m), count, xyz_sum],
+                  device=dev)
+    n = count.numpy()
+    own = ref.points()
+    mean = (own + xyz_sum.numpy().astype(np.float64)) / (1.0 + n)[..., None]
+    return n.astype(np.int32), mean
+
+
+def voxel_merge(xyz: np.ndarray, rgb: np.ndarray, voxel_m: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Average points (and colours) that fall into the same voxel.
+
+    Args:
+        xyz: (N, 3) float64 points (metres).
+        rgb: (N, 3) float colours in [0, 1].
+        voxel_m: Voxel edge (metres); <= 0 keeps every point.
+
+    Returns:
+        xyz (M, 3) float64, rgb (M, 3) float64, support (M,) int points per voxel.
+    """
+    if voxel_m <= 0 or len(xyz) == 0:
+        return xyz, rgb, np.ones(len(xyz), np.int64)
+    keys = np.floor((xyz - xyz.min(axis=0)) / voxel_m).astype(np.int64)
+    _, inv, cnt = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    out_xyz = np.zeros((len(cnt), 3))
+    out_rgb = np.zeros((len(cnt), 3))
+    np.add.at(out_xyz, inv, xyz)
+    np.add.at(out_rgb, inv, rgb)
+    return out_xyz / cnt[:, None], out_rgb / cnt[:, None], cnt
+
+
+def statistical_outliers(xyz: np.ndarray, k: int, std_ratio: float) -> np.ndarray:
+    """Mask of inliers: mean distance to the k nearest neighbours <= mean + ratio * std.
+
+    Args:
+        xyz: (N, 3) points.
+        k: Neighbours (excluding the point itself); 0 keeps every point.
+        std_ratio: Threshold in standard deviations of the mean-distance distribution.
+
+    Returns:
+        (N,) bool, True for points to keep.
+    """
+    n = len(xyz)
+    if k <= 0 or n <= k + 1:
+        return np.ones(n, bool)
+    dist, _ = cKDTree(xyz).query(xyz, k=k + 1, workers=2)
+    md = dist[:, 1:].mean(axis=1)
+    return md <= md.mean() + std_ratio * md.std()
+
+
+def pca_normals(xyz: np.ndarray, k: int) -> np.ndarray:
+    """Unit normals from the smallest principal axis of the k nearest neighbours.
+
+    Args:
+        xyz: (N, 3) points.
+        k: Neighbourhood size (including the point).
+
+    Returns:
+        (N, 3) float32 normals with non-negative z (facing the sky).
+    """
+    n = len(xyz)
+    out = np.zeros((n, 3), np.float32)
+    out[:, 2] = 1.0
+    if n < 3:
+        return out
+    k = min(k, n)
+    tree = cKDTree(xyz)
+    for s in range(0, n, 200_000):
+        chunk = xyz[s:s + 200_000]
+        _, idx = tree.query(chunk, k=k, workers=2)
+        nb = xyz[idx] - xyz[idx].mean(axis=1, keepdims=True)
+        cov = np.einsum("nki,nkj->nij", nb, nb)
+        _, vecs = np.linalg.eigh(cov)
+        nrm = vecs[:, :, 0]
+        nrm *= np.where(nrm[:, 2:3] < 0, -1.0, 1.0)
+        out[s:s + len(chunk)] = nrm
+    return out
+
+
+def fuse(depth_maps: Sequence[DepthMap], colours: Sequence[np.ndarray],
+         neighbours: dict[int, list[int]], *, min_consistent: int, max_reproj_px: float,
+         max_depth_m: float, voxel_m: float, outlier_k: int, outlier_std: float,
+         normal_k: int, aoi: tuple[float, float, float, float] | None = None,
+         ) -> tuple[PointCloud, dict[str, object]]:
+    """Fuse depth maps into one cloud.
+
+    Args:
+        depth_maps: One per reference view.
+        colours: (H, W, 3) float RGB of each depth map's view, at the depth map's size.
+        neighbours: Index -> indices of the depth maps to check consistency against.
+        min_consistent: Agreeing maps a pixel needs.
+        max_reproj_px: Consistency reprojection bound (pixels).
+        max_depth_m: Consistency depth bound (metres).
+        voxel_m: Voxel size of the merge (metres).
+        outlier_k: Neighbours of the outlier test (0 = off).
+        outlier_std: Outlier threshold (standard deviations).
+        normal_k: Neighbours of the PCA normals.
+        aoi: Optional (xmin, ymin, xmax, ymax) crop in world metres.
+
+    Returns:
+        The cloud (colours uint8, normals float32) and statistics per step.
+    """
+    pts: list[np.ndarray] = []
+    cols: list[np.ndarray] = []
+    per_view: dict[str, dict[str, int]] = {}
+    for i, dm in enumerate(depth_maps):
+        valid = dm.depth > 0
+        others = [depth_maps[j] for j in neighbours.get(i, []) if j != i]
+        if min_consistent > 0:
+            n, mean = consistency(dm, others, max_reproj_px, max_depth_m)
+            keep = valid & (n >= min_consistent)
+        else:
+            mean, keep = dm.points(), valid
+        keep &= np.all(np.isfinite(mean), axis=-1)
+        per_view[dm.name] = {"valid": int(valid.sum()), "consistent": int(keep.sum())}
+        pts.append(mean[keep])
+        cols.append(np.asarray(colours[i], np.float64)[keep])
+    xyz = np.concatenate(pts) if pts else np.zeros((0, 3))
+    rgb = np.concatenate(cols) if cols else np.zeros((0, 3))
+    stats: dict[str, object] = {"per_view": per_view, "consistent_points": len(xyz)}
+    if aoi is not None and len(xyz):
+        x0, y0, x1, y1 = aoi
+        inside = ((xyz[:, 0] >= x0) & (xyz[:, 0] <= x1) & (xyz[:, 1] >= y0)
+                  & (xyz[:, 1] <= y1))
+        xyz, rgb = xyz[inside], rgb[inside]
+    stats["in_aoi"] = len(xyz)
+    xyz, rgb, _ = voxel_merge(xyz, rgb, voxel_m)
+    stats["after_voxel_merge"] = len(xyz)
+    keep = statistical_outliers(xyz, outlier_k, outlier_std)
+    xyz, rgb = xyz[keep], rgb[keep]
+    stats["after_outlier_removal"] = len(xyz)
+    normals = pca_normals(xyz, normal_k)
+    rgb8 = np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8)
+    return PointCloud(xyz=xyz.astype(np.float64), rgb=rgb8, normals=normals), stats

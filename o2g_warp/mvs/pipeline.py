@@ -1,0 +1,211 @@
+"""The MVS stage as a library call: views -> depth maps -> fused cloud -> files.
+
+``run_mvs(ws, cfg)`` selects neighbours, sweeps each reference view (two at a time in
+threads: a Warp CPU launch runs on one core and releases the GIL), fuses the depth maps
+and writes ``ws.mvs_depth_dir``, ``ws.mvs_points`` and ``ws.mvs_dsm_png``. An external
+cloud (``points``) or external depth maps (``depths``) replace the sweep.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import warp as wp
+
+from o2g_warp import warp_util
+from o2g_warp.atomic import atomic_dir
+from o2g_warp.errors import InputError
+from o2g_warp.kernels import stereo as stereo_kernels
+from o2g_warp.mvs import external
+from o2g_warp.mvs.config import MVSConfig
+from o2g_warp.mvs.fusion import fuse, pca_normals, statistical_outliers
+from o2g_warp.mvs.pictures import rasterize_dsm, save_dsm_png
+from o2g_warp.mvs.planesweep import DepthMap, PlaneSweep, auto_planes, to_gray
+from o2g_warp.mvs.scene import MVSScene, load_scene, resize
+from o2g_warp.mvs.selection import PairScore, select_neighbours
+from o2g_warp.pointcloud import PointCloud, write_ply
+from o2g_warp.workspace import Workspace
+
+
+@dataclass
+class MVSResult:
+    """What the stage produced.
+
+    Attributes:
+        cloud: The fused cloud.
+        depth_maps: Per-view depth maps (empty for an external cloud).
+        stats: Counts, plane settings and neighbour choices for the manifest.
+    """
+
+    cloud: PointCloud
+    depth_maps: list[DepthMap] = field(default_factory=list)
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+def _describe_pairs(scene: MVSScene, scores: dict[int, list[PairScore]]) -> str:
+    best = max((s for v in scores.values() for s in v), key=lambda s: s.overlap, default=None)
+    if best is None:
+        return "no candidate pairs"
+    return (f"largest footprint overlap of any pair is {100 * best.overlap:.0f}% "
+            f"(triangulation angle {best.angle_deg:.1f} deg)")
+
+
+def neighbours_or_fail(ws: Workspace, scene: MVSScene, cfg: MVSConfig
+                       ) -> tuple[dict[int, list[int]], dict[int, list[PairScore]]]:
+    """Neighbour choice; an error naming the cause when no two views can be matched."""
+    z_mid = 0.5 * (scene.geo.z_range[0] + scene.geo.z_range[1])
+    neighbours, scores = select_neighbours(scene.cameras, z_mid, cfg)
+    if not any(neighbours.values()):
+        raise InputError(ws.sparse_dir, "no two views overlap enough for stereo (need "
+                                        f"{100 * cfg.min_overlap:.0f}% footprint overlap and "
+                                        f"a {cfg.min_angle_deg:g}-{cfg.max_angle_deg:g} deg "
+                                        f"triangulation angle); {_describe_pairs(scene, scores)}")
+    lonely = [scene.names[i] for i, n in neighbours.items() if not n]
+    if lonely:
+        msg = (f"{len(lonely)} view(s) have no usable neighbour and are not used as "
+               f"reference: {', '.join(lonely[:5])}")
+        scene.warnings.append(msg)
+        print(f"o2g mvs: warning: {msg}", file=sys.stderr)
+    return neighbours, scores
+
+
+def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfig,
+                progress: bool = True) -> tuple[list[DepthMap], list[int], dict[str, Any]]:
+    """Plane-sweep every view that has neighbours, ``cfg.threads`` views at a time.
+
+    Returns:
+        depth maps, the scene index of each, and plane settings per view.
+    """
+    from tqdm import tqdm
+
+    warp_util.init()
+    wp.load_module(stereo_kernels, device=warp_util.device())
+    grays = [to_gray(im) for im in scene.images]
+    refs = [i for i in range(len(scene.cameras)) if neighbours[i]]
+    planes_info: dict[str, Any] = {}
+
+    def one(i: int) -> DepthMap:
+        srcs = [(scene.cameras[j], grays[j]) for j in neighbours[i]]
+        planes = auto_planes(scene.cameras[i], [c for c, _ in srcs], scene.geo.z_range, cfg)
+        planes_info[scene.names[i]] = {"z0": planes.z0, "dz": planes.dz, "n": planes.n,
+                                       "neighbours": [scene.names[j] for j in neighbours[i]]}
+        return PlaneSweep(scene.cameras[i], grays[i], cfg).run(srcs, planes, scene.names[i])
+
+    with ThreadPoolExecutor(max_workers=cfg.threads) as pool:
+        maps = list(tqdm(pool.map(one, refs), total=len(refs), desc="o2g mvs: sweep",
+                         unit="view", disable=not progress, file=sys.stderr))
+    return maps, refs, planes_info
+
+
+def _consistency_neighbours(refs: list[int], neighbours: dict[int, list[int]]
+                            ) -> dict[int, list[int]]:
+    pos = {s: k for k, s in enumerate(refs)}
+    out: dict[int, list[int]] = {}
+    for k, s in enumerate(refs):
+        nb = {pos[j] for j in neighbours.get(s, []) if j in pos}
+        nb |= {pos[t] for t in refs if s in neighbours.get(t, [])}
+        nb.discard(k)
+        out[k] = sorted(nb)
+    return out
+
+
+def _voxel(cfg: MVSConfig, scene: MVSScene) -> float:
+    return cfg.voxel_m if cfg.voxel_m > 0 else 0.5 * scene.gsd_m()
+
+
+def write_outputs(ws: Workspace, result: MVSResult, scene: MVSScene, cfg: MVSConfig) -> None:
+    """Write depth maps (folder replaced as a whole), ``points.ply`` and ``dsm.png``."""
+    if result.depth_maps:
+        with atomic_dir(ws.mvs_depth_dir) as tmp:
+            for dm in result.depth_maps:
+                c = dm.camera
+                np.savez_compressed(tmp / f"{Path(dm.name).stem}.npz", depth=dm.depth,
+                                    height=dm.height, confidence=dm.confidence, views=dm.views,
+                                    K=c.K, R=c.R, t=c.t, size=np.array([c.width, c.height]))
+    write_ply(ws.mvs_points, result.cloud)
+    cell = cfg.dsm_cell_m if cfg.dsm_cell_m > 0 else scene.gsd_m()
+    dsm, ortho = rasterize_dsm(result.cloud.xyz, scene.geo.aoi, cell, result.cloud.rgb)
+    result.stats["dsm_cell_m"] = cell
+    result.stats["dsm_fill"] = float(np.isfinite(dsm).mean())
+    save_dsm_png(ws.mvs_dsm_png, dsm, scene.geo.aoi, ortho,
+                 title=f"{ws.root.name}: fused MVS cloud, {len(result.cloud)} points")
+
+
+def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None = None,
+            depths: str | os.PathLike[str] | None = None, progress: bool = True,
+            write: bool = True) -> MVSResult:
+    """Run the stage.
+
+    Args:
+        ws: Scene workspace.
+        cfg: Stage config.
+        points: External cloud (PLY/LAS/LAZ, scene ENU metres) to use instead of our MVS.
+        depths: Folder of external depth maps (``<image stem>.npz``) to fuse instead.
+        progress: Show progress bars.
+        write: Write the outputs (else only return them).
+
+    Returns:
+        The result; its ``stats`` go into the manifest.
+
+    Raises:
+        InputError: Bad inputs (see :mod:`o2g_warp.mvs.scene`, :mod:`.external`), no
+            overlapping views, or a fused cloud with fewer than ``cfg.min_points`` points.
+    """
+    if points is not None and depths is not None:
+        raise InputError(None, "give either --points or --depths, not both")
+    scene = load_scene(ws, cfg.image_scale, cfg.max_views)
+    stats: dict[str, Any] = {"views": scene.names, "gsd_m": scene.gsd_m()}
+    maps: list[DepthMap] = []
+    if points is not None:
+        pc = external.load_points(points, scene.cameras, scene.images, cfg.min_external_overlap)
+        keep = statistical_outliers(pc.xyz, cfg.outlier_k, cfg.outlier_std)
+        pc = pc.subset(keep)
+        if pc.normals is None:
+            pc.normals = pca_normals(pc.xyz, cfg.normal_k)
+        stats.update(source=str(points), after_outlier_removal=len(pc))
+        cloud = pc
+    else:
+        if depths is not None:
+            maps = external.load_depths(depths, scene.full_cameras)
+            by_name = {n: i for i, n in enumerate(scene.names)}
+            refs = [by_name[m.name] for m in maps]
+            cams = [m.camera for m in maps]
+            z_mid = 0.5 * (scene.geo.z_range[0] + scene.geo.z_range[1])
+            nb, _ = select_neighbours(cams, z_mid, cfg)
+            neighbours = {refs[k]: [refs[j] for j in v] for k, v in nb.items()}
+            stats["source"] = str(depths)
+        else:
+            neighbours, _ = neighbours_or_fail(ws, scene, cfg)
+            maps, refs, planes = sweep_views(scene, neighbours, cfg, progress)
+            stats["planes"] = planes
+        colours = [resize(scene.images[r], m.depth.shape[1], m.depth.shape[0])
+                   if scene.images[r].shape[:2] != m.depth.shape else scene.images[r]
+                   for r, m in zip(refs, maps, strict=True)]
+        min_consistent = cfg.min_consistent
+        if len(maps) < 2 and min_consistent > 0:
+            print("o2g mvs: warning: one depth map only; geometric consistency skipped",
+                  file=sys.stderr)
+            min_consistent = 0
+        cloud, fstats = fuse(maps, colours, _consistency_neighbours(refs, neighbours),
+                             min_consistent=min_consistent, max_reproj_px=cfg.max_reproj_px,
+                             max_depth_m=cfg.max_depth_m, voxel_m=_voxel(cfg, scene),
+                             outlier_k=cfg.outlier_k, outlier_std=cfg.outlier_std,
+                             normal_k=cfg.normal_k, aoi=scene.geo.aoi)
+        stats.update(fstats)
+    if len(cloud) < cfg.min_points:
+        raise InputError(ws.sparse_dir, f"the fused cloud has {len(cloud)} points (< "
+                                        f"min_points {cfg.min_points}); the views may not "
+                                        "overlap, the z_range of geo.json may miss the scene, "
+                                        "or the images may be untextured")
+    stats["points"] = len(cloud)
+    stats["warnings"] = scene.warnings
+    result = MVSResult(cloud, maps, stats)
+    if write:
+        write_outputs(ws, result, scene, cfg)
+    return result

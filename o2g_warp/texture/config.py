@@ -1,0 +1,100 @@
+"""Configuration of the appearance stage (``o2g texture``): painting and refinement."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class TextureConfig:
+    """Settings of ``o2g texture``.
+
+    Attributes:
+        texture_size: Side of the square texture atlas in texels (paper: 8192).
+        sat_max_side: Satellite images (and their cameras) are downscaled so that their
+            longer side is at most this many pixels before painting (0 = full size).
+        backproject_power: Back-projection weight is ``cos(view angle) ** power``.
+        backproject_min_cos: Views more grazing than this cosine do not paint a texel.
+        visibility_tol_px: Depth-test tolerance of back-projection, in pixel footprints.
+        sat_steps: Optimisation steps of the base texture against the satellite views.
+        lr: Adam learning rate of the texels (colour units per step).
+        gain_lr: Adam learning rate of the per-image gain and bias.
+        views_per_step: Views whose losses are summed per step (processed two at a time).
+        mse_weight: Weight of the masked MSE term.
+        ssim_weight: Weight of the ``1 - SSIM`` term (kornia SSIM, gradient sent back into
+            the Warp tape).
+        ssim_window: SSIM Gaussian window size (pixels, odd).
+        ssim_crop: The SSIM term of each view and step is computed on a random window of
+            this side (centred on a pixel that sees the mesh); 0 = whole image.
+        gain_bias: Learn a per-satellite-image colour gain and bias.
+        gain_reg: Weight of the pull of gain towards 1 and bias towards 0.
+        refine_iterations: Render -> restore -> optimise rounds (paper: 2).
+        refine_steps: Optimisation steps per refinement round.
+        refine_sat_weight: Weight of the satellite loss kept during refinement.
+        pseudo_altitude_m: Pseudo drone altitude above ground (paper: about 450 m).
+        pseudo_pitch_deg: Downward pitch of the pseudo drone cameras (paper: 45).
+        pseudo_spacing_m: Grid spacing of the pseudo drone targets (paper: 150 m).
+        pseudo_headings: Headings per grid point, evenly spread (paper: 4).
+        pseudo_reference_extent_m: Scene extent the distances above are given for; with
+            ``pseudo_scale_to_scene`` they scale by ``scene extent / this``.
+        pseudo_scale_to_scene: Scale altitude and spacing to the scene's extent.
+        pseudo_width: Pseudo view width in pixels.
+        pseudo_height: Pseudo view height in pixels.
+        pseudo_fov_deg: Horizontal field of view of the pseudo views (degrees).
+        pseudo_max_views: Keep at most this many pseudo views (evenly subsampled; 0 = all).
+        restorer_model: Path of the ONNX restorer; empty = the shipped model.
+        restorer_tile: Tile size the restorer runs at (pixels).
+        restorer_overlap: Overlap of restorer tiles (pixels).
+        test_view_scale: Scale of the held-out test-view renders relative to their cameras.
+        threads: Worker threads (Warp launches use one core each).
+        seed: Seed of the view shuffling.
+    """
+
+    texture_size: int = 2048
+    sat_max_side: int = 0
+    backproject_power: float = 2.0
+    backproject_min_cos: float = 0.05
+    visibility_tol_px: float = 2.0
+    sat_steps: int = 200
+    lr: float = 0.01
+    gain_lr: float = 0.002
+    views_per_step: int = 2
+    mse_weight: float = 1.0
+    ssim_weight: float = 0.2
+    ssim_window: int = 11
+    ssim_crop: int = 256
+    gain_bias: bool = True
+    gain_reg: float = 0.01
+    refine_iterations: int = 2
+    refine_steps: int = 100
+    refine_sat_weight: float = 1.0
+    pseudo_altitude_m: float = 450.0
+    pseudo_pitch_deg: float = 45.0
+    pseudo_spacing_m: float = 150.0
+    pseudo_headings: int = 4
+    pseudo_reference_extent_m: float = 1000.0
+    pseudo_scale_to_scene: bool = True
+    pseudo_width: int = 512
+    pseudo_height: int = 512
+    pseudo_fov_deg: float = 60.0
+    pseudo_max_views: int = 0
+    restorer_model: str = ""
+    restorer_tile: int = 512
+    restorer_overlap: int = 32
+    test_view_scale: float = 1.0
+    threads: int = 2
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.texture_size < 8:
+            raise ValueError(f"texture_size must be >= 8, got {self.texture_size}")
+        if self.ssim_window < 3 or self.ssim_window % 2 == 0:
+            raise ValueError(f"ssim_window must be odd and >= 3, got {self.ssim_window}")
+        if not 0.0 < self.pseudo_pitch_deg <= 90.0:
+            raise ValueError(f"pseudo_pitch_deg must be in (0, 90], got {self.pseudo_pitch_deg}")
+        if self.pseudo_headings < 1 or self.pseudo_spacing_m <= 0 or self.pseudo_altitude_m <= 0:
+            raise ValueError("pseudo_headings, pseudo_spacing_m and pseudo_altitude_m must be > 0")
+        if self.threads < 1 or self.views_per_step < 1:
+            raise ValueError("threads and views_per_step must be >= 1")
+        if self.test_view_scale <= 0:
+            raise ValueError(f"test_view_scale must be > 0, got {self.test_view_scale}")

@@ -1,0 +1,235 @@
+"""The appearance stage on a workspace: paint, refine, write texture, mesh and renders.
+
+Reads ``geometry/atlas.npz``, the COLMAP model, the training images and ``views.json``;
+writes ``texture/texture_base.png`` (satellite views only), ``texture/texture.png``
+(after restorer refinement), ``texture/mesh.obj`` + ``.mtl``, the pseudo-view renders and
+restored targets (``texture/views/``), the held-out test-view renders
+(``texture/test_views/{base,refined}/``), ``texture/metrics.json`` and pictures.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from o2g_warp.atomic import save_image, write_json
+from o2g_warp.cameras import PinholeCamera, load_cameras
+from o2g_warp.errors import InputError
+from o2g_warp.texture import paint, pictures, raster
+from o2g_warp.texture.config import TextureConfig
+from o2g_warp.texture.pseudo_views import drone_grid, scene_scaled
+from o2g_warp.texture.refine import refine
+from o2g_warp.workspace import Workspace
+
+Timer = Callable[[str], contextlib.AbstractContextManager[None]]
+
+
+@contextlib.contextmanager
+def _no_timer(name: str) -> Iterator[None]:
+    yield
+
+
+def _resize(img: np.ndarray, width: int, height: int) -> np.ndarray:
+    from PIL import Image
+
+    chans = [np.asarray(Image.fromarray(img[..., c]).resize((width, height), Image.Resampling.BOX))
+             for c in range(3)]
+    return np.stack(chans, axis=-1).astype(np.float32)
+
+
+def load_satellite_views(ws: Workspace, cfg: TextureConfig) -> tuple[list[PinholeCamera],
+                                                                     list[np.ndarray]]:
+    """Training cameras and images, downscaled to ``cfg.sat_max_side``.
+
+    Raises:
+        InputError: Missing model or images, or no training view.
+    """
+    from o2g_warp.colmap_io import read_model
+    from o2g_warp.images import read_image
+    from o2g_warp.views import load_views
+
+    cams, _, _ = read_model(ws.sparse_dir)
+    if ws.views_json.is_file():
+        meta = load_views(ws.views_json)
+        cams = [c for c in cams if meta.get(c.name) is None or meta[c.name].split != "test"]
+    if not cams:
+        raise InputError(ws.sparse_dir, "no training cameras in the COLMAP model")
+    out_cams, imgs = [], []
+    for c in cams:
+        img = read_image(ws.images_dir / c.name)
+        if img.shape[:2] != (c.height, c.width):
+            raise InputError(ws.images_dir / c.name, f"image is {img.shape[1]}x{img.shape[0]} "
+                                                     f"but its camera is {c.width}x{c.height}")
+        f = cfg.sat_max_side / max(c.width, c.height) if cfg.sat_max_side > 0 else 1.0
+        if f < 1.0:
+            c = c.scaled(f)
+            img = _resize(img, c.width, c.height)
+        out_cams.append(c)
+        imgs.append(img)
+    return out_cams, imgs
+
+
+def pseudo_cameras(atlas: paint.Atlas, cfg: TextureConfig) -> list[PinholeCamera]:
+    """The pseudo drone grid over the mesh's bounding box (scaled to the scene if asked)."""
+    v = atlas.vertices
+    lo, hi = v[:, :2].min(0), v[:, :2].max(0)
+    ground = float(np.percentile(v[:, 2], 2.0))
+    alt, spacing = cfg.pseudo_altitude_m, cfg.pseudo_spacing_m
+    if cfg.pseudo_scale_to_scene:
+        alt, spacing = scene_scaled(alt, spacing, float((hi - lo).max()),
+                                    cfg.pseudo_reference_extent_m)
+    cams = drone_grid((float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1])), ground, alt,
+                      cfg.pseudo_pitch_deg, spacing, cfg.pseudo_headings, cfg.pseudo_width,
+                      cfg.pseudo_height, cfg.pseudo_fov_deg)
+    if 0 < cfg.pseudo_max_views < len(cams):
+        keep = np.linspace(0, len(cams) - 1, cfg.pseudo_max_views).round().astype(int)
+        cams = [cams[i] for i in sorted(set(keep.tolist()))]
+    return cams
+
+
+def render_test_views(ws: Workspace, atlas: paint.Atlas, textures: dict[str, np.ndarray],
+                      cfg: TextureConfig, progress: bool = True) -> dict[str, Any]:
+    """Render the held-out test cameras with each texture; score them where GT exists.
+
+    Returns:
+        ``{"views": n, "render_s_per_mpix": s, "by_altitude": {alt: {kind: {psnr, ssim,
+        psnr_mesh, ssim_mesh}}}, "per_view": [...]}``; empty when no test cameras exist.
+    """
+    from o2g_warp import metrics
+    from o2g_warp.images import read_image
+
+    if not ws.gt_test_cameras.is_file():
+        return {}
+    cams = load_cameras(ws.gt_test_cameras)
+    if cfg.test_view_scale != 1.0:
+        cams = [c.scaled(cfg.test_view_scale) for c in cams]
+    per_view: list[dict[str, Any]] = []
+    grid_rows: list[tuple[str, np.ndarray | None, np.ndarray, np.ndarray]] = []
+    t_render, mpix = 0.0, 0.0
+    texs = {k: np.ascontiguousarray(t, np.float32) for k, t in textures.items()}
+
+    def one(cam: PinholeCamera) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        r = raster.rasterize(atlas.vertices, atlas.faces, cam, threads=1)
+        uv = raster.interpolate(atlas.uvs, atlas.faces, r)
+        out = {k: raster.texture(t, uv, r.face_id) for k, t in texs.items()}
+        return {"cam": cam, "mask": r.mask, "renders": out, "s": time.perf_counter() - t0}
+
+    with ThreadPoolExecutor(max(1, cfg.threads)) as ex:
+        results = list(tqdm(ex.map(one, cams), total=len(cams), desc="texture: test views",
+                            disable=not progress, file=sys.stderr, leave=False))
+    for res in results:
+        cam = res["cam"]
+        t_render += res["s"]
+        mpix += cam.width * cam.height / 1e6
+        for k, img in res["renders"].items():
+            save_image(ws.texture_test_views_dir / k / cam.name, img)
+        gt_path = ws.gt_test_images_dir / cam.name
+        gt = None
+        if gt_path.is_file():
+            gt = read_image(gt_path)
+            if gt.shape[:2] != (cam.height, cam.width):
+                gt = _resize(gt, cam.width, cam.height)
+        row: dict[str, Any] = {"name": cam.name,
+                               "altitude_m": cam.meta.get("altitude_m",
+                                                          round(float(cam.center[2]), 1)),
+                               "coverage": float(res["mask"].mean())}
+        if gt is not None:
+            for k, img in res["renders"].items():
+                row[k] = {"psnr": metrics.psnr(img, gt), "ssim": metrics.ssim(img, gt),
+                          "psnr_mesh": metrics.psnr(img, gt, res["mask"]),
+                          "ssim_mesh": metrics.ssim(img, gt, res["mask"])}
+        per_view.append(row)
+        if len(grid_rows) < 4:
+            grid_rows.append((cam.name, gt, res["renders"].get("base"),
+                              res["renders"].get("refined")))  # type: ignore[arg-type]
+    by_alt: dict[str, dict[str, dict[str, float]]] = {}
+    for alt in sorted({r["altitude_m"] for r in per_view}):
+        rows = [r for r in per_view if r["altitude_m"] == alt and "base" in r]
+        if not rows:
+            continue
+        by_alt[f"{alt:g}"] = {k: {m: float(np.nanmean([r[k][m] for r in rows]))
+                                  for m in ("psnr", "ssim", "psnr_mesh", "ssim_mesh")}
+                              for k in textures}
+    if grid_rows:
+        pictures.test_view_grid(ws.texture_pictures_dir / "test_views.png", grid_rows)
+    return {"views": len(cams), "render_s_per_mpix": t_render / max(mpix, 1e-9) / len(texs),
+            "by_altitude": by_alt, "per_view": per_view}
+
+
+def run_texture(ws: Workspace, cfg: TextureConfig, progress: bool = True,
+                timer: Timer = _no_timer) -> dict[str, Any]:
+    """Run the whole appearance stage.
+
+    Args:
+        ws: The workspace.
+        cfg: Stage config.
+        progress: Progress bars on stderr.
+        timer: ``timer(name)`` context manager timing each step (a manifest's ``step``).
+
+    Returns:
+        Summary (counts, losses, timings, test-view scores) for the manifest.
+    """
+    from o2g_warp.export.obj import write_obj
+    from o2g_warp.restorer.runtime import Restorer
+
+    t_start = time.perf_counter()
+    with timer("load"):
+        atlas = paint.load_atlas(ws.geometry_atlas)
+        cams, imgs = load_satellite_views(ws, cfg)
+        restorer = Restorer(cfg.restorer_model or None, tile=cfg.restorer_tile,
+                            overlap=cfg.restorer_overlap, threads=cfg.threads)
+    with timer("rasterize_satellite"):
+        sat = paint.prepare_views(atlas, cams, imgs, cfg.threads, source=ws.sparse_dir)
+    with timer("backproject"):
+        tex0, weight = paint.backproject(atlas, sat, cfg.texture_size, cfg.backproject_power,
+                                         cfg.backproject_min_cos, cfg.visibility_tol_px)
+    with timer("optimise_base"):
+        base = paint.optimise(
+            tex0, sat, cfg.sat_steps, lr=cfg.lr, learn_gain=cfg.gain_bias, gain_lr=cfg.gain_lr,
+            gain_reg=cfg.gain_reg, views_per_step=cfg.views_per_step, mse_weight=cfg.mse_weight,
+            ssim_weight=cfg.ssim_weight, ssim_window=cfg.ssim_window, ssim_crop=cfg.ssim_crop,
+            threads=cfg.threads,
+            seed=cfg.seed, desc="texture: base", progress=progress)
+        save_image(ws.texture_base_image, base.texture)
+    with timer("rasterize_pseudo"):
+        pcams = pseudo_cameras(atlas, cfg)
+        pseudo = paint.prepare_views(atlas, pcams, [None] * len(pcams), cfg.threads,
+                                     gain_indices=[-1] * len(pcams), source=ws.geometry_atlas)
+    with timer("refine"):
+        ref = refine(base.texture, sat, pseudo, restorer, cfg, base.gains, base.biases,
+                     out_dir=ws.texture_views_dir, progress=progress)
+        save_image(ws.texture_image, ref.texture)
+    with timer("write_mesh"):
+        write_obj(ws.texture_mesh, ws.texture_mtl, atlas.vertices, atlas.faces, atlas.uvs,
+                  ws.texture_image.name)
+    with timer("test_views"):
+        tests = render_test_views(ws, atlas, {"base": base.texture, "refined": ref.texture},
+                                  cfg, progress)
+    with timer("pictures"):
+        pictures.atlas_pair(ws.texture_pictures_dir / "atlas.png", base.texture, ref.texture)
+        pictures.loss_curves(ws.texture_pictures_dir / "loss.png",
+                             {"base (satellite)": base.losses,
+                              **{f"refine {k + 1}": ref.losses[k * cfg.refine_steps:
+                                                               (k + 1) * cfg.refine_steps]
+                                 for k in range(cfg.refine_iterations)}})
+    summary: dict[str, Any] = {
+        "satellite_views": len(sat), "satellite_views_dropped": len(cams) - len(sat),
+        "pseudo_views": len(pseudo), "texture_size": cfg.texture_size,
+        "texels_painted": float((weight > 0).mean()),
+        "base_loss": [base.losses[0], base.losses[-1]] if base.losses else [],
+        "step_s_base": base.step_s, "refine_rounds": ref.rounds,
+        "gains": base.gains.tolist(), "biases": base.biases.tolist(),
+        "restorer": str(restorer.model_path),
+        "test_views": {k: v for k, v in tests.items() if k != "per_view"},
+        "wall_s": time.perf_counter() - t_start,
+    }
+    write_json(ws.texture_metrics, {**summary, "per_view": tests.get("per_view", [])})
+    return summary

@@ -1,0 +1,131 @@
+"""Iterative texture refinement with the restorer (supplement B.3, D.15).
+
+Each round: render every pseudo drone view with the current texture, restore the renders
+with the ONNX restorer (onnxruntime, deterministic and single-step), and optimise the texture
+against the restored targets while keeping the satellite views' loss. The pseudo views are
+shuffled within each round. Renders and restored targets are written for inspection.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from o2g_warp.atomic import save_image
+from o2g_warp.texture import paint
+from o2g_warp.texture.config import TextureConfig
+
+__all__ = ["RefineResult", "RestorerLike", "refine"]
+
+
+class RestorerLike(Protocol):
+    """Anything with ``restore((N, H, W, 3) float32) -> same shape`` (the ONNX restorer)."""
+
+    def restore(self, images: np.ndarray) -> np.ndarray:
+        """Restore a batch of images."""
+        ...
+
+
+@dataclass
+class RefineResult:
+    """Outcome of :func:`refine`.
+
+    Attributes:
+        texture: (S, S, 3) float32 refined texture.
+        gains: (N, 3) satellite gains after refinement.
+        biases: (N, 3) satellite biases.
+        losses: Loss per step, all rounds in order.
+        rounds: Per round: mean |restored - render| over covered pixels, and step time.
+    """
+
+    texture: np.ndarray
+    gains: np.ndarray
+    biases: np.ndarray
+    losses: list[float] = field(default_factory=list)
+    rounds: list[dict[str, float]] = field(default_factory=list)
+
+
+def render_views(texture: np.ndarray, views: Sequence[paint.PaintView],
+                 threads: int = 2) -> list[np.ndarray]:
+    """Render prepared views with identity colour, ``threads`` views at a time."""
+    with ThreadPoolExecutor(max(1, threads)) as ex:
+        return list(ex.map(lambda v: paint.render_view(texture, v), views))
+
+
+def _contact_sheet(path: Path, rows: Sequence[tuple[np.ndarray, np.ndarray]],
+                   max_rows: int = 6) -> None:
+    """Save render | restored pairs stacked vertically (at most ``max_rows``)."""
+    sel = list(rows)[:max_rows]
+    if not sel:
+        return
+    tiles = [np.concatenate([a, b], axis=1) for a, b in sel]
+    w = max(t.shape[1] for t in tiles)
+    tiles = [np.pad(t, ((0, 4), (0, w - t.shape[1]), (0, 0)), constant_values=1.0)
+             for t in tiles]
+    save_image(path, np.concatenate(tiles, axis=0))
+
+
+def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
+           pseudo_views: Sequence[paint.PaintView], restorer: RestorerLike, cfg: TextureConfig,
+           gains: np.ndarray, biases: np.ndarray, out_dir: Path | None = None,
+           progress: bool = True) -> RefineResult:
+    """Render -> restore -> optimise, ``cfg.refine_iterations`` times.
+
+    Args:
+        texture: (S, S, 3) float32 base texture.
+        sat_views: Satellite views (targets are the images, learnable gain/bias rows).
+        pseudo_views: Pseudo drone views (targets are overwritten each round).
+        restorer: The restorer (``restore`` on (N, H, W, 3) float32).
+        cfg: Stage config (steps, weights, learning rates, threads).
+        gains: (N, 3) satellite gains from the base optimisation.
+        biases: (N, 3) satellite biases.
+        out_dir: Where ``round<k>/<name>_render.png`` and ``_restored.png`` go (None: nowhere).
+        progress: Progress bars on stderr.
+
+    Returns:
+        The :class:`RefineResult`.
+    """
+    tex = np.asarray(texture, np.float32).copy()
+    res = RefineResult(tex, gains.copy(), biases.copy())
+    pviews = list(pseudo_views)
+    for v in pviews:
+        v.gain_index, v.weight = -1, 1.0
+    sviews = list(sat_views)
+    for v in sviews:
+        v.weight = cfg.refine_sat_weight
+    for k in range(cfg.refine_iterations):
+        renders = render_views(res.texture, pviews, cfg.threads)
+        restored = restorer.restore(np.stack(renders).astype(np.float32))
+        diffs = []
+        pairs = []
+        for v, r, t in zip(pviews, renders, restored, strict=True):
+            m = v.mask
+            v.target = np.where(m[..., None], t, 0.0).astype(np.float32)
+            diffs.append(float(np.abs(t - r)[m].mean()) if m.any() else 0.0)
+            pairs.append((r, v.target))
+            if out_dir is not None:
+                stem = Path(v.name).stem
+                save_image(out_dir / f"round{k}" / f"{stem}_render.png", r)
+                save_image(out_dir / f"round{k}" / f"{stem}_restored.png", v.target)
+        if out_dir is not None:
+            _contact_sheet(out_dir / f"round{k}_sheet.png", pairs)
+        views = pviews + (sviews if cfg.refine_sat_weight > 0 else [])
+        opt = paint.optimise(
+            res.texture, views, cfg.refine_steps, lr=cfg.lr, gains=res.gains,
+            biases=res.biases, learn_gain=cfg.gain_bias and cfg.refine_sat_weight > 0,
+            gain_lr=cfg.gain_lr, gain_reg=cfg.gain_reg, views_per_step=cfg.views_per_step,
+            mse_weight=cfg.mse_weight, ssim_weight=cfg.ssim_weight, ssim_window=cfg.ssim_window,
+            ssim_crop=cfg.ssim_crop, threads=cfg.threads, seed=cfg.seed + 1000 * (k + 1),
+            desc=f"refine {k + 1}",
+            progress=progress)
+        res.texture, res.gains, res.biases = opt.texture, opt.gains, opt.biases
+        res.losses.extend(opt.losses)
+        res.rounds.append({"restore_change": float(np.mean(diffs)) if diffs else 0.0,
+                           "step_s": opt.step_s,
+                           "final_loss": opt.losses[-1] if opt.losses else float("nan")})
+    return res

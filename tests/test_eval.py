@@ -1,0 +1,77 @@
+"""The eval stage on a synthetic workspace with known reconstructions."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import trimesh
+
+from o2g_warp.atomic import save_image
+from o2g_warp.cli import main as cli_main
+from o2g_warp.evaluation import EvalConfig, evaluate
+from o2g_warp.images import read_image
+from o2g_warp.workspace import Workspace
+
+
+@pytest.fixture(scope="module")
+def ws(tmp_path_factory):
+    import dataclasses
+
+    from o2g_warp import config
+    from o2g_warp.synth.scene import write_workspace
+
+    cfg = dataclasses.replace(config.resolve("synth", "test"), test_grid_half_m=10.0)
+    return write_workspace(cfg, tmp_path_factory.mktemp("eval") / "ws", progress=False,
+                           preset_name="test")
+
+
+def test_eval_without_reconstruction_skips_and_says_so(ws: Workspace):
+    res = evaluate(ws, EvalConfig())
+    assert "skipped" in res["geometry"]
+    assert "skipped" in res["images"]["refined"]
+    text = ws.eval_report_md.read_text()
+    assert "Skipped" in text and "LPIPS" in text
+
+
+def test_gt_mesh_as_reconstruction(ws: Workspace):
+    ws.geometry_mesh.parent.mkdir(parents=True, exist_ok=True)
+    m = trimesh.load(ws.gt_mesh, process=False)
+    # A vertical offset, which DSM registration removes.
+    m.vertices = np.asarray(m.vertices) + np.array([0.0, 0.0, 1.5])
+    m.export(ws.geometry_mesh)
+    ref = ws.texture_test_views_dir / "refined"
+    base = ws.texture_test_views_dir / "base"
+    rng = np.random.default_rng(0)
+    for p in sorted(ws.gt_test_images_dir.glob("*.png")):
+        img = read_image(p)
+        save_image(ref / p.name, np.clip(img + rng.normal(0, 0.01, img.shape), 0, 1))
+        save_image(base / p.name, np.clip(img + rng.normal(0, 0.05, img.shape), 0, 1))
+    res = evaluate(ws, EvalConfig(points_per_m2=1.0, report_views=2))
+    d = res["geometry"]["dsm"]
+    assert d["mae"] < 0.05 and d["z_offset"] == pytest.approx(1.5, abs=0.01)
+    assert d["shift_px"] == [0, 0]
+    g = res["geometry"]
+    assert g["accuracy_m"] > 1.0  # every predicted point is 1.5 m off
+    r = res["images"]
+    assert r["refined"]["mean_psnr"] > r["base"]["mean_psnr"] > 20.0
+    assert r["refined"]["mean_ssim"] > r["base"]["mean_ssim"]
+    assert res["depth"]["mesh_mean_mae_m"] > 0.5
+    saved = json.loads(ws.eval_metrics.read_text())
+    assert saved["geometry"]["f1_d_tau"]["tau_m"] == pytest.approx(0.036 * 32.0)
+    assert (ws.eval_figures_dir / "dsm.png").is_file()
+
+
+def test_eval_stage_cli_exact_mesh(ws: Workspace):
+    shutil.copy(ws.gt_mesh, ws.geometry_mesh)
+    rc = cli_main(["eval", "-w", str(ws.root), "--preset", "test", "-q", "--force"])
+    assert rc == 0
+    res = json.loads(ws.eval_metrics.read_text())
+    g = res["geometry"]
+    assert g["dsm"]["mae"] < 1e-3
+    # Hidden faces of the GT mesh (ground under buildings) cost precision, not recall.
+    assert g["f1_d_tau"]["recall"] > 0.99 and g["completeness_m"] < 0.5
+    assert res["depth"]["mesh_mean_mae_m"] < 1e-2
+    assert ws.manifest("eval").is_file()

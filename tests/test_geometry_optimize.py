@@ -1,0 +1,94 @@
+"""Tile optimisation: a two-building height field converges; bad targets are refused."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from o2g_warp.geometry.config import GeometryConfig
+from o2g_warp.geometry.optimize import Adam, TileOptimizer, initial_heights
+from o2g_warp.geometry.raster import rasterize_numpy
+from o2g_warp.geometry.targets import height_target
+
+
+def _field(x, y):
+    z = np.full(np.shape(x), -0.6)
+    z = np.where((x > -0.6) & (x < -0.1) & (y > -0.5) & (y < 0.2), 0.3, z)
+    return np.where((x > 0.2) & (x < 0.7) & (y > -0.2) & (y < 0.6), 0.0, z)
+
+
+def _target(res, n=40000, seed=0):
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-1, 1, (n, 2))
+    return height_target(np.c_[xy, _field(xy[:, 0], xy[:, 1])], res)
+
+
+@pytest.mark.parametrize("extractor", ["flexicubes", "mc"])
+def test_two_buildings_converge_from_flat(extractor):
+    g = 32
+    cfg = GeometryConfig(grid_res=g, extract_res=32, raster_res=64, steps=250,
+                         extractor=extractor, init="flat", log_every=10)
+    t, v = _target(cfg.raster_res)
+    opt = TileOptimizer(cfg, t, v)
+    res = opt.run()
+    # The surface (not the raw parameters, which the 3 x 3 blend leaves under-determined
+    # next to facades) is compared with the field on the R x R grid.
+    verts, faces = opt.mesh(training=False).to_numpy()
+    r = cfg.raster_res
+    h, cov = rasterize_numpy(verts, faces, r)
+    c = -1 + (2 * np.arange(r) + 1) / r
+    gx, gy = np.meshgrid(c, c, indexing="ij")
+    # FlexiCubes' dual vertices stop half a cube short of the tile border.
+    assert cov[2:-2, 2:-2].all()
+    err = np.abs(h - _field(gx, gy))[cov]
+    cell = 2.0 / cfg.extract_res
+    # Roofs and ground within one grid cell; only the facade band around the outlines,
+    # where the surface turns vertical within a cell, may be worse.
+    assert np.median(err) < 0.5 * cell
+    assert np.mean(err < cell) > 0.9
+    h = res.history
+    assert h["height"][-1] < 0.25 * h["height"][0]
+    assert all(k in res.part_seconds for k in ("sdf", "extract", "raster", "backward"))
+
+
+def test_initial_heights_from_target_and_flat():
+    t, v = _target(64)
+    h = initial_heights(t, v, 32, "target")
+    c = -1 + (2 * np.arange(32) + 1) / 32
+    gx, gy = np.meshgrid(c, c, indexing="ij")
+    assert np.mean(np.abs(h - _field(gx, gy)) < 1e-6) > 0.8
+    f = initial_heights(t, v, 16, "flat")
+    assert f.shape == (16, 16) and np.ptp(f) == 0
+
+
+def test_bad_targets_are_refused():
+    cfg = GeometryConfig(grid_res=8, extract_res=8, raster_res=16, steps=1)
+    t, v = _target(16)
+    bad = t.copy()
+    bad[3, 3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        TileOptimizer(cfg, bad, v)
+    with pytest.raises(ValueError, match="no valid cell"):
+        TileOptimizer(cfg, t, np.zeros_like(v))
+    with pytest.raises(ValueError, match="must be"):
+        TileOptimizer(cfg, t[:8, :8], v[:8, :8])
+
+
+def test_adam_matches_closed_form_first_step():
+    import warp as wp
+
+    from o2g_warp import warp_util
+
+    warp_util.init()
+    p = wp.array(np.array([1.0, 2.0, 3.0], np.float32), dtype=float)
+    g = wp.array(np.array([0.5, -2.0, 0.0], np.float32), dtype=float)
+    opt = Adam([p], lr=0.1)
+    opt.step([g])
+    # First Adam step moves each entry by lr * sign(g) (bias-corrected moments), 0 for g = 0.
+    np.testing.assert_allclose(p.numpy(), [0.9, 2.1, 3.0], atol=1e-5)
+    q = wp.array(np.zeros((4, 2), np.float32), dtype=float)
+    gq = wp.array(np.ones((4, 2), np.float32), dtype=float)
+    opt2 = Adam([q], lr=0.1)
+    opt2.step([gq], rows=[wp.array(np.array([1, 3], np.int32), dtype=wp.int32)])
+    np.testing.assert_allclose(q.numpy(), [[0, 0], [-0.1, -0.1], [0, 0], [-0.1, -0.1]],
+                               atol=1e-5)

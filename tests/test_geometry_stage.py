@@ -1,0 +1,83 @@
+"""`o2g geometry` end to end on a small hand-made workspace; DSM GeoTIFF with a CRS."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from o2g_warp import cli
+from o2g_warp.geo import GeoFrame
+from o2g_warp.geometry import dsm as dsm_mod
+from o2g_warp.pointcloud import PointCloud, write_ply
+from o2g_warp.workspace import Workspace
+
+
+def _scene_points(n=20000, seed=0):
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-30, 30, (n, 2))
+    z = np.full(n, 1.0)
+    z[(np.abs(xy[:, 0] - 5) < 9) & (np.abs(xy[:, 1] + 4) < 12)] = 18.0
+    z[(np.abs(xy[:, 0] + 15) < 6) & (np.abs(xy[:, 1] - 14) < 6)] = 9.0
+    return np.c_[xy, z]
+
+
+@pytest.fixture()
+def workspace(tmp_path):
+    ws = Workspace(tmp_path / "ws")
+    GeoFrame(aoi=(-30.0, -30.0, 30.0, 30.0), z_range=(-2.0, 25.0)).save(ws.geo_json)
+    write_ply(ws.mvs_points, PointCloud(_scene_points()))
+    return ws
+
+
+def test_stage_writes_watertight_mesh_atlas_dsm_and_skips_rerun(workspace, capsys):
+    ws = workspace
+    assert cli.main(["geometry", "-w", str(ws.root), "--preset", "test", "-q"]) == 0
+    mesh = trimesh.load(ws.geometry_mesh, process=False)
+    assert mesh.is_watertight and len(mesh.faces) > 1000
+    lo, hi = mesh.bounds
+    assert lo[0] == pytest.approx(-30, abs=2) and hi[1] == pytest.approx(30, abs=2)
+    with np.load(ws.geometry_atlas) as z:
+        assert set(z.files) == {"vertices", "faces", "uvs", "vmapping", "face_tile"}
+        assert z["vertices"].dtype == np.float64 and z["faces"].dtype == np.int32
+        assert z["uvs"].dtype == np.float32 and z["vmapping"].dtype == np.int32
+        np.testing.assert_allclose(z["vertices"], np.asarray(mesh.vertices)[z["vmapping"]])
+        assert len(z["face_tile"]) == len(z["faces"]) == len(mesh.faces)
+    with np.load(ws.geometry_dsm_npz) as z:
+        dsm, origin, gsd = z["dsm"], z["origin"], float(z["gsd"])
+    assert origin.tolist() == [-30.0, 30.0] and gsd == 1.0 and dsm.shape == (60, 60)
+    # Roof of the tall block (row 0 is north: y = 30 - (row + 0.5))
+    assert np.nanmedian(dsm[30:40, 30:40]) == pytest.approx(18.0, abs=1.0)
+    assert np.nanmedian(dsm[50:58, 2:8]) == pytest.approx(1.0, abs=1.0)
+    for name in ("mesh_render.png", "height_error.png", "losses.png"):
+        assert (ws.geometry_pictures_dir / name).stat().st_size > 1000
+    capsys.readouterr()
+    assert cli.main(["geometry", "-w", str(ws.root), "--preset", "test", "-q"]) == 0
+    assert "up to date" in capsys.readouterr().err
+
+
+def test_stage_reports_missing_and_outside_clouds(workspace, capsys):
+    ws = workspace
+    write_ply(ws.mvs_points, PointCloud(_scene_points() + np.array([1000.0, 0.0, 0.0])))
+    assert cli.main(["geometry", "-w", str(ws.root), "--preset", "test", "-q"]) == 2
+    assert "no point lies inside the AOI" in capsys.readouterr().err
+    ws.mvs_points.unlink()
+    assert cli.main(["geometry", "-w", str(ws.root), "--preset", "test", "-q"]) == 2
+    assert "points.ply" in capsys.readouterr().err
+
+
+def test_dsm_geotiff_has_crs_and_north_up_transform(tmp_path):
+    import rasterio
+
+    box = trimesh.creation.box(extents=(10.0, 6.0, 4.0))
+    box.apply_translation((500005.0, 3000003.0, 2.0))
+    d = dsm_mod.rasterize_dsm(np.asarray(box.vertices), np.asarray(box.faces), 0.5,
+                              (500000.0, 3000000.0, 500012.0, 3000008.0))
+    assert d.dsm.shape == (16, 24)
+    dsm_mod.write_geotiff(tmp_path / "dsm.tif", d, 32617)
+    with rasterio.open(tmp_path / "dsm.tif") as src:
+        assert src.crs.to_epsg() == 32617
+        a = src.read(1)
+        assert src.transform.c == 500000.0 and src.transform.f == 3000008.0
+        # Box top (z = 4) covers x 500000..500010, y 3000000..3000006; row 0 is north.
+        assert np.allclose(a[4:, :20], 4.0) and np.isnan(a[:4]).all()

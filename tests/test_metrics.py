@@ -1,0 +1,143 @@
+"""Metrics on cases with known answers."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from o2g_warp import metrics
+from o2g_warp.errors import InputError
+
+
+def _plane(n=60, spacing=0.5):
+    g = np.arange(n) * spacing
+    X, Y = np.meshgrid(g, g)
+    return np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], -1)
+
+
+def test_plane_shifted_by_d_has_chamfer_d():
+    a = _plane()
+    for d in (0.1, 0.37, 2.0):
+        r = metrics.chamfer(a + np.array([0, 0, d]), a)
+        assert r["accuracy"] == pytest.approx(d)
+        assert r["completeness"] == pytest.approx(d)
+        assert r["chamfer"] == pytest.approx(d)
+
+
+def test_chamfer_one_sided_extra_points():
+    a = _plane()
+    extra = np.vstack([a, [[0.0, 0.0, 10.0]]])
+    r = metrics.chamfer(extra, a)
+    assert r["completeness"] == 0.0
+    assert r["accuracy"] == pytest.approx(10.0 / len(extra))
+
+
+def test_identical_clouds_f1_one_and_threshold_behaviour():
+    a = _plane()
+    r = metrics.precision_recall_f1(a, a, 0.01)
+    assert r["precision"] == r["recall"] == r["f1"] == 1.0
+    off = metrics.precision_recall_f1(a + np.array([0, 0, 1.0]), a, 0.5)
+    assert off["f1"] == 0.0
+    on = metrics.precision_recall_f1(a + np.array([0, 0, 1.0]), a, 1.5)
+    assert on["f1"] == 1.0
+    half = np.vstack([a, a + np.array([0, 0, 5.0])])
+    r = metrics.precision_recall_f1(half, a, 0.5)
+    assert r["precision"] == pytest.approx(0.5) and r["recall"] == 1.0
+    assert r["f1"] == pytest.approx(2 * 0.5 / 1.5)
+
+
+def test_normalisation_scale():
+    assert metrics.normalisation_scale((-400, -400, 400, 400)) == 400
+    assert metrics.normalisation_scale((0, 0, 10, 30)) == 15
+
+
+def _dsm(seed=0, n=64):
+    rng = np.random.default_rng(seed)
+    z = np.zeros((n, n))
+    for _ in range(12):
+        r, c = rng.integers(0, n - 10, 2)
+        z[r:r + rng.integers(4, 10), c:c + rng.integers(4, 10)] = rng.uniform(5, 30)
+    return z
+
+
+def test_dsm_constant_offset_registers_to_zero():
+    gt = _dsm()
+    r = metrics.dsm_errors(gt + 3.25, gt, gsd=0.5)
+    assert r["mae"] == pytest.approx(0.0, abs=1e-12) and r["rmse"] == pytest.approx(0.0)
+    assert r["z_offset"] == pytest.approx(3.25)
+    assert r["shift_px"] == [0, 0] and r["completeness"] == 1.0
+
+
+def test_dsm_shift_is_found_and_masks_apply():
+    gt = _dsm(1)
+    pred = np.full_like(gt, np.nan)
+    pred[:, 2:] = gt[:, :-2]  # prediction moved 2 cells east
+    pred -= 1.0
+    r = metrics.dsm_errors(pred, gt, gsd=0.5, max_shift_px=3)
+    assert r["shift_px"] == [0, 2] and r["shift_m"] == [1.0, -0.0]
+    assert r["mae"] == pytest.approx(0.0, abs=1e-12)
+    assert r["z_offset"] == pytest.approx(-1.0)
+    assert r["completeness"] < 1.0
+    water = np.zeros_like(gt, bool)
+    water[:10] = True
+    noisy = gt.copy()
+    noisy[:10] += 50.0
+    assert metrics.dsm_errors(noisy, gt, water=water)["mae"] == pytest.approx(0.0, abs=1e-12)
+    assert metrics.dsm_errors(noisy, gt)["mae"] > 1.0
+
+
+def test_dsm_error_of_known_noise():
+    gt = _dsm(2)
+    e = np.where(np.arange(gt.size).reshape(gt.shape) % 2 == 0, 1.0, -1.0)
+    r = metrics.dsm_errors(gt + e, gt, max_shift_px=0)
+    assert r["mae"] == pytest.approx(1.0) and r["rmse"] == pytest.approx(1.0)
+
+
+def test_psnr_known_value_and_mask():
+    ref = np.full((8, 8, 3), 0.5)
+    img = ref + 0.1
+    assert metrics.psnr(img, ref) == pytest.approx(20.0)
+    assert metrics.psnr(ref, ref) == math.inf
+    bad = img.copy()
+    bad[:4] = 0.0
+    mask = np.zeros((8, 8), bool)
+    mask[4:] = True
+    assert metrics.psnr(bad, ref, mask) == pytest.approx(20.0)
+    assert math.isnan(metrics.psnr(img, ref, np.zeros((8, 8), bool)))
+
+
+def test_ssim_identity_and_degradation():
+    rng = np.random.default_rng(0)
+    ref = rng.uniform(size=(40, 48, 3)).astype(np.float32)
+    assert metrics.ssim(ref, ref) == pytest.approx(1.0, abs=1e-5)
+    noisy = np.clip(ref + rng.normal(0, 0.2, ref.shape), 0, 1)
+    s = metrics.ssim(noisy, ref)
+    assert 0.0 < s < 0.9
+    mask = np.zeros((40, 48), bool)
+    mask[:, :24] = True
+    half = ref.copy()
+    half[:, 30:] = noisy[:, 30:]
+    assert metrics.ssim(half, ref, mask) > metrics.ssim(half, ref)
+
+
+def test_depth_errors():
+    gt = np.full((10, 10), 100.0)
+    gt[0] = np.inf
+    pred = gt + 2.0
+    pred[1] = np.nan
+    r = metrics.depth_errors(pred, gt)
+    assert r["mae"] == pytest.approx(2.0) and r["abs_rel"] == pytest.approx(0.02)
+    assert r["completeness"] == pytest.approx(80 / 90)
+
+
+def test_bad_shapes_raise():
+    with pytest.raises(InputError):
+        metrics.chamfer(np.zeros((3, 2)), np.zeros((3, 3)))
+    with pytest.raises(InputError):
+        metrics.chamfer(np.zeros((0, 3)), np.zeros((3, 3)))
+    with pytest.raises(InputError):
+        metrics.dsm_errors(np.zeros((3, 3)), np.zeros((4, 3)))
+    with pytest.raises(ValueError):
+        metrics.precision_recall_f1(np.zeros((3, 3)), np.zeros((3, 3)), 0.0)

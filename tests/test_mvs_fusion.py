@@ -1,0 +1,114 @@
+"""Consistency filtering, fusion, outlier removal, normals and the DSM raster."""
+
+from __future__ import annotations
+
+import numpy as np
+from mvs_scene_util import intersect_plane, satellite_rig
+
+from o2g_warp.mvs.fusion import (
+    consistency,
+    fuse,
+    pca_normals,
+    statistical_outliers,
+    voxel_merge,
+)
+from o2g_warp.mvs.pictures import rasterize_dsm
+from o2g_warp.mvs.planesweep import DepthMap
+
+PLANE = (0.05, 0.02, 3.0)
+
+
+def plane_map(cam, plane=PLANE) -> DepthMap:
+    uv = np.stack(np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5), -1)
+    X = intersect_plane(cam, uv, *plane)
+    depth = cam.world_to_camera(X)[..., 2].astype(np.float32)
+    h = cam.height
+    return DepthMap(cam.name, cam, depth, X[..., 2].astype(np.float32),
+                    np.ones((h, cam.width), np.float32), np.ones((h, cam.width), np.float32))
+
+
+def test_fusion_keeps_consistent_and_drops_inconsistent():
+    cams = satellite_rig(2, 48, gsd=0.5, altitude=500.0, baseline=80.0)
+    maps = [plane_map(c) for c in cams]
+    # Corrupt a block of view 0: 8 m too high there (a false match no other view supports).
+    bad = np.zeros(maps[0].depth.shape, bool)
+    bad[10:20, 10:20] = True
+    maps[0].depth[bad] -= 8.0 / abs(cams[0].forward[2])
+    n, mean = consistency(maps[0], maps[1:], 1.0, 1.0)
+    assert (n[bad] == 0).all()
+    inside = ~bad
+    inside[:, :4] = inside[:, -4:] = False  # border pixels other views may not see
+    assert (n[inside] >= 1).mean() > 0.95
+    X0 = maps[0].points()
+    np.testing.assert_allclose(mean[inside & (n > 0)][:, 2],
+                               X0[inside & (n > 0)][:, 2], atol=0.3)
+    cols = [np.full((48, 48, 3), 0.5, np.float32) for _ in cams]
+    nb = {0: [1, 2], 1: [0, 2], 2: [0, 1]}
+    cloud, stats = fuse(maps, cols, nb, min_consistent=1, max_reproj_px=1.0, max_depth_m=1.0,
+                        voxel_m=0.0, outlier_k=0, outlier_std=2.0, normal_k=10)
+    z_true = PLANE[0] * cloud.xyz[:, 0] + PLANE[1] * cloud.xyz[:, 1] + PLANE[2]
+    assert np.abs(cloud.xyz[:, 2] - z_true).max() < 0.3  # no corrupted point survived
+    assert stats["per_view"]["view_00.png"]["consistent"] <= 48 * 48 - 100
+    assert len(cloud) > 0.8 * 3 * 48 * 48
+    assert cloud.rgb is not None and cloud.rgb.dtype == np.uint8 and (cloud.rgb == 128).all()
+    # Normals of the plane z = a x + b y + c are (-a, -b, 1) / norm.
+    want = np.array([-PLANE[0], -PLANE[1], 1.0])
+    want /= np.linalg.norm(want)
+    assert np.median(cloud.normals @ want) > 0.99
+    # Without the consistency check the corrupted block comes through.
+    raw, _ = fuse(maps, cols, nb, min_consistent=0, max_reproj_px=1.0, max_depth_m=1.0,
+                  voxel_m=0.0, outlier_k=0, outlier_std=2.0, normal_k=10)
+    z_raw = PLANE[0] * raw.xyz[:, 0] + PLANE[1] * raw.xyz[:, 1] + PLANE[2]
+    assert (np.abs(raw.xyz[:, 2] - z_raw) > 5).sum() == 100
+
+
+def test_fusion_aoi_crop_and_voxel_merge():
+    cams = satellite_rig(1, 40, gsd=0.5, altitude=500.0, baseline=60.0)
+    maps = [plane_map(c) for c in cams]
+    cols = [np.zeros((40, 40, 3), np.float32) for _ in cams]
+    cloud, stats = fuse(maps, cols, {0: [1], 1: [0]}, min_consistent=1, max_reproj_px=1.0,
+                        max_depth_m=1.0, voxel_m=1.0, outlier_k=8, outlier_std=3.0,
+                        normal_k=8, aoi=(-5.0, -5.0, 5.0, 5.0))
+    assert np.all(np.abs(cloud.xyz[:, :2]) <= 5.0 + 1e-9)
+    assert stats["after_voxel_merge"] < stats["in_aoi"]
+    assert len(cloud) <= 11 * 11 * 2  # about one point per 1 m voxel
+
+
+def test_voxel_merge_averages():
+    xyz = np.array([[0.1, 0.1, 0.1], [0.3, 0.2, 0.4], [5.0, 5.0, 5.0]])
+    rgb = np.array([[0.0, 0, 0], [1.0, 1, 1], [0.5, 0.5, 0.5]])
+    m, c, n = voxel_merge(xyz, rgb, 1.0)
+    order = np.argsort(m[:, 0])
+    np.testing.assert_allclose(m[order][0], [0.2, 0.15, 0.25])
+    np.testing.assert_allclose(c[order][0], [0.5, 0.5, 0.5])
+    np.testing.assert_array_equal(n[order], [2, 1])
+
+
+def test_statistical_outliers_drop_far_points():
+    rng = np.random.default_rng(0)
+    grid = np.stack(np.meshgrid(np.arange(30.0), np.arange(30.0)), -1).reshape(-1, 2)
+    pts = np.c_[grid, rng.normal(0, 0.05, len(grid))]
+    far = np.array([[15.0, 15.0, 40.0], [3.0, 20.0, -30.0]])
+    keep = statistical_outliers(np.r_[pts, far], k=8, std_ratio=2.0)
+    assert not keep[-2:].any()
+    assert keep[:-2].mean() > 0.97
+
+
+def test_pca_normals_tilted_plane():
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(-10, 10, (2000, 2))
+    z = 0.3 * xy[:, 0] - 0.2 * xy[:, 1] + 1
+    n = pca_normals(np.c_[xy, z], 12)
+    want = np.array([-0.3, 0.2, 1.0]) / np.linalg.norm([-0.3, 0.2, 1.0])
+    assert np.all(n[:, 2] >= 0)
+    np.testing.assert_allclose(n @ want, 1.0, atol=1e-6)
+
+
+def test_rasterize_dsm_keeps_highest_point():
+    xyz = np.array([[0.5, 9.5, 1.0], [0.6, 9.4, 3.0], [9.5, 0.5, 2.0], [20.0, 0.0, 9.0]])
+    rgb = np.array([[10, 10, 10], [200, 0, 0], [0, 200, 0], [1, 1, 1]], np.uint8)
+    dsm, ortho = rasterize_dsm(xyz, (0.0, 0.0, 10.0, 10.0), 1.0, rgb)
+    assert dsm.shape == (10, 10)
+    assert dsm[0, 0] == 3.0 and dsm[9, 9] == 2.0  # row 0 = north
+    assert np.isfinite(dsm).sum() == 2
+    np.testing.assert_array_equal(ortho[0, 0], [200, 0, 0])

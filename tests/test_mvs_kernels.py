@@ -1,0 +1,265 @@
+"""Stereo kernels against NumPy references on small arrays."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+
+from o2g_warp import warp_util
+from o2g_warp.cameras import PinholeCamera
+from o2g_warp.kernels import stereo as K
+from o2g_warp.mvs.planesweep import box_stats, plane_homographies, ray_matrix, sgm_starts
+
+DEV = warp_util.device()
+
+
+def arr(a: np.ndarray, dtype=float) -> wp.array:
+    return wp.array(np.ascontiguousarray(a, np.float32), dtype=dtype, device=DEV)
+
+
+def bilinear_ref(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    h, w = img.shape
+    x, y = u - 0.5, v - 0.5
+    out = np.full(u.shape, -1.0)
+    ok = (x >= 0) & (y >= 0) & (x <= w - 1) & (y <= h - 1)
+    x0 = np.clip(np.floor(x).astype(int), 0, w - 2)
+    y0 = np.clip(np.floor(y).astype(int), 0, h - 2)
+    fx, fy = x - x0, y - y0
+    val = ((img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx) * (1 - fy)
+           + (img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx) * fy)
+    out[ok] = val[ok]
+    return out
+
+
+def rig() -> tuple[PinholeCamera, PinholeCamera]:
+    ref = PinholeCamera.look_at((0, 0, 300), (0, 0, 0), (0, 1, 0), 8.0, 24, 20, "a")
+    src = PinholeCamera.look_at((40, 15, 310), (4, 1, 0), (0, 1, 0), 6.0, 20, 18, "b")
+    return ref, src
+
+
+def test_homography_equals_ray_plane_projection():
+    ref, src = rig()
+    heights = np.array([-3.0, 0.0, 7.5])
+    H = plane_homographies(ref, src, heights)
+    uv = np.array([[0.5, 0.5], [12.3, 7.9], [23.5, 19.5]])
+    o, d = ref.pixel_rays(uv)
+    for k, z in enumerate(heights):
+        X = o + ((z - o[:, 2]) / d[:, 2])[:, None] * d
+        want, depth = src.project(X)
+        p = np.c_[uv, np.ones(3)] @ H[k].T
+        assert np.all(p[:, 2] > 0) and np.all(depth > 0)
+        np.testing.assert_allclose(p[:, :2] / p[:, 2:], want, atol=1e-8)
+
+
+def test_warp_planes_matches_numpy():
+    rng = np.random.default_rng(1)
+    ref, src = rig()
+    img = rng.random((src.height, src.width)).astype(np.float32)
+    heights = np.linspace(-5, 10, 4)
+    H = plane_homographies(ref, src, heights).astype(np.float32)
+    out = wp.empty((4, ref.height, ref.width), dtype=float, device=DEV)
+    wp.launch(K.warp_planes, dim=out.shape, inputs=[arr(img), wp.array(H, dtype=wp.mat33,
+                                                                        device=DEV), out],
+              device=DEV)
+    got = out.numpy()
+    u, v = np.meshgrid(np.arange(ref.width) + 0.5, np.arange(ref.height) + 0.5)
+    for k in range(4):
+        p = np.stack([u, v, np.ones_like(u)], -1) @ H[k].astype(np.float64).T
+        want = bilinear_ref(img.astype(np.float64), p[..., 0] / p[..., 2], p[..., 1] / p[..., 2])
+        inside = want >= 0
+        assert inside.mean() > 0.3 and (~inside).any()
+        np.testing.assert_array_equal(got[k] < 0, ~inside)
+        np.testing.assert_allclose(got[k][inside], want[inside], atol=2e-4)
+
+
+def ncc_ref(ref: np.ndarray, warped: np.ndarray, r: int, min_std: float) -> np.ndarray:
+    d, h, w = warped.shape
+    out = np.empty((d, h, w))
+    for k in range(d):
+        for i in range(h):
+            for j in range(w):
+                sl = (slice(max(i - r, 0), i + r + 1), slice(max(j - r, 0), j + r + 1))
+                a, b = ref[sl].ravel(), warped[k][sl].ravel()
+                if a.std() < min_std or (b < 0).any() or b.std() < min_std:
+                    out[k, i, j] = -1.0
+                    continue
+                ncc = ((a - a.mean()) * (b - b.mean())).mean() / (a.std() * b.std())
+                out[k, i, j] = 1.0 - np.clip(ncc, -1, 1)
+    return out
+
+
+@pytest.mark.parametrize("radius", [1, 2])
+def test_ncc_cost_matches_numpy(radius):
+    rng = np.random.default_rng(2)
+    h, w, d = 9, 11, 3
+    ref = rng.random((h, w))
+    ref[:4, :4] = 0.5  # untextured corner
+    warped = np.stack([0.7 * ref + 0.1, rng.random((h, w)), 1.0 - ref])
+    warped[1, 6, 7] = -1.0  # one invalid sample
+    mean, std = box_stats(ref, radius)
+    np.testing.assert_allclose(mean[5, 5], ref[5 - radius:6 + radius, 5 - radius:6 + radius]
+                               .mean(), atol=1e-6)
+    out = wp.empty((d, h, w), dtype=float, device=DEV)
+    wp.launch(K.ncc_cost, dim=out.shape, inputs=[arr(ref), arr(mean), arr(std), arr(warped),
+                                                 radius, 0.01, out], device=DEV)
+    got = out.numpy()
+    want = ncc_ref(ref, warped, radius, 0.01)
+    np.testing.assert_array_equal(got < 0, want < 0)
+    np.testing.assert_allclose(got, want, atol=2e-4)
+    # gain/bias change: NCC = 1; contrast inversion: NCC = -1.
+    textured = want[0] >= 0
+    assert textured.sum() > 40
+    np.testing.assert_allclose(got[0][textured], 0.0, atol=1e-3)
+    np.testing.assert_allclose(got[2][textured], 2.0, atol=1e-3)
+
+
+def test_accumulate_and_finalise():
+    rng = np.random.default_rng(3)
+    costs = rng.random((3, 2, 4, 5)) * 2
+    costs[costs > 1.7] = -1.0
+    total = wp.zeros((2, 4, 5), dtype=float, device=DEV)
+    count = wp.zeros((2, 4, 5), dtype=float, device=DEV)
+    for c in costs:
+        wp.launch(K.accumulate_cost, dim=total.shape, inputs=[arr(c), 1.2, total, count],
+                  device=DEV)
+    out = wp.empty((2, 4, 5), dtype=float, device=DEV)
+    wp.launch(K.finalise_cost, dim=out.shape, inputs=[total, count, 1.2, out], device=DEV)
+    ok = costs >= 0
+    n = ok.sum(0)
+    s = np.where(ok, np.minimum(costs, 1.2), 0).sum(0)
+    want = np.where(n > 0, s / np.maximum(n, 1), 1.2)
+    np.testing.assert_allclose(out.numpy(), want, atol=1e-5)
+    np.testing.assert_array_equal(count.numpy(), n)
+
+
+def sgm_ref(cost: np.ndarray, guide: np.ndarray, dirs, p1: float, p2: float,
+            edge: float) -> np.ndarray:
+    nd, h, w = cost.shape
+    total = np.zeros_like(cost)
+    for si, sj in dirs:
+        L = np.full_like(cost, np.nan)
+        order = [(i, j) for i in range(h) for j in range(w)]
+        if si < 0 or (si == 0 and sj < 0):
+            order = order[::-1]
+        for i, j in order:
+            qi, qj = i - si, j - sj
+            if not (0 <= qi < h and 0 <= qj < w):
+                L[:, i, j] = cost[:, i, j]
+                continue
+            prev = L[:, qi, qj]
+            assert not np.isnan(prev).any()
+            m = prev.min()
+            pen2 = p1 + (p2 - p1) / (1 + abs(guide[i, j] - guide[qi, qj]) / edge)
+            up = np.r_[np.inf, prev[:-1]] + p1
+            dn = np.r_[prev[1:], np.inf] + p1
+            best = np.minimum.reduce([prev, up, dn, np.full(nd, m + pen2)])
+            L[:, i, j] = cost[:, i, j] + best - m
+        total += L
+    return total
+
+
+def test_sgm_paths_match_numpy():
+    rng = np.random.default_rng(4)
+    nd, h, w = 5, 6, 7
+    cost = rng.random((nd, h, w)).astype(np.float32)
+    guide = rng.random((h, w)).astype(np.float32)
+    dirs = [(0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (-1, -1), (1, -1), (-1, 1)]
+    total = wp.zeros((nd, h, w), dtype=float, device=DEV)
+    for si, sj in dirs:
+        starts = sgm_starts(h, w, si, sj)
+        scratch = wp.empty((len(starts), 2, nd), dtype=float, device=DEV)
+        wp.launch(K.sgm_path, dim=len(starts),
+                  inputs=[arr(cost), arr(guide), wp.array(starts, dtype=wp.vec2i, device=DEV),
+                          si, sj, 0.1, 0.5, 0.2, scratch, total], device=DEV)
+    want = sgm_ref(cost.astype(np.float64), guide.astype(np.float64), dirs, 0.1, 0.5, 0.2)
+    np.testing.assert_allclose(total.numpy(), want, atol=1e-4)
+
+
+def test_wta_refine_parabola():
+    nd, h, w = 6, 2, 3
+    z = np.arange(nd, dtype=np.float64)
+    centres = np.array([[1.3, 2.0, 3.7], [4.45, 0.0, 2.6]])
+    agg = (z[:, None, None] - centres[None]) ** 2  # exact parabolas
+    raw = agg * 0.1
+    count = np.ones_like(agg)
+    count[:, 0, 1] = 0  # never observed
+    idx = wp.empty((h, w), dtype=float, device=DEV)
+    best = wp.empty((h, w), dtype=float, device=DEV)
+    seen = wp.empty((h, w), dtype=float, device=DEV)
+    wp.launch(K.wta_refine, dim=(h, w), inputs=[arr(agg), arr(raw), arr(count), idx, best,
+                                                seen], device=DEV)
+    got = idx.numpy()
+    assert got[0, 1] == -1.0 and seen.numpy()[0, 1] == 0
+    m = np.ones((h, w), bool)
+    m[0, 1] = False
+    m[1, 1] = False  # minimum at the border: no refinement
+    np.testing.assert_allclose(got[m], centres[m], atol=1e-4)
+    assert got[1, 1] == 0.0
+    kb = np.round(centres).astype(int)
+    np.testing.assert_allclose(best.numpy()[m], (raw[kb, np.arange(h)[:, None],
+                                                     np.arange(w)[None]])[m], atol=1e-6)
+
+
+def test_depth_consistency_matches_numpy():
+    ref = PinholeCamera.look_at((0, 0, 300), (0, 0, 0), (0, 1, 0), 8.0, 24, 20, "a")
+    src = PinholeCamera.look_at((40, 0, 300), (0, 0, 0), (0, 1, 0), 8.0, 24, 20, "b")
+
+    def plane_depth(cam):
+        uv = np.stack(np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5), -1)
+        o, d = cam.pixel_rays(uv)
+        X = o + ((2.0 - o[..., 2]) / d[..., 2])[..., None] * d
+        return cam.world_to_camera(X)[..., 2], X
+
+    dr, Xr = plane_depth(ref)
+    ds, _ = plane_depth(src)
+    ds_bad = ds.copy()
+    ds_bad[:, :12] += 6.0  # left half of the source disagrees
+    for dsrc, expect_some_fail in ((ds, False), (ds_bad, True)):
+        count = wp.zeros((20, 24), dtype=float, device=DEV)
+        xyz = wp.zeros((20, 24), dtype=wp.vec3, device=DEV)
+        wp.launch(K.depth_consistency, dim=(20, 24), inputs=[
+            arr(dr), wp.mat33(*ray_matrix(ref).ravel()), wp.vec3(*ref.center),
+            wp.mat33(*(ref.K @ ref.R).ravel()), wp.vec3(*(ref.K @ ref.t)), arr(dsrc),
+            wp.mat33(*ray_matrix(src).ravel()), wp.vec3(*src.center),
+            wp.mat33(*(src.K @ src.R).ravel()), wp.vec3(*(src.K @ src.t)), 1.0, 1.0, count,
+            xyz], device=DEV)
+        # NumPy reference of the same round trip.
+        uv, z = src.project(Xr)
+        inside = (uv[..., 0] >= 0) & (uv[..., 0] < 24) & (uv[..., 1] >= 0) & (uv[..., 1] < 20)
+        cj = np.clip(uv[..., 0].astype(int), 0, 23)
+        ci = np.clip(uv[..., 1].astype(int), 0, 19)
+        dd = dsrc[ci, cj]
+        Xs = src.unproject(np.stack([cj + 0.5, ci + 0.5], -1), dd)
+        back, _ = ref.project(Xs)
+        pix = np.stack(np.meshgrid(np.arange(24) + 0.5, np.arange(20) + 0.5), -1)
+        ok = inside & (np.abs(dd - z) <= 1.0) & (np.linalg.norm(back - pix, axis=-1) <= 1.0)
+        np.testing.assert_array_equal(count.numpy() > 0, ok)
+        np.testing.assert_allclose(xyz.numpy()[ok], Xs[ok], atol=1e-3)
+        assert ok.mean() > (0.4 if expect_some_fail else 0.95)
+        assert (~ok[inside]).any() == expect_some_fail
+
+
+def test_warp_and_ncc_match_pytorch_twin():
+    from o2g_warp.mvs.torch_ref import plane_cost_torch
+
+    rng = np.random.default_rng(7)
+    ref_cam, src_cam = rig()
+    src = rng.random((src_cam.height, src_cam.width)).astype(np.float32)
+    ref = rng.random((ref_cam.height, ref_cam.width)).astype(np.float32)
+    H = plane_homographies(ref_cam, src_cam, np.linspace(-5, 10, 5)).astype(np.float32)
+    want = plane_cost_torch(ref, src, H, 2, 0.01)
+    shape = (5, ref_cam.height, ref_cam.width)
+    warped = wp.empty(shape, dtype=float, device=DEV)
+    cost = wp.empty(shape, dtype=float, device=DEV)
+    wp.launch(K.warp_planes, dim=shape, inputs=[arr(src), wp.array(H, dtype=wp.mat33,
+                                                                    device=DEV), warped],
+              device=DEV)
+    mean, std = box_stats(ref, 2)
+    wp.launch(K.ncc_cost, dim=shape, inputs=[arr(ref), arr(mean), arr(std), warped, 2, 0.01,
+                                             cost], device=DEV)
+    got = cost.numpy()
+    both = (got >= 0) & (want >= 0)
+    assert both.mean() > 0.3 and (want < 0).any()
+    assert np.mean((got >= 0) == (want >= 0)) > 0.99
+    np.testing.assert_allclose(got[both], want[both], atol=2e-3)

@@ -1,0 +1,152 @@
+"""``o2g mvs`` end to end on a crafted workspace: outputs, skip, external input, bad input."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from mvs_scene_util import Texture, intersect_plane, make_workspace, render_plane, satellite_rig
+
+from o2g_warp.cli import main as cli
+from o2g_warp.errors import InputError
+from o2g_warp.mvs.config import MVSConfig
+from o2g_warp.mvs.pipeline import run_mvs
+from o2g_warp.pointcloud import PointCloud, read_points, write_ply
+from o2g_warp.views import ViewMeta
+
+PLANE = (0.1, -0.05, 3.0)
+
+
+@pytest.fixture(scope="module")
+def rig():
+    cams = satellite_rig(3, 64, gsd=0.5, altitude=500.0, baseline=90.0)
+    tex = Texture(seed=3, cell_m=0.9)
+    imgs = [render_plane(c, tex, *PLANE, gain=g) for c, g in zip(cams, (1, 0.8, 1.1, 0.9),
+                                                                   strict=True)]
+    return cams, imgs
+
+
+@pytest.fixture
+def ws(tmp_path, rig):
+    cams, imgs = rig
+    return make_workspace(tmp_path / "ws", cams, imgs)
+
+
+def plane_err(xyz):
+    return np.abs(xyz[:, 2] - (PLANE[0] * xyz[:, 0] + PLANE[1] * xyz[:, 1] + PLANE[2]))
+
+
+def test_stage_writes_cloud_depths_picture_and_skips(ws, capsys):
+    assert cli(["mvs", "-w", str(ws.root), "--preset", "test", "-q"]) == 0
+    pc = read_points(ws.mvs_points)
+    assert len(pc) > 500 and pc.rgb is not None and pc.normals is not None
+    assert np.median(plane_err(pc.xyz)) < 0.25
+    assert np.percentile(plane_err(pc.xyz), 95) < 1.0
+    assert np.all(np.abs(pc.xyz[:, :2]) <= 15.0 + 1e-6)  # cropped to the aoi
+    depth_files = sorted(p.name for p in ws.mvs_depth_dir.iterdir())
+    assert depth_files == [f"view_0{i}.npz" for i in range(4)]
+    with np.load(ws.mvs_depth_dir / "view_00.npz") as z:
+        assert z["depth"].shape == (64, 64) and (z["depth"] > 0).mean() > 0.8
+    assert ws.mvs_dsm_png.stat().st_size > 5000
+    man = json.loads(ws.manifest("mvs").read_text())
+    assert man["extra"]["points"] == len(pc)
+    capsys.readouterr()
+    assert cli(["mvs", "-w", str(ws.root), "--preset", "test", "-q"]) == 0
+    assert "up to date" in capsys.readouterr().err
+
+
+def test_test_views_are_not_used(tmp_path, rig):
+    cams, imgs = rig
+    views = {c.name: ViewMeta(split="test" if i == 3 else "train") for i, c in enumerate(cams)}
+    w = make_workspace(tmp_path / "ws", cams, imgs, views=views)
+    res = run_mvs(w, MVSConfig(num_neighbours=2, sgm_paths=4, outlier_k=8), progress=False)
+    assert "view_03.png" not in res.stats["views"]
+    assert len(res.depth_maps) == 3
+
+
+def test_external_points(ws, tmp_path):
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-12, 12, (3000, 2))
+    xyz = np.c_[xy, PLANE[0] * xy[:, 0] + PLANE[1] * xy[:, 1] + PLANE[2]]
+    f = tmp_path / "lidar.ply"
+    write_ply(f, PointCloud(xyz))
+    assert cli(["mvs", "-w", str(ws.root), "--preset", "test", "-q", "--points", str(f)]) == 0
+    pc = read_points(ws.mvs_points)
+    assert len(pc) > 2900 and pc.normals is not None and pc.rgb is not None
+    assert plane_err(pc.xyz).max() < 1e-6
+    # The same cloud in UTM-like coordinates: refused, nothing written.
+    ws.mvs_points.unlink()
+    g = tmp_path / "utm.ply"
+    write_ply(g, PointCloud(xyz + np.array([435000.0, 3350000.0, 0.0])))
+    with pytest.raises(InputError, match="another frame") as e:
+        run_mvs(ws, MVSConfig(), points=g, progress=False)
+    assert "utm.ply" in str(e.value)
+    assert not ws.mvs_points.exists()
+
+
+def test_external_depths(ws, tmp_path, rig):
+    cams, _ = rig
+    d = tmp_path / "learned"
+    d.mkdir()
+    for c in cams:
+        half = c.scaled(0.5)
+        uv = np.stack(np.meshgrid(np.arange(32) + 0.5, np.arange(32) + 0.5), -1)
+        X = intersect_plane(half, uv, *PLANE)
+        np.savez(d / f"{c.name[:-4]}.npz", depth=half.world_to_camera(X)[..., 2])
+    res = run_mvs(ws, MVSConfig(outlier_k=8), depths=d, progress=False)
+    assert len(res.depth_maps) == 4 and res.depth_maps[0].depth.shape == (32, 32)
+    assert plane_err(res.cloud.xyz).max() < 0.2
+    assert ws.mvs_points.exists()
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    np.savez(bad / "view_00.npz", depth=np.ones((10, 30)))
+    with pytest.raises(InputError, match="aspect"):
+        run_mvs(ws, MVSConfig(), depths=bad, progress=False)
+    empty = tmp_path / "none"
+    empty.mkdir()
+    with pytest.raises(InputError, match="no depth map matches"):
+        run_mvs(ws, MVSConfig(), depths=empty, progress=False)
+
+
+def test_one_image_is_refused(tmp_path, rig):
+    cams, imgs = rig
+    w = make_workspace(tmp_path / "ws", cams[:1], imgs[:1])
+    with pytest.raises(InputError, match="at least 2"):
+        run_mvs(w, MVSConfig(), progress=False)
+
+
+def test_views_that_do_not_overlap(tmp_path, rig):
+    from o2g_warp.cameras import PinholeCamera
+
+    cams, imgs = rig
+    fov = cams[0].fov_deg()[0]
+    far = PinholeCamera.look_at((5000, 0, 500), (5000, 0, 0), (0, 1, 0), fov, 64, 64,
+                                "far.png")
+    w = make_workspace(tmp_path / "ws", [cams[0], far], [imgs[0], imgs[1]])
+    with pytest.raises(InputError, match="no two views overlap") as e:
+        run_mvs(w, MVSConfig(), progress=False)
+    assert "0% footprint" in str(e.value) or "overlap of any pair is 0%" in str(e.value)
+    assert not w.mvs_points.exists()
+    # Via the CLI: exit status 2 and a one-line message.
+    assert cli(["mvs", "-w", str(w.root), "-q"]) == 2
+
+
+def test_image_size_mismatch(tmp_path, rig):
+    cams, imgs = rig
+    w = make_workspace(tmp_path / "ws", cams, imgs)
+    from o2g_warp.atomic import save_image
+
+    save_image(w.images_dir / cams[2].name, imgs[2][:50])
+    with pytest.raises(InputError, match="64x50 pixels but its camera") as e:
+        run_mvs(w, MVSConfig(), progress=False)
+    assert cams[2].name in str(e.value)
+
+
+def test_untextured_scene_gives_an_error_not_an_empty_cloud(tmp_path, rig):
+    cams, imgs = rig
+    flat = [np.full_like(i, 0.5) for i in imgs]
+    w = make_workspace(tmp_path / "ws", cams, flat)
+    with pytest.raises(InputError, match="fused cloud has 0 points"):
+        run_mvs(w, MVSConfig(), progress=False)
+    assert not w.mvs_points.exists()

@@ -1,0 +1,95 @@
+"""Refinement loop through onnxruntime with a tiny known ONNX model; pseudo drone grid."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from texture_scene_util import cube_atlas, orbit_cameras, smooth_texture, tiny_onnx
+
+from o2g_warp.restorer.runtime import Restorer
+from o2g_warp.texture import paint, raster
+from o2g_warp.texture.config import TextureConfig
+from o2g_warp.texture.pseudo_views import drone_grid, scene_scaled
+from o2g_warp.texture.refine import refine
+from o2g_warp.texture.render import render_mesh
+
+
+def test_refine_follows_the_restorer(tmp_path: Path) -> None:
+    atlas = cube_atlas(1)
+    size = 64
+    gt = smooth_texture(size, seed=1, cells=8) * 0.6 + 0.3
+    cams = orbit_cameras(5.0, 40.0, 96, elevations=(-30, 30), azimuths=range(0, 360, 90))
+    imgs = [render_mesh(atlas.vertices, atlas.faces, atlas.uvs, gt, c)[0] for c in cams]
+    sat = paint.prepare_views(atlas, cams, imgs)
+    pseudo = paint.prepare_views(atlas, cams, [None] * len(cams))
+    tex, _ = paint.backproject(atlas, sat, size)
+    # the "restorer" halves green and blue: the refined texture must follow it there
+    model = tiny_onnx(tmp_path / "tiny.onnx", (1.0, 0.5, 0.5))
+    restorer = Restorer(model, tile=0, threads=1)
+    cfg = TextureConfig(texture_size=size, refine_iterations=2, refine_steps=25,
+                        refine_sat_weight=0.0, lr=0.02, ssim_weight=0.0, views_per_step=2)
+    out = tmp_path / "views"
+    res = refine(tex, sat, pseudo, restorer, cfg, np.ones((len(cams), 3), np.float32),
+                 np.zeros((len(cams), 3), np.float32), out_dir=out, progress=False)
+    valid = raster.rasterize_uv(atlas.uvs, atlas.faces, size).face_id >= 0
+    before = tex[valid].mean(0)
+    after = res.texture[valid].mean(0)
+    assert after[1] < 0.85 * before[1] and after[2] < 0.85 * before[2], (before, after)
+    assert abs(after[0] - before[0]) < 0.05, (before, after)
+    # the second round starts from a texture already closer to the first round's targets
+    assert res.rounds[1]["restore_change"] < res.rounds[0]["restore_change"]
+    assert len(res.rounds) == 2
+    stems = [Path(v.name).stem for v in pseudo]
+    for k in range(2):
+        for s in stems:
+            assert (out / f"round{k}" / f"{s}_render.png").is_file()
+            assert (out / f"round{k}" / f"{s}_restored.png").is_file()
+        assert (out / f"round{k}_sheet.png").is_file()
+
+
+def test_refine_keeps_satellite_loss(tmp_path: Path) -> None:
+    atlas = cube_atlas(1)
+    size = 64
+    gt = smooth_texture(size, seed=2, cells=8) * 0.6 + 0.3
+    cams = orbit_cameras(5.0, 40.0, 96, elevations=(-30, 30), azimuths=range(0, 360, 90))
+    imgs = [render_mesh(atlas.vertices, atlas.faces, atlas.uvs, gt, c)[0] for c in cams]
+    sat = paint.prepare_views(atlas, cams, imgs)
+    pseudo = paint.prepare_views(atlas, cams, [None] * len(cams))
+    tex, _ = paint.backproject(atlas, sat, size)
+    model = tiny_onnx(tmp_path / "tiny.onnx", (1.0, 0.5, 0.5))
+    cfg_free = TextureConfig(texture_size=size, refine_iterations=1, refine_steps=25,
+                             refine_sat_weight=0.0, lr=0.02, ssim_weight=0.0, gain_bias=False)
+    cfg_kept = TextureConfig(texture_size=size, refine_iterations=1, refine_steps=25,
+                             refine_sat_weight=4.0, lr=0.02, ssim_weight=0.0, gain_bias=False)
+    ones, zeros = np.ones((len(cams), 3), np.float32), np.zeros((len(cams), 3), np.float32)
+    r = Restorer(model, tile=0, threads=1)
+    free = refine(tex, sat, pseudo, r, cfg_free, ones, zeros, progress=False)
+    kept = refine(tex, sat, pseudo, r, cfg_kept, ones, zeros, progress=False)
+    valid = raster.rasterize_uv(atlas.uvs, atlas.faces, size).face_id >= 0
+    assert paint.psnr(kept.texture, gt, valid) > paint.psnr(free.texture, gt, valid) + 1.0
+
+
+def test_drone_grid_geometry() -> None:
+    alt, spacing = scene_scaled(450.0, 150.0, 200.0, 1000.0)
+    assert alt == pytest.approx(90.0) and spacing == pytest.approx(30.0)
+    cams = drone_grid((-50, -40), (50, 40), 2.0, alt, 45.0, spacing, 4, 64, 48, 60.0)
+    nx, ny = 4, 3  # floor(100 / 30) + 1, floor(80 / 30) + 1
+    assert len(cams) == nx * ny * 4
+    assert len({c.name for c in cams}) == len(cams)
+    for c in cams:
+        f = c.forward
+        pitch = math.degrees(math.asin(-f[2]))
+        assert pitch == pytest.approx(45.0, abs=1e-6)
+        assert c.center[2] == pytest.approx(2.0 + alt)
+        # the optical axis meets the ground inside the area
+        s = (2.0 - c.center[2]) / f[2]
+        hit = c.center + s * f
+        assert -50 <= hit[0] <= 50 and -40 <= hit[1] <= 40
+        assert c.width == 64 and c.height == 48
+    headings = {round(math.degrees(math.atan2(c.forward[0], c.forward[1]))) % 360 for c in cams}
+    assert headings == {0, 90, 180, 270}
+    nadir = drone_grid((0, 0), (1, 1), 0.0, 10.0, 90.0, 5.0, 2, 8, 8, 30.0)
+    assert len(nadir) == 2 and all(c.forward[2] == pytest.approx(-1.0) for c in nadir)

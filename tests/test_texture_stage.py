@@ -1,0 +1,100 @@
+"""`o2g texture` end to end on a toy city workspace (test preset, tiny ONNX restorer)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from texture_scene_util import city_mesh, smooth_texture, tiny_onnx, unwrap
+
+from o2g_warp import cli
+from o2g_warp.atomic import save_image, save_npz
+from o2g_warp.cameras import PinholeCamera, save_cameras
+from o2g_warp.colmap_io import write_model
+from o2g_warp.images import read_image
+from o2g_warp.texture.render import render_mesh
+from o2g_warp.workspace import Workspace
+
+
+def sat_cameras() -> list[PinholeCamera]:
+    cams = []
+    for i, (az, off) in enumerate([(0, 8), (90, 12), (180, 10), (270, 15), (45, 20)]):
+        d = np.array([math.sin(math.radians(az)), math.cos(math.radians(az)), 0.0])
+        eye = np.array([0, 0, 300.0]) - 300.0 * math.tan(math.radians(off)) * d
+        cams.append(PinholeCamera.look_at(eye, [0, 0, 0], d, 9.0, 160, 160, f"sat_{i}.png"))
+    return cams
+
+
+def make_test_cameras() -> list[PinholeCamera]:
+    cams = []
+    for i, alt in enumerate([20.0, 20.0, 40.0]):
+        eye = np.array([-10.0 + 10 * i, -30.0, alt])
+        c = PinholeCamera.look_at(eye, [eye[0], eye[1] + alt, 0], [0, 0, 1], 50.0, 96, 64,
+                                  f"test_{int(alt)}m_{i}.png")
+        c.meta = {"altitude_m": alt}
+        cams.append(c)
+    return cams
+
+
+@pytest.fixture(scope="module")
+def city_ws(tmp_path_factory: pytest.TempPathFactory) -> tuple[Workspace, Path]:
+    root = tmp_path_factory.mktemp("city")
+    ws = Workspace(root)
+    atlas = unwrap(city_mesh())
+    gt = smooth_texture(256, seed=4, cells=32)
+    save_npz(ws.geometry_atlas, vertices=atlas.vertices, faces=atlas.faces, uvs=atlas.uvs,
+             vmapping=np.arange(len(atlas.vertices), dtype=np.int32),
+             face_tile=np.zeros(len(atlas.faces), np.int32))
+    cams = sat_cameras()
+    for k, c in enumerate(cams):
+        img, _ = render_mesh(atlas.vertices, atlas.faces, atlas.uvs, gt, c)
+        save_image(ws.images_dir / c.name, np.clip(img * (0.9 + 0.05 * k), 0, 1))
+    write_model(ws.sparse_dir, cams)
+    tcams = make_test_cameras()
+    for c in tcams:
+        save_image(ws.gt_test_images_dir / c.name,
+                   render_mesh(atlas.vertices, atlas.faces, atlas.uvs, gt, c)[0])
+    save_cameras(ws.gt_test_cameras, tcams)
+    model = tiny_onnx(root / "restorer.onnx", (1.0, 1.0, 1.0))
+    return ws, model
+
+
+def test_stage_runs_and_skips(city_ws, capsys: pytest.CaptureFixture[str]) -> None:
+    ws, model = city_ws
+    argv = ["texture", "-w", str(ws.root), "--preset", "test", "-q",
+            "--set", f'restorer_model="{model}"']
+    assert cli.main(argv) == 0
+    for p in (ws.texture_image, ws.texture_base_image, ws.texture_mesh, ws.texture_mtl,
+              ws.texture_metrics, ws.texture_pictures_dir / "atlas.png",
+              ws.texture_pictures_dir / "loss.png", ws.texture_pictures_dir / "test_views.png",
+              ws.manifest("texture")):
+        assert p.is_file(), p
+    tex = read_image(ws.texture_image)
+    assert tex.shape == (128, 128, 3)
+    for kind in ("base", "refined"):
+        for name in ("test_20m_0.png", "test_20m_1.png", "test_40m_2.png"):
+            img = read_image(ws.texture_test_views_dir / kind / name)
+            assert img.shape == (32, 48, 3)
+    assert len(list((ws.texture_views_dir / "round1").glob("*_restored.png"))) == 4
+    m = json.loads(ws.texture_metrics.read_text())
+    assert set(m["test_views"]["by_altitude"]) == {"20", "40"}
+    b = m["test_views"]["by_altitude"]["20"]["base"]
+    assert b["psnr_mesh"] > 15.0, b  # the toy texture is recovered, roughly, from 5 views
+    assert m["satellite_views"] == 5 and m["pseudo_views"] == 4
+    obj = ws.texture_mesh.read_text()
+    assert obj.startswith("mtllib mesh.mtl") and "\nvt " in obj and "\nf " in obj
+    assert "map_Kd texture.png" in ws.texture_mtl.read_text()
+    capsys.readouterr()
+    assert cli.main(argv) == 0
+    assert "up to date" in capsys.readouterr().err
+
+
+def test_stage_without_atlas(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    ws = Workspace(tmp_path)
+    write_model(ws.sparse_dir, sat_cameras()[:1])
+    assert cli.main(["texture", "-w", str(tmp_path), "--preset", "test", "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "atlas.npz" in err and "o2g geometry" in err

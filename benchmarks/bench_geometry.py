@@ -71,11 +71,16 @@ class TorchStep:
         self.gx, self.gy, self.gz = torch.meshgrid(t, t, t, indexing="ij")
         self.w = torch.tensor(stencil_weights(), dtype=torch.float32)
         self.parts: dict[str, float] = {}
+        self.parts_cpu: dict[str, float] = {}
+        self._c = 0.0
         self.checked = False
 
     def _lap(self, name: str, t0: float) -> float:
         now = time.perf_counter()
         self.parts[name] = self.parts.get(name, 0.0) + now - t0
+        c = time.process_time()
+        self.parts_cpu[name] = self.parts_cpu.get(name, 0.0) + c - self._c
+        self._c = c
         return now
 
     def zsdf(self) -> torch.Tensor:
@@ -216,6 +221,7 @@ class TorchStep:
 
     def step(self) -> None:
         t = time.perf_counter()
+        self._c = time.process_time()
         self.opt.zero_grad()
         s = self.zsdf()
         t = self._lap("sdf", t)
@@ -255,6 +261,30 @@ def time_warp(cfg: GeometryConfig, target, valid, steps: int) -> dict:
             "triangles": m.num_triangles}
 
 
+def time_merge_and_atlas(cfg: GeometryConfig, workers: int = 2) -> dict:
+    """Merge + atlas of a 2 x 2 tile scene of 1 km^2 at paper settings (no optimisation)."""
+    from o2g_warp.geometry.atlas import build_atlas
+    from o2g_warp.geometry.merge import merge_tiles
+    from o2g_warp.geometry.tiles import plan_tiles
+
+    tiles = plan_tiles((-500.0, -500.0, 500.0, 500.0), (0.0, 120.0), 2, cfg.overlap, cfg.z_pad)
+    heights = []
+    for i, _ in enumerate(tiles):
+        t, v = boxes_target(cfg.raster_res, seed=10 + i, n_points=1_000_000)
+        heights.append(initial_heights(t, v, cfg.grid_res))
+    t0, c0 = time.perf_counter(), time.process_time()
+    m = merge_tiles(tiles, heights, cfg.k, cfg.extract_res, 2)
+    t1, c1 = time.perf_counter(), time.process_time()
+    ch0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    at = build_atlas(m.vertices, m.faces, m.face_tile, workers=workers)
+    ch1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t2, c2 = time.perf_counter(), time.process_time()
+    child = (ch1.ru_utime + ch1.ru_stime) - (ch0.ru_utime + ch0.ru_stime)
+    return {"faces": len(m.faces), "merge_s": t1 - t0, "merge_cpu_s": c1 - c0,
+            "atlas_s": t2 - t1, "atlas_cpu_s_all_processes": (c2 - c1) + child,
+            "atlas_workers": workers, "atlas_vertices": len(at.vertices)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=5)
@@ -262,6 +292,8 @@ def main() -> None:
     ap.add_argument("--grid", type=int, default=256)
     ap.add_argument("--raster", type=int, default=1024)
     ap.add_argument("--skip-torch", action="store_true")
+    ap.add_argument("--merge", action="store_true",
+                    help="also time merge + atlas of a 1 km^2 2 x 2 scene")
     args = ap.parse_args()
     warp_util.init()
     torch.set_num_threads(1)
@@ -278,19 +310,23 @@ def main() -> None:
     if not args.skip_torch:
         ts = TorchStep(mc_cfg, target, valid, initial_heights(target, valid, cfg.grid_res))
         ts.step()
-        ts.parts = {}
+        ts.parts, ts.parts_cpu = {}, {}
         t0 = time.perf_counter()
         c0 = time.process_time()
         for _ in range(args.steps):
             ts.step()
         out["torch_mc"] = {"step_s": (time.perf_counter() - t0) / args.steps,
                            "step_cpu_s": (time.process_time() - c0) / args.steps,
-                           "parts_s": {k: v / args.steps for k, v in ts.parts.items()}}
+                           "parts_s": {k: v / args.steps for k, v in ts.parts.items()},
+                           "parts_cpu_s": {k: v / args.steps for k, v in ts.parts_cpu.items()}}
         out["speedup_mc_step"] = out["torch_mc"]["step_s"] / out["warp_mc"]["step_s"]
         out["speedup_mc_step_cpu"] = (out["torch_mc"]["step_cpu_s"]
                                       / out["warp_mc"]["step_cpu_s"])
         print(json.dumps(out["torch_mc"], indent=1), flush=True)
     # 1 km^2 at paper settings: 4 tiles x 2000 steps, two tiles at a time (one per core).
+    if args.merge:
+        out["merge_atlas_1km2"] = time_merge_and_atlas(cfg)
+        print(json.dumps(out["merge_atlas_1km2"], indent=1), flush=True)
     # CPU seconds per step = the wall of a step on an otherwise idle core.
     for key in ("step_s", "step_cpu_s"):
         per_step = out["warp_flexicubes"][key]

@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import logging
 import os
 import warnings
 from collections.abc import Iterator, Mapping
@@ -34,12 +35,17 @@ Exporter = Literal["dynamo", "legacy"]
 
 @contextlib.contextmanager
 def _quiet() -> Iterator[None]:
-    """Silence the exporter's progress prints and warnings."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        sink = io.StringIO()
-        with contextlib.redirect_stdout(sink):
-            yield
+    """Silence the exporter's progress prints, warnings and log records."""
+    log = logging.getLogger("torch.onnx")
+    level = log.level
+    log.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            with contextlib.redirect_stdout(io.StringIO()):
+                yield
+    finally:
+        log.setLevel(level)
 
 
 def export_onnx(model: torch.nn.Module, path: str | os.PathLike[str], *,
@@ -83,13 +89,12 @@ def export_onnx(model: torch.nn.Module, path: str | os.PathLike[str], *,
                 assert prog is not None
                 proto = prog.model_proto
             else:
-                buf = io.BytesIO()
                 axes = {0: "batch", 2: "height", 3: "width"}
                 torch.onnx.export(
-                    model, (example,), buf, dynamo=False, input_names=[INPUT_NAME],
+                    model, (example,), str(tmp), dynamo=False, input_names=[INPUT_NAME],
                     output_names=[OUTPUT_NAME], opset_version=opset,
                     dynamic_axes={INPUT_NAME: axes, OUTPUT_NAME: axes})
-                proto = onnx.load_from_string(buf.getvalue())
+                proto = onnx.load(str(tmp))
             props = {"o2g.contract": CONTRACT, "o2g.align": str(int(align)),
                      "o2g.exporter": exporter}
             for k, v in (metadata or {}).items():

@@ -2,8 +2,9 @@
 
 Pipeline per reference view: warp each neighbour image onto the reference through one
 homography per height plane (:func:`warp_planes`), windowed NCC against the reference
-(:func:`ncc_cost`), accumulation over neighbours (:func:`accumulate_cost`,
-:func:`finalise_cost`), semi-global aggregation along scanlines (:func:`sgm_path`),
+(:func:`ncc_cost`), accumulation over neighbours (mean: :func:`accumulate_cost`,
+:func:`finalise_cost`; mean of the k best, robust to occlusion and moving shadows:
+:func:`accumulate_best`, :func:`finalise_best`), semi-global aggregation along scanlines (:func:`sgm_path`),
 winner-take-all with parabolic sub-hypothesis refinement (:func:`wta_refine`), and the
 multi-view geometric consistency check of depth maps (:func:`depth_consistency`).
 
@@ -129,6 +130,43 @@ def accumulate_cost(cost: wp.array3d(dtype=float), trunc: float,
 
 
 @wp.kernel
+def accumulate_best(cost: wp.array3d(dtype=float), trunc: float,
+                    best: wp.array4d(dtype=float), count: wp.array3d(dtype=float)):
+    """Insert one neighbour's truncated cost into the per-hypothesis list of the k lowest.
+
+    Launch dim (D, H, W). ``best`` (k, D, H, W) is kept sorted ascending and must start
+    at a large value; NO_COST entries are skipped; ``count`` += 1 per observation.
+    """
+    k, i, j = wp.tid()
+    c = cost[k, i, j]
+    if c < 0.0:
+        return
+    count[k, i, j] = count[k, i, j] + 1.0
+    v = wp.min(c, trunc)
+    nk = best.shape[0]
+    for m in range(nk):
+        b = best[m, k, i, j]
+        if v < b:
+            best[m, k, i, j] = v
+            v = b
+
+
+@wp.kernel
+def finalise_best(best: wp.array4d(dtype=float), count: wp.array3d(dtype=float),
+                  trunc: float, out: wp.array3d(dtype=float)):
+    """Mean of the lowest min(k, count) neighbour costs; ``trunc`` where nobody observed."""
+    k, i, j = wp.tid()
+    n = wp.min(int(count[k, i, j]), best.shape[0])
+    if n <= 0:
+        out[k, i, j] = trunc
+        return
+    s = float(0.0)
+    for m in range(n):
+        s += best[m, k, i, j]
+    out[k, i, j] = s / float(n)
+
+
+@wp.kernel
 def finalise_cost(total: wp.array3d(dtype=float), count: wp.array3d(dtype=float),
                   trunc: float, out: wp.array3d(dtype=float)):
     """Mean cost over neighbours; ``trunc`` where no neighbour observed the hypothesis."""
@@ -240,47 +278,53 @@ def wta_refine(agg: wp.array3d(dtype=float), raw: wp.array3d(dtype=float),
 
 
 @wp.kernel
-def depth_consistency(ref_depth: wp.array2d(dtype=float), ref_rays: wp.mat33,
-                      ref_center: wp.vec3, ref_proj: wp.mat33, ref_proj_t: wp.vec3,
-                      src_depth: wp.array2d(dtype=float), src_rays: wp.mat33,
-                      src_center: wp.vec3, src_proj: wp.mat33, src_proj_t: wp.vec3,
-                      max_reproj_px: float, max_depth_m: float,
-                      count: wp.array2d(dtype=float), xyz_sum: wp.array2d(dtype=wp.vec3)):
+def depth_consistency(ref_depth: wp.array2d(dtype=wp.float64), ref_rays: wp.mat33d,
+                      ref_center: wp.vec3d, ref_proj: wp.mat33d, ref_proj_t: wp.vec3d,
+                      src_depth: wp.array2d(dtype=wp.float64), src_rays: wp.mat33d,
+                      src_center: wp.vec3d, src_proj: wp.mat33d, src_proj_t: wp.vec3d,
+                      max_reproj_px: wp.float64, max_depth_m: wp.float64,
+                      count: wp.array2d(dtype=float), xyz_sum: wp.array2d(dtype=wp.vec3d)):
     """Forward-backward check of a reference depth map against one source depth map.
 
-    Launch dim (H, W) of the reference. Depths are camera z in metres (<= 0: invalid).
-    ``*_rays`` = R^T K^-1 (pixel -> world direction with unit camera z), ``*_center`` the
-    camera centre, ``*_proj``/``*_proj_t`` = K R and K t. A reference point X is projected
-    into the source, lifted with the source depth there to X', and X' projected back;
-    when the round trip lands within ``max_reproj_px`` pixels and the depths along the
-    source ray agree within ``max_depth_m``, ``count`` += 1 and ``xyz_sum`` += X'.
+    Launch dim (H, W) of the reference. Float64 throughout: pinhole fits of satellite
+    cameras sit 500-1500 km from the scene, where float32 world coordinates lose metres.
+    Depths are camera z in metres (<= 0: invalid). ``*_rays`` = R^T K^-1 (pixel -> world
+    direction with unit camera z), ``*_center`` the camera centre, ``*_proj``/``*_proj_t``
+    = K R and K t. A reference point X is projected into the source, lifted with the
+    source depth there to X', and X' projected back; when the round trip lands within
+    ``max_reproj_px`` pixels and the depths along the source ray agree within
+    ``max_depth_m``, ``count`` += 1 and ``xyz_sum`` += X'.
     """
     i, j = wp.tid()
+    zero = wp.float64(0.0)
+    half = wp.float64(0.5)
+    one = wp.float64(1.0)
     d = ref_depth[i, j]
-    if d <= 0.0:
+    if d <= zero:
         return
-    u = float(j) + 0.5
-    v = float(i) + 0.5
-    x = ref_center + d * (ref_rays @ wp.vec3(u, v, 1.0))
+    u = wp.float64(j) + half
+    v = wp.float64(i) + half
+    x = ref_center + d * (ref_rays @ wp.vec3d(u, v, one))
     ps = src_proj @ x + src_proj_t
-    if ps[2] <= 1.0e-9:
+    if ps[2] <= zero:
         return
     us = ps[0] / ps[2]
     vs = ps[1] / ps[2]
     hs = src_depth.shape[0]
     ws = src_depth.shape[1]
-    if us < 0.0 or vs < 0.0 or us >= float(ws) or vs >= float(hs):
+    if us < zero or vs < zero or us >= wp.float64(ws) or vs >= wp.float64(hs):
         return
     cj = int(us)
     ci = int(vs)
     ds = src_depth[ci, cj]
-    if ds <= 0.0:
+    if ds <= zero:
         return
     if wp.abs(ds - ps[2]) > max_depth_m:
         return
-    xs = src_center + ds * (src_rays @ wp.vec3(float(cj) + 0.5, float(ci) + 0.5, 1.0))
+    xs = src_center + ds * (src_rays @ wp.vec3d(wp.float64(cj) + half,
+                                                wp.float64(ci) + half, one))
     pr = ref_proj @ xs + ref_proj_t
-    if pr[2] <= 1.0e-9:
+    if pr[2] <= zero:
         return
     du = pr[0] / pr[2] - u
     dv = pr[1] / pr[2] - v

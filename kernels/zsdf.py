@@ -21,6 +21,9 @@ from __future__ import annotations
 
 import warp as wp
 
+SATURATION = wp.constant(9.0)
+"""``k |z - h|`` beyond which tanh equals +-1 in float32 (``1 - tanh 9 = 3e-8``)."""
+
 
 @wp.func
 def fast_tanh(x: float) -> float:
@@ -152,15 +155,30 @@ def is_closed_column(col: int, res: int) -> bool:
     return i == 0 or j == 0 or i == res or j == res
 
 
+@wp.func
+def neighbour_span(hj: float, band: float, k: float, lo: int, hi: int, res: int) -> wp.vec2i:
+    """Corner indices [n0, n1] (within [lo, hi]) where neighbour j is not saturated:
+    ``|z - h_j| < min(band, 9 / k)``.
+    """
+    half = float(res) * 0.5
+    band = wp.min(band, SATURATION / k)
+    a = wp.clamp(wp.ceil((hj - band + 1.0) * half), float(lo), float(hi + 1))
+    b = wp.clamp(wp.floor((hj + band + 1.0) * half), float(lo - 1), float(hi))
+    return wp.vec2i(int(a), int(b))
+
+
 @wp.kernel
 def zsdf_grid_forward(heights: wp.array2d(dtype=float), res: int, g: int, k: float,
                       wts: wp.vec3, band: float, close: int, sdf: wp.array(dtype=float),
                       bands: wp.array(dtype=wp.vec2i)):
     """Column-wise Z-SDF on the (res + 1)^3 corners; one thread per (x, y) column.
 
-    Corners below the band get -1, above it +1 (no tanh evaluated). With ``close`` set,
-    the outer layer of corners (side columns, bottom and top rows) is +1 (air). ``bands``
-    records each column's evaluated [lo, hi] for the backward pass (empty: lo > hi).
+    Corners below the column's band get -1, above it +1 (no tanh evaluated). Inside it, each
+    neighbour j adds ``-w_j`` below its own unsaturated span, ``+w_j`` above it, and
+    ``w_j tanh(k (z - h_j))`` on it, the tanh from ``e = exp(2 k (z - h_j))`` advanced by
+    one constant factor per corner (``tanh = 1 - 2 / (e + 1)``). With ``close`` set, the outer
+    layer of corners (side columns, bottom and top rows) is +1 (air). ``bands`` records each
+    column's evaluated [lo, hi] for the backward pass (empty: lo > hi).
     """
     col = wp.tid()
     r1 = res + 1
@@ -180,35 +198,51 @@ def zsdf_grid_forward(heights: wp.array2d(dtype=float), res: int, g: int, k: flo
         lo = wp.max(lo, 1)
         hi = wp.min(hi, res - 1)
     for kz in range(r1):
-        z = -1.0 + 2.0 * float(kz) / float(res)
         val = float(0.0)
         if kz < lo:
             val = -1.0
         elif kz > hi:
             val = 1.0
-        else:
-            for u in range(3):
-                for v in range(3):
-                    val += stencil_weight(u - 1, v - 1, wts) * fast_tanh(k * (z - h[u, v]))
         sdf[base + kz] = val
     if close != 0:
         sdf[base] = 1.0
         sdf[base + res] = 1.0
     bands[col] = wp.vec2i(lo, hi)
+    if lo > hi:
+        return
+    dz = 2.0 / float(res)
+    ratio = wp.exp(2.0 * k * dz)
+    for u in range(3):
+        for v in range(3):
+            w = stencil_weight(u - 1, v - 1, wts)
+            hj = h[u, v]
+            sp = neighbour_span(hj, band, k, lo, hi, res)
+            for kz in range(lo, sp[0]):
+                sdf[base + kz] = sdf[base + kz] - w
+            if sp[0] <= sp[1]:
+                e = wp.exp(2.0 * k * (-1.0 + dz * float(sp[0]) - hj))
+                for kz in range(sp[0], sp[1] + 1):
+                    sdf[base + kz] = sdf[base + kz] + w * (1.0 - 2.0 / (e + 1.0))
+                    e = e * ratio
+            for kz in range(wp.max(sp[1] + 1, lo), hi + 1):
+                sdf[base + kz] = sdf[base + kz] + w
 
 
 @wp.kernel
 def zsdf_grid_backward(heights: wp.array2d(dtype=float), res: int, g: int, k: float,
-                       wts: wp.vec3, bands: wp.array(dtype=wp.vec2i),
+                       wts: wp.vec3, band: float, bands: wp.array(dtype=wp.vec2i),
                        sdf_grad: wp.array(dtype=float), heights_grad: wp.array2d(dtype=float)):
-    """Adjoint of ``zsdf_grid_forward``: per column, sum over the band, then scatter.
+    """Adjoint of ``zsdf_grid_forward``: per column and neighbour, sum over its span, scatter.
 
-    ``ds/dh_j = -w_j k (1 - tanh^2(k (z - h_j)))``; the nine per-neighbour sums go to the
-    4 x 4 node block through the bilinear weights (16 atomic adds per column).
+    ``ds/dh_j = -w_j k (1 - tanh^2(k (z - h_j)))`` on neighbour j's unsaturated span (zero
+    elsewhere, as in the forward pass); the nine sums go to the 4 x 4 node block through the
+    bilinear weights (16 atomic adds per column).
     """
     col = wp.tid()
     lim = bands[col]
-    if lim[0] > lim[1]:
+    lo = lim[0]
+    hi = lim[1]
+    if lo > hi:
         return
     r1 = res + 1
     base = col * r1
@@ -219,23 +253,25 @@ def zsdf_grid_backward(heights: wp.array2d(dtype=float), res: int, g: int, k: fl
     b0 = int(cs[3])
     block = load_block(heights, a0, b0, g)
     h = stencil_heights(block, t, s)
-    gh = wp.mat33()
-    for kz in range(lim[0], lim[1] + 1):
-        gs = sdf_grad[base + kz]
-        if gs != 0.0:
-            z = -1.0 + 2.0 * float(kz) / float(res)
-            for u in range(3):
-                for v in range(3):
-                    th = fast_tanh(k * (z - h[u, v]))
-                    gh[u, v] = gh[u, v] - gs * stencil_weight(u - 1, v - 1, wts) * k * (
-                        1.0 - th * th)
+    dz = 2.0 / float(res)
+    ratio = wp.exp(2.0 * k * dz)
     gb = wp.mat44()
     for u in range(3):
         for v in range(3):
-            gb[u, v] = gb[u, v] + gh[u, v] * (1.0 - t) * (1.0 - s)
-            gb[u, v + 1] = gb[u, v + 1] + gh[u, v] * (1.0 - t) * s
-            gb[u + 1, v] = gb[u + 1, v] + gh[u, v] * t * (1.0 - s)
-            gb[u + 1, v + 1] = gb[u + 1, v + 1] + gh[u, v] * t * s
+            hj = h[u, v]
+            sp = neighbour_span(hj, band, k, lo, hi, res)
+            acc = float(0.0)
+            if sp[0] <= sp[1]:
+                e = wp.exp(2.0 * k * (-1.0 + dz * float(sp[0]) - hj))
+                for kz in range(sp[0], sp[1] + 1):
+                    th = 1.0 - 2.0 / (e + 1.0)
+                    acc += sdf_grad[base + kz] * (1.0 - th * th)
+                    e = e * ratio
+            gj = -acc * stencil_weight(u - 1, v - 1, wts) * k
+            gb[u, v] = gb[u, v] + gj * (1.0 - t) * (1.0 - s)
+            gb[u, v + 1] = gb[u, v + 1] + gj * (1.0 - t) * s
+            gb[u + 1, v] = gb[u + 1, v] + gj * t * (1.0 - s)
+            gb[u + 1, v + 1] = gb[u + 1, v + 1] + gj * t * s
     for i in range(4):
         for j in range(4):
             if gb[i, j] != 0.0:

@@ -86,7 +86,7 @@ def _cap(x: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def geometry_metrics(ws: Workspace, cfg: EvalConfig, meta: dict[str, Any]
-                     ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+                     ) -> tuple[dict[str, Any], dict[str, Any]]:
     """Point-cloud and DSM metrics of ``ws.geometry_mesh``.
 
     Returns:
@@ -112,10 +112,15 @@ def geometry_metrics(ws: Workspace, cfg: EvalConfig, meta: dict[str, Any]
               & (pts[:, 1] <= box[3]) & (pts[:, 2] >= reg["zmin"] - 10.0)
               & (pts[:, 2] <= reg["zmax"] + 10.0))
     pred = _cap(pts[inside], cfg.max_points, rng)
-    gt = _cap(read_points(ws.gt_points).xyz, cfg.max_points, rng)
+    gt_all = read_points(ws.gt_points).xyz
+    keep = (np.sort(rng.choice(len(gt_all), cfg.max_points, replace=False))
+            if len(gt_all) > cfg.max_points else np.arange(len(gt_all)))
+    gt = gt_all[keep]
     if len(pred) == 0:
         raise InputError(ws.geometry_mesh, "no sampled mesh point lies in the evaluation box")
-    ch = metrics.chamfer(pred, gt, cfg.threads)
+    d_pred = metrics.nearest_distances(pred, gt, cfg.threads)
+    d_gt = metrics.nearest_distances(gt, pred, cfg.threads)
+    ch = metrics.chamfer_from_distances(d_pred, d_gt)
     tau_m = cfg.d_tau * scale
     out: dict[str, Any] = {
         "normalisation": {"scale_m": scale,
@@ -127,11 +132,16 @@ def geometry_metrics(ws: Workspace, cfg: EvalConfig, meta: dict[str, Any]
         "completeness_median_m": ch["completeness_median"],
         "chamfer_norm": ch["chamfer"] / scale, "accuracy_norm": ch["accuracy"] / scale,
         "completeness_norm": ch["completeness"] / scale,
-        "f1_d_tau": {**metrics.precision_recall_f1(pred, gt, tau_m, cfg.threads),
+        "f1_d_tau": {**metrics.prf_from_distances(d_pred, d_gt, tau_m),
                      "d_tau": cfg.d_tau, "tau_m": tau_m},
-        "f1_metric": {f"{t:g}m": metrics.precision_recall_f1(pred, gt, t, cfg.threads)
+        "f1_metric": {f"{t:g}m": metrics.prf_from_distances(d_pred, d_gt, t)
                       for t in cfg.taus_m},
     }
+    if ws.gt_point_labels.is_file():
+        with np.load(ws.gt_point_labels) as lab:
+            obj, mat = lab["object"], lab["material"]
+        if len(obj) == len(gt_all):
+            out["recall_by_class"] = _class_recall(d_gt, obj[keep], mat[keep], meta, tau_m)
     d = np.load(ws.gt_dsm)
     gsd = float(d["gsd"])
     x0, y0 = (float(x) for x in d["origin"])
@@ -143,7 +153,33 @@ def geometry_metrics(ws: Workspace, cfg: EvalConfig, meta: dict[str, Any]
                             water=d["water"])
     err = de.pop("error")
     out["dsm"] = de
-    return out, {"dsm_gt": d["dsm"], "dsm_pred": pred_dsm, "dsm_err": err, "caster": rc}
+    return out, {"dsm_gt": d["dsm"], "dsm_pred": pred_dsm, "dsm_err": err, "caster": rc,
+                 "pred": pred, "gt": gt, "d_pred": d_pred, "d_gt": d_gt, "tau_m": tau_m}
+
+
+_CLASSES = {
+    "ground": ("grass", "road", "asphalt", "sidewalk", "plaza", "water"),
+    "facade": ("facade",),
+    "roof": ("roof_flat", "roof_tiles", "parapet", "metal"),
+    "vegetation": ("tree", "trunk"),
+}
+
+
+def _class_recall(d_gt: np.ndarray, obj: np.ndarray, mat: np.ndarray, meta: dict[str, Any],
+                  tau_m: float) -> dict[str, Any]:
+    """Recall and completeness of GT points per surface class and for the non-2.5D objects."""
+    names = meta.get("materials", {})
+    groups: dict[str, np.ndarray] = {}
+    for cls, mats in _CLASSES.items():
+        ids = [names[m] for m in mats if m in names]
+        groups[cls] = np.isin(mat, ids)
+    groups["non_25d"] = np.isin(obj, [o["id"] for o in meta.get("non_25d_objects", [])])
+    out: dict[str, Any] = {}
+    for cls, m in groups.items():
+        n = int(m.sum())
+        out[cls] = {"n": n, "recall": float(np.mean(d_gt[m] < tau_m)) if n else None,
+                    "completeness_m": float(np.mean(d_gt[m])) if n else None}
+    return out
 
 
 def depth_metrics(ws: Workspace, caster: Any | None) -> dict[str, Any]:
@@ -210,7 +246,7 @@ def image_metrics(ws: Workspace, cfg: EvalConfig
     return out, shown
 
 
-def _figures(ws: Workspace, geo_arrays: dict[str, np.ndarray] | None,
+def _figures(ws: Workspace, geo_arrays: dict[str, Any] | None,
              shown: dict[str, list[tuple[str, np.ndarray, np.ndarray]]]) -> list[tuple[str, str]]:
     import matplotlib
 
@@ -238,6 +274,26 @@ def _figures(ws: Workspace, geo_arrays: dict[str, np.ndarray] | None,
             fig.savefig(tmp, dpi=100)
         plt.close(fig)
         figs.append(("DSM: ground truth, reconstruction, error", "figures/dsm.png"))
+    if geo_arrays is not None:
+        tau = float(geo_arrays["tau_m"])
+        fig, ax = plt.subplots(1, 2, figsize=(11, 5))
+        for a, pts, dist, title in ((ax[0], geo_arrays["pred"], geo_arrays["d_pred"],
+                                     "reconstruction: distance to GT (m)"),
+                                    (ax[1], geo_arrays["gt"], geo_arrays["d_gt"],
+                                     "GT: distance to reconstruction (m)")):
+            sel = np.random.default_rng(0).permutation(len(pts))[:60000]
+            sel = sel[np.argsort(pts[sel, 2])]
+            sc = a.scatter(pts[sel, 0], pts[sel, 1], c=dist[sel], s=0.5, vmin=0, vmax=2 * tau,
+                           cmap="inferno")
+            a.set_aspect("equal")
+            a.set_title(title, fontsize=9)
+            fig.colorbar(sc, ax=a, fraction=0.046)
+        fig.tight_layout()
+        with atomic.atomic_path(fd / "points.png") as tmp:
+            fig.savefig(tmp, dpi=100)
+        plt.close(fig)
+        figs.append(("Point distances (accuracy, completeness), top view; colour scale up to "
+                     "2 d_tau", "figures/points.png"))
     for variant, items in shown.items():
         if not items:
             continue
@@ -289,6 +345,14 @@ def _report(res: dict[str, Any], figs: list[tuple[str, str]]) -> str:
         for k, m in g["f1_metric"].items():
             lines.append(f"| {k} | {_fmt(m['precision'])} | {_fmt(m['recall'])} | "
                          f"{_fmt(m['f1'])} |")
+        rc = g.get("recall_by_class")
+        if rc:
+            lines += ["", f"Recall of GT points per class at d_tau ({f1['tau_m']:.2f} m); "
+                      "non_25d = bridges, skybridge, overhangs (the 2.5D prior's failure case):",
+                      "", "| class | GT points | recall | completeness (m) |", "|---|---|---|---|"]
+            for cls, m in rc.items():
+                lines.append(f"| {cls} | {m['n']} | {_fmt(m['recall'])} | "
+                             f"{_fmt(m['completeness_m'])} |")
         d = g["dsm"]
         lines += ["", "DSM after registration (shift search, median vertical offset, water "
                   "masked):", "",
@@ -317,8 +381,67 @@ def _report(res: dict[str, Any], figs: list[tuple[str, str]]) -> str:
     return "\n".join(lines)
 
 
+def markdown_to_html(md: str, title: str = "Evaluation report") -> str:
+    """HTML of the Markdown subset the report uses (headings, tables, lists, images)."""
+    import html
+    import re
+
+    out = ["<!DOCTYPE html>", f"<html><head><meta charset='utf-8'><title>{html.escape(title)}"
+           "</title><style>body{font-family:sans-serif;max-width:70em;margin:2em auto}"
+           "table{border-collapse:collapse}td,th{border:1px solid #999;padding:2px 8px}"
+           "img{max-width:100%}</style></head><body>"]
+    table: list[list[str]] = []
+    in_list = False
+
+    def inline(t: str) -> str:
+        t = html.escape(t)
+        return re.sub(r"`([^`]+)`", r"<code>\1</code>", t)
+
+    def flush() -> None:
+        nonlocal table
+        if table:
+            out.append("<table>")
+            for k, row in enumerate(table):
+                tag = "th" if k == 0 else "td"
+                out.append("<tr>" + "".join(f"<{tag}>{inline(c)}</{tag}>" for c in row)
+                           + "</tr>")
+            out.append("</table>")
+            table = []
+
+    for line in md.splitlines():
+        s = line.strip()
+        if s.startswith("|"):
+            cells = [c.strip() for c in s.strip("|").split("|")]
+            if not all(set(c) <= set("-:") for c in cells):
+                table.append(cells)
+            continue
+        flush()
+        if in_list and not s.startswith("- "):
+            out.append("</ul>")
+            in_list = False
+        m = re.match(r"!\[(.*)\]\((.*)\)", s)
+        if m:
+            out.append(f"<p><img alt='{html.escape(m[1])}' src='{html.escape(m[2])}'></p>")
+        elif s.startswith("#"):
+            level = len(s) - len(s.lstrip("#"))
+            out.append(f"<h{level}>{inline(s[level:].strip())}</h{level}>")
+        elif s.startswith("- "):
+            if not in_list:
+                out.append("<ul>")
+                in_list = True
+            out.append(f"<li>{inline(s[2:])}</li>")
+        elif s:
+            out.append(f"<p>{inline(s)}</p>")
+    flush()
+    if in_list:
+        out.append("</ul>")
+    out.append("</body></html>")
+    return "\n".join(out) + "\n"
+
+
 def evaluate(ws: Workspace, cfg: EvalConfig) -> dict[str, Any]:
-    """Compute all available metrics and write ``eval/metrics.json`` and ``eval/report.md``.
+    """Compute all available metrics; write ``eval/metrics.json``, ``report.md`` and
+    ``report.html``.
 
     Args:
         ws: Workspace with ground truth (``o2g synth``).
@@ -339,7 +462,9 @@ def evaluate(ws: Workspace, cfg: EvalConfig) -> dict[str, Any]:
     res["images"], shown = image_metrics(ws, cfg)
     figs = _figures(ws, geo_arrays, shown)
     atomic.write_json(ws.eval_metrics, _finite(res))
-    atomic.write_text(ws.eval_report_md, _report(res, figs))
+    md = _report(res, figs)
+    atomic.write_text(ws.eval_report_md, md)
+    atomic.write_text(ws.eval_report_html, markdown_to_html(md))
     return res
 
 

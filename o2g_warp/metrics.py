@@ -45,6 +45,14 @@ def nearest_distances(src: np.ndarray, dst: np.ndarray, workers: int = 2) -> np.
     return np.asarray(d, np.float64)
 
 
+def chamfer_from_distances(d_ab: np.ndarray, d_ba: np.ndarray) -> dict[str, float]:
+    """Chamfer summary from nearest-neighbour distances both ways (see :func:`chamfer`)."""
+    acc, comp = float(np.mean(d_ab)), float(np.mean(d_ba))
+    return {"accuracy": acc, "completeness": comp, "chamfer": 0.5 * (acc + comp),
+            "accuracy_median": float(np.median(d_ab)),
+            "completeness_median": float(np.median(d_ba)), "n_a": len(d_ab), "n_b": len(d_ba)}
+
+
 def chamfer(a: np.ndarray, b: np.ndarray, workers: int = 2) -> dict[str, float]:
     """Chamfer distance between a predicted cloud ``a`` and a reference cloud ``b``.
 
@@ -57,12 +65,20 @@ def chamfer(a: np.ndarray, b: np.ndarray, workers: int = 2) -> dict[str, float]:
         ``accuracy`` (mean a->b), ``completeness`` (mean b->a), ``chamfer`` (their mean),
         ``accuracy_median``, ``completeness_median`` (all in the input units), ``n_a``, ``n_b``.
     """
-    dab = nearest_distances(a, b, workers)
-    dba = nearest_distances(b, a, workers)
-    acc, comp = float(dab.mean()), float(dba.mean())
-    return {"accuracy": acc, "completeness": comp, "chamfer": 0.5 * (acc + comp),
-            "accuracy_median": float(np.median(dab)),
-            "completeness_median": float(np.median(dba)), "n_a": len(dab), "n_b": len(dba)}
+    return chamfer_from_distances(nearest_distances(a, b, workers),
+                                  nearest_distances(b, a, workers))
+
+
+def prf_from_distances(d_pred: np.ndarray, d_gt: np.ndarray, tau: float) -> dict[str, float]:
+    """Precision / recall / F1 from distances pred->GT and GT->pred (see
+    :func:`precision_recall_f1`).
+    """
+    if not tau > 0:
+        raise ValueError(f"tau must be positive, got {tau}")
+    p = float(np.mean(np.asarray(d_pred) < tau))
+    r = float(np.mean(np.asarray(d_gt) < tau))
+    f = 0.0 if p + r == 0 else 2 * p * r / (p + r)
+    return {"precision": p, "recall": r, "f1": f, "tau": float(tau)}
 
 
 def precision_recall_f1(pred: np.ndarray, gt: np.ndarray, tau: float, workers: int = 2
@@ -83,10 +99,8 @@ def precision_recall_f1(pred: np.ndarray, gt: np.ndarray, tau: float, workers: i
     """
     if not tau > 0:
         raise ValueError(f"tau must be positive, got {tau}")
-    p = float(np.mean(nearest_distances(pred, gt, workers) < tau))
-    r = float(np.mean(nearest_distances(gt, pred, workers) < tau))
-    f = 0.0 if p + r == 0 else 2 * p * r / (p + r)
-    return {"precision": p, "recall": r, "f1": f, "tau": float(tau)}
+    return prf_from_distances(nearest_distances(pred, gt, workers),
+                              nearest_distances(gt, pred, workers), tau)
 
 
 def normalisation_scale(box: tuple[float, float, float, float]) -> float:

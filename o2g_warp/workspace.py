@@ -109,6 +109,11 @@ class Workspace:
         return self.gt_dir / "scene.json"
 
     @property
+    def gt_point_labels(self) -> Path:
+        """Per-point labels of ``gt_points`` (``.npz``: ``object``, ``material``, same order)."""
+        return self.gt_dir / "point_labels.npz"
+
+    @property
     def gt_preview(self) -> Path:
         """Overview picture of a synthetic scene (DSM, ids, a few views)."""
         return self.gt_dir / "preview.png"

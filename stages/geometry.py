@@ -50,8 +50,10 @@ def main(args: argparse.Namespace) -> int:
     rec.write()
     secs = sum(t.get("seconds", 0.0) for t in result["tiles"])
     skipped = sum(bool(t.get("skipped")) for t in result["tiles"])
+    err = result.get("median_abs_height_error_m")
+    err_text = "n/a" if err is None else f"{err:.2f} m"
     print(f"o2g geometry: {len(result['tiles'])} tiles ({skipped} reused, {secs:.0f} s "
           f"optimising) -> {ws.geometry_mesh} ({result['faces']} faces, "
           f"watertight={result['watertight']}), DSM {result['dsm']}, median height error "
-          f"{result['median_abs_height_error_m']:.2f} m", file=sys.stderr)
+          f"{err_text}", file=sys.stderr)
     return 0

@@ -34,6 +34,8 @@ def test_eval_without_reconstruction_skips_and_says_so(ws: Workspace):
     assert "skipped" in res["images"]["refined"]
     text = ws.eval_report_md.read_text()
     assert "Skipped" in text and "LPIPS" in text
+    page = ws.eval_report_html.read_text()
+    assert page.startswith("<!DOCTYPE html>") and "<h1>Evaluation report</h1>" in page
 
 
 def test_gt_mesh_as_reconstruction(ws: Workspace):
@@ -74,4 +76,11 @@ def test_eval_stage_cli_exact_mesh(ws: Workspace):
     # Hidden faces of the GT mesh (ground under buildings) cost precision, not recall.
     assert g["f1_d_tau"]["recall"] > 0.99 and g["completeness_m"] < 0.5
     assert res["depth"]["mesh_mean_mae_m"] < 1e-2
+    rc = g["recall_by_class"]
+    assert rc["facade"]["n"] > 0 and rc["facade"]["recall"] > 0.99
+    assert rc["non_25d"]["n"] > 0 and rc["non_25d"]["recall"] > 0.99
+    assert (ws.eval_figures_dir / "points.png").is_file()
+    assert "non_25d" in ws.eval_report_md.read_text()
+    page = ws.eval_report_html.read_text()
+    assert "<table>" in page and "src='figures/dsm.png'" in page
     assert ws.manifest("eval").is_file()

@@ -295,6 +295,13 @@ def test_bad_shapes_raise() -> None:
         fc.extract(wp.zeros(125, dtype=float), beta=wp.zeros((64, 8), dtype=float))
 
 
+def test_nan_sdf_raises() -> None:
+    s = np.ones(125, np.float32)
+    s[7] = np.nan
+    with pytest.raises(InputError, match="NaN"):
+        FlexiCubes(4).extract(wp.array(s, dtype=float))
+
+
 def test_empty_field_gives_empty_mesh() -> None:
     m = FlexiCubes(4).extract(wp.array(np.ones(125, np.float32), dtype=float))
     assert m.num_vertices == 0 and m.num_triangles == 0
@@ -444,3 +451,61 @@ def test_explicit_tapes_in_two_threads_match_single_thread() -> None:
     for shift in (0, 5):
         assert np.abs(ref[shift]).max() > 0
         np.testing.assert_allclose(got[shift], ref[shift], rtol=1e-6, atol=1e-7)
+
+
+def test_zsdf_buildings_roofs_and_footprints() -> None:
+    """Z-SDF + FlexiCubes reproduce roof heights (to a fraction of a cube) and footprints."""
+    g, res = 64, 64
+    cube = 2.0 / res
+    hgt = np.full((g, g), -0.55, np.float32)
+    hgt[10:30, 12:40] = 0.31
+    hgt[38:56, 20:34] = -0.07
+    z = ZSDF(grid_res=g, k=80.0)
+    m = FlexiCubes(res).extract(z.evaluate_grid(wp.array(hgt, dtype=float), res,
+                                                close_boundary=True), training=False)
+    tm = _trimesh(m)
+    assert tm.is_watertight and tm.volume > 0
+    v = tm.vertices
+    cell = 2.0 / g
+    for (a0, a1, b0, b1), top in (((10, 30, 12, 40), 0.31), ((38, 56, 20, 34), -0.07)):
+        x0, x1 = -1 + a0 * cell, -1 + a1 * cell
+        y0, y1 = -1 + b0 * cell, -1 + b1 * cell
+        inner = ((v[:, 0] > x0 + 2 * cube) & (v[:, 0] < x1 - 2 * cube)
+                 & (v[:, 1] > y0 + 2 * cube) & (v[:, 1] < y1 - 2 * cube) & (v[:, 2] > -0.9))
+        assert inner.sum() > 20
+        assert np.abs(v[inner, 2] - top).max() < 0.25 * cube
+        # facade vertices (between ground and roof) lie within one cube of the footprint
+        mid = (v[:, 2] > -0.45) & (v[:, 2] < top - 0.1)
+        near = ((v[:, 0] > x0 - cube) & (v[:, 0] < x1 + cube)
+                & (v[:, 1] > y0 - cube) & (v[:, 1] < y1 + cube))
+        inside_fp = ((v[:, 0] > x0 + cube) & (v[:, 0] < x1 - cube)
+                     & (v[:, 1] > y0 + cube) & (v[:, 1] < y1 - cube))
+        sel = mid & near
+        assert sel.sum() > 20
+        assert not np.any(sel & inside_fp)
+    interior = np.abs(v[:, :2]).max(axis=1) < 1 - 2 * cube  # not the closing side walls
+    free = np.ones(len(v), bool)  # not the facades
+    for a0, a1, b0, b1 in ((10, 30, 12, 40), (38, 56, 20, 34)):
+        free &= ~((v[:, 0] > -1 + a0 * cell - 2 * cube) & (v[:, 0] < -1 + a1 * cell + 2 * cube)
+                  & (v[:, 1] > -1 + b0 * cell - 2 * cube) & (v[:, 1] < -1 + b1 * cell + 2 * cube))
+    ground = interior & free & (v[:, 2] > -0.7) & (v[:, 2] < -0.4)
+    assert ground.sum() > 100
+    assert np.abs(v[ground, 2] + 0.55).max() < 0.25 * cube
+
+
+def test_close_boundary_helper_closes_a_half_space() -> None:
+    from o2g_warp.geometry.flexicubes import close_boundary
+
+    res = 12
+    p = corner_coords(res)
+    sw = wp.array((p[:, 2] - 0.137).astype(np.float32), dtype=float)  # solid below z = 0.137
+    assert open_edge_count(sw.numpy(), res) > 0
+    close_boundary(sw, res)
+    assert open_edge_count(sw.numpy(), res) == 0
+    tm = _trimesh(FlexiCubes(res).extract(sw, training=False))
+    assert tm.is_watertight and tm.volume > 0
+    # the closed solid spans the grid less (part of) the outer cube on each closed side
+    h = 2.0 / res
+    assert np.all((tm.bounds[0] > -1) & (tm.bounds[0] < -1 + h))
+    assert np.all((tm.bounds[1][:2] < 1) & (tm.bounds[1][:2] > 1 - h))
+    assert tm.bounds[1][2] == pytest.approx(0.137, abs=1e-5)

@@ -81,3 +81,31 @@ def test_dsm_geotiff_has_crs_and_north_up_transform(tmp_path):
         assert src.transform.c == 500000.0 and src.transform.f == 3000008.0
         # Box top (z = 4) covers x 500000..500010, y 3000000..3000006; row 0 is north.
         assert np.allclose(a[4:, :20], 4.0) and np.isnan(a[:4]).all()
+
+
+def test_scene_with_crs_gets_a_geotiff_in_that_crs(tmp_path):
+    import rasterio
+
+    from o2g_warp.geometry.config import GeometryConfig
+    from o2g_warp.geometry.merge import MergedMesh
+    from o2g_warp.geometry.pipeline import _write_dsm
+
+    ws = Workspace(tmp_path / "ws")
+    frame = GeoFrame(lat_deg=30.3, lon_deg=-81.6, alt_m=0.0, epsg=32617,
+                     aoi=(-20.0, -20.0, 20.0, 20.0), z_range=(-2.0, 20.0))
+    box = trimesh.creation.box(extents=(40.0, 40.0, 10.0))
+    box.apply_translation((0.0, 0.0, 5.0))
+    m = MergedMesh(np.asarray(box.vertices), np.asarray(box.faces, np.int32),
+                   np.zeros(len(box.faces), np.int32), (2, 2, 2))
+    pts = np.c_[np.random.default_rng(0).uniform(-19, 19, (500, 2)), np.full(500, 10.0)]
+    info = _write_dsm(ws, frame, m, pts, GeometryConfig(dsm_gsd_m=1.0))
+    assert info["dsm"] == "geometry/dsm.tif"
+    assert info["median_abs_height_error_m"] == pytest.approx(0.0, abs=1e-3)
+    with rasterio.open(ws.geometry_dsm) as src:
+        assert src.crs.to_epsg() == 32617
+        a = src.read(1)
+        # Jacksonville lies in UTM 17N near easting 442 km; the top of the box is flat at 10 m
+        # (ellipsoidal height, the frame's origin at 0 m).
+        assert 400_000 < src.transform.c < 480_000
+        assert np.nanmedian(a) == pytest.approx(10.0, abs=0.05)
+        assert np.isfinite(a).mean() > 0.8

@@ -112,3 +112,16 @@ def test_rasterize_dsm_keeps_highest_point():
     assert dsm[0, 0] == 3.0 and dsm[9, 9] == 2.0  # row 0 = north
     assert np.isfinite(dsm).sum() == 2
     np.testing.assert_array_equal(ortho[0, 0], [200, 0, 0])
+
+
+def test_consistency_with_orbit_distance_cameras():
+    # Pinhole fits of satellite RPCs sit ~700 km away with focal lengths of millions of px.
+    cams = satellite_rig(2, 48, gsd=0.5, altitude=700_000.0, baseline=120_000.0)
+    maps = [plane_map(c) for c in cams]
+    n, mean = consistency(maps[0], maps[1:], 1.0, 1.0)
+    inner = np.zeros_like(n, bool)
+    inner[6:-6, 6:-6] = True
+    assert (n[inner] == 2).all()
+    X0 = maps[0].points()
+    z_true = PLANE[0] * X0[..., 0] + PLANE[1] * X0[..., 1] + PLANE[2]
+    assert np.abs(mean[inner][:, 2] - z_true[inner]).max() < 0.1

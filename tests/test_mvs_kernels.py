@@ -133,6 +133,27 @@ def test_accumulate_and_finalise():
     np.testing.assert_array_equal(count.numpy(), n)
 
 
+@pytest.mark.parametrize("k", [1, 2])
+def test_best_k_accumulation_matches_numpy(k):
+    rng = np.random.default_rng(8)
+    costs = rng.random((4, 3, 5, 6)) * 2
+    costs[costs > 1.8] = -1.0
+    best = wp.full((k, 3, 5, 6), 1.0e9, dtype=float, device=DEV)
+    count = wp.zeros((3, 5, 6), dtype=float, device=DEV)
+    for c in costs:
+        wp.launch(K.accumulate_best, dim=count.shape, inputs=[arr(c), 1.5, best, count],
+                  device=DEV)
+    out = wp.empty((3, 5, 6), dtype=float, device=DEV)
+    wp.launch(K.finalise_best, dim=out.shape, inputs=[best, count, 1.5, out], device=DEV)
+    vals = np.where(costs >= 0, np.minimum(costs, 1.5), np.inf)
+    srt = np.sort(vals, axis=0)[:k]
+    n = np.minimum((costs >= 0).sum(0), k)
+    s = np.where(np.isfinite(srt), srt, 0).sum(0)
+    want = np.where(n > 0, s / np.maximum(n, 1), 1.5)
+    np.testing.assert_allclose(out.numpy(), want, atol=1e-5)
+    np.testing.assert_array_equal(count.numpy(), (costs >= 0).sum(0))
+
+
 def sgm_ref(cost: np.ndarray, guide: np.ndarray, dirs, p1: float, p2: float,
             edge: float) -> np.ndarray:
     nd, h, w = cost.shape
@@ -217,12 +238,15 @@ def test_depth_consistency_matches_numpy():
     ds_bad[:, :12] += 6.0  # left half of the source disagrees
     for dsrc, expect_some_fail in ((ds, False), (ds_bad, True)):
         count = wp.zeros((20, 24), dtype=float, device=DEV)
-        xyz = wp.zeros((20, 24), dtype=wp.vec3, device=DEV)
+        xyz = wp.zeros((20, 24), dtype=wp.vec3d, device=DEV)
+
+        def cam_args(c):
+            return [wp.mat33d(*ray_matrix(c).ravel()), wp.vec3d(*c.center),
+                    wp.mat33d(*(c.K @ c.R).ravel()), wp.vec3d(*(c.K @ c.t))]
+
         wp.launch(K.depth_consistency, dim=(20, 24), inputs=[
-            arr(dr), wp.mat33(*ray_matrix(ref).ravel()), wp.vec3(*ref.center),
-            wp.mat33(*(ref.K @ ref.R).ravel()), wp.vec3(*(ref.K @ ref.t)), arr(dsrc),
-            wp.mat33(*ray_matrix(src).ravel()), wp.vec3(*src.center),
-            wp.mat33(*(src.K @ src.R).ravel()), wp.vec3(*(src.K @ src.t)), 1.0, 1.0, count,
+            wp.array(dr, dtype=wp.float64, device=DEV), *cam_args(ref),
+            wp.array(dsrc, dtype=wp.float64, device=DEV), *cam_args(src), 1.0, 1.0, count,
             xyz], device=DEV)
         # NumPy reference of the same round trip.
         uv, z = src.project(Xr)
@@ -235,7 +259,7 @@ def test_depth_consistency_matches_numpy():
         pix = np.stack(np.meshgrid(np.arange(24) + 0.5, np.arange(20) + 0.5), -1)
         ok = inside & (np.abs(dd - z) <= 1.0) & (np.linalg.norm(back - pix, axis=-1) <= 1.0)
         np.testing.assert_array_equal(count.numpy() > 0, ok)
-        np.testing.assert_allclose(xyz.numpy()[ok], Xs[ok], atol=1e-3)
+        np.testing.assert_allclose(xyz.numpy()[ok], Xs[ok], atol=1e-6)
         assert ok.mean() > (0.4 if expect_some_fail else 0.95)
         assert (~ok[inside]).any() == expect_some_fail
 

@@ -150,3 +150,53 @@ def test_untextured_scene_gives_an_error_not_an_empty_cloud(tmp_path, rig):
     with pytest.raises(InputError, match="fused cloud has 0 points"):
         run_mvs(w, MVSConfig(), progress=False)
     assert not w.mvs_points.exists()
+
+
+def test_heldout_reprojection_and_noise(tmp_path, rig):
+    from o2g_warp.mvs.evaluate import cloud_noise_m, heldout_reprojection
+
+    cams, imgs = rig
+    views = {c.name: ViewMeta(split="test" if i == 3 else "train") for i, c in enumerate(cams)}
+    w = make_workspace(tmp_path / "ws", cams, imgs, views=views)
+    res = run_mvs(w, MVSConfig(num_neighbours=2, sgm_paths=4, outlier_k=8), progress=False)
+    rep = heldout_reprojection(w)
+    v = rep["views"]["view_03.png"]
+    assert v["coverage"] > 0.5
+    assert v["grey_correlation"] > 0.8
+    assert v["grey_correlation"] > v["grey_correlation_flattened"] + 0.1
+    assert rep["noise_m"] == pytest.approx(cloud_noise_m(res.cloud.xyz))
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-10, 10, (5000, 2))
+    for sigma in (0.0, 0.2):
+        z = rng.normal(0, sigma, len(xy)) if sigma else np.zeros(len(xy))
+        noise = cloud_noise_m(np.c_[xy, z])
+        assert noise == pytest.approx(sigma, abs=0.05)
+
+
+def test_evaluate_synthetic_on_crafted_truth(ws):
+    from o2g_warp.atomic import save_npz
+    from o2g_warp.mvs.evaluate import evaluate_synthetic
+
+    cell, half = 0.5, 12.0
+    n = int(2 * half / cell)
+    xs = -half + (np.arange(n) + 0.5) * cell
+    ys = half - (np.arange(n) + 0.5) * cell
+    X, Y = np.meshgrid(xs, ys)
+    dsm = PLANE[0] * X + PLANE[1] * Y + PLANE[2]
+    save_npz(ws.gt_dsm, dsm=dsm.astype(np.float32), origin=np.array([-half, half]),
+             gsd=np.float64(cell), valid=np.ones((n, n), bool), water=np.zeros((n, n), bool))
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(-half, half, (4000, 2))
+    pts = np.c_[xy, PLANE[0] * xy[:, 0] + PLANE[1] * xy[:, 1] + PLANE[2]]
+    nrm = np.tile(np.array([-PLANE[0], -PLANE[1], 1.0]) / np.linalg.norm(
+        [-PLANE[0], -PLANE[1], 1.0]), (len(pts), 1)).astype(np.float32)
+    write_ply(ws.gt_points, PointCloud(pts, None, nrm))
+    dense = rng.uniform(-half, half, (40000, 2))
+    good = PointCloud(np.c_[dense, PLANE[0] * dense[:, 0] + PLANE[1] * dense[:, 1] + PLANE[2]])
+    m = evaluate_synthetic(ws, good, gsd_m=0.5)
+    assert m["median_abs_height_err_m"] < 0.1 and m["completeness_1m"] > 0.99
+    assert m["flat_filled"] > 0.9
+    bad = PointCloud(good.xyz + np.array([0.0, 0.0, 2.0]))
+    m = evaluate_synthetic(ws, bad, gsd_m=0.5)
+    assert m["median_abs_height_err_m"] > 1.8 and m["completeness_1m"] < 0.01
+    assert m["median_abs_height_err_gsd"] == pytest.approx(m["median_abs_height_err_m"] / 0.5)

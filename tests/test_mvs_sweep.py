@@ -29,10 +29,11 @@ def scene():
     return cams, imgs
 
 
-@pytest.mark.parametrize("sgm_paths", [0, 8])
-def test_tilted_plane_within_half_a_step(scene, sgm_paths):
+@pytest.mark.parametrize(("sgm_paths", "best_k"), [(0, 0), (8, 0), (4, 2)])
+def test_tilted_plane_within_half_a_step(scene, sgm_paths, best_k):
     cams, imgs = scene
-    cfg = MVSConfig(px_per_plane=1.0, sgm_paths=sgm_paths, ncc_radius=3, min_confidence=0.5)
+    cfg = MVSConfig(px_per_plane=1.0, sgm_paths=sgm_paths, ncc_radius=3, min_confidence=0.5,
+                    best_k=best_k)
     planes = auto_planes(cams[0], cams[1:], (-6.0, 18.0), cfg)
     assert planes.n >= 8 and planes.z0 == -8.0
     dm = PlaneSweep(cams[0], to_gray(imgs[0]), cfg).run(

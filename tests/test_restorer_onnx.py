@@ -32,7 +32,8 @@ def onnx_legacy(model: torch.nn.Module, tmp_path_factory: pytest.TempPathFactory
     return _export(model, tmp_path_factory.mktemp("leg") / "r.onnx", exporter="legacy", align=8)
 
 
-@pytest.mark.parametrize("which", ["onnx_dynamo", "onnx_legacy"])
+@pytest.mark.parametrize("which", [pytest.param("onnx_dynamo", marks=pytest.mark.slow),
+                                   "onnx_legacy"])
 @pytest.mark.parametrize("shape", [(1, 40, 56), (3, 33, 71), (2, 96, 64)])
 def test_torch_vs_onnxruntime(which: str, shape: tuple[int, int, int], model: torch.nn.Module,
                               request: pytest.FixtureRequest) -> None:
@@ -48,30 +49,33 @@ def test_torch_vs_onnxruntime(which: str, shape: tuple[int, int, int], model: to
     assert np.abs(ref - x).mean() > 1e-3
 
 
-def test_metadata_and_dynamic_axes(onnx_dynamo: Path) -> None:
-    meta = read_metadata(onnx_dynamo)
+@pytest.mark.parametrize("which", [pytest.param("onnx_dynamo", marks=pytest.mark.slow),
+                                   "onnx_legacy"])
+def test_metadata_and_dynamic_axes(which: str, request: pytest.FixtureRequest) -> None:
+    onnx_path: Path = request.getfixturevalue(which)
+    meta = read_metadata(onnx_path)
     assert meta["o2g.align"] == "8" and "NCHW" in meta["o2g.contract"]
-    proto = onnx.load(str(onnx_dynamo))
+    proto = onnx.load(str(onnx_path))
     dims = proto.graph.input[0].type.tensor_type.shape.dim
     assert dims[1].dim_value == 3
     assert all(d.dim_param for d in (dims[0], dims[2], dims[3]))
-    assert onnx_dynamo.stat().st_size < 5e6
-    assert not list(onnx_dynamo.parent.glob("*.data")), "weights must be inside the one file"
+    assert onnx_path.stat().st_size < 5e6
+    assert not list(onnx_path.parent.glob("*.data")), "weights must be inside the one file"
 
 
-def test_same_input_twice_identical(onnx_dynamo: Path) -> None:
+def test_same_input_twice_identical(onnx_legacy: Path) -> None:
     x = smooth_image(5, 70, 90)
-    r = Restorer(onnx_dynamo, tile=0, threads=2)
+    r = Restorer(onnx_legacy, tile=0, threads=2)
     a, b = r.restore(x), r.restore(x.copy())
     assert np.array_equal(a, b)
     # A fresh session gives the same bytes too.
-    assert np.array_equal(a, Restorer(onnx_dynamo, tile=0, threads=2).restore(x))
+    assert np.array_equal(a, Restorer(onnx_legacy, tile=0, threads=2).restore(x))
 
 
-def test_batching_matches_single(onnx_dynamo: Path) -> None:
+def test_batching_matches_single(onnx_legacy: Path) -> None:
     x = np.stack([smooth_image(20 + i, 48, 64) for i in range(5)])
-    batched = Restorer(onnx_dynamo, tile=0, batch=3).restore(x)
-    single = np.stack([Restorer(onnx_dynamo, tile=0, batch=1).restore(im) for im in x])
+    batched = Restorer(onnx_legacy, tile=0, batch=3).restore(x)
+    single = np.stack([Restorer(onnx_legacy, tile=0, batch=1).restore(im) for im in x])
     assert np.abs(batched - single).max() < 1e-5
 
 
@@ -88,10 +92,10 @@ def test_tile_grid_covers_and_aligns() -> None:
     assert np.all(blend_weights(64, 32, first=True, last=True) == 1.0)
 
 
-def test_tiled_matches_untiled_without_seams(onnx_dynamo: Path) -> None:
+def test_tiled_matches_untiled_without_seams(onnx_legacy: Path) -> None:
     x = smooth_image(7, 260, 300)
-    full = Restorer(onnx_dynamo, tile=0).restore(x)
-    tiled = Restorer(onnx_dynamo, tile=96, overlap=32, batch=4).restore(x)
+    full = Restorer(onnx_legacy, tile=0).restore(x)
+    tiled = Restorer(onnx_legacy, tile=96, overlap=32, batch=4).restore(x)
     assert tiled.shape == x.shape
     inner = (slice(16, -16), slice(16, -16))
     diff = np.abs(tiled - full)[inner]
@@ -110,6 +114,8 @@ def test_tiled_matches_untiled_without_seams(onnx_dynamo: Path) -> None:
 def test_shipped_model_loads_and_runs() -> None:
     assert DEFAULT_MODEL.is_file(), f"shipped model missing at {DEFAULT_MODEL}"
     assert DEFAULT_MODEL.stat().st_size < 8e6
+    meta = read_metadata(DEFAULT_MODEL)
+    assert "NCHW" in meta["o2g.contract"] and int(meta["o2g.align"]) >= 1
     r = Restorer()
     x = smooth_image(1, 100, 140)
     y = r.restore(x)
@@ -172,6 +178,21 @@ def test_wrong_contract_is_clear(tmp_path: Path, case: str, match: str) -> None:
     with pytest.raises(InputError, match=match) as e:
         Restorer(path)
     assert str(path) in str(e.value)
+
+
+def test_fixed_batch_one_model_runs_batched_views(tmp_path: Path) -> None:
+    shape = [1, 3, "H", "W"]
+    path = _graph_model(tmp_path / "one.onnx", [_vi("x", TensorProto.FLOAT, shape)],
+                        [_vi("y", TensorProto.FLOAT, shape)],
+                        [helper.make_node("Identity", ["x"], ["y"])])
+    x = np.stack([smooth_image(k, 20, 30) for k in range(3)])
+    r = Restorer(path, tile=0, batch=4)
+    assert r.batch == 1 and np.array_equal(r.restore(x), x)
+    fixed3 = _graph_model(tmp_path / "three.onnx", [_vi("x", TensorProto.FLOAT, [3, 3, "H", "W"])],
+                          [_vi("y", TensorProto.FLOAT, [3, 3, "H", "W"])],
+                          [helper.make_node("Identity", ["x"], ["y"])])
+    with pytest.raises(InputError, match="fixed batch size 3"):
+        Restorer(fixed3)
 
 
 def test_shape_changing_model_is_caught_at_run(tmp_path: Path) -> None:

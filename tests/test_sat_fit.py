@@ -77,7 +77,7 @@ def test_fit_of_an_affine_rpc_is_nearly_exact() -> None:
 def jax_fits():  # type: ignore[no-untyped-def]
     sats = [read_satnerf_json(p, JAX / "images") for p in sorted((JAX / "rpc_ba").glob("*.json"))]
     frame = scene_frame(sats)
-    fits = [fit_pinhole(s, frame) for s in sats]
+    fits = [fit_pinhole(s, frame, 15, 7) for s in sats]
     return sats, frame, fits
 
 

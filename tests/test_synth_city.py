@@ -168,3 +168,8 @@ def test_synth_stage_writes_manifest_and_skips_when_unchanged(tmp_path, capsys):
     assert "up to date" in capsys.readouterr().err
     assert ws.manifest("synth").read_text() == m1
     assert cli_main(["synth", "--preset", "nope", "--out", str(out), "-q"]) == 2
+    # A different config re-runs and leaves no files of the earlier run behind.
+    assert cli_main([*args[:-4], "--set", "sat_headings=['south']", "--set",
+                     "sat_grid_half_m=[0.0, 0.0]", "--set", "test_altitudes_m=[]"]) == 0
+    assert sorted(p.name for p in ws.images_dir.iterdir()) == ["sat_000.png"]
+    assert len(list(ws.gt_depth_dir.iterdir())) == 1

@@ -143,3 +143,41 @@ def test_degradation_is_seeded_and_bounded():
     b = d.apply(img, np.random.default_rng(5))
     assert np.array_equal(a, b) and a.min() >= 0 and a.max() <= 1
     assert a.std() < img.std()
+
+
+def test_cast_rays_matches_slab_reference():
+    _, box = _box_city()
+    rc = RayCaster(box.vertices, box.faces)
+    rng = np.random.default_rng(3)
+    origins = rng.uniform(-20, 20, size=(400, 3)) + np.array([0.0, 0.0, 5.0])
+    targets = rng.uniform(LO, HI, size=(400, 3))
+    dirs = targets - origins
+    dirs[::4] = rng.normal(size=(100, 3))  # some rays miss
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    outside = np.any((origins < LO) | (origins > HI), axis=1)
+    origins, dirs = origins[outside], dirs[outside]
+    t, face, nrm = rc.cast(origins, dirs)
+    ref_t, ref_n = _slab(origins, dirs)
+    hit = np.isfinite(ref_t)
+    assert hit.sum() > 50 and (~hit).sum() > 5
+    # Rays grazing an edge may go either way; everything else must agree exactly.
+    clear = np.ones(len(t), bool)
+    p = origins + dirs * np.where(hit, ref_t, 0)[:, None]
+    on_edge = (np.sum(np.isclose(p, LO, atol=1e-3) | np.isclose(p, HI, atol=1e-3), 1) >= 2)
+    clear &= ~on_edge
+    assert np.array_equal(np.isfinite(t)[clear], hit[clear])
+    both = clear & hit
+    np.testing.assert_allclose(t[both], ref_t[both], rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(np.abs(nrm[both]), np.abs(ref_n[both]), atol=1e-5)
+    assert np.all(face[~np.isfinite(t)] == -1)
+
+
+def test_reduced_lod_has_smoother_textures():
+    cam = PinholeCamera.look_at((5, -45, 40), (0, 0, 8), (0, 0, 1), 50.0, 96, 72)
+    imgs = {}
+    for lod in ("full", "reduced"):
+        imgs[lod] = Renderer(generate_city(2, 80.0, lod), shadows=False).render(cam).rgb
+    def detail(img):
+        g = img.mean(-1)
+        return np.abs(np.diff(g, axis=0)).mean() + np.abs(np.diff(g, axis=1)).mean()
+    assert detail(imgs["reduced"]) < 0.9 * detail(imgs["full"])

@@ -65,7 +65,7 @@ def rasterize_dsm(vertices: np.ndarray, faces: np.ndarray, gsd: float,
 def write_npz(path: str | os.PathLike[str], dsm: DSM) -> None:
     """Write the ENU ``.npz`` (keys dsm, origin, gsd, valid)."""
     save_npz(path, dsm=dsm.dsm, origin=np.asarray(dsm.origin, np.float64),
-             gsd=np.float64(dsm.gsd), valid=np.isfinite(dsm.dsm))
+             gsd=np.asarray(dsm.gsd, np.float64), valid=np.isfinite(dsm.dsm))
 
 
 def write_geotiff(path: str | os.PathLike[str], dsm: DSM, epsg: int) -> None:

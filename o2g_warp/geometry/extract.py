@@ -118,8 +118,11 @@ class FlexiCubesExtractor:
         qc = m.extra.get("quad_cubes")
         cubes = None
         if qc is not None:
-            ids = np.unique(qc.numpy().reshape(-1)).astype(np.int32)
-            cubes = wp.array(ids[ids >= 0], dtype=wp.int32, device=warp_util.device())
+            q = qc.numpy().reshape(-1)
+            mark = np.zeros(self.res**3, bool)
+            mark[q[q >= 0]] = True
+            cubes = wp.array(np.flatnonzero(mark).astype(np.int32), dtype=wp.int32,
+                             device=warp_util.device())
         return ExtractedMesh(m.vertices, m.triangles, m.reg, cubes)
 
 

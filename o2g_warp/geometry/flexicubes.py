@@ -4,25 +4,36 @@ Our own implementation of FlexiCubes (Shen et al. 2023) for a ``res^3`` grid ove
 (grid convention of ``o2g_warp.geometry.zsdf``; cube and edge numbering of
 ``o2g_warp.geometry.fc_tables``):
 
-1. Topology, without gradient: each cube's inside mask (``s < 0``), its dual vertices (one
-   per patch, from the generated tables), and one quad per interior grid edge with a sign
-   change, joining the dual vertices of the edge's four cubes, oriented counter-clockwise
-   seen from the +s (air) side, so triangle normals point outward.
-2. Positions, differentiable (recorded on the active ``wp.Tape``): the crossing point of
-   edge (a, b) is ``u_e = (x_a alpha_b s_b - x_b alpha_a s_a) / (alpha_b s_b - alpha_a s_a)``
-   (the alphas of the cube's corners), the dual vertex is ``sum beta_e u_e / sum beta_e``
-   over its patch's edges. ``training=True`` splits every quad into four triangles around
-   the gamma-weighted blend of its diagonal midpoints (differentiable in gamma);
+1. Topology, without gradient: the inside bits (``s < 0``) of every corner column packed in
+   32-bit words, so cube columns skip whole words without a sign change; each active cube's
+   configuration and dual vertices (one per patch, from the generated tables); one quad per
+   interior grid edge with a sign change, joining the dual vertices of the edge's four cubes,
+   oriented counter-clockwise seen from the +s (air) side, so triangle normals point out.
+2. Positions, differentiable (recorded on the tape), one thread per (cube, crossing edge)
+   pair: the crossing point of edge (a, b) is
+   ``u_e = (x_a alpha_b s_b - x_b alpha_a s_a) / (alpha_b s_b - alpha_a s_a)`` (the alphas
+   of that cube's corners), the dual vertex is ``sum beta_e u_e / sum beta_e`` over its
+   patch's edges. ``training=True`` splits every quad into four triangles around the
+   gamma-weighted blend of its diagonal midpoints (differentiable in gamma);
    ``training=False`` cuts each quad into two along the diagonal with the larger product of
-   the gammas of its cubes (FlexiCubes' rule).
+   the gammas of its cubes (FlexiCubes' rule). Raw weights are mapped as in FlexiCubes
+   (``beta, alpha = 1 + 0.99 tanh(raw)``, ``gamma = 0.005 + 0.99 sigmoid(raw)``); raw 0 (or
+   ``None``) is the neutral weight, i.e. plain dual marching cubes.
 3. ``reg`` is FlexiCubes' L_dev: the mean, over all (dual vertex, crossing edge) pairs, of
-   ``|d_e - mean_patch(d)|`` with ``d_e = |u_e - v|``.
+   ``|d_e - mean_patch(d)|`` with ``d_e = |u_e - v|``. (FlexiCubes' optional penalties on the
+   raw weights and on SDF sign flips are left to the caller.)
 
 Boundary: only grid edges with four cubes inside the grid produce quads, so the mesh is closed
 exactly when no grid edge on the outer faces of the grid has a sign change (``open_edges``
 counts those). For a field that is solid up to the grid border (a height field) make the
 outer corner layer positive first (``ZSDF.evaluate_grid(..., close_boundary=True)``, or
-:func:`close_boundary`).
+:func:`close_boundary`). Every dual edge then has exactly two faces (``trimesh``
+``is_watertight``); see ``fc_tables`` for the one configuration family where a dual vertex
+can be non-manifold.
+
+Threads: Warp has one active tape per process, so tiles optimised in two threads pass their
+own ``tape=`` to :meth:`FlexiCubes.extract` and ``ZSDF.evaluate_grid`` instead of entering
+``with tape:``.
 """
 
 from __future__ import annotations
@@ -158,6 +169,9 @@ class FlexiCubes:
             raise InputError(None, f"alpha must have shape ({n}, 8), got {alpha.shape}")
         if gamma is not None and tuple(gamma.shape) != (n,):
             raise InputError(None, f"gamma must have shape ({n},), got {gamma.shape}")
+        bad = int(np.count_nonzero(~np.isfinite(sdf.numpy())))
+        if bad:
+            raise InputError(None, f"sdf has {bad} NaN or infinite values")
 
     def extract(self, sdf: wp.array, beta: wp.array | None = None,
                 alpha: wp.array | None = None, gamma: wp.array | None = None,

@@ -154,7 +154,7 @@ def extract_closed(field: np.ndarray, x: np.ndarray, y: np.ndarray,
     d = [a[1] - a[0] for a in (x, y, z)]
     lo = (float(x[0] - d[0]), float(y[0] - d[1]), float(z[0] - d[2]))
     hi = (float(x[-1] + d[0]), float(y[-1] + d[1]), float(z[-1] + d[2]))
-    fw = wp.array(pad, dtype=float, device=warp_util.device())
+    fw = wp.array3d(pad, dtype=float, device=warp_util.device())
     verts, tris = IsoSurfaceMarchingCubes.extract(fw, 0.0, lower=lo, upper=hi)
     v = verts.numpy().astype(np.float64)
     f = tris.numpy().reshape(-1, 3).astype(np.int32)

@@ -211,6 +211,8 @@ def run_baselines(ws: Workspace, cfg: GeometryConfig, progress: bool = True) -> 
     from o2g_warp.geometry.baselines import compare
 
     xyz, frame = load_inputs(ws)
-    mesh = trimesh.load(ws.geometry_mesh, process=False)
+    mesh = trimesh.load(ws.geometry_mesh, process=False, force="mesh")
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise InputError(ws.geometry_mesh, "not a triangle mesh (run o2g geometry first)")
     ours = (np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
     return compare(ws, cfg, ours, xyz, frame, progress=progress)

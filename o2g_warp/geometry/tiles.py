@@ -180,7 +180,6 @@ def run_tile(tile_dir: str | os.PathLike[str], progress: bool = False) -> dict:
 
 
 def _worker(tile_dir: str) -> dict:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     return run_tile(tile_dir)
 
 

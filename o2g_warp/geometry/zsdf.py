@@ -49,7 +49,7 @@ from o2g_warp import warp_util
 from o2g_warp.errors import InputError
 from o2g_warp.kernels import zsdf as kz
 
-SATURATION = 9.0
+SATURATION = float(kz.SATURATION)
 """``k * band`` of the default narrow band: tanh(9) equals 1 to float32 precision."""
 
 
@@ -176,7 +176,7 @@ class ZSDF:
         if grad and tape is not None:
             def backward() -> None:
                 wp.launch(kz.zsdf_grid_backward, dim=r1 * r1,
-                          inputs=[*args, bands, sdf.grad], outputs=[heights.grad],
+                          inputs=[*args, b, bands, sdf.grad], outputs=[heights.grad],
                           device=self.device, record_tape=False)
 
             tape.record_func(backward, [heights, sdf])

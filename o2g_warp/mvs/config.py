@@ -24,8 +24,11 @@ class MVSConfig:
         max_planes: Upper bound of the automatic plane count.
         z_margin_m: Added below and above the scene's ``z_range`` (metres).
         ncc_radius: NCC window half size (window = 2 r + 1 pixels).
+        prefilter_sigma_px: Gaussian blur of the grey images before matching (pixels; 0 =
+            off). Suppresses aliased detail that differs between views.
         min_std: Windows with an intensity standard deviation below this are untextured.
         cost_trunc: Per-neighbour cost ``1 - NCC`` is truncated at this value (occlusions).
+        best_k: Average only the k lowest neighbour costs per hypothesis (0 = all).
         sgm_paths: Semi-global aggregation paths: 0 (off), 4 or 8.
         sgm_p1: Penalty of a one-plane height change between neighbouring pixels.
         sgm_p2: Penalty of a larger height change (lowered across intensity edges).
@@ -59,8 +62,10 @@ class MVSConfig:
     max_planes: int = 192
     z_margin_m: float = 2.0
     ncc_radius: int = 3
+    prefilter_sigma_px: float = 0.0
     min_std: float = 0.005
     cost_trunc: float = 1.0
+    best_k: int = 0
     sgm_paths: int = 8
     sgm_p1: float = 0.03
     sgm_p2: float = 0.3
@@ -90,6 +95,8 @@ class MVSConfig:
             raise ValueError("ncc_radius must be >= 1")
         if self.num_planes < 0 or self.num_planes == 1:
             raise ValueError("num_planes must be 0 (automatic) or >= 2")
+        if self.best_k < 0:
+            raise ValueError("best_k must be >= 0")
         if self.threads < 1:
             raise ValueError("threads must be >= 1")
         if not self.min_angle_deg < self.max_angle_deg:

@@ -81,3 +81,78 @@ def evaluate_synthetic(ws: Workspace, cloud: PointCloud | None = None, gsd_m: fl
     out[f"accuracy_{tau_m:g}m"] = float(np.mean(dp <= tau_m))
     out["points"] = len(pc)
     return out
+
+
+def cloud_noise_m(xyz: np.ndarray, k: int = 16, sample: int = 20000, seed: int = 0) -> float:
+    """Median RMS distance of points to the PCA plane of their k nearest neighbours (metres).
+
+    On roofs and ground (planes) this measures the cloud's noise.
+    """
+    if len(xyz) <= k:
+        return float("nan")
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(xyz), size=min(sample, len(xyz)), replace=False)
+    _, idx = cKDTree(xyz).query(xyz[pick], k=k, workers=2)
+    nb = xyz[idx] - xyz[idx].mean(axis=1, keepdims=True)
+    ev = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", nb, nb) / k)
+    return float(np.median(np.sqrt(np.maximum(ev[:, 0], 0.0))))
+
+
+def heldout_reprojection(ws: Workspace, cloud: PointCloud | None = None) -> dict[str, Any]:
+    """Judge a cloud with the held-out views (``views.json`` split "test").
+
+    Each test camera sees the cloud splatted with a z-buffer (nearest point per pixel).
+    Reported per view: ``coverage`` (fraction of pixels holding a point) and the Pearson
+    correlation of grey values between splat and image over covered pixels (1 = the cloud
+    sits where the test image says; misplaced points decorrelate), next to the same figure
+    for the cloud flattened to its median height (what correct heights add). Plus
+    ``noise_m``.
+
+    Args:
+        ws: Workspace with a COLMAP model, images and views.json.
+        cloud: Cloud to judge (default ``ws.mvs_points``); needs colours.
+
+    Returns:
+        Metrics, with per-view details under ``views``.
+    """
+    from o2g_warp.colmap_io import read_model
+    from o2g_warp.images import read_image
+    from o2g_warp.views import load_views
+
+    pc = cloud if cloud is not None else read_points(ws.mvs_points)
+    if pc.rgb is None:
+        raise InputError(ws.mvs_points, "cloud has no colours")
+    meta = load_views(ws.views_json)
+    cams, _, _ = read_model(ws.sparse_dir)
+    tests = [c for c in cams if meta.get(c.name) is not None and meta[c.name].split == "test"]
+    grey = pc.rgb.astype(np.float64) @ np.array([0.299, 0.587, 0.114]) / 255.0
+    views: dict[str, dict[str, float]] = {}
+    flat_xyz = pc.xyz.copy()
+    flat_xyz[:, 2] = np.median(pc.xyz[:, 2])
+
+    def splat_corr(cam: Any, g: np.ndarray, xyz: np.ndarray) -> tuple[float, float]:
+        uv, z = cam.project(xyz)
+        ok = ((z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0)
+              & (uv[:, 1] < cam.height))
+        flat = (uv[ok, 1].astype(np.int64) * cam.width + uv[ok, 0].astype(np.int64))
+        order = np.argsort(-z[ok])  # far first, so the nearest point is written last
+        splat = np.full(cam.width * cam.height, np.nan)
+        splat[flat[order]] = grey[ok][order]
+        cov = np.isfinite(splat)
+        a, b = splat[cov], g.ravel()[cov]
+        corr = float(np.corrcoef(a, b)[0, 1]) if cov.sum() > 10 else float("nan")
+        return float(cov.mean()), corr
+
+    for cam in tests:
+        img = read_image(ws.images_dir / cam.name)
+        g = img @ np.array([0.299, 0.587, 0.114], np.float32)
+        cov, corr = splat_corr(cam, g, pc.xyz)
+        _, corr_flat = splat_corr(cam, g, flat_xyz)
+        views[cam.name] = {"coverage": cov, "grey_correlation": corr,
+                           "grey_correlation_flattened": corr_flat}
+    out: dict[str, Any] = {"points": len(pc), "noise_m": cloud_noise_m(pc.xyz), "views": views}
+    if views:
+        out["mean_coverage"] = float(np.mean([v["coverage"] for v in views.values()]))
+        for key in ("grey_correlation", "grey_correlation_flattened"):
+            out[f"mean_{key}"] = float(np.nanmean([v[key] for v in views.values()]))
+    return out

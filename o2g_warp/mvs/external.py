@@ -167,7 +167,7 @@ def load_depths(folder: str | os.PathLike[str], cameras: Sequence[PinholeCamera]
         if not valid.any():
             raise InputError(path, "depth map holds no valid (positive, finite) depth")
         dm = DepthMap(name=cam.name, camera=sc,
-                      depth=np.where(valid, depth, 0.0).astype(np.float32),
+                      depth=np.where(valid, depth, 0.0),
                       height=np.full((h, w), np.nan, np.float32),
                       confidence=(conf if conf is not None and conf.shape == (h, w)
                                   else valid.astype(np.float32)),

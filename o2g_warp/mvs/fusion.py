@@ -17,6 +17,7 @@ import warp as wp
 from scipy.spatial import cKDTree
 
 from o2g_warp import warp_util
+from o2g_warp.cameras import PinholeCamera
 from o2g_warp.kernels import stereo as K
 from o2g_warp.mvs.planesweep import DepthMap, ray_matrix
 from o2g_warp.pointcloud import PointCloud
@@ -41,24 +42,24 @@ def consistency(ref: DepthMap, others: Sequence[DepthMap], max_reproj_px: float,
     dev = warp_util.device()
     h, w = ref.depth.shape
     count = wp.zeros((h, w), dtype=float, device=dev)
-    xyz_sum = wp.zeros((h, w), dtype=wp.vec3, device=dev)
-    rc = ref.camera
-    ref_args = [wp.mat33(*ray_matrix(rc).ravel()), wp.vec3(*rc.center),
-                wp.mat33(*(rc.K @ rc.R).ravel()), wp.vec3(*(rc.K @ rc.t))]
-    ref_depth = wp.array(np.ascontiguousarray(ref.depth, np.float32), dtype=float, device=dev)
+    xyz_sum = wp.zeros((h, w), dtype=wp.vec3d, device=dev)
+
+    def cam_args(c: PinholeCamera) -> list[object]:
+        return [wp.mat33d(*ray_matrix(c).ravel()), wp.vec3d(*c.center),
+                wp.mat33d(*(c.K @ c.R).ravel()), wp.vec3d(*(c.K @ c.t))]
+
+    def depth_arr(dm: DepthMap) -> wp.array:
+        return wp.array(np.ascontiguousarray(dm.depth, np.float64), dtype=wp.float64, device=dev)
+
+    ref_depth = depth_arr(ref)
     for o in others:
-        oc = o.camera
         wp.launch(K.depth_consistency, dim=(h, w),
-                  inputs=[ref_depth, *ref_args,
-                          wp.array(np.ascontiguousarray(o.depth, np.float32), dtype=float,
-                                   device=dev),
-                          wp.mat33(*ray_matrix(oc).ravel()), wp.vec3(*oc.center),
-                          wp.mat33(*(oc.K @ oc.R).ravel()), wp.vec3(*(oc.K @ oc.t)),
+                  inputs=[ref_depth, *cam_args(ref.camera), depth_arr(o), *cam_args(o.camera),
                           float(max_reproj_px), float(max_depth_m), count, xyz_sum],
                   device=dev)
     n = count.numpy()
     own = ref.points()
-    mean = (own + xyz_sum.numpy().astype(np.float64)) / (1.0 + n)[..., None]
+    mean = (own + xyz_sum.numpy()) / (1.0 + n)[..., None]
     return n.astype(np.int32), mean
 
 

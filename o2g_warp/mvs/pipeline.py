@@ -86,7 +86,7 @@ def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfi
 
     warp_util.init()
     wp.load_module(stereo_kernels, device=warp_util.device())
-    grays = [to_gray(im) for im in scene.images]
+    grays = [to_gray(im, cfg.prefilter_sigma_px) for im in scene.images]
     refs = [i for i in range(len(scene.cameras)) if neighbours[i]]
     planes_info: dict[str, Any] = {}
 

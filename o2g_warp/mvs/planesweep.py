@@ -47,7 +47,8 @@ class DepthMap:
     Attributes:
         name: Image name of the reference view.
         camera: The camera the arrays belong to (scaled to the matched resolution).
-        depth: (H, W) float32 camera z (metres); 0 where invalid.
+        depth: (H, W) float64 camera z (metres); 0 where invalid (float64: satellite
+            pinholes sit hundreds of km away).
         height: (H, W) float32 world height of the point (metres); NaN where invalid.
         confidence: (H, W) float32 NCC at the chosen height, in [-1, 1].
         views: (H, W) float32 number of neighbours that observed the chosen height.
@@ -68,10 +69,20 @@ class DepthMap:
         return self.camera.unproject(uv, d)
 
 
-def to_gray(rgb: np.ndarray) -> np.ndarray:
-    """(H, W, 3) float RGB -> (H, W) float32 luma (Rec. 601 weights)."""
+def to_gray(rgb: np.ndarray, sigma_px: float = 0.0) -> np.ndarray:
+    """(H, W, 3) float RGB -> (H, W) float32 luma (Rec. 601 weights), optionally blurred.
+
+    Args:
+        rgb: The image.
+        sigma_px: Gaussian blur sigma in pixels (0 = none).
+    """
     rgb = np.asarray(rgb, np.float32)
-    return np.ascontiguousarray(rgb @ np.array([0.299, 0.587, 0.114], np.float32))
+    gray = rgb @ np.array([0.299, 0.587, 0.114], np.float32)
+    if sigma_px > 0:
+        from scipy.ndimage import gaussian_filter
+
+        gray = gaussian_filter(gray, sigma_px, mode="nearest")
+    return np.ascontiguousarray(gray, np.float32)
 
 
 def box_stats(img: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
@@ -205,7 +216,8 @@ class PlaneSweep:
 
     def cost_volume(self, sources: Sequence[tuple[PinholeCamera, np.ndarray]],
                     planes: Planes) -> tuple[wp.array, wp.array]:
-        """Mean truncated NCC cost over neighbours.
+        """Truncated NCC cost over neighbours: the mean, or the mean of the ``cfg.best_k``
+        lowest per hypothesis (views occluded or shadowed there drop out).
 
         Args:
             sources: (camera, (Hs, Ws) float32 gray image) per neighbour.
@@ -220,8 +232,12 @@ class PlaneSweep:
         dev = self.device
         warped = wp.empty(shape, dtype=float, device=dev)
         cost = wp.empty(shape, dtype=float, device=dev)
-        total = wp.zeros(shape, dtype=float, device=dev)
         count = wp.zeros(shape, dtype=float, device=dev)
+        k_best = cfg.best_k if 0 < cfg.best_k < len(sources) else 0
+        if k_best:
+            best = wp.full((k_best, *shape), 1.0e9, dtype=float, device=dev)
+        else:
+            total = wp.zeros(shape, dtype=float, device=dev)
         for cam, img in sources:
             Hs = plane_homographies(self.camera, cam, planes.heights).astype(np.float32)
             src = wp.array(np.ascontiguousarray(img, np.float32), dtype=float, device=dev)
@@ -230,10 +246,18 @@ class PlaneSweep:
             wp.launch(K.ncc_cost, dim=shape, inputs=[self.ref, self.ref_mean, self.ref_std,
                                                      warped, cfg.ncc_radius, cfg.min_std,
                                                      cost], device=dev)
-            wp.launch(K.accumulate_cost, dim=shape, inputs=[cost, cfg.cost_trunc, total, count],
+            if k_best:
+                wp.launch(K.accumulate_best, dim=shape,
+                          inputs=[cost, cfg.cost_trunc, best, count], device=dev)
+            else:
+                wp.launch(K.accumulate_cost, dim=shape,
+                          inputs=[cost, cfg.cost_trunc, total, count], device=dev)
+        if k_best:
+            wp.launch(K.finalise_best, dim=shape, inputs=[best, count, cfg.cost_trunc, cost],
                       device=dev)
-        wp.launch(K.finalise_cost, dim=shape, inputs=[total, count, cfg.cost_trunc, cost],
-                  device=dev)
+        else:
+            wp.launch(K.finalise_cost, dim=shape, inputs=[total, count, cfg.cost_trunc, cost],
+                      device=dev)
         return cost, count
 
     def aggregate(self, cost: wp.array) -> wp.array:
@@ -289,7 +313,7 @@ class PlaneSweep:
         depth = self.depth_from_height(np.where(valid, height, np.nan))
         valid &= np.isfinite(depth) & (depth > 0)
         return DepthMap(name=name, camera=self.camera,
-                        depth=np.where(valid, depth, 0.0).astype(np.float32),
+                        depth=np.where(valid, depth, 0.0),
                         height=np.where(valid, height, np.nan).astype(np.float32),
                         confidence=conf, views=views.astype(np.float32))
 

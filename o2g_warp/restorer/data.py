@@ -104,7 +104,8 @@ def oblique_cameras(cfg: RestorerConfig, city_seed: int) -> list[PinholeCamera]:
         horiz = np.array([math.cos(heading), math.sin(heading), 0.0])
         direction = horiz * math.cos(pitch) - np.array([0.0, 0.0, math.sin(pitch)])
         eye = target - direction * (alt / math.sin(pitch))
-        cams.append(PinholeCamera.look_at(eye, target, (0.0, 0.0, 1.0), cfg.fov_deg,
+        cams.append(PinholeCamera.look_at(eye.tolist(), target.tolist(), (0.0, 0.0, 1.0),
+                                          cfg.fov_deg,
                                           cfg.width, cfg.height, f"c{city_seed}_{k:03d}"))
     return cams
 

@@ -165,6 +165,12 @@ class Restorer:
                                                       f"has fixed size {shape}; height and width "
                                                       "must be dynamic")
         self.input_name = inputs[0].name
+        n0 = inputs[0].shape[0]
+        if isinstance(n0, int):  # a model exported for one view at a time still works
+            if n0 != 1:
+                raise InputError(self.model_path, f"restorer contract: fixed batch size {n0}; "
+                                                  "the batch axis must be dynamic or 1")
+            self.batch = 1
 
     # Evaluation ----------------------------------------------------------------------------
     def run_nchw(self, x: np.ndarray) -> np.ndarray:

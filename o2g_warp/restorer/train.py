@@ -449,6 +449,11 @@ torch vs onnxruntime max abs difference on these views: {m['torch_vs_onnx_max_ab
 onnxruntime speed (2 threads, whole image): {m['onnx_s_per_megapixel_2threads']:.2f} s per
 megapixel. Produced by `o2g train-restorer` on {m['finished']}.
 
+## Reproduce
+`o2g train-restorer -w RUN --preset PRESET [--config FILE] [--set key=value]` with the
+resolved settings in the run's `restorer/manifest.json`; the shipped model's settings are in
+`o2g_warp/models/restorer_train.toml`.
+
 ## Limits
 A small model trained for minutes on synthetic renders: it sharpens and removes colour casts
 and seams of the kind it saw, it does not hallucinate detail as a diffusion model would.

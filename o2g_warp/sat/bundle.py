@@ -181,13 +181,13 @@ def _quiet_glog() -> Any:
     try:
         yield
     finally:
-        if old is not None:
+        if old is not None and logging is not None:
             logging.minloglevel = old
 
 
 def build_tracks(keypoints: Sequence[np.ndarray],
                  matches: Sequence[tuple[int, int, np.ndarray]]) -> Tracks:
-    """Union-find tracks from pairwise matches.
+    """Tracks from pairwise matches (connected components of the match graph).
 
     Args:
         keypoints: Per image (K_i, 2) pixels.

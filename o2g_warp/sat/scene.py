@@ -183,9 +183,9 @@ def scene_frame(sats: Sequence[SatImage], grid: int = 80) -> GeoFrame:
     X, Y = np.meshgrid(xs, ys, indexing="ij")
     enu = np.stack([X.ravel(), Y.ravel(), np.full(X.size, z_mid - z_lo)], -1)
     lon, lat, alt = enu_to_geodetic(enu, f0)
-    count = sum(_inside(s, lon, lat, float(alt.mean())).astype(int) for s in sats)
+    count = np.sum([_inside(s, lon, lat, float(alt.mean())) for s in sats], axis=0)
     need = min(len(sats), max(2, math.ceil(len(sats) / 2))) if len(sats) > 1 else 1
-    seen = count >= need
+    seen = np.asarray(count >= need)
     if not seen.any():
         raise InputError(None, f"no ground region is seen by {need} of the {len(sats)} "
                                "images: do the RPCs belong to one scene?")
@@ -290,8 +290,14 @@ def build_workspace(images_dir: str | os.PathLike[str],
     notes: list[str] = []
     cams: list[PinholeCamera] = []
     fits: list[FitReport] = []
-    for s in tqdm(sats, desc="fit pinholes", disable=not progress, leave=False):
-        cam, rep = fit_pinhole(s, frame, cfg.fit_grid, cfg.fit_levels)
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max(1, cfg.threads)) as pool:
+        fitted = list(tqdm(pool.map(lambda sat: fit_pinhole(sat, frame, cfg.fit_grid,
+                                                            cfg.fit_levels), sats),
+                           total=len(sats), desc="fit pinholes", disable=not progress,
+                           leave=False))
+    for s, (cam, rep) in zip(sats, fitted, strict=True):
         if not rep.mean_px <= cfg.max_fit_mean_px:
             raise InputError(s.rpc_path, f"pinhole fit error {rep.mean_px:.3f} px exceeds "
                                          f"max_fit_mean_px = {cfg.max_fit_mean_px}")
@@ -307,7 +313,8 @@ def build_workspace(images_dir: str | os.PathLike[str],
                                            f"file says {s.width}x{s.height}")
         images[s.name] = rgb
         radiometry[s.name] = info
-    split = read_split(rdir, sats)
+    split = (read_split(rdir, sats) if cfg.split == "files"
+             else {sat.name: "train" for sat in sats})
     bundle_rep: BundleReport | None = None
     points = np.zeros((0, 3))
     colors = np.zeros((0, 3), np.uint8)

@@ -36,6 +36,8 @@ class SynthConfig:
         sun_elevation_deg: Sun elevation.
         sun_azimuth_deg: Sun azimuth, clockwise from north (+y).
         sun_jitter_deg: Per-view variation of the sun angles (multi-date acquisitions).
+        gain_jitter: Per-view, per-channel colour gain variation (multi-date radiometry),
+            e.g. 0.05 for gains in [0.95, 1.05]; applied with the degradation.
         test_altitudes_m: Heights of the held-out test views.
         test_width: Test view width.
         test_height: Test view height.
@@ -73,6 +75,7 @@ class SynthConfig:
     sun_elevation_deg: float = 55.0
     sun_azimuth_deg: float = 150.0
     sun_jitter_deg: float = 0.0
+    gain_jitter: float = 0.0
     test_altitudes_m: list[float] = field(default_factory=lambda: [100.0, 200.0])
     test_width: int = 320
     test_height: int = 180

@@ -32,12 +32,14 @@ class SatDegradation:
         haze: Mix factor towards ``haze_color`` in [0, 1).
         haze_color: Airlight colour (RGB in [0, 1]).
         noise_std: Gaussian noise standard deviation (fraction of full scale).
+        gain: Per-channel colour gain (radiometric difference between acquisitions).
     """
 
     blur_sigma_px: float = 0.6
     haze: float = 0.05
     haze_color: tuple[float, float, float] = (0.78, 0.8, 0.84)
     noise_std: float = 0.01
+    gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
     def apply(self, rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Degrade an image.
@@ -55,6 +57,7 @@ class SatDegradation:
         if self.blur_sigma_px > 0:
             out = gaussian_filter(out, sigma=(self.blur_sigma_px, self.blur_sigma_px, 0),
                                   mode="nearest")
+        out = out * np.asarray(self.gain, np.float32)
         if self.haze > 0:
             out = out * (1 - self.haze) + np.asarray(self.haze_color, np.float32) * self.haze
         if self.noise_std > 0:

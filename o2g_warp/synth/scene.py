@@ -3,7 +3,8 @@
 Inputs for the pipeline: ``images/`` (8-bit PNG), ``sparse/`` (COLMAP model, PINHOLE),
 ``geo.json`` (no CRS, AOI and z range), ``views.json`` (split, sun angles, GSD). Ground truth
 under ``gt/``: mesh, exterior point cloud of the evaluation region, DSM raster, depth per
-training view, test-view images, cameras and depth, ``scene.json`` and a preview picture.
+training view, test-view images, cameras and depth, per-point object/material labels,
+``scene.json`` and a preview picture.
 """
 
 from __future__ import annotations
@@ -112,6 +113,14 @@ def _preview(ws: Workspace, dsm: dict[str, np.ndarray], sat: list[tuple[str, np.
     plt.close(fig)
 
 
+def _remove_stale(folder: Path, keep: set[str]) -> None:
+    """Delete files of an earlier run (another preset) that this run did not write."""
+    if folder.is_dir():
+        for p in folder.iterdir():
+            if p.is_file() and p.name not in keep and not p.name.startswith("."):
+                p.unlink()
+
+
 def write_workspace(preset: str | SynthConfig, out: str | os.PathLike[str],
                     record: StageRecord | None = None, progress: bool = True,
                     preset_name: str | None = None) -> Workspace:
@@ -138,13 +147,16 @@ def write_workspace(preset: str | SynthConfig, out: str | os.PathLike[str],
         renderer = Renderer(city, cfg.sun_elevation_deg, cfg.sun_azimuth_deg)
     cams = satellite_cameras(cfg)
     suns = sun_angles(cfg, len(cams))
-    degrade = (SatDegradation(cfg.blur_sigma_px, cfg.haze, noise_std=cfg.noise_std)
-               if cfg.degrade else None)
+    gains = 1.0 + np.random.default_rng(cfg.seed + 104729).uniform(
+        -1, 1, size=(len(cams), 3)) * cfg.gain_jitter
     sat_previews: list[tuple[str, np.ndarray]] = []
     ids0 = np.zeros((1, 1), np.int32)
     with rec.step("render_train"):
         for k, cam in enumerate(tqdm(cams, desc="synth: satellite views", disable=not progress,
                                      file=sys.stderr)):
+            degrade = (SatDegradation(cfg.blur_sigma_px, cfg.haze, noise_std=cfg.noise_std,
+                                      gain=tuple(float(g) for g in gains[k]))  # type: ignore[arg-type]
+                       if cfg.degrade else None)
             r = renderer.render(cam, threads=cfg.threads, degrade=degrade,
                                 rng_seed=cfg.seed * 100003 + k, spp=cfg.sat_spp,
                                 sun_elevation_deg=float(suns[k, 0]),
@@ -166,6 +178,8 @@ def write_workspace(preset: str | SynthConfig, out: str | os.PathLike[str],
         colors = np.where((mat == M.MATERIALS["grass"])[:, None], (0.2, 0.35, 0.12), colors)
         rgb = (np.clip(colors, 0, 1) * 255 + 0.5).astype(np.uint8)
         write_ply(ws.gt_points, PointCloud(surf.xyz, rgb, surf.normals))
+        atomic.save_npz(ws.gt_point_labels, object=city.face_object[surf.face].astype(np.int32),
+                        material=mat.astype(np.int16))
         dsm = gt_dsm(caster, city, half, cfg.dsm_gsd_m)
         atomic.save_npz(ws.gt_dsm, **dsm)
         mesh = city.to_trimesh()
@@ -182,6 +196,10 @@ def write_workspace(preset: str | SynthConfig, out: str | os.PathLike[str],
                 test_previews.append((cam.name, r.rgb))
         save_cameras(ws.gt_test_cameras, tcams)
     with rec.step("scene_files"):
+        _remove_stale(ws.images_dir, {c.name for c in cams})
+        _remove_stale(ws.gt_depth_dir, {f"{Path(c.name).stem}.npy" for c in cams})
+        _remove_stale(ws.gt_test_images_dir, {c.name for c in tcams})
+        _remove_stale(ws.gt_test_depth_dir, {f"{Path(c.name).stem}.npy" for c in tcams})
         pts, cols = None, None
         if cfg.sparse_points > 0 and len(surf.xyz):
             pick = np.random.default_rng(cfg.seed + 2).choice(
@@ -198,7 +216,8 @@ def write_workspace(preset: str | SynthConfig, out: str | os.PathLike[str],
                                   sun_azimuth_deg=float(suns[k, 1]), date=None,
                                   gsd_m=cfg.sat_gsd_m,
                                   extra={"heading": c.meta["heading"],
-                                         "off_nadir_deg": cfg.sat_off_nadir_deg})
+                                         "off_nadir_deg": cfg.sat_off_nadir_deg,
+                                         "colour_gain": [float(g) for g in gains[k]]})
                  for k, c in enumerate(cams)}
         save_views(ws.views_json, views)
         in_box = dsm["dsm"][dsm["valid"]]

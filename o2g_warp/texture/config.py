@@ -31,6 +31,8 @@ class TextureConfig:
         refine_iterations: Render -> restore -> optimise rounds (paper: 2).
         refine_steps: Optimisation steps per refinement round.
         refine_sat_weight: Weight of the satellite loss kept during refinement.
+        refine_mask_erode_px: Pseudo-view pixels within this distance of the background
+            are left out of the refinement loss.
         pseudo_altitude_m: Pseudo drone altitude above ground (paper: about 450 m).
         pseudo_pitch_deg: Downward pitch of the pseudo drone cameras (paper: 45).
         pseudo_spacing_m: Grid spacing of the pseudo drone targets (paper: 150 m).
@@ -68,6 +70,7 @@ class TextureConfig:
     refine_iterations: int = 2
     refine_steps: int = 100
     refine_sat_weight: float = 1.0
+    refine_mask_erode_px: int = 3
     pseudo_altitude_m: float = 450.0
     pseudo_pitch_deg: float = 45.0
     pseudo_spacing_m: float = 150.0

@@ -123,6 +123,7 @@ class PaintView:
         depth: (H, W) float32 camera depth of the visible surface (0 where empty).
         gain_index: Row of the learnable gain/bias, or -1 for identity colour.
         weight: Loss weight of this view.
+        loss_mask: Optional (H, W) bool pixels the loss uses (default: :attr:`mask`).
     """
 
     name: str
@@ -133,6 +134,7 @@ class PaintView:
     depth: np.ndarray
     gain_index: int = -1
     weight: float = 1.0
+    loss_mask: np.ndarray | None = None
     _wp: dict[str, wp.array] = field(default_factory=dict, repr=False)
 
     @property
@@ -365,9 +367,10 @@ def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: fl
         groups.append({"params": [gain, bias], "lr": gain_lr})
     opt = torch.optim.Adam(groups)
     rng = np.random.default_rng(seed)
+    masks = [v.mask if v.loss_mask is None else v.loss_mask & v.mask for v in views]
     cached = [(torch.from_numpy(np.ascontiguousarray(v.target, np.float32)),
-               torch.from_numpy(v.mask.astype(np.float32))) for v in views]
-    hit_pixels = [np.nonzero(v.mask[::8, ::8]) for v in views]
+               torch.from_numpy(m.astype(np.float32))) for v, m in zip(views, masks, strict=True)]
+    hit_pixels = [np.nonzero(m[::8, ::8]) for m in masks]
     hit_pixels = [(ys * 8, xs * 8) for ys, xs in hit_pixels]
     order: list[int] = []
     losses: list[float] = []

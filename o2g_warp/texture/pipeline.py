@@ -76,10 +76,18 @@ def load_satellite_views(ws: Workspace, cfg: TextureConfig) -> tuple[list[Pinhol
     return out_cams, imgs
 
 
-def pseudo_cameras(atlas: paint.Atlas, cfg: TextureConfig) -> list[PinholeCamera]:
-    """The pseudo drone grid over the mesh's bounding box (scaled to the scene if asked)."""
+def pseudo_cameras(atlas: paint.Atlas, cfg: TextureConfig,
+                   aoi: tuple[float, float, float, float] | None = None) -> list[PinholeCamera]:
+    """The pseudo drone grid over the mesh's bounding box, clipped to the area of interest
+    ``aoi`` = (xmin, ymin, xmax, ymax) when given; altitude and spacing are scaled to the
+    scene's extent if the config asks for it.
+    """
     v = atlas.vertices
     lo, hi = v[:, :2].min(0), v[:, :2].max(0)
+    if aoi is not None:
+        clo, chi = np.maximum(lo, aoi[:2]), np.minimum(hi, aoi[2:])
+        if np.all(chi > clo):
+            lo, hi = clo, chi
     ground = float(np.percentile(v[:, 2], 2.0))
     alt, spacing = cfg.pseudo_altitude_m, cfg.pseudo_spacing_m
     if cfg.pseudo_scale_to_scene:
@@ -200,7 +208,12 @@ def run_texture(ws: Workspace, cfg: TextureConfig, progress: bool = True,
             seed=cfg.seed, desc="texture: base", progress=progress)
         save_image(ws.texture_base_image, base.texture)
     with timer("rasterize_pseudo"):
-        pcams = pseudo_cameras(atlas, cfg)
+        aoi = None
+        if ws.geo_json.is_file():
+            from o2g_warp.geo import GeoFrame
+
+            aoi = GeoFrame.load(ws.geo_json).aoi
+        pcams = pseudo_cameras(atlas, cfg, aoi)
         pseudo = paint.prepare_views(atlas, pcams, [None] * len(pcams), cfg.threads,
                                      gain_indices=[-1] * len(pcams), source=ws.geometry_atlas)
     with timer("refine"):

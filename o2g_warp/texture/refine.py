@@ -50,6 +50,17 @@ class RefineResult:
     rounds: list[dict[str, float]] = field(default_factory=list)
 
 
+def _erode(mask: np.ndarray, px: int) -> np.ndarray:
+    """``mask`` minus a ``px``-pixel band along its border with empty pixels (where the
+    restorer sees the black background and its output is least trustworthy).
+    """
+    if px <= 0:
+        return mask
+    from scipy.ndimage import binary_erosion
+
+    return np.asarray(binary_erosion(mask, iterations=px, border_value=1), bool)
+
+
 def render_views(texture: np.ndarray, views: Sequence[paint.PaintView],
                  threads: int = 2) -> list[np.ndarray]:
     """Render prepared views with identity colour, ``threads`` views at a time."""
@@ -105,6 +116,7 @@ def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
         pairs = []
         for v, r, t in zip(pviews, renders, restored, strict=True):
             m = v.mask
+            v.loss_mask = _erode(m, cfg.refine_mask_erode_px)
             v.target = np.where(m[..., None], t, 0.0).astype(np.float32)
             diffs.append(float(np.abs(t - r)[m].mean()) if m.any() else 0.0)
             pairs.append((r, v.target))

@@ -1,8 +1,10 @@
 """Cost-volume throughput of the plane sweep: Warp (1 and 2 threads) vs the PyTorch twin.
 
 One reference and one source image, D height planes: warp through the plane homographies,
-then windowed NCC. Throughput = H * W * D / seconds (pixel-hypotheses per second). Both
-implementations compute the same cost (checked here against each other).
+then windowed NCC. Warp runs it as the stage does (warp fused with the row pass of a
+two-pass sliding box filter) and, for comparison, as plain warp + direct (2r+1)^2-tap NCC.
+Throughput = H * W * D / seconds (pixel-hypotheses per second). Both implementations
+compute the same cost (checked here against each other).
 
     python benchmarks/bench_mvs.py --size 512 --planes 64 --radius 3 --repeat 3
 """
@@ -41,7 +43,8 @@ def setup(size: int, planes: int, seed: int = 0):
 class WarpCost:
     """Warp cost volume split over ``threads`` plane chunks (one launch pair per chunk)."""
 
-    def __init__(self, ref, src, H, radius, threads):
+    def __init__(self, ref, src, H, radius, threads, box=True):
+        self.box = box
         warp_util.init()
         self.dev = warp_util.device()
         wp.load_module(K, device=self.dev)
@@ -55,13 +58,24 @@ class WarpCost:
             shape = (len(c), ref.shape[0], ref.shape[1])
             self.parts.append((wp.array(H[c], dtype=wp.mat33, device=self.dev),
                                wp.empty(shape, dtype=float, device=self.dev),
-                               wp.empty(shape, dtype=float, device=self.dev)))
+                               wp.empty(shape, dtype=float, device=self.dev),
+                               wp.empty(shape, dtype=wp.vec4, device=self.dev),
+                               wp.empty((len(c), shape[2]), dtype=wp.vec4d, device=self.dev)))
 
     def run_part(self, k):
-        h, warped, cost = self.parts[k]
-        wp.launch(K.warp_planes, dim=warped.shape, inputs=[self.src, h, warped], device=self.dev)
-        wp.launch(K.ncc_cost, dim=cost.shape, inputs=[self.ref, self.mean, self.std, warped,
-                                                      self.radius, 0.005, cost], device=self.dev)
+        h, warped, cost, rows, acc = self.parts[k]
+        if self.box:
+            d, hh, _ = cost.shape
+            wp.launch(K.warp_row_sums, dim=(d, hh),
+                      inputs=[self.src, h, self.ref, self.radius, warped, rows], device=self.dev)
+            wp.launch(K.ncc_col_cost, dim=d, inputs=[rows, self.mean, self.std, self.radius,
+                                                     0.005, acc, cost], device=self.dev)
+        else:
+            wp.launch(K.warp_planes, dim=warped.shape, inputs=[self.src, h, warped],
+                      device=self.dev)
+            wp.launch(K.ncc_cost, dim=cost.shape, inputs=[self.ref, self.mean, self.std, warped,
+                                                          self.radius, 0.005, cost],
+                      device=self.dev)
 
     def __call__(self):
         if len(self.parts) == 1:
@@ -101,11 +115,12 @@ def main():
           f"{os.cpu_count()} cores, torch {torch.__version__}, warp {wp.__version__}")
     rows = []
     results = {}
-    for threads in (1, 2):
-        wc = WarpCost(ref, src, H, a.radius, threads)
-        t = best_time(wc, a.repeat)
-        results[f"warp{threads}"] = wc.result()
-        rows.append((f"Warp CPU, {threads} thread(s)", t))
+    for box, label in ((True, "box-filtered NCC"), (False, "direct window NCC")):
+        for threads in (1, 2):
+            wc = WarpCost(ref, src, H, a.radius, threads, box)
+            t = best_time(wc, a.repeat)
+            results[f"warp{threads}{'box' if box else ''}"] = wc.result()
+            rows.append((f"Warp CPU, {label}, {threads} thread(s)", t))
     rt, st, ht = (torch.from_numpy(x) for x in (ref, src, H))
     for threads in (1, 2):
         torch.set_num_threads(threads)
@@ -116,7 +131,7 @@ def main():
                 results["torch"] = ncc_cost_torch(rt, w, a.radius, 0.005).numpy()
 
         rows.append((f"PyTorch (vectorised), {threads} thread(s)", best_time(tfn, a.repeat)))
-    g, w = results["warp2"], results["torch"]
+    g, w = results["warp2box"], results["torch"]
     both = (g >= 0) & (w >= 0)
     agree = float(np.mean((g >= 0) == (w >= 0)))
     err = float(np.abs(g[both] - w[both]).max()) if both.any() else float("nan")
@@ -126,7 +141,7 @@ def main():
     for name, t in rows:
         print(f"| {name} | {t:.3f} | {work / t / 1e6:.1f} |")
     best_torch = min(t for n, t in rows if n.startswith("PyTorch"))
-    for name, t in rows[:2]:
+    for name, t in rows[:4]:
         print(f"# {name}: {best_torch / t:.2f}x the best PyTorch figure")
 
 

@@ -42,13 +42,20 @@ def heightfield(n: int, extent: float = 200.0, seed: int = 0) -> paint.Atlas:
     return paint.Atlas(V, F, UV)
 
 
+CPU: list[float] = []
+
+
 def timeit(fn, repeat: int = 3) -> float:
+    """Best wall time of ``repeat`` runs; the process CPU time of that run goes to CPU."""
     fn()
-    best = np.inf
+    best, best_cpu = np.inf, np.inf
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        best = min(best, time.perf_counter() - t0)
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        if dt < best:
+            best, best_cpu = dt, dc
+    CPU.append(float(best_cpu))
     return float(best)
 
 
@@ -80,22 +87,28 @@ def main() -> None:
         uv = raster.interpolate(atlas.uvs, atlas.faces, r)
         t_t = timeit(lambda uv=uv, r=r: raster.texture(tex, uv, r.face_id))
         tot = t_r + t_i + t_t
+        cpu = sum(CPU[-3:])
         rows.append((f"render {args.width}x{args.height}, {len(atlas.faces)} faces, "
                      f"{th} thread(s): rasterize / interpolate / texture",
                      f"{t_r * 1e3:.0f} / {t_i * 1e3:.0f} / {t_t * 1e3:.0f} ms = "
-                     f"{tot / mpix:.3f} s per Mpx (coverage {r.mask.mean():.2f})"))
+                     f"{tot / mpix:.3f} s per Mpx wall, {cpu / mpix:.3f} s CPU per Mpx "
+                     f"(coverage {r.mask.mean():.2f})"))
 
     cams = [PinholeCamera.look_at([150 * np.sin(a), -150 * np.cos(a), 150], [0, 0, 0],
                                   [0, 0, 1], 60.0, args.opt_width, args.opt_height, f"v{k}.png")
             for k, a in enumerate(np.linspace(0, 2 * np.pi, 4, endpoint=False))]
     imgs = [rng.random((args.opt_height, args.opt_width, 3)).astype(np.float32) for _ in cams]
     views = paint.prepare_views(atlas, cams, imgs)
+    paint.optimise(tex, views, 1, views_per_step=2, threads=1, progress=False)  # warm-up
     for th in (1, 2):
+        c0 = time.process_time()
         res = paint.optimise(tex, views, args.steps, views_per_step=2, threads=th,
                              progress=False)
+        cpu = (time.process_time() - c0) / args.steps
         rows.append((f"optimisation step, {args.size}^2 texture, 2 views of "
                      f"{args.opt_width}x{args.opt_height} per step, {th} worker(s)",
-                     f"{res.step_s:.3f} s per step (mean of {args.steps})"))
+                     f"{res.step_s:.3f} s wall, {cpu:.3f} s CPU per step "
+                     f"(mean of {args.steps})"))
     t_bp = timeit(lambda: paint.backproject(atlas, views[:1], args.size), repeat=1)
     rows.append((f"back-projection of 1 view onto {args.size}^2 texels", f"{t_bp:.2f} s"))
 
@@ -105,7 +118,9 @@ def main() -> None:
              f"Machine: {platform.machine()}, 2 CPU cores, 24 GiB, no GPU (Warp CPU device). "
              "The machine was shared with other engineers' jobs during the run (load average "
              "well above 2), so absolute times are pessimistic; figures compared with each "
-             "other were measured in the same run.", "",
+             "other were measured in the same run. CPU time (all threads of the process) is "
+             "given beside wall time: it is far less sensitive to the other jobs and, for "
+             "one thread, approximates the wall time on an idle machine.", "",
              f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}", "",
              "| measurement | result |", "|---|---|"]
     lines += [f"| {a} | {b} |" for a, b in rows]

@@ -52,10 +52,12 @@ def main() -> None:
     ap.add_argument("--preset", default="demo")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/texture.md"))
+    ap.add_argument("--label", default="reconstructed mesh (geometry stage)",
+                    help="what the workspace's mesh is, for the table heading")
     args = ap.parse_args()
 
     ws = Workspace(args.workspace)
-    label = "reconstructed mesh (geometry stage)"
+    label = args.label
     if args.gt_mesh:
         ws = gt_mesh_workspace(ws, ws.root.with_name(ws.root.name + "_gtmesh"))
         label = "ground-truth mesh (xatlas UVs)"

@@ -1,11 +1,14 @@
 """Warp kernels of plane-sweep stereo over world height planes.
 
 Pipeline per reference view: warp each neighbour image onto the reference through one
-homography per height plane (:func:`warp_planes`), windowed NCC against the reference
-(:func:`ncc_cost`), accumulation over neighbours (mean: :func:`accumulate_cost`,
-:func:`finalise_cost`; mean of the k best, robust to occlusion and moving shadows:
-:func:`accumulate_best`, :func:`finalise_best`), semi-global aggregation along scanlines (:func:`sgm_path`),
-winner-take-all with parabolic sub-hypothesis refinement (:func:`wta_refine`), and the
+homography per height plane (:func:`warp_planes`); windowed NCC against the reference,
+box-filtered in two sliding passes whose cost does not grow with the window
+(:func:`warp_row_sums` = warp fused with :func:`ncc_row_sums`, then :func:`ncc_col_cost`;
+:func:`ncc_cost` is the direct reference);
+accumulation over neighbours (mean: :func:`accumulate_cost`, :func:`finalise_cost`; mean
+of the k best, robust to occlusion and moving shadows: :func:`accumulate_best`,
+:func:`finalise_best`); semi-global aggregation along scanlines (:func:`sgm_path`);
+winner-take-all with parabolic sub-hypothesis refinement (:func:`wta_refine`); and the
 multi-view geometric consistency check of depth maps (:func:`depth_consistency`).
 
 Conventions: images are indexed ``[row, col]``; the continuous pixel coordinate of pixel
@@ -113,6 +116,123 @@ def ncc_cost(ref: wp.array2d(dtype=float), ref_mean: wp.array2d(dtype=float),
         return
     ncc = (s12 / n - ref_mean[i, j] * mb) / (sr * sb)
     out[k, i, j] = 1.0 - wp.clamp(ncc, -1.0, 1.0)
+
+
+@wp.func
+def window_terms(a: float, b: float) -> wp.vec4d:
+    """(b, b^2, a b, invalid) of one sample pair; an INVALID sample counts as invalid."""
+    if b < 0.0:
+        return wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0), wp.float64(1.0))
+    bd = wp.float64(b)
+    return wp.vec4d(bd, bd * bd, wp.float64(a) * bd, wp.float64(0.0))
+
+
+@wp.kernel
+def ncc_row_sums(ref: wp.array2d(dtype=float), warped: wp.array3d(dtype=float), radius: int,
+                 out: wp.array3d(dtype=wp.vec4)):
+    """First pass of the box-filtered NCC: sums along each row's window.
+
+    Launch dim (D, H). ``out[k, i, j]`` = sum over columns j - r .. j + r (clipped) of
+    (b, b^2, a b, invalid) with a the reference and b the warped source. The window
+    slides in float64, so the cost per pixel does not grow with the window.
+    """
+    k, i = wp.tid()
+    w = warped.shape[2]
+    acc = wp.vec4d()
+    for jj in range(wp.min(radius, w - 1) + 1):
+        acc += window_terms(ref[i, jj], warped[k, i, jj])
+    for j in range(w):
+        out[k, i, j] = wp.vec4(float(acc[0]), float(acc[1]), float(acc[2]), float(acc[3]))
+        ja = j + radius + 1
+        if ja < w:
+            acc += window_terms(ref[i, ja], warped[k, i, ja])
+        jr = j - radius
+        if jr >= 0:
+            acc -= window_terms(ref[i, jr], warped[k, i, jr])
+
+
+@wp.func
+def warp_sample(src: wp.array2d(dtype=float), hom: wp.mat33, i: int, j: int) -> float:
+    """Source intensity seen by reference pixel (i, j) through ``hom``, or INVALID."""
+    p = hom @ wp.vec3(float(j) + 0.5, float(i) + 0.5, 1.0)
+    if p[2] <= 1.0e-12:
+        return INVALID
+    return sample_bilinear(src, p[0] / p[2], p[1] / p[2])
+
+
+@wp.kernel
+def warp_row_sums(src: wp.array2d(dtype=float), homographies: wp.array(dtype=wp.mat33),
+                  ref: wp.array2d(dtype=float), radius: int, warped: wp.array3d(dtype=float),
+                  out: wp.array3d(dtype=wp.vec4)):
+    """:func:`warp_planes` fused with :func:`ncc_row_sums` (one pass over the volume).
+
+    Launch dim (D, H). Each warped sample is computed once, when it enters the sliding
+    window, and kept in ``warped`` (D, H, W) until it leaves. ``out`` as in
+    :func:`ncc_row_sums`.
+    """
+    k, i = wp.tid()
+    w = warped.shape[2]
+    hom = homographies[k]
+    acc = wp.vec4d()
+    for jj in range(wp.min(radius, w - 1) + 1):
+        b = warp_sample(src, hom, i, jj)
+        warped[k, i, jj] = b
+        acc += window_terms(ref[i, jj], b)
+    for j in range(w):
+        out[k, i, j] = wp.vec4(float(acc[0]), float(acc[1]), float(acc[2]), float(acc[3]))
+        ja = j + radius + 1
+        if ja < w:
+            b = warp_sample(src, hom, i, ja)
+            warped[k, i, ja] = b
+            acc += window_terms(ref[i, ja], b)
+        jr = j - radius
+        if jr >= 0:
+            acc -= window_terms(ref[i, jr], warped[k, i, jr])
+
+
+@wp.kernel
+def ncc_col_cost(rows: wp.array3d(dtype=wp.vec4), ref_mean: wp.array2d(dtype=float),
+                 ref_std: wp.array2d(dtype=float), radius: int, min_std: float,
+                 acc: wp.array2d(dtype=wp.vec4d), out: wp.array3d(dtype=float)):
+    """Second pass of the box-filtered NCC: slide the window down, emit ``1 - NCC``.
+
+    Launch dim (D,). Plane k walks its rows top to bottom keeping one float64 running
+    window sum per column in ``acc[k]`` (scratch, (D, W)), so memory is read row by row.
+    Same result as :func:`ncc_cost` (window clipped at the border, NO_COST for invalid or
+    untextured windows) at a cost independent of the window size.
+    """
+    k = wp.tid()
+    h = rows.shape[1]
+    w = rows.shape[2]
+    for j in range(w):
+        s = wp.vec4d()
+        for ii in range(wp.min(radius, h - 1) + 1):
+            s += wp.vec4d(rows[k, ii, j])
+        acc[k, j] = s
+    for i in range(h):
+        nrows = wp.min(i + radius, h - 1) - wp.max(i - radius, 0) + 1
+        ia = i + radius + 1
+        ir = i - radius
+        for j in range(w):
+            s = acc[k, j]
+            sr = ref_std[i, j]
+            c = NO_COST
+            if s[3] < wp.float64(0.5) and sr >= min_std:
+                n = wp.float64(nrows * (wp.min(j + radius, w - 1) - wp.max(j - radius, 0) + 1))
+                mb = s[0] / n
+                vb = s[1] / n - mb * mb
+                if vb < wp.float64(0.0):
+                    vb = wp.float64(0.0)
+                sb = wp.sqrt(vb)
+                if sb >= wp.float64(min_std):
+                    ncc = (s[2] / n - wp.float64(ref_mean[i, j]) * mb) / (wp.float64(sr) * sb)
+                    c = 1.0 - wp.clamp(float(ncc), -1.0, 1.0)
+            out[k, i, j] = c
+            if ia < h:
+                s += wp.vec4d(rows[k, ia, j])
+            if ir >= 0:
+                s -= wp.vec4d(rows[k, ir, j])
+            acc[k, j] = s
 
 
 @wp.kernel

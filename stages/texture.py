@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from o2g_warp import config as cfgmod
 from o2g_warp import manifest, stage_common
@@ -34,8 +35,6 @@ def main(args: argparse.Namespace) -> int:
     model = cfg.restorer_model or str(DEFAULT_MODEL)
     inputs = [p for p in (ws.geometry_atlas, ws.sparse_dir, ws.images_dir, ws.views_json,
                           ws.gt_test_cameras) if p.exists()]
-    from pathlib import Path
-
     if Path(model).is_file():
         inputs.append(Path(model))
     outputs = [ws.texture_image, ws.texture_base_image, ws.texture_mesh, ws.texture_metrics]

@@ -31,7 +31,10 @@ def _uv_area(uv, f):
 
 def test_atlas_matches_mesh_and_charts_do_not_overlap():
     m = _merged()
-    at = build_atlas(m.vertices, m.faces, m.face_tile, texture_size=512, workers=2)
+    at = build_atlas(m.vertices, m.faces, m.face_tile, texture_size=512, workers=2,
+                     hidden=m.is_bottom)
+    nh = int(m.is_bottom.sum())
+    assert nh > 0 and np.all(at.uvs[at.faces[-nh:]] == 0)
     assert at.uvs.dtype == np.float32 and at.faces.dtype == np.int32
     assert at.uvs.min() >= 0 and at.uvs.max() <= 1
     np.testing.assert_array_equal(at.vertices, m.vertices[at.vmapping])
@@ -41,18 +44,19 @@ def test_atlas_matches_mesh_and_charts_do_not_overlap():
     assert a == b and len(at.faces) == len(m.faces)
     assert set(np.unique(at.face_tile)) == set(np.unique(m.face_tile))
     # Non-degenerate charts whose total area fits in the unit square.
-    area = np.abs(_uv_area(at.uvs, at.faces))
+    area = np.abs(_uv_area(at.uvs, at.faces[:-nh]))
     assert (area > 0).mean() > 0.99
     assert 0.2 < area.sum() <= 1.0
     # Overlap check: rasterise triangle centroids' texels; distinct faces rarely share one.
     res = 2048
-    cen = at.uvs[at.faces].mean(1)
+    cen = at.uvs[at.faces[:-nh]].mean(1)
     cells = (np.floor(cen[:, 0] * res) * res + np.floor(cen[:, 1] * res)).astype(np.int64)
     assert len(np.unique(cells)) > 0.97 * len(cells)
     # Tiles occupy disjoint rectangles of the atlas.
     boxes = []
+    shown = np.arange(len(at.faces)) < len(at.faces) - nh
     for t in np.unique(at.face_tile):
-        uv = at.uvs[at.faces[at.face_tile == t].reshape(-1)]
+        uv = at.uvs[at.faces[(at.face_tile == t) & shown].reshape(-1)]
         boxes.append((*uv.min(0), *uv.max(0)))
     for i in range(len(boxes)):
         for j in range(i + 1, len(boxes)):

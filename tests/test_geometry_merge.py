@@ -56,8 +56,11 @@ def test_merged_mesh_is_watertight_and_seamless(overlap):
     assert len(mesh.split(only_watertight=False)) == 1
     # No duplicated vertices anywhere, in particular none along the seams x = 0, y = 0.
     assert len(np.unique(m.vertices.round(6), axis=0)) == len(m.vertices)
-    on_seam = np.abs(m.vertices[:, 0]) < 1e-6
+    top = m.vertices[:, 2] > m.vertices[:, 2].min() + 1e-3
+    on_seam = top & (np.abs(m.vertices[:, 0]) < 1e-6)
     assert on_seam.sum() > 10
+    # The bottom cap is a fan over its outline, a small share of the faces.
+    assert 0 < m.is_bottom.sum() < 0.05 * len(m.faces)
     # Faces are labelled with all four tiles.
     assert set(np.unique(m.face_tile)) == {0, 1, 2, 3}
     # The top surface follows the scene, including across the seams.

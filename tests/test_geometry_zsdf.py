@@ -208,6 +208,8 @@ def test_bad_heights_raise_clear_errors() -> None:
         z.evaluate_grid(_warp(h), 8)
     with pytest.raises(InputError, match="shape"):
         z.evaluate_grid(_warp(np.zeros((8, 9), np.float32)), 8)
+    with pytest.raises(InputError, match="float32"):
+        z.evaluate_grid(wp.zeros((8, 8), dtype=wp.float64), 8)
     with pytest.raises(ValueError):
         ZSDF(grid_res=8, k=-1.0)
 

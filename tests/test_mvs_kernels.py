@@ -287,3 +287,42 @@ def test_warp_and_ncc_match_pytorch_twin():
     assert both.mean() > 0.3 and (want < 0).any()
     assert np.mean((got >= 0) == (want >= 0)) > 0.99
     np.testing.assert_allclose(got[both], want[both], atol=2e-3)
+
+
+@pytest.mark.parametrize("radius", [1, 3])
+def test_box_filtered_ncc_matches_direct(radius):
+    rng = np.random.default_rng(9)
+    ref_cam, src_cam = rig()
+    src = rng.random((src_cam.height, src_cam.width)).astype(np.float32)
+    ref = rng.random((ref_cam.height, ref_cam.width)).astype(np.float32)
+    ref[:5, :6] = 0.4  # untextured corner
+    H = wp.array(plane_homographies(ref_cam, src_cam, np.linspace(-5, 10, 4)).astype(
+        np.float32), dtype=wp.mat33, device=DEV)
+    shape = (4, ref_cam.height, ref_cam.width)
+    mean, std = box_stats(ref, radius)
+    warped = wp.empty(shape, dtype=float, device=DEV)
+    direct = wp.empty(shape, dtype=float, device=DEV)
+    wp.launch(K.warp_planes, dim=shape, inputs=[arr(src), H, warped], device=DEV)
+    wp.launch(K.ncc_cost, dim=shape, inputs=[arr(ref), arr(mean), arr(std), warped, radius,
+                                             0.01, direct], device=DEV)
+    # Unfused: row sums of the warped volume, then the column pass.
+    rows = wp.empty(shape, dtype=wp.vec4, device=DEV)
+    acc = wp.empty((4, ref_cam.width), dtype=wp.vec4d, device=DEV)
+    box = wp.empty(shape, dtype=float, device=DEV)
+    wp.launch(K.ncc_row_sums, dim=shape[:2], inputs=[arr(ref), warped, radius, rows], device=DEV)
+    wp.launch(K.ncc_col_cost, dim=4, inputs=[rows, arr(mean), arr(std), radius, 0.01, acc, box],
+              device=DEV)
+    # Fused warp + row sums.
+    warped2 = wp.empty(shape, dtype=float, device=DEV)
+    rows2 = wp.empty(shape, dtype=wp.vec4, device=DEV)
+    fused = wp.empty(shape, dtype=float, device=DEV)
+    wp.launch(K.warp_row_sums, dim=shape[:2], inputs=[arr(src), H, arr(ref), radius, warped2,
+                                                      rows2], device=DEV)
+    wp.launch(K.ncc_col_cost, dim=4, inputs=[rows2, arr(mean), arr(std), radius, 0.01, acc,
+                                             fused], device=DEV)
+    d = direct.numpy()
+    assert (d >= 0).mean() > 0.15 and (d < 0).any()
+    np.testing.assert_array_equal(warped2.numpy(), warped.numpy())
+    for got in (box.numpy(), fused.numpy()):
+        np.testing.assert_array_equal(got < 0, d < 0)
+        np.testing.assert_allclose(got, d, atol=5e-5)

@@ -154,3 +154,16 @@ def test_pleiades_geotiff_rpc_and_16bit_radiometry() -> None:
             break
     else:
         pytest.fail(f"img_01's centre is not seen in img_02 at any height (z ~ {z})")
+
+
+@needs_jax
+@pytest.mark.shared_data
+def test_jax_geotiff_tags_equal_the_raw_json() -> None:
+    tif = read_geotiff_rpc(JAX / "images" / "JAX_068_001_RGB.tif")
+    raw = read_satnerf_json(JAX / "rpc_raw" / "JAX_068_001_RGB.json", JAX / "images")
+    assert "rpc_shift_px" not in tif.extra  # these crops' tags already describe the crop
+    assert tif.date == raw.date
+    lon, lat = raw.rpc.localize(np.array([0.0, 745.0]), np.array([0.0, 814.0]), 0.0)
+    c1, r1 = tif.rpc.project(lon, lat, 0.0)
+    np.testing.assert_allclose(c1, [0.0, 745.0], atol=1e-6)
+    np.testing.assert_allclose(r1, [0.0, 814.0], atol=1e-6)

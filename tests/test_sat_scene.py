@@ -105,8 +105,9 @@ def test_bad_file_means_nothing_written(tmp_path: Path, capsys) -> None:  # type
 @pytest.mark.shared_data
 def test_geotiff_rpc_scene(tmp_path: Path) -> None:
     out = tmp_path / "ws"
+    # GeoTIFF vendor RPCs count as raw: bundle adjustment runs ("auto").
     assert cli_main(["cameras", "--images", str(PLEIADES), "--out", str(out), "--preset",
-                     "test", "--bundle", "off", "-q"]) == 0
+                     "test", "-q"]) == 0
     ws = Workspace(out)
     frame = GeoFrame.load(ws.geo_json)
     assert frame.epsg == 32740  # La Reunion, UTM 40S
@@ -115,5 +116,29 @@ def test_geotiff_rpc_scene(tmp_path: Path) -> None:
     views = load_views(ws.views_json)
     assert views["img_01.png"].extra["radiometry"]["scaling"] == "percentile"
     report = json.loads(ws.cameras_report.read_text())
-    # The RPC height box of these files spans 2.6 km of mountain: a looser fit than JAX.
-    assert report["fit"]["worst_mean_px"] < 0.5
+    # The RPC height box spans 2.6 km; after a first adjustment the tie points narrow it to
+    # the terrain (~2.4-2.5 km), the fit is redone and is then as tight as on JAX.
+    assert frame.z_range[1] - frame.z_range[0] < 400
+    assert 2000 < frame.alt_m < 2600
+    assert report["fit"]["worst_mean_px"] < 0.05
+    b = report["bundle"]
+    assert b["n_points"] > 200
+    assert b["before"]["mean"] > 5 and b["after"]["mean"] < 0.5
+    _, pts, _ = colmap_io.read_model(ws.sparse_dir)
+    assert len(pts) == b["n_points"]
+
+
+def test_wants_bundle_auto_rule() -> None:
+    from o2g_warp.sat.config import CamerasConfig
+    from o2g_warp.sat.io import SatImage
+    from o2g_warp.sat.scene import wants_bundle
+
+    def sat(kp: bool) -> SatImage:
+        return SatImage("a.png", Path("a.tif"), None, 10, 10, 0.0, 1.0,  # type: ignore[arg-type]
+                        keypoints=np.zeros((1, 2)) if kp else None)
+
+    auto = CamerasConfig(bundle="auto")
+    assert not wants_bundle(auto, [sat(True), sat(True)])   # adjusted files: keep them
+    assert wants_bundle(auto, [sat(True), sat(False)])      # any raw file: adjust
+    assert wants_bundle(CamerasConfig(bundle="on"), [sat(True)])
+    assert not wants_bundle(CamerasConfig(bundle="off"), [sat(False)])

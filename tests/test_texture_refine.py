@@ -93,3 +93,35 @@ def test_drone_grid_geometry() -> None:
     assert headings == {0, 90, 180, 270}
     nadir = drone_grid((0, 0), (1, 1), 0.0, 10.0, 90.0, 5.0, 2, 8, 8, 30.0)
     assert len(nadir) == 2 and all(c.forward[2] == pytest.approx(-1.0) for c in nadir)
+
+
+def test_pseudo_cameras_clip_to_aoi_and_scale() -> None:
+    from o2g_warp.texture.paint import Atlas
+    from o2g_warp.texture.pipeline import pseudo_cameras
+
+    v = np.array([[-100, -100, 0], [100, -100, 0], [100, 100, 0], [-100, 100, 5.0]])
+    atlas = Atlas(v, np.array([[0, 1, 2], [0, 2, 3]], np.int32),
+                  np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32))
+    cfg = TextureConfig(pseudo_width=16, pseudo_height=16)
+    full = pseudo_cameras(atlas, cfg)  # extent 200 m: altitude 90 m, spacing 30 m
+    assert len(full) == 7 * 7 * 4
+    # the AOI is the scene: 40 m across -> altitude 18 m, spacing 6 m, targets inside it
+    clipped = pseudo_cameras(atlas, cfg, aoi=(-20.0, -20.0, 20.0, 20.0))
+    assert len(clipped) == 7 * 7 * 4
+    ground = float(np.percentile(v[:, 2], 2.0))
+    for c in clipped:
+        assert c.center[2] == pytest.approx(ground + 18.0)
+        hit = c.center + (ground - c.center[2]) / c.forward[2] * c.forward
+        assert np.all(np.abs(hit[:2]) <= 20.0 + 1e-6)
+    cfg_max = TextureConfig(pseudo_width=16, pseudo_height=16, pseudo_max_views=10)
+    assert len(pseudo_cameras(atlas, cfg_max)) == 10
+
+
+def test_erode_keeps_interior_only() -> None:
+    from o2g_warp.texture.refine import _erode
+
+    m = np.zeros((20, 20), bool)
+    m[:, :12] = True
+    e = _erode(m, 3)
+    assert e[:, :9].all() and not e[:, 9:].any()  # image borders are not eroded
+    assert _erode(m, 0) is m

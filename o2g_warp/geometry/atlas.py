@@ -5,6 +5,9 @@ so the mesh is cut along tile borders (``face_tile``), each sub-mesh is charted 
 by xatlas in its own process at one common texel density, and the sub-atlases (rectangles
 in texels) are then shelf-packed into one square atlas.
 
+Faces marked hidden (the merged mesh's bottom cap) are not charted: their UVs are all (0, 0),
+so they take no texture space.
+
 UV convention: (0, 0) is the bottom-left corner of the texture image and v grows upward
 (OBJ / glTF-flipped): texel row = ``(1 - v) * height``, column = ``u * width``.
 """
@@ -93,7 +96,8 @@ def _shelf_pack(sizes: list[tuple[int, int]]) -> tuple[list[tuple[int, int]], in
 
 
 def build_atlas(vertices: np.ndarray, faces: np.ndarray, face_tile: np.ndarray,
-                texture_size: int = 2048, padding: int = 2, workers: int = 2) -> Atlas:
+                texture_size: int = 2048, padding: int = 2, workers: int = 2,
+                hidden: np.ndarray | None = None) -> Atlas:
     """Chart every tile's sub-mesh in parallel and pack them into one atlas.
 
     Args:
@@ -103,19 +107,23 @@ def build_atlas(vertices: np.ndarray, faces: np.ndarray, face_tile: np.ndarray,
         texture_size: Texture side the texel density is chosen for (texels).
         padding: Texels between charts.
         workers: Processes (1 = in this process).
+        hidden: (F,) bool faces nobody sees (the bottom cap): they get no texture space,
+            all their UVs are (0, 0), and they come last.
 
     Returns:
-        The :class:`Atlas` (faces grouped by tile).
+        The :class:`Atlas` (faces grouped by tile, hidden faces last).
     """
     faces = np.asarray(faces, np.int64)
-    tiles = np.unique(face_tile)
+    hid = np.zeros(len(faces), bool) if hidden is None else np.asarray(hidden, bool)
+    tiles = np.unique(face_tile[~hid])
     tri = vertices[faces]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    area = area[~hid]
     # Aim at ~60 % utilisation of texture_size^2 texels at a uniform density.
     tpu = np.sqrt(0.6 * texture_size**2 / max(float(area.sum()), 1e-12))
     jobs, keep = [], []
     for t in tiles:
-        sel = np.flatnonzero(face_tile == t)
+        sel = np.flatnonzero((face_tile == t) & ~hid)
         used, inv = np.unique(faces[sel], return_inverse=True)
         jobs.append((vertices[used], inv.reshape(-1, 3), tpu, padding))
         keep.append((t, sel, used))
@@ -136,6 +144,13 @@ def build_atlas(vertices: np.ndarray, faces: np.ndarray, face_tile: np.ndarray,
         fs.append(idx + base)
         fts.append(np.full(len(idx), t, np.int32))
         base += len(vmap)
+    if hid.any():
+        used, inv = np.unique(faces[hid], return_inverse=True)
+        vs.append(vertices[used])
+        vmaps.append(used)
+        uvs.append(np.zeros((len(used), 2)))
+        fs.append(inv.reshape(-1, 3) + base)
+        fts.append(np.asarray(face_tile[hid], np.int32))
     covered = sum(r[3] * r[4] for r in results) / float(side * side)
     return Atlas(np.concatenate(vs), np.concatenate(fs).astype(np.int32),
                  np.clip(np.concatenate(uvs), 0.0, 1.0).astype(np.float32),

@@ -115,8 +115,11 @@ def point_metrics(ws: Workspace, vertices: np.ndarray, faces: np.ndarray,
     _, area = face_normals_areas(vertices, f[sub])
     n = max(1, min(round(float(points_per_m2 * area.sum())), 4 * max_points))
     pts, _ = sample_surface(vertices, f, n, rng, sub)
+    # As the eval stage: the box in xy, and z within 10 m of the GT range (drops the closed
+    # solids' bottom caps, which lie below the padded floor).
     inside = ((pts[:, 0] >= box[0]) & (pts[:, 0] <= box[2]) & (pts[:, 1] >= box[1])
-              & (pts[:, 1] <= box[3]))
+              & (pts[:, 1] <= box[3]) & (pts[:, 2] >= reg["zmin"] - 10.0)
+              & (pts[:, 2] <= reg["zmax"] + 10.0))
     pred = pts[inside]
     if len(pred) > max_points:
         pred = pred[rng.choice(len(pred), max_points, replace=False)]

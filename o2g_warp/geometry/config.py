@@ -31,6 +31,8 @@ class GeometryConfig:
         z_pad: Padding of the scene's z range on both sides, as a fraction of its extent.
         workers: Tiles optimised at the same time (separate processes).
         merge_res: Cubes per axis and tile of the merged global extraction (0 = extract_res).
+        decimate: Replace the flat bottom cap of the merged solid (two triangles per grid
+            cell, never seen) by a fan over its outline; keeps the mesh watertight.
         atlas: Build the UV atlas (xatlas).
         atlas_workers: Processes charting sub-meshes in parallel.
         dsm_gsd_m: Ground sampling distance of the output DSM (metres).
@@ -55,6 +57,7 @@ class GeometryConfig:
     z_pad: float = 0.05
     workers: int = 2
     merge_res: int = 0
+    decimate: bool = True
     atlas: bool = True
     atlas_workers: int = 2
     dsm_gsd_m: float = 0.5

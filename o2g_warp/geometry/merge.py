@@ -37,12 +37,14 @@ class MergedMesh:
         face_tile: (F,) int32 index (into the tile list) of the tile whose core holds each
             face's centroid.
         grid_shape: (nx, ny, nz) corner counts of the global grid (before padding).
+        is_bottom: (F,) bool, faces of the (invisible) bottom cap.
     """
 
     vertices: np.ndarray
     faces: np.ndarray
     face_tile: np.ndarray
     grid_shape: tuple[int, int, int]
+    is_bottom: np.ndarray | None = None
 
 
 def _ramp(x: np.ndarray, lo: float, hi: float, m: float, open_lo: bool,
@@ -187,7 +189,7 @@ def face_tiles(vertices: np.ndarray, faces: np.ndarray, tiles: Sequence[TileSpec
 
 
 def merge_tiles(tiles: Sequence[TileSpec], heights: Sequence[np.ndarray], k: float, res: int,
-                n: int) -> MergedMesh:
+                n: int, decimate: bool = True) -> MergedMesh:
     """Blend the tiles' fields and extract one watertight world mesh.
 
     Args:
@@ -196,6 +198,7 @@ def merge_tiles(tiles: Sequence[TileSpec], heights: Sequence[np.ndarray], k: flo
         k: Z-SDF sharpness.
         res: Cubes per axis of a tile box in the global grid.
         n: Divisions per axis.
+        decimate: Replace the flat bottom cap by a fan (:func:`decimate_bottom`).
 
     Returns:
         The :class:`MergedMesh`.
@@ -207,10 +210,79 @@ def merge_tiles(tiles: Sequence[TileSpec], heights: Sequence[np.ndarray], k: flo
             raise ValueError(f"tile {s.tid}: heights contain NaN or Inf")
     field, x, y, z = global_field(tiles, heights, k, res, n)
     v, f = extract_closed(field, x, y, z)
-    return MergedMesh(v, f, face_tiles(v, f, tiles, n), field.shape)
+    bottom = np.zeros(len(f), bool)
+    if decimate:
+        v, f, bottom = decimate_bottom(v, f)
+    return MergedMesh(v, f, face_tiles(v, f, tiles, n), field.shape, bottom)
 
 
 def scene_box(tiles: Sequence[TileSpec]) -> Box:
     """The world box covering every tile's core in xy and the padded z range."""
     return Box((min(s.core[0] for s in tiles), min(s.core[1] for s in tiles), tiles[0].box.lo[2]),
                (max(s.core[2] for s in tiles), max(s.core[3] for s in tiles), tiles[0].box.hi[2]))
+
+
+def decimate_bottom(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                                       np.ndarray]:
+    """Replace the flat bottom cap of a closed merged mesh by a fan over its outline.
+
+    The cap closes the solid at the padded floor with two triangles per grid cell (a third of
+    all faces, never seen). Its outline is the loop of edges it shares with the skirts; a fan
+    from the outline's centre keeps exactly those edges, so the mesh stays watertight. The
+    cap is left as it is when its outline is not one convex loop.
+
+    Args:
+        vertices: (V, 3) world vertices.
+        faces: (F, 3) faces of a closed mesh.
+
+    Returns:
+        ``(vertices, faces, is_bottom (F',) bool)`` with unused vertices dropped.
+    """
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    zmin = v[:, 2].min()
+    tol = 1e-6 * max(1.0, float(np.ptp(v[:, 2])))
+    on = np.abs(v[:, 2] - zmin) <= tol
+    nrm = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    cap = on[f].all(1) & (nrm[:, 2] < 0)
+    keep_all = (v, f.astype(np.int32), cap)
+    if cap.sum() < 4:
+        return keep_all
+    # Directed boundary half-edges of the cap: those whose twin is not in the cap.
+    he = np.concatenate([f[cap][:, [0, 1]], f[cap][:, [1, 2]], f[cap][:, [2, 0]]])
+    key = he[:, 0] * len(v) + he[:, 1]
+    twin = he[:, 1] * len(v) + he[:, 0]
+    border = he[~np.isin(twin, key)]
+    nxt = dict(zip(border[:, 0].tolist(), border[:, 1].tolist(), strict=True))
+    if len(nxt) != len(border):
+        return keep_all
+    start = int(border[0, 0])
+    loop = [start]
+    while True:
+        n = nxt.get(loop[-1])
+        if n is None:
+            return keep_all
+        if n == start:
+            break
+        loop.append(n)
+        if len(loop) > len(border):
+            return keep_all
+    if len(loop) != len(border):
+        return keep_all
+    p = v[loop, :2]
+    d1 = np.roll(p, -1, 0) - p
+    d2 = np.roll(p, -2, 0) - np.roll(p, -1, 0)
+    turn = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
+    scale = float(np.ptp(p, axis=0).max())
+    if not ((turn <= 1e-9 * scale**2).all() or (turn >= -1e-9 * scale**2).all()):
+        return keep_all
+    centre = np.array([*p.mean(0), zmin])
+    c = len(v)
+    ring = np.asarray(loop)
+    # The loop runs along the cap's own half-edges, so (a, b, centre) keeps the cap's winding.
+    fan = np.stack([ring, np.roll(ring, -1), np.full(len(ring), c)], 1)
+    f2 = np.concatenate([f[~cap], fan])
+    v2 = np.vstack([v, centre])
+    used, inv = np.unique(f2, return_inverse=True)
+    is_bottom = np.concatenate([np.zeros((~cap).sum(), bool), np.ones(len(fan), bool)])
+    return v2[used], inv.reshape(-1, 3).astype(np.int32), is_bottom

@@ -123,7 +123,8 @@ def optimise_and_merge(xyz: np.ndarray, frame: GeoFrame, cfg: GeometryConfig, ti
             spec, h = load_tile_output(d)
             specs.append(spec)
             heights.append(h)
-        merged = merge_tiles(specs, heights, cfg.k, cfg.merge_res or cfg.extract_res, cfg.tiles)
+        merged = merge_tiles(specs, heights, cfg.k, cfg.merge_res or cfg.extract_res, cfg.tiles,
+                             cfg.decimate)
     return merged, summaries, dirs
 
 
@@ -158,7 +159,7 @@ def run_geometry(ws: Workspace, cfg: GeometryConfig, progress: bool = True,
     if cfg.atlas:
         with timer("atlas"):
             at = build_atlas(merged.vertices, merged.faces, merged.face_tile,
-                             workers=cfg.atlas_workers)
+                             workers=cfg.atlas_workers, hidden=merged.is_bottom)
             at.save(str(ws.geometry_atlas))
             out["atlas_vertices"] = len(at.vertices)
             out["atlas_fill"] = round(at.utilization, 4)

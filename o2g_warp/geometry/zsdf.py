@@ -35,7 +35,11 @@ the centre weight exceed 1/2 and the surface is then the bilinear interpolation 
 Narrow band (``evaluate_grid``): a corner is *saturated* when ``k |z - h_j| >= k * band``
 for all nine neighbours on the same side, i.e. ``z <= min_j h_j - band`` (written -1) or
 ``z >= max_j h_j + band`` (written +1); its value is not computed and it gets no gradient.
-The default ``band = 9 / k`` makes this exact in float32 (``1 - tanh 9 = 3e-8``).
+The default ``band = 9 / k`` makes this exact in float32 (``1 - tanh 9 = 3e-8``). Inside
+the band, each neighbour contributes exactly ``+-w_j`` where ``k |z - h_j| >= 9`` and a tanh
+only on its own span, computed from one ``exp`` per (column, neighbour) advanced by a
+constant factor per corner. The kernels run column-wise: one thread per (x, y) column reads
+the 4 x 4 height block and forms the nine neighbour heights once, then walks z.
 """
 
 from __future__ import annotations
@@ -134,6 +138,8 @@ class ZSDF:
         if heights.ndim != 2 or heights.shape != (g, g):
             raise InputError(None, f"heights must be a ({g}, {g}) wp.array2d, got shape "
                                    f"{heights.shape}")
+        if heights.dtype != wp.float32:
+            raise InputError(None, f"heights must be float32, got {heights.dtype}")
         if not np.isfinite(heights.numpy()).all():
             raise InputError(None, "heights contain NaN or infinite values")
 

@@ -232,6 +232,8 @@ class PlaneSweep:
         dev = self.device
         warped = wp.empty(shape, dtype=float, device=dev)
         cost = wp.empty(shape, dtype=float, device=dev)
+        rows = wp.empty(shape, dtype=wp.vec4, device=dev)
+        col_acc = wp.empty((shape[0], shape[2]), dtype=wp.vec4d, device=dev)
         count = wp.zeros(shape, dtype=float, device=dev)
         k_best = cfg.best_k if 0 < cfg.best_k < len(sources) else 0
         if k_best:
@@ -242,10 +244,11 @@ class PlaneSweep:
             Hs = plane_homographies(self.camera, cam, planes.heights).astype(np.float32)
             src = wp.array(np.ascontiguousarray(img, np.float32), dtype=float, device=dev)
             hw = wp.array(Hs, dtype=wp.mat33, device=dev)
-            wp.launch(K.warp_planes, dim=shape, inputs=[src, hw, warped], device=dev)
-            wp.launch(K.ncc_cost, dim=shape, inputs=[self.ref, self.ref_mean, self.ref_std,
-                                                     warped, cfg.ncc_radius, cfg.min_std,
-                                                     cost], device=dev)
+            wp.launch(K.warp_row_sums, dim=shape[:2],
+                      inputs=[src, hw, self.ref, cfg.ncc_radius, warped, rows], device=dev)
+            wp.launch(K.ncc_col_cost, dim=shape[0],
+                      inputs=[rows, self.ref_mean, self.ref_std, cfg.ncc_radius, cfg.min_std,
+                              col_acc, cost], device=dev)
             if k_best:
                 wp.launch(K.accumulate_best, dim=shape,
                           inputs=[cost, cfg.cost_trunc, best, count], device=dev)

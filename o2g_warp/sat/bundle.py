@@ -101,10 +101,11 @@ class BundleReport:
 
 
 def error_stats(err: np.ndarray) -> dict[str, float]:
-    """mean, median, p90, max and count of a (M,) error array (pixels)."""
+    """mean, median, p90, max and count of a (M,) error array (pixels); only the count
+    when it is empty.
+    """
     if len(err) == 0:
-        return {"mean": float("nan"), "median": float("nan"), "p90": float("nan"),
-                "max": float("nan"), "count": 0}
+        return {"count": 0}
     return {"mean": float(err.mean()), "median": float(np.median(err)),
             "p90": float(np.percentile(err, 90)), "max": float(err.max()),
             "count": len(err)}
@@ -517,6 +518,8 @@ def adjust(cams: Sequence[PinholeCamera], points: np.ndarray, tracks: Tracks,
 def bundle_adjust(cams: Sequence[PinholeCamera], image_dir: Path, *, max_size: int = 1000,
                   max_features: int = 8000, min_track_length: int = 2,
                   max_reproj_px: float = 4.0, max_iter: int = 100, threads: int = 2,
+                  matched: tuple[list[np.ndarray], list[tuple[int, int, np.ndarray]]]
+                  | None = None,
                   ) -> tuple[list[PinholeCamera], np.ndarray, Tracks, BundleReport]:
     """Tie points and bundle adjustment for a set of fitted cameras.
 
@@ -529,6 +532,7 @@ def bundle_adjust(cams: Sequence[PinholeCamera], image_dir: Path, *, max_size: i
         max_reproj_px: Outlier threshold (pixels) before and after adjustment.
         max_iter: Solver iterations.
         threads: Threads for SIFT and matching.
+        matched: Output of :func:`match_images` for these images, to skip matching.
 
     Returns:
         cameras: Adjusted cameras.
@@ -540,8 +544,8 @@ def bundle_adjust(cams: Sequence[PinholeCamera], image_dir: Path, *, max_size: i
 
     rep = BundleReport()
     t0 = time.perf_counter()
-    kps, matches = match_images(image_dir, [c.name for c in cams], max_size, max_features,
-                                threads)
+    kps, matches = matched if matched is not None else match_images(
+        image_dir, [c.name for c in cams], max_size, max_features, threads)
     rep.pairs_verified = len(matches)
     tracks = build_tracks(kps, matches)
     rep.times_s["match"] = time.perf_counter() - t0
@@ -551,9 +555,13 @@ def bundle_adjust(cams: Sequence[PinholeCamera], image_dir: Path, *, max_size: i
         return list(cams), np.zeros((0, 3)), tracks, rep
     pts = triangulate(cams, tracks)
     err = reprojection_errors(cams, pts, tracks)
-    # First filter on a generous threshold (the raw cameras may be off by pixels), then
-    # re-triangulate.
-    tracks, _ = tracks.subset(err < 4 * max_reproj_px, min_len)
+    # First filter on a generous threshold: raw cameras may be off by tens of pixels,
+    # which shows as a large error common to most tie points, so the gate follows the
+    # median. Then re-triangulate.
+    gate = max(4 * max_reproj_px, 3 * float(np.median(err)))
+    tracks, _ = tracks.subset(err < gate, min_len)
+    if tracks.n_points == 0:
+        return list(cams), np.zeros((0, 3)), tracks, rep
     pts = triangulate(cams, tracks)
     err = reprojection_errors(cams, pts, tracks)
     rep.times_s["triangulate"] = time.perf_counter() - t0
@@ -562,6 +570,8 @@ def bundle_adjust(cams: Sequence[PinholeCamera], image_dir: Path, *, max_size: i
     err_after = reprojection_errors(new_cams, new_pts, tracks)
     keep = err_after < max_reproj_px
     final, _ = tracks.subset(keep, min_len)
+    if final.n_points == 0:
+        return list(cams), np.zeros((0, 3)), final, rep
     new_pts = triangulate(new_cams, final)
     rep.times_s["adjust"] = time.perf_counter() - t0
     # Statistics over the same final observations, before and after.

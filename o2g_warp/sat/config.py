@@ -26,6 +26,10 @@ class CamerasConfig:
             deeper than 8 bits.
         alt_margin_m: Added below and above the RPC files' altitude bounds for the fit
             grid and the scene's z range (metres).
+        alt_from_tie_points: Where the altitude bounds are only the RPC's normalisation box
+            (GeoTIFF tags, JSON without ``min_alt``/``max_alt``), replace them by the tie
+            points' height range (0.5-99.5 percentiles, widened by 20 % and 10 m) after a
+            first adjustment, then place the frame, fit and adjust again.
         threads: Worker threads (SIFT, matching, adjustment).
         split: Where the train/test split comes from: "files" (``train.txt`` / ``test.txt``
             beside the RPC folder, everything train when absent) or "all_train".
@@ -42,5 +46,6 @@ class CamerasConfig:
     ba_iterations: int = 20
     radiometry_percentiles: tuple[float, float] = (0.5, 99.5)
     alt_margin_m: float = 0.0
+    alt_from_tie_points: bool = True
     threads: int = 2
     split: Literal["files", "all_train"] = "files"

@@ -150,8 +150,10 @@ def read_satnerf_json(path: str | os.PathLike[str], images_dir: str | os.PathLik
                                 f"({w}x{h})")
     lo = _opt_float(d, "min_alt", p)
     hi = _opt_float(d, "max_alt", p)
+    alt_source = "file"
     if lo is None or hi is None:
         lo, hi = rpc.alt_offset - abs(rpc.alt_scale), rpc.alt_offset + abs(rpc.alt_scale)
+        alt_source = "rpc_box"
     if not hi > lo:
         raise InputError(p, f"altitude range [{lo}, {hi}] is empty")
     kp = ids = None
@@ -170,7 +172,7 @@ def read_satnerf_json(path: str | os.PathLike[str], images_dir: str | os.PathLik
         sun_elevation_deg=_opt_float(d, "sun_elevation", p),
         sun_azimuth_deg=_opt_float(d, "sun_azimuth", p),
         date=parse_date(d.get("acquisition_date")), rpc_path=p, keypoints=kp,
-        keypoint_ids=ids, extra={"rpc_source": "satnerf_json"})
+        keypoint_ids=ids, extra={"rpc_source": "satnerf_json", "alt_range_source": alt_source})
 
 
 def read_geotiff_rpc(path: str | os.PathLike[str], alt_range: tuple[float, float] | None = None
@@ -216,6 +218,7 @@ def read_geotiff_rpc(path: str | os.PathLike[str], alt_range: tuple[float, float
         extra["rpc_shift_px"] = [d_col, d_row]
     lo, hi = alt_range or (rpc.alt_offset - abs(rpc.alt_scale),
                            rpc.alt_offset + abs(rpc.alt_scale))
+    extra["alt_range_source"] = "argument" if alt_range else "rpc_box"
     return SatImage(name=p.with_suffix(".png").name, image_path=p, rpc=rpc, width=w, height=h,
                     min_alt=float(lo), max_alt=float(hi),
                     date=parse_date(tags.get("NITF_IDATIM")), rpc_path=p, extra=extra)

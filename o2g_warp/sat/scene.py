@@ -286,23 +286,13 @@ def build_workspace(images_dir: str | os.PathLike[str],
     """
     rdir = None if rpc_dir is None else Path(rpc_dir)
     sats = collect_inputs(images_dir, rdir, cfg.alt_margin_m)
-    frame = scene_frame(sats)
+    try:
+        frame = scene_frame(sats)
+    except ValueError as e:
+        raise InputError(rdir or Path(images_dir),
+                         f"cannot place the images on the ground ({e})") from e
     notes: list[str] = []
-    cams: list[PinholeCamera] = []
-    fits: list[FitReport] = []
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(max(1, cfg.threads)) as pool:
-        fitted = list(tqdm(pool.map(lambda sat: fit_pinhole(sat, frame, cfg.fit_grid,
-                                                            cfg.fit_levels), sats),
-                           total=len(sats), desc="fit pinholes", disable=not progress,
-                           leave=False))
-    for s, (cam, rep) in zip(sats, fitted, strict=True):
-        if not rep.mean_px <= cfg.max_fit_mean_px:
-            raise InputError(s.rpc_path, f"pinhole fit error {rep.mean_px:.3f} px exceeds "
-                                         f"max_fit_mean_px = {cfg.max_fit_mean_px}")
-        cams.append(cam)
-        fits.append(rep)
+    cams, fits = _fit_all(sats, frame, cfg, progress)
     images: dict[str, np.ndarray] = {}
     radiometry: dict[str, dict[str, Any]] = {}
     for s in tqdm(sats, desc="radiometry", disable=not progress, leave=False):
@@ -324,11 +314,31 @@ def build_workspace(images_dir: str | os.PathLike[str],
         for name, rgb in images.items():
             save_image(tmp_images / name, rgb)
         if wants_bundle(cfg, sats) and len(sats) >= 2:
-            cams, points, tracks, bundle_rep = bundle_adjust(
-                cams, tmp_images, max_size=cfg.sift_max_size,
-                max_features=cfg.sift_max_features, min_track_length=cfg.min_track_length,
-                max_reproj_px=cfg.max_reproj_px, max_iter=cfg.ba_iterations,
-                threads=cfg.threads)
+            from o2g_warp.sat.bundle import match_images
+
+            matched = match_images(tmp_images, [c.name for c in cams], cfg.sift_max_size,
+                                   cfg.sift_max_features, cfg.threads)
+
+            def run_ba(cams_in: list[PinholeCamera]) -> Any:
+                return bundle_adjust(
+                    cams_in, tmp_images, min_track_length=cfg.min_track_length,
+                    max_reproj_px=cfg.max_reproj_px, max_iter=cfg.ba_iterations,
+                    threads=cfg.threads, matched=matched)
+
+            cams_ba, points, tracks, bundle_rep = run_ba(cams)
+            loose = [s for s in sats if s.extra.get("alt_range_source") == "rpc_box"]
+            if cfg.alt_from_tie_points and loose and bundle_rep.n_points >= 20:
+                lo, hi = (float(v) + frame.alt_m
+                          for v in np.percentile(points[:, 2], [0.5, 99.5]))
+                pad = 0.2 * (hi - lo) + 10.0
+                for s in loose:
+                    s.min_alt, s.max_alt = max(s.min_alt, lo - pad), min(s.max_alt, hi + pad)
+                notes.append(f"altitude range of {len(loose)} image(s) taken from the tie "
+                             f"points: [{lo - pad:.0f}, {hi + pad:.0f}] m (was the RPC box)")
+                frame = scene_frame(sats)
+                cams, fits = _fit_all(sats, frame, cfg, progress)
+                cams_ba, points, tracks, bundle_rep = run_ba(cams)
+            cams = cams_ba
             if bundle_rep.n_points:
                 colors = _point_colors(images, cams, points, tracks)
                 e_before, e_after = bundle_rep.errors_before, bundle_rep.errors_after
@@ -403,6 +413,30 @@ def provided_tie_points(rpc_dir: Path, sats: Sequence[SatImage],
     tr, old = tr.subset(np.ones(len(tr.cam_idx), bool), min_len=1)
     points = ecef_to_enu(ecef[old], frame)
     return points, _point_colors(images, cams, points, tr)
+
+
+def _fit_all(sats: Sequence[SatImage], frame: GeoFrame, cfg: CamerasConfig, progress: bool
+             ) -> tuple[list[PinholeCamera], list[FitReport]]:
+    """Fit every image (2 threads), refusing cameras the RPC does not fit well enough."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def fit_one(sat: SatImage) -> tuple[PinholeCamera, FitReport]:
+        try:
+            return fit_pinhole(sat, frame, cfg.fit_grid, cfg.fit_levels)
+        except (ValueError, np.linalg.LinAlgError) as e:
+            raise InputError(sat.rpc_path, f"cannot fit a pinhole to this RPC ({e})") from e
+
+    with ThreadPoolExecutor(max(1, cfg.threads)) as pool:
+        fitted = list(tqdm(pool.map(fit_one, sats), total=len(sats), desc="fit pinholes",
+                           disable=not progress, leave=False))
+    cams, fits = [], []
+    for s, (cam, rep) in zip(sats, fitted, strict=True):
+        if not rep.mean_px <= cfg.max_fit_mean_px:
+            raise InputError(s.rpc_path, f"pinhole fit error {rep.mean_px:.3f} px exceeds "
+                                         f"max_fit_mean_px = {cfg.max_fit_mean_px}")
+        cams.append(cam)
+        fits.append(rep)
+    return cams, fits
 
 
 def _point_colors(images: dict[str, np.ndarray], cams: Sequence[PinholeCamera],

@@ -233,17 +233,52 @@ def image_metrics(ws: Workspace, cfg: EvalConfig
                 continue
             ref = read_image(g)
             img = read_image(p)
-            if img.shape != ref.shape:
-                per[g.name] = {"error": f"size {img.shape} != {ref.shape}"}
+            ref, factor = _match_size(ref, img.shape)
+            if ref is None:
+                per[g.name] = {"error": f"render size {img.shape[:2]} is not the GT size "
+                                        f"{read_image(g).shape[:2]} divided by an integer"}
                 continue
-            per[g.name] = {"psnr": metrics.psnr(img, ref), "ssim": metrics.ssim(img, ref)}
+            per[g.name] = {"psnr": metrics.psnr(img, ref), "ssim": metrics.ssim(img, ref),
+                           "gt_downsample": factor}
             if len(shown[variant]) < cfg.report_views:
                 shown[variant].append((g.name, ref, img))
-        ok = [m for m in per.values() if "psnr" in m]
+        ok = {k: m for k, m in per.items() if "psnr" in m}
         out[variant] = {"views": per, "n": len(ok), "n_missing": len(gts) - len(per),
-                        "mean_psnr": float(np.mean([m["psnr"] for m in ok])) if ok else None,
-                        "mean_ssim": float(np.mean([m["ssim"] for m in ok])) if ok else None}
+                        "n_failed": len(per) - len(ok), **_means(ok.values()),
+                        "by_altitude": _by_altitude(ok)}
     return out, shown
+
+
+def _means(rows: Any) -> dict[str, float | None]:
+    rows = list(rows)
+    return {"mean_psnr": float(np.mean([m["psnr"] for m in rows])) if rows else None,
+            "mean_ssim": float(np.mean([m["ssim"] for m in rows])) if rows else None}
+
+
+def _by_altitude(per: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Mean PSNR/SSIM per test altitude, read from view names like ``test_0200m_012.png``."""
+    import re
+
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for name, m in per.items():
+        hit = re.search(r"_(\d+)m_", name)
+        groups.setdefault(f"{int(hit.group(1))}m" if hit else "other", []).append(m)
+    return {k: {"n": len(v), **_means(v)} for k, v in sorted(groups.items())}
+
+
+def _match_size(ref: np.ndarray, shape: tuple[int, ...]) -> tuple[np.ndarray | None, int]:
+    """Box-downsample the GT image ``ref`` by an integer factor to ``shape``.
+
+    Renders may be made at a fraction of the GT resolution (``texture.test_view_scale``);
+    the GT is then averaged over f x f blocks, the way a lower-resolution camera would see it.
+    """
+    if ref.shape == tuple(shape):
+        return ref, 1
+    h, w = shape[:2]
+    if h == 0 or ref.shape[0] % h or ref.shape[1] % w or ref.shape[0] // h != ref.shape[1] // w:
+        return None, 0
+    f = ref.shape[0] // h
+    return ref.reshape(h, f, w, f, -1).mean(axis=(1, 3)), f
 
 
 def _figures(ws: Workspace, geo_arrays: dict[str, Any] | None,
@@ -316,6 +351,46 @@ def _figures(ws: Workspace, geo_arrays: dict[str, Any] | None,
     return figs
 
 
+def pipeline_summary(ws: Workspace) -> dict[str, Any]:
+    """Wall time, peak memory and step times of every stage that has a manifest."""
+    from o2g_warp.manifest import read_manifest
+    from o2g_warp.workspace import STAGES
+
+    out: dict[str, Any] = {}
+    for stage in STAGES:
+        if stage == "eval":
+            continue
+        m = read_manifest(ws.stage_dir(stage))
+        if m is not None:
+            out[stage] = {k: m.get(k) for k in ("wall_s", "peak_rss_mb", "steps_s")}
+    return out
+
+
+def _overview_pictures(ws: Workspace) -> list[tuple[str, str]]:
+    """Copy the stages' overview pictures beside the report (so it travels as one folder)."""
+    import shutil
+
+    candidates = [
+        ("Scene preview (ground truth)", ws.gt_dir / "preview.png", "scene_preview.png"),
+        ("Reconstructed mesh", ws.root / "geometry" / "pictures" / "mesh_render.png",
+         "mesh_render.png"),
+        ("Height error of the mesh", ws.root / "geometry" / "pictures" / "height_error.png",
+         "height_error.png"),
+        ("Texture atlas", ws.root / "texture" / "pictures" / "atlas.png", "atlas.png"),
+        ("Test views rendered by the texture stage",
+         ws.root / "texture" / "pictures" / "test_views.png", "texture_test_views.png"),
+        ("The exported asset imported in Blender (Cycles)", ws.export_blender_preview,
+         "blender_preview.png"),
+    ]
+    out = []
+    for title, src, name in candidates:
+        if src.is_file():
+            with atomic.atomic_path(ws.eval_figures_dir / name) as tmp:
+                shutil.copyfile(src, tmp)
+            out.append((title, f"figures/{name}"))
+    return out
+
+
 def _fmt(x: Any, nd: int = 3) -> str:
     return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) \
         else f"{x:.{nd}f}"
@@ -374,8 +449,28 @@ def _report(res: dict[str, Any], figs: list[tuple[str, str]]) -> str:
             lines.append(f"- {variant}: {m['n']} views, PSNR {_fmt(m['mean_psnr'], 2)} dB, "
                          f"SSIM {_fmt(m['mean_ssim'])}" +
                          (f" ({m['n_missing']} views missing)" if m["n_missing"] else ""))
+    alts = sorted({a for m in res.get("images", {}).values() for a in m.get("by_altitude", {})})
+    if alts:
+        lines += ["", "| variant | " + " | ".join(f"PSNR {a} | SSIM {a}" for a in alts) + " |",
+                  "|---|" + "---|---|" * len(alts)]
+        names = {"refined": "ours (with restoration)", "base": "w/o restoration"}
+        for variant, m in res.get("images", {}).items():
+            by = m.get("by_altitude", {})
+            cells = [f"{_fmt(by.get(a, {}).get('mean_psnr'), 2)} | "
+                     f"{_fmt(by.get(a, {}).get('mean_ssim'))}" for a in alts]
+            lines.append(f"| {names.get(variant, variant)} | " + " | ".join(cells) + " |")
     lines += ["", "LPIPS is not reported: it needs pretrained AlexNet weights, which are not "
               "shipped.", ""]
+    pipe = res.get("pipeline", {})
+    if pipe:
+        lines += ["## Pipeline: time and peak memory per stage", "",
+                  "| stage | wall (s) | peak RSS (MiB) | slowest steps |", "|---|---|---|---|"]
+        for stage, m in pipe.items():
+            steps = sorted(m.get("steps_s", {}).items(), key=lambda kv: -kv[1])[:3]
+            lines.append(f"| {stage} | {_fmt(m.get('wall_s'), 1)} | "
+                         f"{_fmt(m.get('peak_rss_mb'), 0)} | "
+                         + ", ".join(f"{k} {v:.1f} s" for k, v in steps) + " |")
+        lines.append("")
     for title, path in figs:
         lines += [f"### {title}", "", f"![{title}]({path})", ""]
     return "\n".join(lines)
@@ -460,7 +555,8 @@ def evaluate(ws: Workspace, cfg: EvalConfig) -> dict[str, Any]:
         res["geometry"] = {"skipped": f"{ws.geometry_mesh} not found (run o2g geometry)"}
     res["depth"] = depth_metrics(ws, geo_arrays["caster"] if geo_arrays else None)
     res["images"], shown = image_metrics(ws, cfg)
-    figs = _figures(ws, geo_arrays, shown)
+    res["pipeline"] = pipeline_summary(ws)
+    figs = _figures(ws, geo_arrays, shown) + _overview_pictures(ws)
     atomic.write_json(ws.eval_metrics, _finite(res))
     md = _report(res, figs)
     atomic.write_text(ws.eval_report_md, md)

@@ -26,7 +26,11 @@ def test_run_test_preset(tmp_path) -> None:
     assert ws.export_usd("usdc").is_file() and ws.export_glb.is_file()
     metrics = json.loads(ws.eval_metrics.read_text())
     assert metrics
-    assert ws.eval_report_md.is_file()
+    report = ws.eval_report_md.read_text()
+    assert "Pipeline: time and peak memory per stage" in report
+    assert "w/o restoration" in report and ws.eval_report_html.is_file()
+    assert (ws.eval_figures_dir / "mesh_render.png").is_file()
+    assert metrics["images"]["refined"]["n"] > 0 and metrics["images"]["base"]["n"] > 0
     assert "stage" in r.stdout and "peak MiB" in r.stdout
     r2 = subprocess.run(cmd, capture_output=True, text=True, check=False)
     assert r2.returncode == 0, r2.stderr[-4000:]

@@ -1,0 +1,23 @@
+import numpy as np
+
+from o2g_warp.evaluation import _by_altitude, _match_size
+
+
+def test_match_size_box_downsamples_by_integer_factor() -> None:
+    ref = np.arange(4 * 6 * 3, dtype=np.float32).reshape(4, 6, 3)
+    out, f = _match_size(ref, (2, 3, 3))
+    assert f == 2 and out is not None
+    assert np.allclose(out[0, 0], ref[:2, :2].mean(axis=(0, 1)))
+    same, f1 = _match_size(ref, ref.shape)
+    assert f1 == 1 and same is ref
+    bad, f0 = _match_size(ref, (3, 3, 3))
+    assert bad is None and f0 == 0
+
+
+def test_by_altitude_groups_view_names() -> None:
+    per = {"test_0200m_000.png": {"psnr": 10.0, "ssim": 0.2},
+           "test_0200m_001.png": {"psnr": 12.0, "ssim": 0.4},
+           "test_0500m_000.png": {"psnr": 20.0, "ssim": 0.5}}
+    g = _by_altitude(per)
+    assert g["200m"]["n"] == 2 and g["200m"]["mean_psnr"] == 11.0
+    assert g["500m"]["mean_ssim"] == 0.5

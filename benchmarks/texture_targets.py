@@ -52,6 +52,8 @@ def main() -> None:
     ap.add_argument("--preset", default="demo")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/texture.md"))
+    ap.add_argument("--no-run", action="store_true",
+                    help="only tabulate the workspace's existing texture/metrics.json")
     ap.add_argument("--label", default="reconstructed mesh (geometry stage)",
                     help="what the workspace's mesh is, for the table heading")
     args = ap.parse_args()
@@ -59,18 +61,23 @@ def main() -> None:
     ws = Workspace(args.workspace)
     label = args.label
     if args.gt_mesh:
-        ws = gt_mesh_workspace(ws, ws.root.with_name(ws.root.name + "_gtmesh"))
+        dst = ws.root.with_name(ws.root.name + "_gtmesh")
+        ws = Workspace(dst) if args.no_run else gt_mesh_workspace(ws, dst)
         label = "ground-truth mesh (xatlas UVs)"
     argv = ["texture", "-w", str(ws.root), "--preset", args.preset, "--force", "-q"]
     for o in args.overrides:
         argv += ["--set", o]
-    t0 = time.perf_counter()
-    rc = cli.main(argv)
-    wall = time.perf_counter() - t0
-    if rc != 0:
-        raise SystemExit(rc)
+    if not args.no_run:
+        rc = cli.main(argv)
+        if rc != 0:
+            raise SystemExit(rc)
     m = json.loads(ws.texture_metrics.read_text())
     man = json.loads(ws.manifest("texture").read_text())
+    wall = float(man["wall_s"])
+
+    def num(x: float | None, digits: int) -> str:
+        return "n/a" if x is None else f"{x:.{digits}f}"
+
     cmd = " ".join(["python benchmarks/texture_targets.py", str(args.workspace)]
                    + (["--gt-mesh"] if args.gt_mesh else []) + ["--preset", args.preset]
                    + [f"--set {o}" for o in args.overrides])
@@ -82,15 +89,15 @@ def main() -> None:
     for alt, kinds in m["test_views"].get("by_altitude", {}).items():
         for kind, name in (("base", "w/o restoration (base)"), ("refined", "refined")):
             k = kinds[kind]
-            lines.append(f"| {alt} m | {name} | {k['psnr']:.2f} | {k['ssim']:.4f} | "
-                         f"{k['psnr_mesh']:.2f} | {k['ssim_mesh']:.4f} |")
+            lines.append(f"| {alt} m | {name} | {num(k['psnr'], 2)} | {num(k['ssim'], 4)} | "
+                         f"{num(k['psnr_mesh'], 2)} | {num(k['ssim_mesh'], 4)} |")
     steps = man["steps_s"]
     lines += ["", f"Stage wall time {wall:.0f} s (steps: "
               + ", ".join(f"{k} {v:.1f} s" for k, v in steps.items()) + "); "
               f"{m['satellite_views']} satellite views, {m['pseudo_views']} pseudo views, "
               f"texture {m['texture_size']}^2; base step {m['step_s_base']:.3f} s, refine steps "
               + ", ".join(f"{r['step_s']:.3f} s" for r in m["refine_rounds"])
-              + f"; test-view render {m['test_views'].get('render_s_per_mpix', float('nan')):.3f}"
+              + f"; test-view render {num(m['test_views'].get('render_s_per_mpix'), 3)}"
               " s per Mpx and texture; restorer "
               f"`{Path(m['restorer']).name}`; restored-vs-render mean abs change per round: "
               + ", ".join(f"{r['restore_change']:.4f}" for r in m["refine_rounds"]) + ".", ""]

@@ -43,8 +43,7 @@ def main(args: argparse.Namespace) -> int:
     if stage_common.should_skip(ws, "mvs", cfg, inputs, outputs, args.force):
         return 0
     rec = manifest.begin("mvs", ws.stage_dir("mvs"), cfgmod.to_dict(cfg), inputs, ws.root)
-    with rec.step("mvs"):
-        result = run_mvs(ws, cfg, points=args.points, depths=args.depths)
+    result = run_mvs(ws, cfg, points=args.points, depths=args.depths, step=rec.step)
     rec.extra.update({k: v for k, v in result.stats.items() if k != "per_view"})
     rec.extra["per_view"] = result.stats.get("per_view", {})
     rec.write()

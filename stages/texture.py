@@ -47,9 +47,12 @@ def main(args: argparse.Namespace) -> int:
     rec.write()
     line = (f"o2g texture: {summary['satellite_views']} satellite + {summary['pseudo_views']} "
             f"pseudo views, {cfg.texture_size}^2 texture -> {ws.texture_image}")
+    def num(x: float | None, digits: int) -> str:
+        return "n/a" if x is None else f"{x:.{digits}f}"
+
     for alt, kinds in summary["test_views"].get("by_altitude", {}).items():
         b, r = kinds["base"], kinds["refined"]
-        line += (f"\n  test {alt} m: PSNR base {b['psnr']:.2f} -> refined {r['psnr']:.2f} dB, "
-                 f"SSIM {b['ssim']:.3f} -> {r['ssim']:.3f}")
+        line += (f"\n  test {alt} m: PSNR base {num(b['psnr'], 2)} -> refined "
+                 f"{num(r['psnr'], 2)} dB, SSIM {num(b['ssim'], 3)} -> {num(r['ssim'], 3)}")
     print(line, file=sys.stderr)
     return 0

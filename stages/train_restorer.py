@@ -4,7 +4,9 @@ The workspace (``-w``) is a training run folder: pairs are cached in ``restorer/
 training resumes from ``restorer/checkpoint.pt`` after an interruption, and the run leaves
 ``restorer/restorer.onnx``, ``metrics.json``, ``MODEL_CARD.md``, ``loss_curve.png`` and
 ``samples.png``. ``--set install=true`` also replaces the shipped model
-(``o2g_warp/models/restorer.onnx``) and its model card.
+(``o2g_warp/models/restorer.onnx``) and its model card. A run with unchanged config is
+skipped; ``--force`` re-runs it but still resumes a finished checkpoint of the same config
+(delete ``restorer/checkpoint.pt`` to train from scratch).
 
 Example::
 

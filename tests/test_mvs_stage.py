@@ -51,6 +51,7 @@ def test_stage_writes_cloud_depths_picture_and_skips(ws, capsys):
     assert ws.mvs_dsm_png.stat().st_size > 5000
     man = json.loads(ws.manifest("mvs").read_text())
     assert man["extra"]["points"] == len(pc)
+    assert {"load", "sweep", "fusion", "write"} <= set(man["steps_s"])
     capsys.readouterr()
     assert cli(["mvs", "-w", str(ws.root), "--preset", "test", "-q"]) == 0
     assert "up to date" in capsys.readouterr().err

@@ -8,9 +8,12 @@ cloud (``points``) or external depth maps (``depths``) replace the sweep.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -139,7 +142,8 @@ def write_outputs(ws: Workspace, result: MVSResult, scene: MVSScene, cfg: MVSCon
 
 def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None = None,
             depths: str | os.PathLike[str] | None = None, progress: bool = True,
-            write: bool = True) -> MVSResult:
+            write: bool = True,
+            step: Callable[[str], AbstractContextManager[Any]] | None = None) -> MVSResult:
     """Run the stage.
 
     Args:
@@ -149,6 +153,8 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
         depths: Folder of external depth maps (``<image stem>.npz``) to fuse instead.
         progress: Show progress bars.
         write: Write the outputs (else only return them).
+        step: Optional timer, ``with step("name"):`` around each phase (e.g.
+            :meth:`o2g_warp.manifest.StageRecord.step`).
 
     Returns:
         The result; its ``stats`` go into the manifest.
@@ -159,7 +165,9 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
     """
     if points is not None and depths is not None:
         raise InputError(None, "give either --points or --depths, not both")
-    scene = load_scene(ws, cfg.image_scale, cfg.max_views)
+    timer = step if step is not None else (lambda _name: contextlib.nullcontext())
+    with timer("load"):
+        scene = load_scene(ws, cfg.image_scale, cfg.max_views)
     stats: dict[str, Any] = {"views": scene.names, "gsd_m": scene.gsd_m()}
     maps: list[DepthMap] = []
     if points is not None:
@@ -182,7 +190,8 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
             stats["source"] = str(depths)
         else:
             neighbours, _ = neighbours_or_fail(ws, scene, cfg)
-            maps, refs, planes = sweep_views(scene, neighbours, cfg, progress)
+            with timer("sweep"):
+                maps, refs, planes = sweep_views(scene, neighbours, cfg, progress)
             stats["planes"] = planes
         colours = [resize(scene.images[r], m.depth.shape[1], m.depth.shape[0])
                    if scene.images[r].shape[:2] != m.depth.shape else scene.images[r]
@@ -192,11 +201,12 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
             print("o2g mvs: warning: one depth map only; geometric consistency skipped",
                   file=sys.stderr)
             min_consistent = 0
-        cloud, fstats = fuse(maps, colours, _consistency_neighbours(refs, neighbours),
-                             min_consistent=min_consistent, max_reproj_px=cfg.max_reproj_px,
-                             max_depth_m=cfg.max_depth_m, voxel_m=_voxel(cfg, scene),
-                             outlier_k=cfg.outlier_k, outlier_std=cfg.outlier_std,
-                             normal_k=cfg.normal_k, aoi=scene.geo.aoi)
+        with timer("fusion"):
+            cloud, fstats = fuse(maps, colours, _consistency_neighbours(refs, neighbours),
+                                 min_consistent=min_consistent, max_reproj_px=cfg.max_reproj_px,
+                                 max_depth_m=cfg.max_depth_m, voxel_m=_voxel(cfg, scene),
+                                 outlier_k=cfg.outlier_k, outlier_std=cfg.outlier_std,
+                                 normal_k=cfg.normal_k, aoi=scene.geo.aoi)
         stats.update(fstats)
     if len(cloud) < cfg.min_points:
         raise InputError(ws.sparse_dir, f"the fused cloud has {len(cloud)} points (< "
@@ -207,5 +217,6 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
     stats["warnings"] = scene.warnings
     result = MVSResult(cloud, maps, stats)
     if write:
-        write_outputs(ws, result, scene, cfg)
+        with timer("write"):
+            write_outputs(ws, result, scene, cfg)
     return result

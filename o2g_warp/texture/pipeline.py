@@ -172,6 +172,17 @@ def render_test_views(ws: Workspace, atlas: paint.Atlas, textures: dict[str, np.
             "by_altitude": by_alt, "per_view": per_view}
 
 
+def _json_safe(obj: Any) -> Any:
+    """``obj`` with NaN and infinities replaced by ``None`` (JSON has no such numbers)."""
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, float | np.floating) and not np.isfinite(obj):
+        return None
+    return obj
+
+
 def run_texture(ws: Workspace, cfg: TextureConfig, progress: bool = True,
                 timer: Timer = _no_timer) -> dict[str, Any]:
     """Run the whole appearance stage.
@@ -244,5 +255,7 @@ def run_texture(ws: Workspace, cfg: TextureConfig, progress: bool = True,
         "test_views": {k: v for k, v in tests.items() if k != "per_view"},
         "wall_s": time.perf_counter() - t_start,
     }
-    write_json(ws.texture_metrics, {**summary, "per_view": tests.get("per_view", [])})
+    summary = _json_safe(summary)
+    write_json(ws.texture_metrics, {**summary,
+                                    "per_view": _json_safe(tests.get("per_view", []))})
     return summary

@@ -23,11 +23,8 @@ def model() -> torch.nn.Module:
 
 
 @pytest.fixture(scope="module")
-def onnx_dynamo(model: torch.nn.Module, tmp_path_factory: pytest.TempPathFactory,
-                request: pytest.FixtureRequest) -> Path:
-    # The repository's pytest set-up does not deselect slow tests by default; do it here.
-    if "slow" not in str(request.config.getoption("markexpr", "")):
-        pytest.skip("the dynamo exporter takes 10-60 s here; run with -m slow")
+def onnx_dynamo(model: torch.nn.Module, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    # Only slow-marked tests use it (the dynamo exporter takes 10-60 s here).
     return _export(model, tmp_path_factory.mktemp("dyn") / "r.onnx", exporter="dynamo", align=8)
 
 

@@ -30,7 +30,8 @@ def test_refine_follows_the_restorer(tmp_path: Path) -> None:
     model = tiny_onnx(tmp_path / "tiny.onnx", (1.0, 0.5, 0.5))
     restorer = Restorer(model, tile=0, threads=1)
     cfg = TextureConfig(texture_size=size, refine_iterations=2, refine_steps=25,
-                        refine_sat_weight=0.0, lr=0.02, ssim_weight=0.0, views_per_step=2)
+                        refine_sat_weight=0.0, refine_lr=0.02, ssim_weight=0.0,
+                        views_per_step=2)
     out = tmp_path / "views"
     res = refine(tex, sat, pseudo, restorer, cfg, np.ones((len(cams), 3), np.float32),
                  np.zeros((len(cams), 3), np.float32), out_dir=out, progress=False)
@@ -61,9 +62,11 @@ def test_refine_keeps_satellite_loss(tmp_path: Path) -> None:
     tex, _ = paint.backproject(atlas, sat, size)
     model = tiny_onnx(tmp_path / "tiny.onnx", (1.0, 0.5, 0.5))
     cfg_free = TextureConfig(texture_size=size, refine_iterations=1, refine_steps=25,
-                             refine_sat_weight=0.0, lr=0.02, ssim_weight=0.0, gain_bias=False)
+                             refine_sat_weight=0.0, refine_lr=0.02, ssim_weight=0.0,
+                             gain_bias=False)
     cfg_kept = TextureConfig(texture_size=size, refine_iterations=1, refine_steps=25,
-                             refine_sat_weight=4.0, lr=0.02, ssim_weight=0.0, gain_bias=False)
+                             refine_sat_weight=4.0, refine_lr=0.02, ssim_weight=0.0,
+                             gain_bias=False)
     ones, zeros = np.ones((len(cams), 3), np.float32), np.zeros((len(cams), 3), np.float32)
     r = Restorer(model, tile=0, threads=1)
     free = refine(tex, sat, pseudo, r, cfg_free, ones, zeros, progress=False)

@@ -30,6 +30,8 @@ class TextureConfig:
         gain_reg: Weight of the pull of gain towards 1 and bias towards 0.
         refine_iterations: Render -> restore -> optimise rounds (paper: 2).
         refine_steps: Optimisation steps per refinement round.
+        refine_lr: Texel learning rate during refinement (a fresh Adam takes steps of about
+            this size even where gradients are tiny, so it is kept below ``lr``).
         refine_sat_weight: Weight of the satellite loss kept during refinement.
         refine_mask_erode_px: Pseudo-view pixels within this distance of the background
             are left out of the refinement loss.
@@ -69,6 +71,7 @@ class TextureConfig:
     gain_reg: float = 0.01
     refine_iterations: int = 2
     refine_steps: int = 100
+    refine_lr: float = 0.003
     refine_sat_weight: float = 1.0
     refine_mask_erode_px: int = 3
     pseudo_altitude_m: float = 450.0

@@ -128,7 +128,7 @@ def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
             _contact_sheet(out_dir / f"round{k}_sheet.png", pairs)
         views = pviews + (sviews if cfg.refine_sat_weight > 0 else [])
         opt = paint.optimise(
-            res.texture, views, cfg.refine_steps, lr=cfg.lr, gains=res.gains,
+            res.texture, views, cfg.refine_steps, lr=cfg.refine_lr, gains=res.gains,
             biases=res.biases, learn_gain=cfg.gain_bias and cfg.refine_sat_weight > 0,
             gain_lr=cfg.gain_lr, gain_reg=cfg.gain_reg, views_per_step=cfg.views_per_step,
             mse_weight=cfg.mse_weight, ssim_weight=cfg.ssim_weight, ssim_window=cfg.ssim_window,

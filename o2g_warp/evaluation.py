@@ -545,15 +545,27 @@ def evaluate(ws: Workspace, cfg: EvalConfig) -> dict[str, Any]:
     Returns:
         The metrics written to ``metrics.json``.
     """
-    meta = _load_meta(ws)
-    res: dict[str, Any] = {"scene": {"preset": meta.get("preset"), "seed": meta.get("seed"),
-                                     "eval_region": meta["eval_region"]}}
     geo_arrays = None
-    if ws.geometry_mesh.is_file():
-        res["geometry"], geo_arrays = geometry_metrics(ws, cfg, meta)
+    if ws.gt_meta.is_file():
+        meta = _load_meta(ws)
+        res: dict[str, Any] = {"scene": {"preset": meta.get("preset"),
+                                         "seed": meta.get("seed"),
+                                         "eval_region": meta["eval_region"]}}
+        if ws.geometry_mesh.is_file():
+            res["geometry"], geo_arrays = geometry_metrics(ws, cfg, meta)
+        else:
+            res["geometry"] = {"skipped": f"{ws.geometry_mesh} not found (run o2g geometry)"}
+        res["depth"] = depth_metrics(ws, geo_arrays["caster"] if geo_arrays else None)
+    elif ws.gt_test_cameras.is_file():
+        # A real scene: held-out views only (no ground-truth geometry).
+        res = {"scene": {"real": True},
+               "geometry": {"skipped": f"no ground-truth geometry ({ws.gt_meta} absent: a "
+                                       "real scene); novel views only"},
+               "depth": {}}
     else:
-        res["geometry"] = {"skipped": f"{ws.geometry_mesh} not found (run o2g geometry)"}
-    res["depth"] = depth_metrics(ws, geo_arrays["caster"] if geo_arrays else None)
+        raise InputError(ws.gt_dir, "no ground truth in this workspace: neither "
+                                    "gt/scene.json (o2g synth) nor held-out test views "
+                                    "(o2g cameras with a test split)")
     res["images"], shown = image_metrics(ws, cfg)
     res["pipeline"] = pipeline_summary(ws)
     figs = _figures(ws, geo_arrays, shown) + _overview_pictures(ws)

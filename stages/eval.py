@@ -26,8 +26,9 @@ def main(args: argparse.Namespace) -> int:
 
     cfg = stage_common.resolve_config(args, "eval")
     ws = Workspace(args.workspace)
-    inputs = [p for p in (ws.gt_meta, ws.gt_points, ws.gt_dsm, ws.geometry_mesh,
-                          ws.texture_test_views_dir, ws.mvs_depth_dir) if p.exists()]
+    inputs = [p for p in (ws.gt_meta, ws.gt_points, ws.gt_dsm, ws.gt_test_dir,
+                          ws.geometry_mesh, ws.texture_test_views_dir, ws.mvs_depth_dir)
+              if p.exists()]
     outputs = [ws.eval_metrics, ws.eval_report_md, ws.eval_report_html]
     if stage_common.should_skip(ws, "eval", cfg, inputs, outputs, args.force):
         return 0

@@ -21,3 +21,30 @@ def test_by_altitude_groups_view_names() -> None:
     g = _by_altitude(per)
     assert g["200m"]["n"] == 2 and g["200m"]["mean_psnr"] == 11.0
     assert g["500m"]["mean_ssim"] == 0.5
+
+
+def test_real_scene_eval_uses_held_out_views_only(tmp_path) -> None:
+    import pytest
+
+    from o2g_warp.atomic import save_image
+    from o2g_warp.cameras import PinholeCamera, save_cameras
+    from o2g_warp.errors import InputError
+    from o2g_warp.evaluation import EvalConfig, evaluate
+    from o2g_warp.workspace import Workspace
+
+    ws = Workspace(tmp_path / "ws")
+    with pytest.raises(InputError, match="no ground truth"):
+        evaluate(ws, EvalConfig())
+    cam = PinholeCamera.look_at([0, 0, 100], [0, 0, 0], [0, 1, 0], 40, 16, 12, "v_002.png")
+    save_cameras(ws.gt_test_cameras, [cam])
+    rng = np.random.default_rng(0)
+    gt = rng.uniform(0, 1, (12, 16, 3)).astype(np.float32)
+    save_image(ws.gt_test_images_dir / "v_002.png", gt)
+    save_image(ws.texture_test_views_dir / "refined" / "v_002.png", gt)
+    save_image(ws.texture_test_views_dir / "base" / "v_002.png", np.clip(gt + 0.2, 0, 1))
+    res = evaluate(ws, EvalConfig())
+    assert "skipped" in res["geometry"]
+    ref, base = res["images"]["refined"], res["images"]["base"]
+    assert ref["n"] == 1 and base["n"] == 1
+    assert ref["mean_psnr"] > 40 > base["mean_psnr"]
+    assert ws.eval_report_md.is_file()

@@ -75,15 +75,35 @@ def _summary(ws: Workspace, chain: tuple[str, ...], started: float) -> str:
     lines = ["  ".join(c.ljust(w[i]) for i, c in enumerate(r)) for r in rows]
     lines.insert(1, "  ".join("-" * x for x in w))
     try:
-        metrics = json.loads(ws.eval_metrics.read_text())
-        lines.append("")
-        lines.append("metrics (eval/metrics.json):")
-        for k, v in _flatten(metrics).items():
-            if isinstance(v, int | float):
-                lines.append(f"  {k:<40s} {v:.4g}")
+        flat = _flatten(json.loads(ws.eval_metrics.read_text()))
     except (OSError, json.JSONDecodeError):
-        pass
+        return "\n".join(lines)
+    lines += ["", f"metrics ({ws.eval_metrics}; full report {ws.eval_report_md}):"]
+    for key, label in _KEY_METRICS:
+        v = flat.get(key)
+        if isinstance(v, int | float):
+            lines.append(f"  {label:<34s} {v:.4g}")
+    for k, v in flat.items():
+        if k.startswith("images.") and ".by_altitude." in k and k.endswith(("psnr", "ssim")) \
+                and isinstance(v, int | float):
+            variant, _, alt, name = k.split(".")[1:5]
+            lines.append(f"  {variant + ' ' + name.replace('mean_', '') + ' @' + alt:<34s} "
+                         f"{v:.4g}")
     return "\n".join(lines)
+
+
+_KEY_METRICS = (
+    ("geometry.f1_d_tau.f1", "F1 at d_tau"),
+    ("geometry.f1_d_tau.precision", "precision at d_tau"),
+    ("geometry.f1_d_tau.recall", "recall at d_tau"),
+    ("geometry.chamfer_norm", "Chamfer (normalised)"),
+    ("geometry.chamfer_m", "Chamfer (m)"),
+    ("geometry.dsm.mae", "DSM MAE (m)"),
+    ("images.refined.mean_psnr", "PSNR, with restoration (dB)"),
+    ("images.refined.mean_ssim", "SSIM, with restoration"),
+    ("images.base.mean_psnr", "PSNR, w/o restoration (dB)"),
+    ("images.base.mean_ssim", "SSIM, w/o restoration"),
+)
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:

@@ -140,6 +140,8 @@ def extract_closed(field: np.ndarray, x: np.ndarray, y: np.ndarray,
                    z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Marching cubes of the field padded with one layer of air: a watertight mesh.
 
+    The field's lowest z layer is made solid, so the solid always has a flat floor.
+
     Args:
         field: (nx, ny, nz) SDF, negative inside.
         x: (nx,) uniform world x of the nodes; y, z likewise.
@@ -153,6 +155,9 @@ def extract_closed(field: np.ndarray, x: np.ndarray, y: np.ndarray,
 
     warp_util.init()
     pad = np.pad(field.astype(np.float32), 1, constant_values=1.0)
+    # The lowest layer is the floor of the solid: solid everywhere (a surface that dips below
+    # the padded z range is cut there), so the bottom cap is one rectangle.
+    pad[1:-1, 1:-1, 1] = np.minimum(pad[1:-1, 1:-1, 1], -1.0)
     d = [a[1] - a[0] for a in (x, y, z)]
     lo = (float(x[0] - d[0]), float(y[0] - d[1]), float(z[0] - d[2]))
     hi = (float(x[-1] + d[0]), float(y[-1] + d[1]), float(z[-1] + d[2]))
@@ -241,7 +246,9 @@ def decimate_bottom(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
     zmin = v[:, 2].min()
-    tol = 1e-6 * max(1.0, float(np.ptp(v[:, 2])))
+    # The cap's heights scatter by float32 rounding of the edge interpolation (~1e-5 of the
+    # range); the next vertex layer lies half a grid cell higher.
+    tol = 1e-3 * max(1.0, float(np.ptp(v[:, 2])))
     on = np.abs(v[:, 2] - zmin) <= tol
     nrm = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     cap = on[f].all(1) & (nrm[:, 2] < 0)

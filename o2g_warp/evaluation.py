@@ -42,6 +42,8 @@ class EvalConfig:
         dsm_max_shift_m: Horizontal registration search radius (metres).
         seed: Sampling seed.
         report_views: Number of test views shown in the report.
+        min_aoi_fraction: Test views in which less than this fraction of the pixels shows
+            the reconstruction area (``geo.json`` aoi) are excluded from the image metrics.
         threads: KD-tree and render threads.
     """
 
@@ -53,6 +55,7 @@ class EvalConfig:
     dsm_max_shift_m: float = 2.0
     seed: int = 0
     report_views: int = 4
+    min_aoi_fraction: float = 0.25
     threads: int = 2
 
 
@@ -220,6 +223,7 @@ def image_metrics(ws: Workspace, cfg: EvalConfig
     out: dict[str, Any] = {}
     shown: dict[str, list[tuple[str, np.ndarray, np.ndarray]]] = {}
     gts = sorted(ws.gt_test_images_dir.glob("*.png")) if ws.gt_test_images_dir.is_dir() else []
+    masks = _aoi_masks(ws)
     for variant in ("refined", "base"):
         d = ws.texture_test_views_dir / variant
         if not d.is_dir():
@@ -238,15 +242,64 @@ def image_metrics(ws: Workspace, cfg: EvalConfig
                 per[g.name] = {"error": f"render size {img.shape[:2]} is not the GT size "
                                         f"{read_image(g).shape[:2]} divided by an integer"}
                 continue
-            per[g.name] = {"psnr": metrics.psnr(img, ref), "ssim": metrics.ssim(img, ref),
-                           "gt_downsample": factor}
+            row = {"psnr_full": metrics.psnr(img, ref), "ssim_full": metrics.ssim(img, ref),
+                   "gt_downsample": factor}
+            m = masks.get(Path(g.name).stem)
+            if m is not None:
+                m = m.reshape(img.shape[0], factor, img.shape[1], factor).mean(axis=(1, 3)) > 0.5
+                row["aoi_fraction"] = float(m.mean())
+                if m.mean() < cfg.min_aoi_fraction:
+                    row["excluded"] = (f"only {100 * m.mean():.0f} % of the view shows the "
+                                       "reconstruction area (< "
+                                       f"{100 * cfg.min_aoi_fraction:.0f} %)")
+                    per[g.name] = row
+                    continue
+                row["psnr"], row["ssim"] = metrics.psnr(img, ref, m), metrics.ssim(img, ref, m)
+            else:
+                row["psnr"], row["ssim"] = row["psnr_full"], row["ssim_full"]
+            per[g.name] = row
             if len(shown[variant]) < cfg.report_views:
                 shown[variant].append((g.name, ref, img))
         ok = {k: m for k, m in per.items() if "psnr" in m}
+        full = [{"psnr": m["psnr_full"], "ssim": m["ssim_full"]} for m in ok.values()]
         out[variant] = {"views": per, "n": len(ok), "n_missing": len(gts) - len(per),
-                        "n_failed": len(per) - len(ok), **_means(ok.values()),
-                        "by_altitude": _by_altitude(ok)}
+                        "n_excluded": sum("excluded" in m for m in per.values()),
+                        "n_failed": sum("error" in m for m in per.values()),
+                        "masked_to_aoi": bool(masks), **_means(ok.values()),
+                        "full_frame": _means(full), "by_altitude": _by_altitude(ok)}
     return out, shown
+
+
+def _aoi_masks(ws: Workspace) -> dict[str, np.ndarray]:
+    """Per test view, the pixels whose ground-truth surface lies inside the reconstruction
+    area (``geo.json`` aoi), from the GT depth of the test views.
+
+    Test views near the edge of the scene also see ground the satellites' reconstruction
+    area does not include; scoring those pixels would measure the scene's extent, not the
+    reconstruction. Sky and pixels outside the area are masked out. Empty when the
+    workspace has no GT test depth (real scenes: full frames are scored).
+    """
+    from o2g_warp.cameras import load_cameras
+    from o2g_warp.geo import GeoFrame
+
+    if not (ws.gt_test_depth_dir.is_dir() and ws.gt_test_cameras.is_file()
+            and ws.geo_json.is_file()):
+        return {}
+    x0, y0, x1, y1 = GeoFrame.load(ws.geo_json).aoi
+    out: dict[str, np.ndarray] = {}
+    for cam in load_cameras(ws.gt_test_cameras):
+        p = ws.gt_test_depth_dir / f"{Path(cam.name).stem}.npy"
+        if not p.is_file():
+            continue
+        depth = np.load(p).astype(np.float64)
+        if depth.shape != (cam.height, cam.width):
+            continue
+        xs, ys = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+        finite = np.isfinite(depth) & (depth > 0)
+        X = cam.unproject(np.stack([xs, ys], -1), np.where(finite, depth, 1.0))
+        out[Path(cam.name).stem] = finite & (X[..., 0] >= x0) & (X[..., 0] <= x1) & (
+            X[..., 1] >= y0) & (X[..., 1] <= y1)
+    return out
 
 
 def _means(rows: Any) -> dict[str, float | None]:
@@ -446,9 +499,17 @@ def _report(res: dict[str, Any], figs: list[tuple[str, str]]) -> str:
         if "skipped" in m:
             lines.append(f"- {variant}: skipped: {m['skipped']}")
         else:
+            ff = m.get("full_frame", {})
             lines.append(f"- {variant}: {m['n']} views, PSNR {_fmt(m['mean_psnr'], 2)} dB, "
-                         f"SSIM {_fmt(m['mean_ssim'])}" +
-                         (f" ({m['n_missing']} views missing)" if m["n_missing"] else ""))
+                         f"SSIM {_fmt(m['mean_ssim'])}"
+                         + (f" (full frame: {_fmt(ff.get('mean_psnr'), 2)} dB, "
+                            f"{_fmt(ff.get('mean_ssim'))})" if m.get("masked_to_aoi") else "")
+                         + (f"; {m['n_excluded']} views excluded" if m.get("n_excluded") else "")
+                         + (f"; {m['n_missing']} views missing" if m["n_missing"] else ""))
+    if any(m.get("masked_to_aoi") for m in res.get("images", {}).values()):
+        lines += ["", "Scores are over the pixels whose ground-truth surface lies inside the "
+                  "reconstruction area (geo.json aoi; sky and ground beyond it masked out); "
+                  "views that show less than the configured fraction of it are excluded."]
     alts = sorted({a for m in res.get("images", {}).values() for a in m.get("by_altitude", {})})
     if alts:
         lines += ["", "| variant | " + " | ".join(f"PSNR {a} | SSIM {a}" for a in alts) + " |",

@@ -48,3 +48,24 @@ def test_real_scene_eval_uses_held_out_views_only(tmp_path) -> None:
     assert ref["n"] == 1 and base["n"] == 1
     assert ref["mean_psnr"] > 40 > base["mean_psnr"]
     assert ws.eval_report_md.is_file()
+
+
+def test_aoi_mask_from_gt_depth(tmp_path) -> None:
+    from o2g_warp.atomic import save_npy
+    from o2g_warp.cameras import PinholeCamera, save_cameras
+    from o2g_warp.evaluation import _aoi_masks
+    from o2g_warp.geo import GeoFrame
+    from o2g_warp.workspace import Workspace
+
+    ws = Workspace(tmp_path / "ws")
+    # Nadir camera over the ground plane z = 0, 20 x 10 px, 1 m per pixel at 100 m.
+    cam = PinholeCamera(np.array([[100.0, 0, 10], [0, 100.0, 5], [0, 0, 1]]),
+                        np.diag([1.0, -1.0, -1.0]), [0, 0, 100.0], 20, 10, "v.png")
+    save_cameras(ws.gt_test_cameras, [cam])
+    depth = np.full((10, 20), 100.0, np.float32)
+    depth[0, 0] = np.inf  # sky
+    save_npy(ws.gt_test_depth_dir / "v.npy", depth)
+    GeoFrame(aoi=(0.0, -100.0, 100.0, 100.0)).save(ws.geo_json)
+    m = _aoi_masks(ws)["v"]
+    assert m.shape == (10, 20)
+    assert m[:, 10:].all() and not m[:, :10].any()

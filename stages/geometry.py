@@ -19,6 +19,9 @@ from o2g_warp.workspace import Workspace
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Common options and ``--baselines``."""
     stage_common.add_common(parser)
+    parser.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                        help="run the tiles on the Dask cluster at ADDRESS (tcp://host:8786) "
+                             "instead of a local cluster (same as --set scheduler=ADDRESS)")
     parser.add_argument("--baselines", action="store_true",
                         help="also build the ablation meshes (naive MC-128/256, Z-SDF with "
                              "marching cubes) and their F1/Chamfer table (needs gt/)")
@@ -29,6 +32,8 @@ def main(args: argparse.Namespace) -> int:
     from o2g_warp.geometry.pipeline import run_baselines, run_geometry
 
     ws = Workspace(args.workspace)
+    if args.scheduler:
+        args.overrides = [*args.overrides, "engine=dask", f"scheduler={args.scheduler}"]
     cfg = stage_common.resolve_config(args, "geometry")
     inputs = [ws.mvs_points, ws.geo_json]
     outputs = [ws.geometry_mesh]

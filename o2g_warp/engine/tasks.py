@@ -2,7 +2,7 @@
 
 A :class:`TileTask` names a function by import path, its input files by URL (files named by
 their content digest, see :func:`put_input`), plain parameters, and an output folder URL.
-Its key is a digest of all of that, so a finished tile is recognised by the ``done.json``
+Its key is a digest of all of that, so a finished tile is recognised by the ``task.json``
 marker in its output folder carrying the same key, and skipped. Paths go through fsspec:
 ``file://`` and plain paths work here; any fsspec filesystem that all workers can reach
 (NFS, S3, GCS) works the same way on a cluster.
@@ -30,7 +30,7 @@ import fsspec
 
 from o2g_warp.errors import InputError
 
-DONE = "done.json"
+DONE = "task.json"
 
 
 def _fs(url: str) -> tuple[fsspec.AbstractFileSystem, str]:
@@ -114,7 +114,7 @@ class TileResult:
 
 
 def read_done(task: TileTask) -> dict[str, Any] | None:
-    """The tile's ``done.json`` when it carries this task's key, else None."""
+    """The tile's ``task.json`` marker when it carries this task's key, else None."""
     fs, root = _fs(task.out_url)
     marker = f"{root.rstrip('/')}/{DONE}"
     try:
@@ -156,7 +156,7 @@ def run_tile(task: TileTask) -> TileResult:
     """Run one tile unless its output is already complete.
 
     The function writes into a fresh temporary folder; only after it returns is the folder
-    published to ``out_url`` and the ``done.json`` marker written last. Input problems
+    published to ``out_url`` and the ``task.json`` marker written last. Input problems
     (:class:`InputError`) give a "failed" result (no retry: the input will not change);
     any other exception propagates so that the engine can retry elsewhere.
 

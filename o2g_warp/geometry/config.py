@@ -29,7 +29,12 @@ class GeometryConfig:
             divisions, i.e. 2 x 2).
         overlap: Extra margin around each tile, as a fraction of the tile's core size per side.
         z_pad: Padding of the scene's z range on both sides, as a fraction of its extent.
-        workers: Tiles optimised at the same time (separate processes).
+        workers: Tiles optimised at the same time (worker processes, one core each).
+        engine: How tiles run: "dask" (a local Dask cluster of ``workers`` single-threaded
+            processes, or the cluster at ``scheduler``), "process" (a process pool), or
+            "inline" (this process, one after another).
+        scheduler: Address of a running Dask scheduler (``tcp://host:8786``) to join
+            instead of starting a local cluster; with engine "dask" only.
         merge_res: Cubes per axis and tile of the merged global extraction (0 = extract_res).
         decimate: Replace the flat bottom cap of the merged solid (two triangles per grid
             cell, never seen) by a fan over its outline; keeps the mesh watertight.
@@ -56,6 +61,8 @@ class GeometryConfig:
     overlap: float = 0.125
     z_pad: float = 0.05
     workers: int = 2
+    engine: Literal["dask", "process", "inline"] = "dask"
+    scheduler: str = ""
     merge_res: int = 0
     decimate: bool = True
     atlas: bool = True

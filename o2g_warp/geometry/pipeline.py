@@ -32,6 +32,7 @@ from o2g_warp.geometry.tiles import (
     load_tile_output,
     plan_tiles,
     run_tiles,
+    run_tiles_engine,
     write_tile_input,
 )
 from o2g_warp.pointcloud import read_points
@@ -107,15 +108,30 @@ def optimise_and_merge(xyz: np.ndarray, frame: GeoFrame, cfg: GeometryConfig, ti
     with timer("tile_inputs"):
         tiles = plan_tiles(frame.aoi, frame.z_range, cfg.tiles, cfg.overlap, cfg.z_pad)
         dirs = []
+        bad: list[str] = []
         for s in tiles:
             d = tiles_dir / s.tid
-            write_tile_input(d, s, xyz, cfg, source)
+            try:
+                write_tile_input(d, s, xyz, cfg, source)
+            except InputError as e:
+                if len(tiles) == 1:
+                    raise
+                bad.append(f"tile {s.tid}: {e.problem}")
+                continue
             dirs.append(d)
         for old in tiles_dir.iterdir():
             if old.is_dir() and old not in dirs:
                 shutil.rmtree(old)
     with timer("optimise"):
-        summaries = run_tiles(dirs, workers=cfg.workers, progress=progress)
+        if cfg.engine == "process":
+            summaries = run_tiles(dirs, workers=cfg.workers, progress=progress)
+        else:
+            summaries = run_tiles_engine(dirs, cfg.workers, cfg.scheduler,
+                                         inline=cfg.engine == "inline")
+    if bad:
+        raise InputError(source, f"{len(bad)} of {len(tiles)} tiles failed ("
+                                 f"{len(dirs)} finished and are kept; a re-run skips them): "
+                                 + "; ".join(bad))
     with timer("merge"):
         specs: list[TileSpec] = []
         heights = []

@@ -114,7 +114,16 @@ def write_tile_input(tile_dir: Path, spec: TileSpec, points_world: np.ndarray,
     save_npz(tile_dir / INPUT_NPZ, target=target, valid=valid,
              box=np.asarray(spec.box.to_list()), core=np.asarray(spec.core, np.float64))
     write_json(tile_dir / TILE_JSON, {"tid": spec.tid, "ix": spec.ix, "iy": spec.iy,
-                                      "config": to_dict(cfg)})
+                                      "config": tile_config_dict(cfg)})
+
+
+ENGINE_KEYS = ("workers", "engine", "scheduler")
+"""Config keys that choose how tiles run, not what they compute (not part of a tile)."""
+
+
+def tile_config_dict(cfg: GeometryConfig) -> dict:
+    """The config a tile is computed with, without the keys of :data:`ENGINE_KEYS`."""
+    return {k: v for k, v in to_dict(cfg).items() if k not in ENGINE_KEYS}
 
 
 def _input_digest(tile_dir: Path) -> str:
@@ -209,6 +218,74 @@ def run_tiles(tile_dirs: Sequence[Path], workers: int = 2, progress: bool = True
                 out[futs[f]] = f.result()
                 bar.update(1)
     return [out[d] for d in todo]
+
+
+def engine_tile(inputs: dict[str, Path], params: dict, out_dir: Path) -> dict:
+    """Tile task for :mod:`o2g_warp.engine`: one tile from its content-addressed inputs.
+
+    Args:
+        inputs: ``input`` (the tile's ``input.npz``) and ``tile`` (its ``tile.json``).
+        params: Unused (everything is in the inputs).
+        out_dir: Fresh folder that becomes the tile folder.
+
+    Returns:
+        The tile summary of :func:`run_tile`.
+    """
+    import shutil
+
+    shutil.copyfile(inputs["input"], out_dir / INPUT_NPZ)
+    shutil.copyfile(inputs["tile"], out_dir / TILE_JSON)
+    return run_tile(out_dir)
+
+
+def warm_worker() -> None:
+    """Load the geometry kernel modules once per worker process (not once per tile)."""
+    import warp as wp
+
+    from o2g_warp.kernels import flexicubes, heightmap, mesh_losses, optim, zsdf
+    from o2g_warp.warp_util import init
+
+    device = init()
+    for mod in (flexicubes, heightmap, mesh_losses, optim, zsdf):
+        wp.load_module(mod, device=device)
+
+
+def run_tiles_engine(tile_dirs: Sequence[Path], workers: int = 2, scheduler: str = "",
+                     inline: bool = False) -> list[dict]:
+    """Run tile folders as engine tasks (Dask distributed, or inline).
+
+    Each tile's input files are stored under their content digest in ``tile_inputs/``
+    beside the tile folders; the tile folder is the task's output, published atomically.
+    Tiles that fail for a reason in their input are reported by id after the others
+    finished (:class:`o2g_warp.engine.dask_engine.TileFailures`).
+
+    Args:
+        tile_dirs: Tile folders with their inputs written.
+        workers: Local worker processes (ignored with ``scheduler``).
+        scheduler: Address of a running Dask scheduler, or empty for a local cluster.
+        inline: Run in this process instead (reference runs).
+
+    Returns:
+        Summaries in the order of ``tile_dirs``, with ``worker`` and ``peak_rss_mb``.
+    """
+    from o2g_warp.engine.dask_engine import EngineConfig
+    from o2g_warp.engine.dask_engine import run_tiles as run_engine
+    from o2g_warp.engine.tasks import TileTask, put_input
+
+    tasks = []
+    for d in map(Path, tile_dirs):
+        store = (d.parent.parent / "tile_inputs").resolve().as_uri()
+        inputs = {"input": put_input(d / INPUT_NPZ, store), "tile": put_input(d / TILE_JSON,
+                                                                            store)}
+        tasks.append(TileTask(d.name, "o2g_warp.geometry.tiles:engine_tile", inputs, {},
+                              d.resolve().as_uri()))
+    cfg = EngineConfig(engine="inline" if inline else "dask", scheduler=scheduler,
+                       workers=workers, warmup="o2g_warp.geometry.tiles:warm_worker")
+    out = []
+    for r in run_engine(tasks, cfg, desc="tiles"):
+        out.append({**r.summary, "skipped": r.status == "skipped", "worker": r.worker,
+                    "peak_rss_mb": round(r.peak_rss_mb, 1)})
+    return out
 
 
 def load_tile_output(tile_dir: Path) -> tuple[TileSpec, np.ndarray]:

@@ -49,14 +49,19 @@ def _mesh(ws: Workspace) -> tuple[np.ndarray, np.ndarray]:
 
 def test_engine_gives_the_same_mesh_and_skips(tmp_path) -> None:
     a, b = _scene(tmp_path / "a"), _scene(tmp_path / "b")
-    run_geometry(a, _cfg(engine="process"), progress=False)
-    res = run_geometry(b, _cfg(engine="dask"), progress=False)
+    run_geometry(a, _cfg(engine="process", atlas=True), progress=False)
+    res = run_geometry(b, _cfg(engine="dask", atlas=True), progress=False)
     va, fa = _mesh(a)
     vb, fb = _mesh(b)
     assert np.array_equal(fa, fb) and np.array_equal(va, vb)  # bit for bit
+    # The merge and the UV charts of each tile ran as engine tasks too, with the same result.
+    assert (b.root / "geometry" / "merge_task" / "merge" / "task.json").is_file()
+    assert len(list((b.root / "geometry" / "atlas_tasks").glob("chart_*/task.json"))) == 4
+    with np.load(a.geometry_atlas) as za, np.load(b.geometry_atlas) as zb:
+        assert all(np.array_equal(za[k], zb[k]) for k in za.files)
     assert not any(t["skipped"] for t in res["tiles"])
     assert len({t["worker"] for t in res["tiles"]}) == 2  # both local workers took tiles
-    again = run_geometry(b, _cfg(engine="dask"), progress=False)
+    again = run_geometry(b, _cfg(engine="dask", atlas=True), progress=False)
     assert all(t["skipped"] for t in again["tiles"])
     assert np.array_equal(_mesh(b)[0], vb)
 

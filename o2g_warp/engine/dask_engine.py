@@ -81,7 +81,7 @@ def client_for(cfg: EngineConfig) -> Iterator[object]:
     else:
         cluster = LocalCluster(n_workers=max(1, cfg.workers), threads_per_worker=1,
                                processes=True,
-                               dashboard_address=":0" if cfg.dashboard else None,
+                               dashboard_address=":0",
                                host="127.0.0.1", silence_logs=40)
         client = Client(cluster)
     try:

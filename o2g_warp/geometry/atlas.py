@@ -14,6 +14,7 @@ UV convention: (0, 0) is the bottom-left corner of the texture image and v grows
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from multiprocessing import get_context
@@ -95,9 +96,19 @@ def _shelf_pack(sizes: list[tuple[int, int]]) -> tuple[list[tuple[int, int]], in
         side = int(side * 1.1) + 1
 
 
+def chart_arrays(vertices: np.ndarray, faces: np.ndarray, tpu: np.ndarray,
+                 padding: np.ndarray) -> dict[str, np.ndarray]:
+    """:func:`_chart` with array arguments and results (an engine array task)."""
+    vmap, idx, uv, w, h = _chart((vertices, faces, float(tpu), int(padding)))
+    return {"vmap": vmap, "idx": idx, "uv": uv, "size": np.array([w, h], np.int64)}
+
+
+ChartRunner = Callable[[list[tuple[np.ndarray, np.ndarray, float, int]]], list[tuple]]
+
+
 def build_atlas(vertices: np.ndarray, faces: np.ndarray, face_tile: np.ndarray,
                 texture_size: int = 2048, padding: int = 2, workers: int = 2,
-                hidden: np.ndarray | None = None) -> Atlas:
+                hidden: np.ndarray | None = None, runner: ChartRunner | None = None) -> Atlas:
     """Chart every tile's sub-mesh in parallel and pack them into one atlas.
 
     Args:
@@ -109,6 +120,9 @@ def build_atlas(vertices: np.ndarray, faces: np.ndarray, face_tile: np.ndarray,
         workers: Processes (1 = in this process).
         hidden: (F,) bool faces nobody sees (the bottom cap): they get no texture space,
             all their UVs are (0, 0), and they come last.
+        runner: Charts the sub-meshes (a list of ``(vertices, faces, texels per unit,
+            padding)`` -> ``(vmap, indices, uv_texels, width, height)`` each), e.g. on the
+            tile engine; default: ``workers`` local processes.
 
     Returns:
         The :class:`Atlas` (faces grouped by tile, hidden faces last).
@@ -127,7 +141,9 @@ def build_atlas(vertices: np.ndarray, faces: np.ndarray, face_tile: np.ndarray,
         used, inv = np.unique(faces[sel], return_inverse=True)
         jobs.append((vertices[used], inv.reshape(-1, 3), tpu, padding))
         keep.append((t, sel, used))
-    if workers > 1 and len(jobs) > 1:
+    if runner is not None:
+        results = runner(jobs)
+    elif workers > 1 and len(jobs) > 1:
         with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as ex:
             results = list(ex.map(_chart, jobs))
     else:

@@ -293,3 +293,40 @@ def decimate_bottom(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray
     used, inv = np.unique(f2, return_inverse=True)
     is_bottom = np.concatenate([np.zeros((~cap).sum(), bool), np.ones(len(fan), bool)])
     return v2[used], inv.reshape(-1, 3).astype(np.int32), is_bottom
+
+
+def merge_arrays(boxes: np.ndarray, cores: np.ndarray, grid_pos: np.ndarray,
+                 heights: np.ndarray, k: np.ndarray, res: np.ndarray, n: np.ndarray,
+                 decimate: np.ndarray) -> dict[str, np.ndarray]:
+    """:func:`merge_tiles` with array arguments and results (an engine array task).
+
+    Args:
+        boxes: (T, 6) tile boxes ``[xmin, ymin, zmin, xmax, ymax, zmax]``.
+        cores: (T, 4) tile core areas.
+        grid_pos: (T, 2) tile grid positions (ix, iy).
+        heights: (T, G, G) optimised heights.
+        k: Sharpness of the Z-SDF.
+        res: Cubes per axis and tile of the merged extraction.
+        n: Tiles per axis.
+        decimate: Whether to decimate the bottom cap.
+
+    Returns:
+        ``vertices``, ``faces``, ``face_tile``, ``grid_shape`` and ``is_bottom`` (empty
+        when there is none).
+    """
+    specs = [TileSpec(f"t{int(ix)}_{int(iy)}", int(ix), int(iy),
+                      tuple(float(c) for c in core),  # type: ignore[arg-type]
+                      Box.from_list(box))
+             for box, core, (ix, iy) in zip(boxes, cores, grid_pos, strict=True)]
+    m = merge_tiles(specs, list(heights), float(k), int(res), int(n), bool(decimate))
+    return {"vertices": m.vertices, "faces": m.faces, "face_tile": m.face_tile,
+            "grid_shape": np.asarray(m.grid_shape, np.int64),
+            "is_bottom": (np.zeros(0, bool) if m.is_bottom is None else m.is_bottom)}
+
+
+def merged_from_arrays(d: dict[str, np.ndarray]) -> MergedMesh:
+    """Inverse of the dict :func:`merge_arrays` returns."""
+    bottom = d["is_bottom"]
+    return MergedMesh(d["vertices"], d["faces"], d["face_tile"],
+                      tuple(int(x) for x in d["grid_shape"]),  # type: ignore[arg-type]
+                      bottom if len(bottom) else None)

@@ -18,13 +18,15 @@ from typing import Any
 import numpy as np
 
 from o2g_warp.atomic import atomic_path
+from o2g_warp.engine.arrays import map_arrays
+from o2g_warp.engine.dask_engine import EngineConfig
 from o2g_warp.errors import InputError
 from o2g_warp.geo import GeoFrame
 from o2g_warp.geometry import dsm as dsm_mod
 from o2g_warp.geometry import pictures
-from o2g_warp.geometry.atlas import build_atlas
+from o2g_warp.geometry.atlas import ChartRunner, build_atlas
 from o2g_warp.geometry.config import GeometryConfig
-from o2g_warp.geometry.merge import MergedMesh, merge_tiles
+from o2g_warp.geometry.merge import MergedMesh, merge_tiles, merged_from_arrays
 from o2g_warp.geometry.targets import check_points
 from o2g_warp.geometry.tiles import (
     OUTPUT_NPZ,
@@ -139,9 +141,42 @@ def optimise_and_merge(xyz: np.ndarray, frame: GeoFrame, cfg: GeometryConfig, ti
             spec, h = load_tile_output(d)
             specs.append(spec)
             heights.append(h)
-        merged = merge_tiles(specs, heights, cfg.k, cfg.merge_res or cfg.extract_res, cfg.tiles,
-                             cfg.decimate)
+        res = cfg.merge_res or cfg.extract_res
+        if cfg.engine == "process":
+            merged = merge_tiles(specs, heights, cfg.k, res, cfg.tiles, cfg.decimate)
+        else:
+            call = {"boxes": np.array([s.box.to_list() for s in specs]),
+                    "cores": np.array([s.core for s in specs]),
+                    "grid_pos": np.array([(s.ix, s.iy) for s in specs]),
+                    "heights": np.stack(heights), "k": np.float64(cfg.k), "res": np.int64(res),
+                    "n": np.int64(cfg.tiles), "decimate": np.bool_(cfg.decimate)}
+            out = map_arrays("o2g_warp.geometry.merge:merge_arrays", [call], ["merge"],
+                             tiles_dir.parent / "merge_task", engine_config(cfg), desc="merge")
+            merged = merged_from_arrays(out[0])
     return merged, summaries, dirs
+
+
+def engine_config(cfg: GeometryConfig) -> EngineConfig:
+    """Engine settings of the stage's non-tile tasks (merge, UV charts)."""
+    return EngineConfig(engine="inline" if cfg.engine == "inline" else "dask",
+                        scheduler=cfg.scheduler, workers=cfg.workers)
+
+
+def _chart_runner(cfg: GeometryConfig, work_dir: Path) -> ChartRunner | None:
+    """UV charts of the tile sub-meshes as engine tasks (None: the atlas's own processes)."""
+    if cfg.engine == "process":
+        return None
+
+    def run(jobs: list[tuple[np.ndarray, np.ndarray, float, int]]) -> list[tuple]:
+        calls = [{"vertices": v, "faces": f, "tpu": np.float64(t), "padding": np.int64(p)}
+                 for v, f, t, p in jobs]
+        outs = map_arrays("o2g_warp.geometry.atlas:chart_arrays", calls,
+                          [f"chart_{i:03d}" for i in range(len(calls))], work_dir,
+                          engine_config(cfg), desc="uv charts")
+        return [(o["vmap"], o["idx"], o["uv"], int(o["size"][0]), int(o["size"][1]))
+                for o in outs]
+
+    return run
 
 
 def run_geometry(ws: Workspace, cfg: GeometryConfig, progress: bool = True,
@@ -175,7 +210,8 @@ def run_geometry(ws: Workspace, cfg: GeometryConfig, progress: bool = True,
     if cfg.atlas:
         with timer("atlas"):
             at = build_atlas(merged.vertices, merged.faces, merged.face_tile,
-                             workers=cfg.atlas_workers, hidden=merged.is_bottom)
+                             workers=cfg.atlas_workers, hidden=merged.is_bottom,
+                             runner=_chart_runner(cfg, ws.root / "geometry" / "atlas_tasks"))
             at.save(str(ws.geometry_atlas))
             out["atlas_vertices"] = len(at.vertices)
             out["atlas_fill"] = round(at.utilization, 4)

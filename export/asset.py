@@ -267,3 +267,20 @@ def geo_metadata(geo: GeoFrame | None) -> dict[str, Any]:
         "z_range_m": [float(x) for x in geo.z_range],
     })
     return out
+
+
+def asset_normals(asset: CityAsset, normals: np.ndarray | None, crease_deg: float,
+                  weld: np.ndarray | None) -> np.ndarray:
+    """Corner normals of an asset: computed by :func:`corner_normals`, or the given ones
+    checked for shape (F, 3, 3).
+
+    Raises:
+        InputError: Given normals of the wrong shape.
+    """
+    if normals is None:
+        return corner_normals(asset.vertices, asset.faces, crease_deg, weld)
+    out = np.asarray(normals, np.float32)
+    if out.shape != (len(asset.faces), 3, 3):
+        raise InputError(asset.source, f"normals must have shape ({len(asset.faces)}, 3, 3), "
+                                       f"got {out.shape}")
+    return out

@@ -26,8 +26,8 @@ from o2g_warp.errors import InputError
 from o2g_warp.export.asset import (
     CityAsset,
     TileMesh,
+    asset_normals,
     check_writable,
-    corner_normals,
     geo_metadata,
 )
 from o2g_warp.export.usd import camera_to_world_gl, clipping_range
@@ -120,13 +120,7 @@ def write_glb(path: str | os.PathLike[str], asset: CityAsset, *, crease_deg: flo
             name="CityMaterial", baseColorFactor=[*base_color, 1.0], metallicFactor=0.0,
             roughnessFactor=0.9)
 
-    if normals is None:
-        all_normals = corner_normals(asset.vertices, asset.faces, crease_deg, weld)
-    else:
-        all_normals = np.asarray(normals, np.float32)
-        if all_normals.shape != (len(asset.faces), 3, 3):
-            raise InputError(asset.source, f"normals must have shape ({len(asset.faces)}, 3, "
-                                           f"3), got {all_normals.shape}")
+    all_normals = asset_normals(asset, normals, crease_deg, weld)
     ft = None if asset.face_tile is None else np.asarray(asset.face_tile)
     scene = trimesh.Scene()
     n_vert = n_face = 0

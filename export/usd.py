@@ -40,9 +40,9 @@ from o2g_warp.errors import InputError
 from o2g_warp.export.asset import (
     CityAsset,
     TileMesh,
+    asset_normals,
     bounds,
     check_writable,
-    corner_normals,
     geo_metadata,
 )
 
@@ -339,13 +339,7 @@ def write_usd(path: str | os.PathLike[str], asset: CityAsset, *, payloads: bool 
     tiles_rel = "./" + Path(os.path.relpath(tdir, out.parent)).as_posix()
     tile_layers: list[Path] = []
     n_points = n_faces = 0
-    if normals is None:
-        all_normals = corner_normals(asset.vertices, asset.faces, crease_deg, weld)
-    else:
-        all_normals = np.asarray(normals, np.float32)
-        if all_normals.shape != (len(asset.faces), 3, 3):
-            raise InputError(asset.source, f"normals must have shape ({len(asset.faces)}, 3, "
-                                           f"3), got {all_normals.shape}")
+    all_normals = asset_normals(asset, normals, crease_deg, weld)
     face_tile = None if asset.face_tile is None else np.asarray(asset.face_tile)
     with contextlib.ExitStack() as stack:
         tiles_tmp = stack.enter_context(atomic_dir(tdir)) if payloads else None

@@ -160,31 +160,26 @@ def import_usd(path: str | os.PathLike[str], fresh: bool = True) -> ImportSummar
     Raises:
         InputError: Missing file or an import Blender refuses.
     """
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(p, "file to import into Blender not found")
-    bpy = _bpy()
-    if fresh:
-        reset()
-    with _quiet():
-        res = bpy.ops.wm.usd_import(filepath=str(p))
-    if "FINISHED" not in res:
-        raise InputError(p, f"Blender's USD import returned {set(res)}")
-    return _summarise(p)
+    return _import(path, "USD", fresh)
 
 
 def import_glb(path: str | os.PathLike[str], fresh: bool = True) -> ImportSummary:
     """Import a ``.glb``/``.gltf`` file into Blender (see :func:`import_usd`)."""
+    return _import(path, "glTF", fresh)
+
+
+def _import(path: str | os.PathLike[str], kind: str, fresh: bool) -> ImportSummary:
     p = Path(path)
     if not p.is_file():
         raise InputError(p, "file to import into Blender not found")
     bpy = _bpy()
     if fresh:
         reset()
+    op = bpy.ops.wm.usd_import if kind == "USD" else bpy.ops.import_scene.gltf
     with _quiet():
-        res = bpy.ops.import_scene.gltf(filepath=str(p))
+        res = op(filepath=str(p))
     if "FINISHED" not in res:
-        raise InputError(p, f"Blender's glTF import returned {set(res)}")
+        raise InputError(p, f"Blender's {kind} import returned {set(res)}")
     return _summarise(p)
 
 

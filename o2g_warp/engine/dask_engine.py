@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import importlib
+import importlib.util
 import os
 import sys
 from collections.abc import Iterator, Sequence
@@ -46,7 +47,6 @@ class EngineConfig:
         retries: Extra attempts per tile after an unexpected error.
         warmup: ``"module:function"`` each worker calls once at start (e.g. to compile
             Warp kernels), or empty.
-        dashboard: Start the Dask dashboard on the local cluster.
     """
 
     engine: str = "dask"
@@ -54,7 +54,6 @@ class EngineConfig:
     workers: int = 2
     retries: int = 2
     warmup: str = ""
-    dashboard: bool = False
 
 
 def _warm(name: str) -> None:
@@ -85,10 +84,10 @@ def client_for(cfg: EngineConfig) -> Iterator[object]:
                                host="127.0.0.1", silence_logs=40)
         client = Client(cluster)
     try:
-        if cfg.dashboard or cfg.scheduler:
-            link = getattr(client, "dashboard_link", None)
-            if link:
-                print(f"dask dashboard: {link}", file=sys.stderr)
+        link = getattr(client, "dashboard_link", None)
+        # The dashboard is served only where bokeh is installed (or by a remote scheduler).
+        if link and (cfg.scheduler or importlib.util.find_spec("bokeh") is not None):
+            print(f"dask dashboard: {link}", file=sys.stderr)
         if cfg.warmup:
             client.register_plugin(_Warmup(cfg.warmup), name=f"o2g-warmup-{cfg.warmup}")
         yield client

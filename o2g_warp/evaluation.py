@@ -237,13 +237,14 @@ def image_metrics(ws: Workspace, cfg: EvalConfig
                 continue
             ref = read_image(g)
             img = read_image(p)
-            ref, factor = _match_size(ref, img.shape)
-            if ref is None:
+            matched, factor = _match_size(ref, img.shape)
+            if matched is None:
                 per[g.name] = {"error": f"render size {img.shape[:2]} is not the GT size "
                                         f"{read_image(g).shape[:2]} divided by an integer"}
                 continue
-            row = {"psnr_full": metrics.psnr(img, ref), "ssim_full": metrics.ssim(img, ref),
-                   "gt_downsample": factor}
+            ref = matched
+            row: dict[str, Any] = {"psnr_full": metrics.psnr(img, ref),
+                                   "ssim_full": metrics.ssim(img, ref), "gt_downsample": factor}
             m = masks.get(Path(g.name).stem)
             if m is not None:
                 m = m.reshape(img.shape[0], factor, img.shape[1], factor).mean(axis=(1, 3)) > 0.5

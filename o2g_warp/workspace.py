@@ -262,7 +262,8 @@ class Workspace:
     @property
     def texture_metrics(self) -> Path:
         """Texture-stage measurements (JSON): PSNR/SSIM of base and refined renders of the
-        test views where ground truth exists, timings, losses."""
+        test views where ground truth exists, timings, losses.
+        """
         return self.root / "texture" / "metrics.json"
 
     @property

@@ -97,7 +97,7 @@ def test_load_cameras_errors(tmp_path) -> None:
         load_cameras(tmp_path / "missing.json")
     p = tmp_path / "bad.json"
     p.write_text('{"cameras": [{"K": 1}]')
-    with pytest.raises(InputError, match="bad.json"):
+    with pytest.raises(InputError, match=r"bad\.json"):
         load_cameras(p)
 
 

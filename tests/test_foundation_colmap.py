@@ -11,7 +11,7 @@ from o2g_warp.workspace import Workspace
 
 def _cams(n: int = 3) -> list[PinholeCamera]:
     rng = np.random.default_rng(3)
-    return [PinholeCamera.look_at(rng.uniform(-100, 100, 3) + [0, 0, 800], [0, 0, 0],
+    return [PinholeCamera.look_at(rng.uniform(-100, 100, 3) + np.array([0, 0, 800]), [0, 0, 0],
                                   [0, 1, 0], 30, 64, 48, f"v{i}.png") for i in range(n)]
 
 
@@ -71,7 +71,7 @@ def test_import_colmap_bad_images(tmp_path) -> None:
     cams = _cams()
     colmap_io.write_model(tmp_path / "model", cams)
     _write_images(tmp_path / "imgs", cams[:2])
-    with pytest.raises(InputError, match="v2.png"):
+    with pytest.raises(InputError, match=r"v2\.png"):
         scene_io.import_colmap(tmp_path / "model", tmp_path / "imgs", tmp_path / "ws")
     _write_images(tmp_path / "imgs2", cams, size=(65, 48))
     with pytest.raises(InputError, match="65x48"):

@@ -48,7 +48,7 @@ def test_unknown_preset_and_file(demo_section, tmp_path) -> None:
         config.resolve("demo_section", "nope")
     bad = tmp_path / "bad.toml"
     bad.write_text("[demo_section\n")
-    with pytest.raises(ConfigError, match="bad.toml"):
+    with pytest.raises(ConfigError, match=r"bad\.toml"):
         config.resolve("demo_section", "p", str(bad))
     other = tmp_path / "other.toml"
     other.write_text("[nosuch]\na = 1\n")

@@ -72,7 +72,7 @@ def test_point_cloud_errors(tmp_path) -> None:
     write_ply(tmp_path / "t.ply", PointCloud(np.ones((50, 3))))
     raw = (tmp_path / "t.ply").read_bytes()
     (tmp_path / "t.ply").write_bytes(raw[: len(raw) // 2])
-    with pytest.raises(InputError, match="t.ply"):
+    with pytest.raises(InputError, match=r"t\.ply"):
         read_points(tmp_path / "t.ply")
     (tmp_path / "x.xyz").write_text("1 2 3")
     with pytest.raises(InputError, match="unsupported"):
@@ -98,7 +98,7 @@ def test_geo_frame(tmp_path) -> None:
         GeoFrame(aoi=(1, 0, 0, 1)).save(tmp_path / "bad.json")
     assert not (tmp_path / "bad.json").exists()
     (tmp_path / "m.json").write_text('{"lat_deg": 1}')
-    with pytest.raises(InputError, match="m.json"):
+    with pytest.raises(InputError, match=r"m\.json"):
         GeoFrame.load(tmp_path / "m.json")
 
 
@@ -107,7 +107,7 @@ def test_views(tmp_path) -> None:
     save_views(tmp_path / "v.json", v)
     assert load_views(tmp_path / "v.json") == v
     (tmp_path / "b.json").write_text('{"views": {"a": {"bogus": 1}}}')
-    with pytest.raises(InputError, match="b.json"):
+    with pytest.raises(InputError, match=r"b\.json"):
         load_views(tmp_path / "b.json")
 
 
@@ -118,7 +118,7 @@ def test_read_image_depths(tmp_path) -> None:
     im = read_image(tmp_path / "a.png")
     assert im.shape == (4, 5, 3) and im.dtype == np.float32 and np.allclose(im, 1)
     (tmp_path / "b.png").write_bytes(b"\x89PNG broken")
-    with pytest.raises(InputError, match="b.png"):
+    with pytest.raises(InputError, match=r"b\.png"):
         read_image(tmp_path / "b.png")
 
 

@@ -8,8 +8,6 @@ import subprocess
 import sys
 import time
 
-import pytest
-
 from o2g_warp.workspace import Workspace
 
 

@@ -42,7 +42,7 @@ def array_task(inputs: dict[str, Path], params: dict[str, Any], out_dir: Path) -
     return {k: list(np.shape(v)) for k, v in result.items()}
 
 
-def map_arrays(func: str, calls: Sequence[dict[str, np.ndarray]], ids: Sequence[str],
+def map_arrays(func: str, calls: Sequence[dict[str, Any]], ids: Sequence[str],
                work_dir: Path, cfg: EngineConfig, kwargs: dict[str, Any] | None = None,
                desc: str = "tasks") -> list[dict[str, np.ndarray]]:
     """Run ``func`` once per call on the engine and return the results in order.
@@ -66,7 +66,7 @@ def map_arrays(func: str, calls: Sequence[dict[str, np.ndarray]], ids: Sequence[
         for tid, arrays in zip(ids, calls, strict=True):
             p = Path(tmp) / f"{tid}.npz"
             with open(p, "wb") as f:
-                np.savez(f, **arrays)
+                np.savez(f, **arrays)  # type: ignore[arg-type]
             url = put_input(p, store)
             tasks.append(TileTask(tid, "o2g_warp.engine.arrays:array_task", {"arrays": url},
                                   {"func": func, "kwargs": kwargs or {}},

@@ -145,7 +145,7 @@ def optimise_and_merge(xyz: np.ndarray, frame: GeoFrame, cfg: GeometryConfig, ti
         if cfg.engine == "process":
             merged = merge_tiles(specs, heights, cfg.k, res, cfg.tiles, cfg.decimate)
         else:
-            call = {"boxes": np.array([s.box.to_list() for s in specs]),
+            call: dict[str, Any] = {"boxes": np.array([s.box.to_list() for s in specs]),
                     "cores": np.array([s.core for s in specs]),
                     "grid_pos": np.array([(s.ix, s.iy) for s in specs]),
                     "heights": np.stack(heights), "k": np.float64(cfg.k), "res": np.int64(res),
@@ -168,8 +168,9 @@ def _chart_runner(cfg: GeometryConfig, work_dir: Path) -> ChartRunner | None:
         return None
 
     def run(jobs: list[tuple[np.ndarray, np.ndarray, float, int]]) -> list[tuple]:
-        calls = [{"vertices": v, "faces": f, "tpu": np.float64(t), "padding": np.int64(p)}
-                 for v, f, t, p in jobs]
+        calls: list[dict[str, Any]] = [
+            {"vertices": v, "faces": f, "tpu": np.float64(t), "padding": np.int64(p)}
+            for v, f, t, p in jobs]
         outs = map_arrays("o2g_warp.geometry.atlas:chart_arrays", calls,
                           [f"chart_{i:03d}" for i in range(len(calls))], work_dir,
                           engine_config(cfg), desc="uv charts")

@@ -25,6 +25,15 @@ def to_pixel(p: wp.vec3, res: float) -> wp.vec2:
 
 
 @wp.func
+def pixel_box(a: wp.vec2, b: wp.vec2, c: wp.vec2, res: int) -> wp.vec4i:
+    """(u0, u1, v0, v1): the pixels whose centres may lie in triangle abc, clipped to R."""
+    return wp.vec4i(wp.max(int(wp.ceil(wp.min(a[0], wp.min(b[0], c[0])) - 0.5)), 0),
+                    wp.min(int(wp.floor(wp.max(a[0], wp.max(b[0], c[0])) - 0.5)), res - 1),
+                    wp.max(int(wp.ceil(wp.min(a[1], wp.min(b[1], c[1])) - 0.5)), 0),
+                    wp.min(int(wp.floor(wp.max(a[1], wp.max(b[1], c[1])) - 0.5)), res - 1))
+
+
+@wp.func
 def edge_fn(a: wp.vec2, b: wp.vec2, p: wp.vec2) -> float:
     """Twice the signed area of triangle (a, b, p)."""
     return (b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0])
@@ -68,12 +77,9 @@ def raster_zbuffer(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32
     area = edge_fn(a, b, c)
     if wp.abs(area) < min_area:
         return
-    u0 = wp.max(int(wp.ceil(wp.min(a[0], wp.min(b[0], c[0])) - 0.5)), 0)
-    u1 = wp.min(int(wp.floor(wp.max(a[0], wp.max(b[0], c[0])) - 0.5)), res - 1)
-    v0 = wp.max(int(wp.ceil(wp.min(a[1], wp.min(b[1], c[1])) - 0.5)), 0)
-    v1 = wp.min(int(wp.floor(wp.max(a[1], wp.max(b[1], c[1])) - 0.5)), res - 1)
-    for u in range(u0, u1 + 1):
-        for v in range(v0, v1 + 1):
+    box = pixel_box(a, b, c, res)
+    for u in range(box[0], box[1] + 1):
+        for v in range(box[2], box[3] + 1):
             p = wp.vec2(float(u) + 0.5, float(v) + 0.5)
             hz = tri_pixel_height(a, b, c, verts[ia][2], verts[ib][2], verts[ic][2], p, area)
             if hz[1] > 0.5:
@@ -108,12 +114,9 @@ def raster_resolve(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32
     area = edge_fn(a, b, c)
     if wp.abs(area) < min_area:
         return
-    u0 = wp.max(int(wp.ceil(wp.min(a[0], wp.min(b[0], c[0])) - 0.5)), 0)
-    u1 = wp.min(int(wp.floor(wp.max(a[0], wp.max(b[0], c[0])) - 0.5)), res - 1)
-    v0 = wp.max(int(wp.ceil(wp.min(a[1], wp.min(b[1], c[1])) - 0.5)), 0)
-    v1 = wp.min(int(wp.floor(wp.max(a[1], wp.max(b[1], c[1])) - 0.5)), res - 1)
-    for u in range(u0, u1 + 1):
-        for v in range(v0, v1 + 1):
+    box = pixel_box(a, b, c, res)
+    for u in range(box[0], box[1] + 1):
+        for v in range(box[2], box[3] + 1):
             p = wp.vec2(float(u) + 0.5, float(v) + 0.5)
             hz = tri_pixel_height(a, b, c, verts[ia][2], verts[ib][2], verts[ic][2], p, area)
             if hz[1] > 0.5 and hz[0] >= zbuf[u, v]:

@@ -170,26 +170,6 @@ def interpolate_attr(attr: wp.array2d(dtype=float), faces: wp.array(dtype=wp.vec
     out[y, x, ch] = bs[0] * attr[fi[0], ch] + bs[1] * attr[fi[1], ch] + bs[2] * attr[fi[2], ch]
 
 
-@wp.func
-def bilinear(tex: wp.array2d(dtype=wp.vec3), u: float, v: float) -> wp.vec3:
-    """Bilinear lookup with clamp-to-edge at ``uv`` (``v`` up, origin bottom-left)."""
-    th = tex.shape[0]
-    tw = tex.shape[1]
-    fx = u * float(tw) - 0.5
-    fy = (1.0 - v) * float(th) - 0.5
-    x0f = wp.floor(fx)
-    y0f = wp.floor(fy)
-    ax = fx - x0f
-    ay = fy - y0f
-    x0 = wp.clamp(int(x0f), 0, tw - 1)
-    x1 = wp.clamp(int(x0f) + 1, 0, tw - 1)
-    y0 = wp.clamp(int(y0f), 0, th - 1)
-    y1 = wp.clamp(int(y0f) + 1, 0, th - 1)
-    top = (1.0 - ax) * tex[y0, x0] + ax * tex[y0, x1]
-    bot = (1.0 - ax) * tex[y1, x0] + ax * tex[y1, x1]
-    return (1.0 - ay) * top + ay * bot
-
-
 @wp.kernel
 def sample_texture(tex: wp.array2d(dtype=wp.vec3), uv: wp.array2d(dtype=wp.vec2),
                    face_id: wp.array2d(dtype=wp.int32), gain: wp.array(dtype=wp.vec3),
@@ -245,6 +225,12 @@ def bilinear_img(img: wp.array2d(dtype=wp.vec3), px: float, py: float) -> wp.vec
     top = (1.0 - ax) * img[y0, x0] + ax * img[y0, x1]
     bot = (1.0 - ax) * img[y1, x0] + ax * img[y1, x1]
     return (1.0 - ay) * top + ay * bot
+
+
+@wp.func
+def bilinear(tex: wp.array2d(dtype=wp.vec3), u: float, v: float) -> wp.vec3:
+    """Bilinear lookup with clamp-to-edge at ``uv`` (``v`` up, origin bottom-left)."""
+    return bilinear_img(tex, u * float(tex.shape[1]), (1.0 - v) * float(tex.shape[0]))
 
 
 @wp.kernel

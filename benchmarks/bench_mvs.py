@@ -4,9 +4,18 @@ One reference and one source image, D height planes: warp through the plane homo
 then windowed NCC. Warp runs it as the stage does (warp fused with the row pass of a
 two-pass sliding box filter) and, for comparison, as plain warp + direct (2r+1)^2-tap NCC.
 Throughput = H * W * D / seconds (pixel-hypotheses per second). Both implementations
-compute the same cost (checked here against each other).
+compute the same cost (checked here against each other). Best of ``--repeat`` runs; the
+CPU column (process time, all threads) is what the 1-thread comparison uses on a shared
+machine, where wall times also count other processes.
 
     python benchmarks/bench_mvs.py --size 512 --planes 64 --radius 3 --repeat 3
+
+``--paper-view`` instead measures one reference view of the ``paper`` preset's size
+(2560 x 1440, 256 planes, 4 neighbours, 7x7 NCC, 8 SGM paths) processed in row strips
+under ``max_volume_mb``: time and peak RSS of the first ``--strips`` strips, and the
+projected time of the whole view and of the preset (32 views, 2 at a time):
+
+    python benchmarks/bench_mvs.py --paper-view --strips 2 --max-volume-mb 2048
 """
 
 from __future__ import annotations
@@ -92,13 +101,63 @@ class WarpCost:
 
 
 def best_time(fn, repeat):
+    """(best wall seconds, best CPU seconds of this process) over ``repeat`` calls."""
     fn()  # warm-up (compilation, allocator)
-    times = []
+    times, cpus = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         times.append(time.perf_counter() - t0)
-    return min(times)
+        cpus.append(time.process_time() - c0)
+    return min(times), min(cpus)
+
+
+def paper_view(a) -> None:
+    """One paper-size reference view in strips: time, peak RSS, projection."""
+    import resource
+
+    from o2g_warp.mvs.config import MVSConfig
+    from o2g_warp.mvs.planesweep import Planes, PlaneSweep, strip_layout, volume_bytes_per_cell
+
+    w, h = 2560, 1440
+    rng = np.random.default_rng(0)
+    from scipy.ndimage import gaussian_filter
+
+    cfg = MVSConfig(ncc_radius=a.radius, sgm_paths=8, max_volume_mb=a.max_volume_mb,
+                    strip_overlap=16)
+    fov = float(np.degrees(2 * np.arctan(w * 0.3 / 2 / 600.0)))
+    ref = PinholeCamera.look_at((0, 0, 600), (0, 0, 0), (0, 1, 0), fov, w, h, "ref")
+    eyes = [(90, 0), (-90, 0), (0, 90), (0, -90)][: a.neighbours]
+    sources = [(PinholeCamera.look_at((x, y, 600), (0, 0, 0), (0, 1, 0), fov, w, h, f"s{x}{y}"),
+                gaussian_filter(rng.random((h, w)), 1.0).astype(np.float32)) for x, y in eyes]
+    gray = gaussian_filter(rng.random((h, w)), 1.0).astype(np.float32)
+    planes = Planes(-5.0, 60.0 / (a.planes - 1), a.planes)
+    core, overlap = strip_layout(h, w, planes.n, cfg)
+    n_strips = -(-h // core)
+    warp_util.init()
+    wp.load_module(K, device=warp_util.device())
+    sweep = PlaneSweep(ref, gray, cfg)
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    times, cpus = [], []
+    for s_ in range(min(a.strips, n_strips)):
+        a0 = s_ * core
+        r0, r1 = max(a0 - overlap, 0), min(a0 + core + overlap, h)
+        t0, c0 = time.perf_counter(), time.process_time()
+        sweep.solve_rows(sources, planes, r0, r1)
+        times.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+        print(f"# strip {s_}: rows {r0}-{r1}, wall {times[-1]:.1f} s, cpu {cpus[-1]:.1f} s")
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    vol = (core + 2 * overlap) * w * planes.n * volume_bytes_per_cell(cfg) / 2**20
+    per_strip = float(np.median(cpus))
+    view_s = per_strip * n_strips
+    print(f"# paper-size view {w}x{h}, {planes.n} planes, {a.neighbours} neighbours, "
+          f"{2 * a.radius + 1}x{2 * a.radius + 1} NCC, 8 SGM paths; max_volume_mb "
+          f"{a.max_volume_mb:g}: {n_strips} strips of {core} rows (+{overlap} overlap), "
+          f"strip volume {vol:.0f} MiB")
+    print(f"# peak RSS {rss:.0f} MiB (before the sweep {rss0:.0f} MiB)")
+    print(f"# cpu per strip {per_strip:.1f} s -> one view {view_s / 60:.1f} min on one core; "
+          f"32 views, 2 at a time: {32 * view_s / 2 / 3600:.2f} h")
 
 
 def main():
@@ -107,7 +166,16 @@ def main():
     ap.add_argument("--planes", type=int, default=64)
     ap.add_argument("--radius", type=int, default=3)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--paper-view", action="store_true")
+    ap.add_argument("--strips", type=int, default=2)
+    ap.add_argument("--neighbours", type=int, default=4)
+    ap.add_argument("--max-volume-mb", type=float, default=2048.0)
     a = ap.parse_args()
+    if a.paper_view:
+        if a.planes == 64:
+            a.planes = 256
+        paper_view(a)
+        return
     ref, src, H = setup(a.size, a.planes)
     work = a.size * a.size * a.planes
     print(f"# cost volume {a.size}x{a.size} x {a.planes} planes, NCC window "
@@ -118,9 +186,9 @@ def main():
     for box, label in ((True, "box-filtered NCC"), (False, "direct window NCC")):
         for threads in (1, 2):
             wc = WarpCost(ref, src, H, a.radius, threads, box)
-            t = best_time(wc, a.repeat)
+            t, c = best_time(wc, a.repeat)
             results[f"warp{threads}{'box' if box else ''}"] = wc.result()
-            rows.append((f"Warp CPU, {label}, {threads} thread(s)", t))
+            rows.append((f"Warp CPU, {label}, {threads} thread(s)", t, c))
     rt, st, ht = (torch.from_numpy(x) for x in (ref, src, H))
     for threads in (1, 2):
         torch.set_num_threads(threads)
@@ -130,19 +198,23 @@ def main():
                 w = warp_planes_torch(st, ht, a.size, a.size)
                 results["torch"] = ncc_cost_torch(rt, w, a.radius, 0.005).numpy()
 
-        rows.append((f"PyTorch (vectorised), {threads} thread(s)", best_time(tfn, a.repeat)))
+        rows.append((f"PyTorch (vectorised), {threads} thread(s)", *best_time(tfn, a.repeat)))
     g, w = results["warp2box"], results["torch"]
     both = (g >= 0) & (w >= 0)
     agree = float(np.mean((g >= 0) == (w >= 0)))
     err = float(np.abs(g[both] - w[both]).max()) if both.any() else float("nan")
     print(f"# agreement: defined-mask {100 * agree:.2f}%, max |cost diff| {err:.2e}")
-    print("| implementation | time (s) | Mpix*hyp/s |")
-    print("|---|---:|---:|")
-    for name, t in rows:
-        print(f"| {name} | {t:.3f} | {work / t / 1e6:.1f} |")
-    best_torch = min(t for n, t in rows if n.startswith("PyTorch"))
-    for name, t in rows[:4]:
-        print(f"# {name}: {best_torch / t:.2f}x the best PyTorch figure")
+    print("| implementation | wall (s) | Mpix*hyp/s | CPU (s) |")
+    print("|---|---:|---:|---:|")
+    for name, t, c in rows:
+        print(f"| {name} | {t:.3f} | {work / t / 1e6:.1f} | {c:.3f} |")
+    best_torch = min(t for n, t, _ in rows if n.startswith("PyTorch"))
+    for name, t, _ in rows[:4]:
+        print(f"# {name}: {best_torch / t:.2f}x the best PyTorch wall time")
+    # One thread each: CPU time is not inflated by other processes on a shared machine.
+    warp1 = next(c for n, _, c in rows if n.startswith("Warp CPU, box") and "1 thread" in n)
+    torch1 = next(c for n, _, c in rows if n.startswith("PyTorch") and "1 thread" in n)
+    print(f"# 1 thread, CPU time: box-filtered Warp {torch1 / warp1:.2f}x PyTorch")
 
 
 if __name__ == "__main__":

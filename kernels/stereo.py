@@ -4,7 +4,8 @@ Pipeline per reference view: warp each neighbour image onto the reference throug
 homography per height plane (:func:`warp_planes`); windowed NCC against the reference,
 box-filtered in two sliding passes whose cost does not grow with the window
 (:func:`warp_row_sums` = warp fused with :func:`ncc_row_sums`, then :func:`ncc_col_cost`;
-:func:`ncc_cost` is the direct reference);
+:func:`ncc_cost` is the direct reference; :func:`warp_row_sums_surface` does the same for
+hypotheses that follow a per-pixel surface, used by the fine refinement);
 accumulation over neighbours (mean: :func:`accumulate_cost`, :func:`finalise_cost`; mean
 of the k best, robust to occlusion and moving shadows: :func:`accumulate_best`,
 :func:`finalise_best`); semi-global aggregation along scanlines (:func:`sgm_path`);
@@ -152,12 +153,20 @@ def ncc_row_sums(ref: wp.array2d(dtype=float), warped: wp.array3d(dtype=float), 
 
 
 @wp.func
-def warp_sample(src: wp.array2d(dtype=float), hom: wp.mat33, i: int, j: int) -> float:
-    """Source intensity seen by reference pixel (i, j) through ``hom``, or INVALID."""
-    p = hom @ wp.vec3(float(j) + 0.5, float(i) + 0.5, 1.0)
+def sample_projective(src: wp.array2d(dtype=float), p: wp.vec3) -> float:
+    """Source intensity at homogeneous source pixel coordinates ``p``, or INVALID."""
     if p[2] <= 1.0e-12:
         return INVALID
-    return sample_bilinear(src, p[0] / p[2], p[1] / p[2])
+    inv = 1.0 / p[2]
+    return sample_bilinear(src, p[0] * inv, p[1] * inv)
+
+
+@wp.func
+def window_terms32(a: float, b: float) -> wp.vec4d:
+    """:func:`window_terms` with the products formed in float32 (summed in float64)."""
+    if b < 0.0:
+        return wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0), wp.float64(1.0))
+    return wp.vec4d(wp.float64(b), wp.float64(b * b), wp.float64(a * b), wp.float64(0.0))
 
 
 @wp.kernel
@@ -167,22 +176,71 @@ def warp_row_sums(src: wp.array2d(dtype=float), homographies: wp.array(dtype=wp.
     """:func:`warp_planes` fused with :func:`ncc_row_sums` (one pass over the volume).
 
     Launch dim (D, H). Each warped sample is computed once, when it enters the sliding
-    window, and kept in ``warped`` (D, H, W) until it leaves. ``out`` as in
-    :func:`ncc_row_sums`.
+    window, and kept in ``warped`` (D, H, W) until it leaves. Along a row the homogeneous
+    source coordinate grows by the homography's first column per pixel. ``out`` as in
+    :func:`ncc_row_sums` (products in float32, window sums in float64).
     """
     k, i = wp.tid()
     w = warped.shape[2]
     hom = homographies[k]
+    step = wp.vec3(hom[0, 0], hom[1, 0], hom[2, 0])
+    p0 = hom @ wp.vec3(0.5, float(i) + 0.5, 1.0)
     acc = wp.vec4d()
     for jj in range(wp.min(radius, w - 1) + 1):
-        b = warp_sample(src, hom, i, jj)
+        b = sample_projective(src, p0 + float(jj) * step)
+        warped[k, i, jj] = b
+        acc += window_terms32(ref[i, jj], b)
+    for j in range(w):
+        out[k, i, j] = wp.vec4(float(acc[0]), float(acc[1]), float(acc[2]), float(acc[3]))
+        ja = j + radius + 1
+        if ja < w:
+            b = sample_projective(src, p0 + float(ja) * step)
+            warped[k, i, ja] = b
+            acc += window_terms32(ref[i, ja], b)
+        jr = j - radius
+        if jr >= 0:
+            acc -= window_terms32(ref[i, jr], warped[k, i, jr])
+
+
+@wp.func
+def warp_sample_surface(src: wp.array2d(dtype=float), g0: wp.mat33d, g1: wp.mat33d,
+                        z: float, i: int, j: int) -> float:
+    """Source intensity seen by reference pixel (i, j) at height ``z`` (see
+    :func:`warp_row_sums_surface`), or INVALID.
+    """
+    x = wp.vec3d(wp.float64(j) + wp.float64(0.5), wp.float64(i) + wp.float64(0.5),
+                 wp.float64(1.0))
+    p = g0 @ x + wp.float64(z) * (g1 @ x)
+    if p[2] <= wp.float64(1.0e-12):
+        return INVALID
+    return sample_bilinear(src, float(p[0] / p[2]), float(p[1] / p[2]))
+
+
+@wp.kernel
+def warp_row_sums_surface(src: wp.array2d(dtype=float), g0: wp.mat33d, g1: wp.mat33d,
+                          base: wp.array2d(dtype=float), offsets: wp.array(dtype=float),
+                          ref: wp.array2d(dtype=float), radius: int,
+                          warped: wp.array3d(dtype=float), out: wp.array3d(dtype=wp.vec4)):
+    """:func:`warp_row_sums` for hypotheses that follow a surface: per-pixel height
+    ``base[i, j] + offsets[k]`` instead of one plane per hypothesis.
+
+    Launch dim (D, H). Heights are relative to the height ``h0`` of the decomposition
+    ``H(h) = g0 + (h - h0) g1`` of the plane homographies (float64: the two terms nearly
+    cancel for distant cameras). ``warped`` and ``out`` as in :func:`warp_row_sums`.
+    """
+    k, i = wp.tid()
+    w = warped.shape[2]
+    dz = offsets[k]
+    acc = wp.vec4d()
+    for jj in range(wp.min(radius, w - 1) + 1):
+        b = warp_sample_surface(src, g0, g1, base[i, jj] + dz, i, jj)
         warped[k, i, jj] = b
         acc += window_terms(ref[i, jj], b)
     for j in range(w):
         out[k, i, j] = wp.vec4(float(acc[0]), float(acc[1]), float(acc[2]), float(acc[3]))
         ja = j + radius + 1
         if ja < w:
-            b = warp_sample(src, hom, i, ja)
+            b = warp_sample_surface(src, g0, g1, base[i, ja] + dz, i, ja)
             warped[k, i, ja] = b
             acc += window_terms(ref[i, ja], b)
         jr = j - radius
@@ -209,6 +267,7 @@ def ncc_col_cost(rows: wp.array3d(dtype=wp.vec4), ref_mean: wp.array2d(dtype=flo
         for ii in range(wp.min(radius, h - 1) + 1):
             s += wp.vec4d(rows[k, ii, j])
         acc[k, j] = s
+    min_var = wp.float64(min_std * min_std)
     for i in range(h):
         nrows = wp.min(i + radius, h - 1) - wp.max(i - radius, 0) + 1
         ia = i + radius + 1
@@ -218,15 +277,15 @@ def ncc_col_cost(rows: wp.array3d(dtype=wp.vec4), ref_mean: wp.array2d(dtype=flo
             sr = ref_std[i, j]
             c = NO_COST
             if s[3] < wp.float64(0.5) and sr >= min_std:
-                n = wp.float64(nrows * (wp.min(j + radius, w - 1) - wp.max(j - radius, 0) + 1))
-                mb = s[0] / n
-                vb = s[1] / n - mb * mb
-                if vb < wp.float64(0.0):
-                    vb = wp.float64(0.0)
-                sb = wp.sqrt(vb)
-                if sb >= wp.float64(min_std):
-                    ncc = (s[2] / n - wp.float64(ref_mean[i, j]) * mb) / (wp.float64(sr) * sb)
-                    c = 1.0 - wp.clamp(float(ncc), -1.0, 1.0)
+                inv_n = wp.float64(1.0) / wp.float64(
+                    nrows * (wp.min(j + radius, w - 1) - wp.max(j - radius, 0) + 1))
+                mb = s[0] * inv_n
+                # Moments in float64 (they cancel), the normalisation in float32.
+                vb = s[1] * inv_n - mb * mb
+                if vb >= min_var:
+                    cov = s[2] * inv_n - wp.float64(ref_mean[i, j]) * mb
+                    ncc = float(cov) / (sr * wp.sqrt(float(vb)))
+                    c = 1.0 - wp.clamp(ncc, -1.0, 1.0)
             out[k, i, j] = c
             if ia < h:
                 s += wp.vec4d(rows[k, ia, j])

@@ -322,7 +322,10 @@ def test_box_filtered_ncc_matches_direct(radius):
                                              fused], device=DEV)
     d = direct.numpy()
     assert (d >= 0).mean() > 0.15 and (d < 0).any()
-    np.testing.assert_array_equal(warped2.numpy(), warped.numpy())
+    # The fused kernel steps the homography along the row (float32 rounding differs).
+    w1, w2 = warped.numpy(), warped2.numpy()
+    np.testing.assert_array_equal(w2 < 0, w1 < 0)
+    np.testing.assert_allclose(w2, w1, atol=1e-5)
     for got in (box.numpy(), fused.numpy()):
         np.testing.assert_array_equal(got < 0, d < 0)
         np.testing.assert_allclose(got, d, atol=5e-5)

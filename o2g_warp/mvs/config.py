@@ -33,6 +33,27 @@ class MVSConfig:
         sgm_p1: Penalty of a one-plane height change between neighbouring pixels.
         sgm_p2: Penalty of a larger height change (lowered across intensity edges).
         sgm_edge: Intensity step at which the large-jump penalty halves.
+        refine: Re-match each sweep result at ``refine_scale`` in fine height steps around
+            its own smoothed height (:func:`o2g_warp.mvs.planesweep.refine_depth`).
+        refine_scale: Resolution of the refinement (resize factor of the native images).
+        refine_range: Half range of the refinement in sweep plane steps.
+        refine_px_per_step: Refinement step: parallax in pixels between adjacent offsets.
+        refine_max_steps: Upper bound of the refinement offsets.
+        refine_radius: NCC window half size of the refinement.
+        refine_smooth: Median window (pixels of the sweep) applied to the base heights.
+        refine_sgm_paths: SGM paths of the refinement: 0, 4 or 8.
+        refine_sgm_p1: Refinement penalty of a one-offset change between neighbours.
+        refine_sgm_p2: Refinement penalty of a larger change.
+        segment_planes: Fit robust planes to weakly textured image segments of every depth
+            map and fill them (:mod:`o2g_warp.mvs.segments`).
+        segment_edge: Gradient magnitude (intensity per pixel) that separates segments.
+        segment_min_px: Smallest segment (pixels of the depth map).
+        segment_tol_m: Inlier distance to a segment plane (metres).
+        segment_min_inliers: Smallest inlier fraction of a segment's matched heights.
+        segment_min_valid: Smallest fraction of a segment's pixels with a matched height.
+        max_volume_mb: Memory bound of one view's cost volume and buffers (MiB); the
+            reference is processed in row strips that fit (0 = whole image).
+        strip_overlap: Rows added on each side of a strip (at least ``ncc_radius``).
         min_confidence: Smallest NCC at the chosen height for a pixel to be kept.
         min_views_seen: Smallest number of neighbours that observed the chosen height.
         min_consistent: Geometric consistency: other views' depth maps that must agree.
@@ -70,6 +91,24 @@ class MVSConfig:
     sgm_p1: float = 0.03
     sgm_p2: float = 0.3
     sgm_edge: float = 0.05
+    refine: bool = False
+    refine_scale: float = 1.0
+    refine_range: float = 1.5
+    refine_px_per_step: float = 0.1
+    refine_max_steps: int = 64
+    refine_radius: int = 3
+    refine_smooth: int = 5
+    refine_sgm_paths: int = 8
+    refine_sgm_p1: float = 0.02
+    refine_sgm_p2: float = 0.2
+    segment_planes: bool = False
+    segment_edge: float = 0.01
+    segment_min_px: int = 40
+    segment_tol_m: float = 1.0
+    segment_min_inliers: float = 0.5
+    segment_min_valid: float = 0.2
+    max_volume_mb: float = 2048.0
+    strip_overlap: int = 16
     min_confidence: float = 0.3
     min_views_seen: int = 1
     min_consistent: int = 1
@@ -91,8 +130,19 @@ class MVSConfig:
             raise ValueError("num_neighbours must be >= 1")
         if self.sgm_paths not in (0, 4, 8):
             raise ValueError(f"sgm_paths must be 0, 4 or 8, got {self.sgm_paths}")
-        if self.ncc_radius < 1:
-            raise ValueError("ncc_radius must be >= 1")
+        if self.refine_sgm_paths not in (0, 4, 8):
+            raise ValueError(f"refine_sgm_paths must be 0, 4 or 8, got {self.refine_sgm_paths}")
+        if self.ncc_radius < 1 or self.refine_radius < 1:
+            raise ValueError("ncc_radius and refine_radius must be >= 1")
+        if not 0.0 < self.refine_scale <= 4.0:
+            raise ValueError(f"refine_scale must be in (0, 4], got {self.refine_scale}")
+        if self.refine_px_per_step <= 0 or self.refine_range <= 0 or self.refine_max_steps < 3:
+            raise ValueError("refine_px_per_step and refine_range must be > 0, "
+                             "refine_max_steps >= 3")
+        if self.segment_min_px < 1 or self.segment_tol_m <= 0 or self.segment_edge <= 0:
+            raise ValueError("segment_min_px must be >= 1, segment_tol_m and segment_edge > 0")
+        if self.max_volume_mb < 0 or self.strip_overlap < 0:
+            raise ValueError("max_volume_mb and strip_overlap must be >= 0")
         if self.num_planes < 0 or self.num_planes == 1:
             raise ValueError("num_planes must be 0 (automatic) or >= 2")
         if self.best_k < 0:

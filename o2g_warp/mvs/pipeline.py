@@ -29,8 +29,16 @@ from o2g_warp.mvs import external
 from o2g_warp.mvs.config import MVSConfig
 from o2g_warp.mvs.fusion import fuse, pca_normals, statistical_outliers
 from o2g_warp.mvs.pictures import rasterize_dsm, save_dsm_png
-from o2g_warp.mvs.planesweep import DepthMap, PlaneSweep, auto_planes, to_gray
+from o2g_warp.mvs.planesweep import (
+    DepthMap,
+    PlaneSweep,
+    auto_planes,
+    refine_depth,
+    to_gray,
+    with_heights,
+)
 from o2g_warp.mvs.scene import MVSScene, load_scene, resize
+from o2g_warp.mvs.segments import fit_segment_planes
 from o2g_warp.mvs.selection import PairScore, select_neighbours
 from o2g_warp.pointcloud import PointCloud, write_ply
 from o2g_warp.workspace import Workspace
@@ -90,15 +98,32 @@ def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfi
     warp_util.init()
     wp.load_module(stereo_kernels, device=warp_util.device())
     grays = [to_gray(im, cfg.prefilter_sigma_px) for im in scene.images]
+    fine = [to_gray(im, cfg.prefilter_sigma_px) for im in scene.fine_images]
     refs = [i for i in range(len(scene.cameras)) if neighbours[i]]
     planes_info: dict[str, Any] = {}
 
     def one(i: int) -> DepthMap:
         srcs = [(scene.cameras[j], grays[j]) for j in neighbours[i]]
         planes = auto_planes(scene.cameras[i], [c for c, _ in srcs], scene.geo.z_range, cfg)
-        planes_info[scene.names[i]] = {"z0": planes.z0, "dz": planes.dz, "n": planes.n,
-                                       "neighbours": [scene.names[j] for j in neighbours[i]]}
-        return PlaneSweep(scene.cameras[i], grays[i], cfg).run(srcs, planes, scene.names[i])
+        info: dict[str, Any] = {"z0": planes.z0, "dz": planes.dz, "n": planes.n,
+                                "neighbours": [scene.names[j] for j in neighbours[i]]}
+        sweep = PlaneSweep(scene.cameras[i], grays[i], cfg)
+        dm = sweep.run(srcs, planes, scene.names[i])
+        info["strips"] = len(sweep.strips)
+        if cfg.refine and fine:
+            fsrcs = [(scene.fine_cameras[j], fine[j]) for j in neighbours[i]]
+            dm = refine_depth(dm, planes.dz, scene.fine_cameras[i], fine[i], fsrcs, cfg)
+        if cfg.segment_planes:
+            gray = fine[i] if cfg.refine and fine else grays[i]
+            fit = fit_segment_planes(dm.height, gray, edge=cfg.segment_edge,
+                                     min_size=cfg.segment_min_px,
+                                     min_valid=cfg.segment_min_valid, tol_m=cfg.segment_tol_m,
+                                     min_inliers=cfg.segment_min_inliers)
+            info.update(segments=fit.segments, planes_fitted=fit.fitted,
+                        planar_px=int(fit.planar.sum()))
+            dm = with_heights(dm, fit.height)
+        planes_info[scene.names[i]] = info
+        return dm
 
     with ThreadPoolExecutor(max_workers=cfg.threads) as pool:
         maps = list(tqdm(pool.map(one, refs), total=len(refs), desc="o2g mvs: sweep",
@@ -167,7 +192,8 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
         raise InputError(None, "give either --points or --depths, not both")
     timer = step if step is not None else (lambda _name: contextlib.nullcontext())
     with timer("load"):
-        scene = load_scene(ws, cfg.image_scale, cfg.max_views)
+        fine = cfg.refine_scale if cfg.refine and points is None and depths is None else None
+        scene = load_scene(ws, cfg.image_scale, cfg.max_views, fine)
     stats: dict[str, Any] = {"views": scene.names, "gsd_m": scene.gsd_m()}
     maps: list[DepthMap] = []
     if points is not None:

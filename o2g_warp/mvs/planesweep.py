@@ -6,13 +6,24 @@ through a 3x3 homography per plane. The cost is windowed NCC (robust to gain and
 changes between acquisition dates), averaged over neighbours with truncation (robust to
 occlusion), aggregated by semi-global matching and resolved by winner-take-all with a
 parabola fit (sub-hypothesis height). Kernels are in :mod:`o2g_warp.kernels.stereo`.
+
+Two kinds of hypotheses: :class:`Planes` (one height per hypothesis, the sweep) and
+:class:`Surface` (a per-pixel base height plus one offset per hypothesis), which
+:func:`refine_depth` uses to re-match a coarse result at full resolution in fine steps
+around its own smoothed height, so the final height is not locked to the coarse planes.
+
+Memory: the reference image is processed in row strips sized so that the cost volume and
+its buffers of one strip stay below ``MVSConfig.max_volume_mb``; strips overlap by
+``MVSConfig.strip_overlap`` rows, which covers the NCC window exactly (the cost of a kept
+row does not depend on the strip) and lets the vertical and diagonal SGM paths, which
+restart at every strip edge, settle before the kept rows.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import warp as wp
@@ -38,6 +49,31 @@ class Planes:
     def heights(self) -> np.ndarray:
         """(n,) float64 plane heights (metres)."""
         return self.z0 + self.dz * np.arange(self.n, dtype=np.float64)
+
+
+@dataclass
+class Surface:
+    """Hypotheses that follow a surface: height ``base[i, j] + z0 + k dz``, k = 0..n-1.
+
+    Attributes:
+        base: (H, W) float64 finite base heights (metres), at the matched resolution.
+        z0: First offset (metres).
+        dz: Offset step (metres).
+        n: Number of offsets.
+    """
+
+    base: np.ndarray
+    z0: float
+    dz: float
+    n: int
+
+    @property
+    def offsets(self) -> np.ndarray:
+        """(n,) float64 offsets from the base (metres)."""
+        return self.z0 + self.dz * np.arange(self.n, dtype=np.float64)
+
+
+Hypotheses = Planes | Surface
 
 
 @dataclass
@@ -191,6 +227,73 @@ def sgm_starts(height: int, width: int, step_i: int, step_j: int) -> np.ndarray:
     return np.stack([ii[outside], jj[outside]], axis=-1).astype(np.int32)
 
 
+def surface_homographies(ref: PinholeCamera, src: PinholeCamera,
+                         h0: float) -> tuple[np.ndarray, np.ndarray]:
+    """Decomposition ``H(h) = g0 + (h - h0) g1`` of :func:`plane_homographies`.
+
+    Both matrices are divided by the norm of ``g0`` (a homography's scale is free; the
+    sign convention of :func:`plane_homographies` is kept).
+
+    Args:
+        ref: Reference camera.
+        src: Source camera.
+        h0: Height the decomposition is taken at (metres).
+
+    Returns:
+        g0, g1: (3, 3) float64 each.
+    """
+    h = plane_homographies(ref, src, np.array([h0, h0 + 1.0]))
+    g0, g1 = h[0], h[1] - h[0]
+    s = float(np.linalg.norm(g0))
+    return g0 / s, g1 / s
+
+
+def row_shift(row0: int) -> np.ndarray:
+    """(3, 3) map of strip pixel coordinates to image pixel coordinates (strip from row0)."""
+    t = np.eye(3)
+    t[1, 2] = float(row0)
+    return t
+
+
+def volume_bytes_per_cell(cfg: MVSConfig) -> int:
+    """Bytes the sweep holds per (hypothesis, pixel): warped sample, row sums (vec4),
+    cost, count, the neighbour accumulator (k best or a sum) and the SGM sum.
+    """
+    k = cfg.best_k if cfg.best_k > 0 else 1
+    return 4 + 16 + 4 + 4 + 4 * k + (4 if cfg.sgm_paths else 0)
+
+
+def strip_layout(height: int, width: int, n_hyp: int, cfg: MVSConfig
+                 ) -> tuple[int, int]:
+    """Rows per strip (kept rows) and the overlap added on each side.
+
+    Args:
+        height: Image rows.
+        width: Image columns.
+        n_hyp: Hypotheses.
+        cfg: Stage config (``max_volume_mb``, ``strip_overlap``, window and SGM settings).
+
+    Returns:
+        (core rows, overlap rows); core >= height means one strip.
+
+    Raises:
+        ValueError: ``max_volume_mb`` does not hold a strip of at least 8 kept rows.
+    """
+    overlap = max(cfg.strip_overlap, cfg.ncc_radius)
+    if cfg.max_volume_mb <= 0:
+        return height, overlap
+    budget = int(cfg.max_volume_mb * 2**20 // (n_hyp * width * volume_bytes_per_cell(cfg)))
+    if budget >= height:
+        return height, overlap
+    core = budget - 2 * overlap
+    if core < 8:
+        need = (8 + 2 * overlap) * n_hyp * width * volume_bytes_per_cell(cfg) / 2**20
+        raise ValueError(f"max_volume_mb = {cfg.max_volume_mb:g} is too small for {n_hyp} "
+                         f"hypotheses x {width} columns (strip of 8 rows + 2 x {overlap} "
+                         f"overlap needs {need:.0f} MB)")
+    return core, overlap
+
+
 class PlaneSweep:
     """Plane-sweep matcher of one reference view against its neighbours.
 
@@ -209,30 +312,38 @@ class PlaneSweep:
         if gray.shape != (ref_camera.height, ref_camera.width):
             raise ValueError(f"reference image {gray.shape} does not match its camera "
                              f"({ref_camera.height}, {ref_camera.width})")
-        mean, std = box_stats(gray, cfg.ncc_radius)
-        self.ref = wp.array(gray, dtype=float, device=self.device)
-        self.ref_mean = wp.array(mean, dtype=float, device=self.device)
-        self.ref_std = wp.array(std, dtype=float, device=self.device)
+        self.gray = gray
+        self.mean, self.std = box_stats(gray, cfg.ncc_radius)
+        self.strips: list[tuple[int, int]] = []
+
+    def _upload(self, a: np.ndarray) -> wp.array:
+        return wp.array(np.ascontiguousarray(a, np.float32), dtype=float, device=self.device)
 
     def cost_volume(self, sources: Sequence[tuple[PinholeCamera, np.ndarray]],
-                    planes: Planes) -> tuple[wp.array, wp.array]:
+                    hyp: Hypotheses, rows: tuple[int, int] | None = None,
+                    ) -> tuple[wp.array, wp.array]:
         """Truncated NCC cost over neighbours: the mean, or the mean of the ``cfg.best_k``
         lowest per hypothesis (views occluded or shadowed there drop out).
 
         Args:
             sources: (camera, (Hs, Ws) float32 gray image) per neighbour.
-            planes: Height hypotheses.
+            hyp: Height hypotheses.
+            rows: Reference rows [r0, r1) to evaluate (default: all).
 
         Returns:
-            cost: (D, H, W) warp array, ``cfg.cost_trunc`` where nobody observed.
-            count: (D, H, W) warp array, neighbours that observed each hypothesis.
+            cost: (D, r1 - r0, W) warp array, ``cfg.cost_trunc`` where nobody observed.
+            count: (D, r1 - r0, W) warp array, neighbours that observed each hypothesis.
         """
         cfg = self.cfg
-        shape = (planes.n, self.camera.height, self.camera.width)
+        r0, r1 = rows if rows is not None else (0, self.camera.height)
+        shape = (hyp.n, r1 - r0, self.camera.width)
         dev = self.device
+        ref = self._upload(self.gray[r0:r1])
+        ref_mean = self._upload(self.mean[r0:r1])
+        ref_std = self._upload(self.std[r0:r1])
         warped = wp.empty(shape, dtype=float, device=dev)
         cost = wp.empty(shape, dtype=float, device=dev)
-        rows = wp.empty(shape, dtype=wp.vec4, device=dev)
+        row_sums = wp.empty(shape, dtype=wp.vec4, device=dev)
         col_acc = wp.empty((shape[0], shape[2]), dtype=wp.vec4d, device=dev)
         count = wp.zeros(shape, dtype=float, device=dev)
         k_best = cfg.best_k if 0 < cfg.best_k < len(sources) else 0
@@ -240,14 +351,26 @@ class PlaneSweep:
             best = wp.full((k_best, *shape), 1.0e9, dtype=float, device=dev)
         else:
             total = wp.zeros(shape, dtype=float, device=dev)
+        shift = row_shift(r0)
+        if isinstance(hyp, Surface):
+            h0 = float(np.median(hyp.base))
+            base = self._upload(hyp.base[r0:r1] - h0)
+            offsets = self._upload(hyp.offsets)
         for cam, img in sources:
-            Hs = plane_homographies(self.camera, cam, planes.heights).astype(np.float32)
-            src = wp.array(np.ascontiguousarray(img, np.float32), dtype=float, device=dev)
-            hw = wp.array(Hs, dtype=wp.mat33, device=dev)
-            wp.launch(K.warp_row_sums, dim=shape[:2],
-                      inputs=[src, hw, self.ref, cfg.ncc_radius, warped, rows], device=dev)
+            src = self._upload(img)
+            if isinstance(hyp, Surface):
+                g0, g1 = surface_homographies(self.camera, cam, h0)
+                wp.launch(K.warp_row_sums_surface, dim=shape[:2],
+                          inputs=[src, wp.mat33d(*(g0 @ shift).ravel()),
+                                  wp.mat33d(*(g1 @ shift).ravel()), base, offsets, ref,
+                                  cfg.ncc_radius, warped, row_sums], device=dev)
+            else:
+                hs = plane_homographies(self.camera, cam, hyp.heights) @ shift
+                hw = wp.array(hs.astype(np.float32), dtype=wp.mat33, device=dev)
+                wp.launch(K.warp_row_sums, dim=shape[:2],
+                          inputs=[src, hw, ref, cfg.ncc_radius, warped, row_sums], device=dev)
             wp.launch(K.ncc_col_cost, dim=shape[0],
-                      inputs=[rows, self.ref_mean, self.ref_std, cfg.ncc_radius, cfg.min_std,
+                      inputs=[row_sums, ref_mean, ref_std, cfg.ncc_radius, cfg.min_std,
                               col_acc, cost], device=dev)
             if k_best:
                 wp.launch(K.accumulate_best, dim=shape,
@@ -263,8 +386,12 @@ class PlaneSweep:
                       device=dev)
         return cost, count
 
-    def aggregate(self, cost: wp.array) -> wp.array:
+    def aggregate(self, cost: wp.array, rows: tuple[int, int] | None = None) -> wp.array:
         """Semi-global aggregation of a (D, H, W) cost volume (``cfg.sgm_paths`` paths).
+
+        Args:
+            cost: The cost volume of reference rows ``rows``.
+            rows: [r0, r1) of the reference the volume covers (default: all).
 
         Returns:
             (D, H, W) warp array, the sum of path costs (``cost`` itself when paths = 0).
@@ -273,46 +400,87 @@ class PlaneSweep:
         if cfg.sgm_paths == 0:
             return cost
         nd, h, w = cost.shape
+        r0 = rows[0] if rows is not None else 0
         dev = self.device
+        guide = self._upload(self.gray[r0:r0 + h])
         total = wp.zeros(cost.shape, dtype=float, device=dev)
         dirs = _SGM_DIRS4 if cfg.sgm_paths == 4 else _SGM_DIRS8
         for si, sj in dirs:
             starts = sgm_starts(h, w, si, sj)
             scratch = wp.empty((len(starts), 2, nd), dtype=float, device=dev)
             wp.launch(K.sgm_path, dim=len(starts),
-                      inputs=[cost, self.ref, wp.array(starts, dtype=wp.vec2i, device=dev),
+                      inputs=[cost, guide, wp.array(starts, dtype=wp.vec2i, device=dev),
                               si, sj, cfg.sgm_p1, cfg.sgm_p2, cfg.sgm_edge, scratch, total],
                       device=dev)
         return total
 
-    def run(self, sources: Sequence[tuple[PinholeCamera, np.ndarray]], planes: Planes,
+    def solve(self, sources: Sequence[tuple[PinholeCamera, np.ndarray]], hyp: Hypotheses,
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Cost, aggregation and winner-take-all, strip by strip.
+
+        Returns:
+            index: (H, W) float32 sub-hypothesis index (-1: nothing observed).
+            cost: (H, W) float32 raw cost at the chosen hypothesis.
+            views: (H, W) float32 neighbours that observed it.
+        """
+        h, w = self.camera.height, self.camera.width
+        core, overlap = strip_layout(h, w, hyp.n, self.cfg)
+        index = np.empty((h, w), np.float32)
+        cost_best = np.empty((h, w), np.float32)
+        views = np.empty((h, w), np.float32)
+        self.strips = []
+        for a in range(0, h, core):
+            b = min(a + core, h)
+            r0, r1 = max(a - overlap, 0), min(b + overlap, h)
+            self.strips.append((r0, r1))
+            keep = slice(a - r0, b - r0)
+            idx, best, seen = self.solve_rows(sources, hyp, r0, r1)
+            index[a:b], cost_best[a:b], views[a:b] = idx[keep], best[keep], seen[keep]
+        return index, cost_best, views
+
+    def solve_rows(self, sources: Sequence[tuple[PinholeCamera, np.ndarray]], hyp: Hypotheses,
+                   r0: int, r1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`solve` on the reference rows [r0, r1) alone (one strip).
+
+        Returns:
+            index, cost, views: (r1 - r0, W) float32 each, as in :meth:`solve`.
+        """
+        w = self.camera.width
+        dev = self.device
+        cost, count = self.cost_volume(sources, hyp, (r0, r1))
+        agg = self.aggregate(cost, (r0, r1))
+        idx = wp.empty((r1 - r0, w), dtype=float, device=dev)
+        best = wp.empty((r1 - r0, w), dtype=float, device=dev)
+        seen = wp.empty((r1 - r0, w), dtype=float, device=dev)
+        wp.launch(K.wta_refine, dim=(r1 - r0, w), inputs=[agg, cost, count, idx, best, seen],
+                  device=dev)
+        return idx.numpy(), best.numpy(), seen.numpy()
+
+    def run(self, sources: Sequence[tuple[PinholeCamera, np.ndarray]], hyp: Hypotheses,
             name: str = "") -> DepthMap:
         """Full sweep: cost, aggregation, winner-take-all, validity masks.
 
         Args:
             sources: (camera, gray image) per neighbour.
-            planes: Height hypotheses.
+            hyp: Height hypotheses (planes, or offsets around a surface).
             name: Image name stored in the result.
 
         Returns:
             The depth map; pixels failing ``min_confidence`` or ``min_views_seen`` are
-            invalid (depth 0, height NaN) but keep their confidence for inspection.
+            invalid (depth 0, height NaN) but keep their confidence for inspection. With
+            :class:`Surface` hypotheses, a minimum at the first or last offset is invalid
+            too (the height lies outside the searched range).
         """
         cfg = self.cfg
-        cost, count = self.cost_volume(sources, planes)
-        agg = self.aggregate(cost)
-        h, w = self.camera.height, self.camera.width
-        dev = self.device
-        idx = wp.empty((h, w), dtype=float, device=dev)
-        best = wp.empty((h, w), dtype=float, device=dev)
-        seen = wp.empty((h, w), dtype=float, device=dev)
-        wp.launch(K.wta_refine, dim=(h, w), inputs=[agg, cost, count, idx, best, seen],
-                  device=dev)
-        index = idx.numpy()
-        conf = (1.0 - best.numpy()).astype(np.float32)
-        views = seen.numpy()
-        height = planes.z0 + planes.dz * index.astype(np.float64)
+        index, best, views = self.solve(sources, hyp)
+        conf = (1.0 - best).astype(np.float32)
+        step = index.astype(np.float64)
         valid = (index >= 0) & (conf >= cfg.min_confidence) & (views >= cfg.min_views_seen)
+        if isinstance(hyp, Surface):
+            height = hyp.base + hyp.z0 + hyp.dz * step
+            valid &= (index > 0) & (index < hyp.n - 1)
+        else:
+            height = hyp.z0 + hyp.dz * step
         depth = self.depth_from_height(np.where(valid, height, np.nan))
         valid &= np.isfinite(depth) & (depth > 0)
         return DepthMap(name=name, camera=self.camera,
@@ -321,18 +489,123 @@ class PlaneSweep:
                         confidence=conf, views=views.astype(np.float32))
 
     def depth_from_height(self, height: np.ndarray) -> np.ndarray:
-        """Camera z (metres) where each pixel's ray meets its height plane.
-
-        Args:
-            height: (H, W) world heights (NaN allowed).
-
-        Returns:
-            (H, W) float64 depth.
+        """Camera z (metres) where each pixel's ray meets its height plane (see
+        :func:`depth_from_height`).
         """
-        h, w = height.shape
-        A = ray_matrix(self.camera)
-        u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-        uv1 = np.stack([u, v, np.ones((h, w))], axis=-1)
-        dz = uv1 @ A[2]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            return (height - self.camera.center[2]) / dz
+        return depth_from_height(self.camera, height)
+
+
+def depth_from_height(camera: PinholeCamera, height: np.ndarray) -> np.ndarray:
+    """Camera z (metres) where each pixel's ray meets its height plane.
+
+    Args:
+        camera: The view.
+        height: (H, W) world heights (NaN allowed) at the camera's resolution.
+
+    Returns:
+        (H, W) float64 depth.
+    """
+    h, w = height.shape
+    A = ray_matrix(camera)
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    uv1 = np.stack([u, v, np.ones((h, w))], axis=-1)
+    dz = uv1 @ A[2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (height - camera.center[2]) / dz
+
+
+def with_heights(dm: DepthMap, height: np.ndarray) -> DepthMap:
+    """A copy of ``dm`` with new heights (NaN = invalid) and the matching depths."""
+    depth = depth_from_height(dm.camera, np.asarray(height, np.float64))
+    valid = np.isfinite(depth) & (depth > 0)
+    return DepthMap(name=dm.name, camera=dm.camera, depth=np.where(valid, depth, 0.0),
+                    height=np.where(valid, height, np.nan).astype(np.float32),
+                    confidence=dm.confidence, views=dm.views)
+
+
+def parallax_per_m(ref: PinholeCamera, sources: Sequence[PinholeCamera], z_lo: float,
+                   z_hi: float) -> float:
+    """Largest image motion (pixels per metre of height) of the reference's centre pixel
+    in any source, measured between heights ``z_lo`` and ``z_hi``.
+    """
+    centre = np.array([ref.width / 2, ref.height / 2, 1.0])
+    parallax = 0.0
+    for src in sources:
+        p = plane_homographies(ref, src, np.array([z_lo, z_hi])) @ centre
+        uv = p[:, :2] / p[:, 2:]
+        parallax = max(parallax, float(np.linalg.norm(uv[1] - uv[0])))
+    return parallax / max(z_hi - z_lo, 1e-9)
+
+
+def smooth_base(height: np.ndarray, size: int) -> np.ndarray | None:
+    """Holes filled with the nearest valid height, then a ``size`` x ``size`` median.
+
+    Args:
+        height: (h, w) heights, NaN where invalid.
+        size: Median window (pixels; <= 1: none).
+
+    Returns:
+        (h, w) float64 finite heights, or None when no pixel is valid.
+    """
+    from scipy.ndimage import distance_transform_edt, median_filter
+
+    bad = ~np.isfinite(height)
+    if bad.all():
+        return None
+    h = np.asarray(height, np.float64)
+    if bad.any():
+        _, (ii, jj) = distance_transform_edt(bad, return_indices=True)
+        h = h[ii, jj]
+    return median_filter(h, size=size, mode="nearest") if size > 1 else h
+
+
+def upsample(a: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Bilinear resampling of (h, w) to (height, width) on pixel centres (edges clamped)."""
+    from scipy.ndimage import map_coordinates
+
+    h, w = a.shape
+    y = (np.arange(height) + 0.5) * h / height - 0.5
+    x = (np.arange(width) + 0.5) * w / width - 0.5
+    yy, xx = np.meshgrid(y, x, indexing="ij")
+    return map_coordinates(a, [yy, xx], order=1, mode="nearest")
+
+
+def refine_depth(coarse: DepthMap, coarse_step_m: float, camera: PinholeCamera,
+                 gray: np.ndarray, sources: Sequence[tuple[PinholeCamera, np.ndarray]],
+                 cfg: MVSConfig) -> DepthMap:
+    """Re-match a coarse depth map at ``camera``'s resolution in fine height steps.
+
+    The coarse heights (holes filled by the nearest valid height, median-smoothed over
+    ``cfg.refine_smooth`` pixels) become the base of :class:`Surface` hypotheses spanning
+    +-``cfg.refine_range`` coarse plane steps in steps of ``cfg.refine_px_per_step``
+    pixels of parallax; the window is ``cfg.refine_radius`` and the aggregation uses
+    ``cfg.refine_sgm_paths``, ``refine_sgm_p1``, ``refine_sgm_p2``. Validity as in
+    :meth:`PlaneSweep.run`; coarse holes may become valid when the fine match is good.
+
+    Args:
+        coarse: Result of the sweep.
+        coarse_step_m: Plane step of the sweep (metres).
+        camera: Reference camera at the refinement resolution.
+        gray: (H, W) float32 reference intensities at that resolution.
+        sources: (camera, gray image) per neighbour, at that resolution.
+        cfg: Stage config.
+
+    Returns:
+        The refined depth map at ``camera``'s resolution.
+    """
+    base = smooth_base(coarse.height, cfg.refine_smooth)
+    if base is None:
+        h, w = camera.height, camera.width
+        nan = np.full((h, w), np.nan, np.float32)
+        return DepthMap(coarse.name, camera, np.zeros((h, w)), nan,
+                        np.full((h, w), -1.0, np.float32), np.zeros((h, w), np.float32))
+    base = upsample(base, camera.height, camera.width)
+    lo, hi = float(base.min()), float(base.max())
+    ppm = parallax_per_m(camera, [c for c, _ in sources], lo - 1.0, hi + 1.0)
+    dz = cfg.refine_px_per_step / max(ppm, 1e-9)
+    half = max(1, math.ceil(cfg.refine_range * coarse_step_m / dz))
+    half = min(half, cfg.refine_max_steps // 2)
+    hyp = Surface(base=base, z0=-half * dz, dz=dz, n=2 * half + 1)
+    rcfg = replace(cfg, ncc_radius=cfg.refine_radius, sgm_paths=cfg.refine_sgm_paths,
+                   sgm_p1=cfg.refine_sgm_p1, sgm_p2=cfg.refine_sgm_p2)
+    return PlaneSweep(camera, gray, rcfg).run(sources, hyp, coarse.name)

@@ -27,6 +27,8 @@ class MVSScene:
         images: (H, W, 3) float32 RGB per camera, at the matched resolution.
         geo: The scene frame (aoi and z_range in ENU metres).
         full_cameras: The cameras at the images' native resolution.
+        fine_cameras: Cameras at the refinement resolution (empty without refinement).
+        fine_images: (H, W, 3) float32 RGB at the refinement resolution.
         warnings: Non-fatal problems found while loading.
     """
 
@@ -34,6 +36,8 @@ class MVSScene:
     images: list[np.ndarray]
     geo: GeoFrame
     full_cameras: list[PinholeCamera] = field(default_factory=list)
+    fine_cameras: list[PinholeCamera] = field(default_factory=list)
+    fine_images: list[np.ndarray] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
 
     @property
@@ -72,13 +76,15 @@ def scene_frame(ws: Workspace, cameras: list[PinholeCamera], points: np.ndarray)
     return GeoFrame(aoi=(lo[0], lo[1], hi[0], hi[1]), z_range=(lo[2], hi[2]))
 
 
-def load_scene(ws: Workspace, image_scale: float = 1.0, max_views: int = 0) -> MVSScene:
+def load_scene(ws: Workspace, image_scale: float = 1.0, max_views: int = 0,
+               fine_scale: float | None = None) -> MVSScene:
     """Read cameras, training images and the frame of a workspace.
 
     Args:
         ws: The workspace.
         image_scale: Resize factor for images and cameras.
         max_views: Keep at most this many views (0 = all), spread evenly over the names.
+        fine_scale: Also keep the images at this resize factor (refinement), if given.
 
     Returns:
         The scene.
@@ -101,7 +107,7 @@ def load_scene(ws: Workspace, image_scale: float = 1.0, max_views: int = 0) -> M
         pick = np.linspace(0, len(train) - 1, max_views).round().astype(int)
         train = [train[i] for i in sorted(set(pick.tolist()))]
     geo = scene_frame(ws, cams, pts)
-    cameras, images = [], []
+    cameras, images, fine_cams, fine_imgs = [], [], [], []
     for cam in train:
         path = ws.images_dir / cam.name
         img = read_image(path)
@@ -109,6 +115,10 @@ def load_scene(ws: Workspace, image_scale: float = 1.0, max_views: int = 0) -> M
             raise InputError(path, f"image is {img.shape[1]}x{img.shape[0]} pixels but its "
                                    f"camera in {ws.sparse_dir} says {cam.width}x{cam.height}; "
                                    "images and cameras must match")
+        if fine_scale is not None:
+            fc = cam.scaled(fine_scale) if fine_scale != 1.0 else cam
+            fine_cams.append(fc)
+            fine_imgs.append(resize(img, fc.width, fc.height) if fc is not cam else img)
         if image_scale != 1.0:
             sc = cam.scaled(image_scale)
             img = resize(img, sc.width, sc.height)
@@ -116,4 +126,5 @@ def load_scene(ws: Workspace, image_scale: float = 1.0, max_views: int = 0) -> M
             sc = cam
         cameras.append(sc)
         images.append(img)
-    return MVSScene(cameras, images, geo, full_cameras=list(train))
+    return MVSScene(cameras, images, geo, full_cameras=list(train), fine_cameras=fine_cams,
+                    fine_images=fine_imgs)

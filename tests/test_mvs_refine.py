@@ -1,0 +1,168 @@
+"""Surface hypotheses, row strips, fine refinement and segment planes of the MVS stage."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+from mvs_scene_util import Texture, intersect_plane, render_plane, satellite_rig
+from test_mvs_kernels import DEV, arr, bilinear_ref, rig
+
+from o2g_warp.kernels import stereo as K
+from o2g_warp.mvs.config import MVSConfig
+from o2g_warp.mvs.planesweep import (
+    PlaneSweep,
+    Surface,
+    auto_planes,
+    plane_homographies,
+    refine_depth,
+    strip_layout,
+    surface_homographies,
+    to_gray,
+    volume_bytes_per_cell,
+)
+from o2g_warp.mvs.segments import fit_segment_planes, segment_image
+
+PLANE = (0.12, -0.06, 4.0)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    cams = satellite_rig(3, 80, gsd=0.5, altitude=500.0, baseline=100.0)
+    tex = Texture(seed=5, cell_m=0.9)
+    looks = [(1.0, 0.0), (0.7, 0.15), (1.25, -0.1), (0.9, 0.05)]
+    imgs = [render_plane(c, tex, *PLANE, gain=g, bias=b) for c, (g, b) in zip(cams, looks,
+                                                                               strict=True)]
+    return cams, [to_gray(i) for i in imgs]
+
+
+def truth(cam):
+    uv = np.stack(np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5), -1)
+    return intersect_plane(cam, uv, *PLANE)[..., 2]
+
+
+def test_surface_warp_matches_numpy():
+    rng = np.random.default_rng(3)
+    ref, src = rig()
+    img = rng.random((src.height, src.width)).astype(np.float32)
+    gray = rng.random((ref.height, ref.width)).astype(np.float32)
+    base = rng.uniform(-4, 6, (ref.height, ref.width))
+    offsets = np.array([-1.0, 0.0, 2.5])
+    h0 = 1.0
+    g0, g1 = surface_homographies(ref, src, h0)
+    shape = (3, ref.height, ref.width)
+    warped = wp.empty(shape, dtype=float, device=DEV)
+    rows = wp.empty(shape, dtype=wp.vec4, device=DEV)
+    wp.launch(K.warp_row_sums_surface, dim=shape[:2],
+              inputs=[arr(img), wp.mat33d(*g0.ravel()), wp.mat33d(*g1.ravel()),
+                      arr(base - h0), arr(offsets), arr(gray), 2, warped, rows], device=DEV)
+    got = warped.numpy()
+    u, v = np.meshgrid(np.arange(ref.width) + 0.5, np.arange(ref.height) + 0.5)
+    for k, off in enumerate(offsets):
+        # Per pixel: the plane homography of that pixel's own height.
+        z = (base + off).ravel()
+        hs = plane_homographies(ref, src, z)
+        p = np.einsum("nij,nj->ni", hs, np.c_[u.ravel(), v.ravel(), np.ones(u.size)])
+        want = bilinear_ref(img, p[:, 0] / p[:, 2], p[:, 1] / p[:, 2]).reshape(u.shape)
+        ok = want >= 0
+        assert ok.mean() > 0.3 and (~ok).any()
+        np.testing.assert_array_equal(got[k] < 0, ~ok)
+        np.testing.assert_allclose(got[k][ok], want[ok], atol=2e-5)
+
+
+def test_constant_surface_equals_planes(scene):
+    cams, grays = scene
+    cfg = MVSConfig(sgm_paths=0, ncc_radius=3, min_confidence=-1.0)
+    srcs = list(zip(cams[1:], grays[1:], strict=True))
+    planes = auto_planes(cams[0], cams[1:], (-6.0, 18.0), cfg)
+    base = np.full((80, 80), planes.z0 + 0.3)
+    surf = Surface(base=base, z0=-0.3, dz=planes.dz, n=planes.n)
+    sweep = PlaneSweep(cams[0], grays[0], cfg)
+    c1, _ = sweep.cost_volume(srcs, planes)
+    c2, _ = sweep.cost_volume(srcs, surf)
+    np.testing.assert_allclose(c2.numpy(), c1.numpy(), atol=2e-4)
+
+
+def test_strip_layout_and_memory_bound():
+    cfg = MVSConfig(max_volume_mb=1024.0, strip_overlap=16, sgm_paths=8, ncc_radius=3)
+    core, over = strip_layout(1440, 2560, 256, cfg)
+    per_row = 256 * 2560 * volume_bytes_per_cell(cfg)
+    assert over == 16 and core >= 8
+    assert (core + 2 * over) * per_row <= 1024 * 2**20 < (core + 2 * over + 1) * per_row
+    assert strip_layout(100, 50, 16, cfg)[0] == 100  # fits whole
+    assert strip_layout(1440, 2560, 256, MVSConfig(max_volume_mb=0.0))[0] == 1440
+    with pytest.raises(ValueError, match="max_volume_mb"):
+        strip_layout(1440, 2560, 256, MVSConfig(max_volume_mb=256.0))
+
+
+@pytest.mark.parametrize("sgm_paths", [0, 8])
+def test_strips_match_whole_image(scene, sgm_paths):
+    cams, grays = scene
+    srcs = list(zip(cams[1:], grays[1:], strict=True))
+    whole = MVSConfig(sgm_paths=sgm_paths, ncc_radius=3, min_confidence=0.5, max_volume_mb=0)
+    planes = auto_planes(cams[0], cams[1:], (-6.0, 18.0), whole)
+    per_row = planes.n * 80 * volume_bytes_per_cell(whole)
+    # Strips of 10 kept rows + 2 x 12 overlap: 8 strips over the 80 rows.
+    strips = MVSConfig(sgm_paths=sgm_paths, ncc_radius=3, min_confidence=0.5,
+                       max_volume_mb=34 * per_row / 2**20, strip_overlap=12)
+    a = PlaneSweep(cams[0], grays[0], whole).run(srcs, planes)
+    sweep = PlaneSweep(cams[0], grays[0], strips)
+    b = sweep.run(srcs, planes)
+    assert len(sweep.strips) == 8
+    if sgm_paths == 0:  # the overlap covers the window: the same up to float32 rounding
+        np.testing.assert_allclose(b.height, a.height, atol=1e-4 * planes.dz)
+        np.testing.assert_allclose(b.confidence, a.confidence, atol=1e-4)
+    else:  # vertical paths restart at strip edges: nearly the same
+        d = np.abs(b.height - a.height) / planes.dz
+        assert np.nanmean(d < 0.1) > 0.97 and np.nanmax(d) < 0.5
+    err = np.abs(b.height - truth(cams[0])) / planes.dz
+    assert np.nanmax(err[3:-3, 3:-3]) < 0.5
+
+
+def test_refinement_beats_the_plane_step(scene):
+    cams, grays = scene
+    srcs = list(zip(cams[1:], grays[1:], strict=True))
+    cfg = MVSConfig(px_per_plane=1.0, sgm_paths=8, ncc_radius=3, min_confidence=0.5,
+                    refine_radius=3, refine_sgm_paths=0, refine_px_per_step=0.1)
+    planes = auto_planes(cams[0], cams[1:], (-6.0, 18.0), cfg)
+    coarse = PlaneSweep(cams[0], grays[0], cfg).run(srcs, planes)
+    fine = refine_depth(coarse, planes.dz, cams[0], grays[0], srcs, cfg)
+    z = truth(cams[0])
+    e0 = np.abs(coarse.height - z)[3:-3, 3:-3]
+    e1 = np.abs(fine.height - z)[3:-3, 3:-3]
+    assert np.isfinite(e1).mean() > 0.95
+    assert np.nanmedian(e1) < 0.5 * np.nanmedian(e0)
+    assert np.nanmedian(e1) < 0.03 * planes.dz * 2  # a few hundredths of a plane step
+    assert np.nanmax(e1) < 0.25 * planes.dz
+
+
+def test_segment_planes_fill_and_keep():
+    rng = np.random.default_rng(0)
+    h, w = 60, 80
+    gray = np.full((h, w), 0.3)
+    gray[10:50, 10:40] = 0.7  # a roof
+    gray += rng.normal(0, 0.002, gray.shape)
+    _, u = np.mgrid[0:h, 0:w]
+    roof = 12.0 + 0.05 * u
+    z = np.where(gray > 0.5, roof, 0.0) + rng.normal(0, 0.25, (h, w))
+    z[rng.random((h, w)) < 0.4] = np.nan  # holes
+    z[30, 25] = 20.0  # a chimney on the roof, far from the plane
+    labels = segment_image(gray, 0.01, 40)
+    assert labels.max() == 2 and labels[30, 25] != labels[5, 5]
+    fit = fit_segment_planes(z, gray, tol_m=1.0)
+    assert fit.fitted == 2
+    inner = np.zeros((h, w), bool)
+    inner[13:47, 13:37] = True
+    err = np.abs(fit.height - roof)[inner]
+    err[np.ravel_multi_index((30 - 13, 25 - 13), (34, 24))] = 0.0
+    assert np.isfinite(fit.height[inner]).all()
+    assert np.max(err) < 0.2
+    assert fit.height[30, 25] == pytest.approx(20.0)  # kept, not flattened
+    ground = labels == labels[5, 5]
+    assert np.nanmax(np.abs(fit.height[ground])) < 0.2
+    # A segment without enough matched heights stays as it was.
+    z2 = z.copy()
+    z2[gray > 0.5] = np.nan
+    z2[20, 20] = 13.0
+    fit2 = fit_segment_planes(z2, gray, tol_m=1.0)
+    assert np.isnan(fit2.height[30, 30]) and fit2.fitted == 1

@@ -8,15 +8,24 @@ Scene: a height-field city block (n x n grid, 2 n^2 triangles, UVs = normalised 
   in PyTorch, Adam) with 2 views per step, 1 vs 2 worker threads;
 * back-projection of one view onto the atlas.
 
+With ``--workspace WS`` it instead runs the whole stage (``run_texture``, the code path of
+``o2g texture``) on that workspace with 1 and with 2 workers (``threads``), alternating
+``--repeats`` times, and reports per-step wall and CPU time and the speed-up. The stage
+rewrites ``WS/texture/``: pass a copy of a workspace.
+
 Usage: python benchmarks/bench_texture.py [--grid 300] [--size 1024] [--width 1920]
        [--height 1080] [--out benchmarks/results/texture.md]
+       python benchmarks/bench_texture.py --workspace WS [--preset demo] [--repeats 1]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import platform
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -59,8 +68,57 @@ def timeit(fn, repeat: int = 3) -> float:
     return float(best)
 
 
+def stage_workers(ws_root: Path, preset: str, repeats: int) -> list[str]:
+    """Run the texture stage with 1 and 2 workers (alternating); markdown lines of the result.
+
+    Args:
+        ws_root: Workspace whose geometry stage has run (its ``texture/`` is rewritten).
+        preset: Config preset of the stage.
+        repeats: Runs per worker count.
+
+    Returns:
+        Lines of a markdown table: per step, median wall and CPU seconds per worker count.
+    """
+    from o2g_warp import config
+    from o2g_warp.texture.pipeline import run_texture
+    from o2g_warp.workspace import Workspace
+
+    ws = Workspace(ws_root)
+    runs: dict[int, list[dict[str, tuple[float, float]]]] = {1: [], 2: []}
+    for _ in range(repeats):
+        for th in (1, 2):
+            cfg = config.resolve("texture", preset, overrides=[f"threads={th}"])
+            steps: dict[str, tuple[float, float]] = {}
+
+            @contextlib.contextmanager
+            def timer(name: str, steps: dict[str, tuple[float, float]] = steps) -> Iterator[None]:
+                t0, c0 = time.perf_counter(), time.process_time()
+                yield
+                steps[name] = (time.perf_counter() - t0, time.process_time() - c0)
+
+            t0, c0 = time.perf_counter(), time.process_time()
+            run_texture(ws, cfg, progress=False, timer=timer)
+            steps["stage (total)"] = (time.perf_counter() - t0, time.process_time() - c0)
+            runs[th].append(steps)
+            print(f"{th} worker(s): {steps['stage (total)'][0]:.1f} s wall, "
+                  f"load {os.getloadavg()[0]:.2f}", flush=True)
+    lines = ["| step | 1 worker: wall / CPU (s) | 2 workers: wall / CPU (s) | speed-up (wall) |",
+             "|---|---|---|---|"]
+    for name in runs[1][0]:
+        w1 = float(np.median([r[name][0] for r in runs[1]]))
+        c1 = float(np.median([r[name][1] for r in runs[1]]))
+        w2 = float(np.median([r[name][0] for r in runs[2]]))
+        c2 = float(np.median([r[name][1] for r in runs[2]]))
+        lines.append(f"| {name} | {w1:.1f} / {c1:.1f} | {w2:.1f} / {c2:.1f} | "
+                     f"{w1 / max(w2, 1e-9):.2f}x |")
+    return lines
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--workspace", type=Path, default=None)
+    ap.add_argument("--preset", default="demo")
+    ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--grid", type=int, default=300)
     ap.add_argument("--size", type=int, default=1024)
     ap.add_argument("--width", type=int, default=1920)
@@ -70,6 +128,27 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/texture.md"))
     args = ap.parse_args()
+
+    if args.workspace is not None:
+        load0 = os.getloadavg()
+        t0 = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+        table = stage_workers(args.workspace, args.preset, args.repeats)
+        load1 = os.getloadavg()
+        text = "\n".join([
+            "## Texture stage, 1 vs 2 workers", "",
+            f"Command: `python benchmarks/bench_texture.py --workspace {args.workspace} "
+            f"--preset {args.preset} --repeats {args.repeats}`; started {t0}; machine "
+            f"{platform.machine()}, 2 CPU cores, 24 GiB, no GPU; load average (1/5/15 min) "
+            f"{load0[0]:.2f}/{load0[1]:.2f}/{load0[2]:.2f} at the start, "
+            f"{load1[0]:.2f}/{load1[1]:.2f}/{load1[2]:.2f} at the end. Runs alternate "
+            f"1, 2, 1, 2, ... workers; medians of {args.repeats} run(s) per column. CPU = "
+            "process CPU time of all its threads.", "", *table, ""])
+        print(text)
+        if args.out.exists():
+            text = args.out.read_text() + "\n" + text
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text)
+        return
 
     atlas = heightfield(args.grid)
     rng = np.random.default_rng(0)

@@ -6,8 +6,17 @@ separate appearance from geometry errors), then prints and appends to the result
 table of PSNR/SSIM per test altitude, base ("w/o Image Restoration Network") vs refined,
 with the stage's wall time and step times.
 
+With ``--pseudo-gt`` it instead scores the first refinement round's pseudo-view renders
+and restored images (``texture/views/round0``) of a synthetic workspace against ground-truth
+renders of the same pseudo cameras (the scene's full-detail city, the test views' sun), over
+the pixels that see the area of interest: how far the render and the restored image are from
+the truth, split into low frequencies (masked Gaussian, sigma 4 px) and detail, the
+regression coefficient of the true error on the restorer's change, and the targets that
+``refine_strength`` (and the low-frequency anchor) would make. It prints the table only.
+
 Usage: python benchmarks/texture_targets.py WORKSPACE [--gt-mesh] [--preset demo]
        [--set KEY=VALUE ...] [--out benchmarks/results/texture.md]
+       python benchmarks/texture_targets.py WORKSPACE --pseudo-gt [--preset demo]
 """
 
 from __future__ import annotations
@@ -45,6 +54,66 @@ def gt_mesh_workspace(src: Workspace, dst: Path) -> Workspace:
     return ws
 
 
+def pseudo_gt_table(ws: Workspace, preset: str, round_dir: str = "round0") -> str:
+    """Markdown table: pseudo-view renders, restored images and targets vs ground truth."""
+    from o2g_warp import config, metrics
+    from o2g_warp.geo import GeoFrame
+    from o2g_warp.images import read_image
+    from o2g_warp.synth.city import generate_city
+    from o2g_warp.synth.render import Renderer
+    from o2g_warp.texture import paint
+    from o2g_warp.texture.pipeline import pseudo_cameras
+    from o2g_warp.texture.refine import make_target, masked_lowpass
+
+    cfg = config.resolve("texture", preset)
+    atlas = paint.load_atlas(ws.geometry_atlas)
+    aoi = GeoFrame.load(ws.geo_json).aoi
+    scene = json.loads(ws.gt_meta.read_text())["config"]
+    ren = Renderer(generate_city(scene["seed"], scene["extent_m"], "full"),
+                   scene["sun_elevation_deg"], scene["sun_azimuth_deg"])
+    rows: dict[str, list[tuple[float, float]]] = {}
+    ed = np.zeros(2)
+    n = 0
+    for cam in pseudo_cameras(atlas, cfg, aoi):
+        stem = Path(cam.name).stem
+        rp = ws.texture_views_dir / round_dir / f"{stem}_render.png"
+        if not rp.is_file():
+            continue
+        r = read_image(rp)
+        t = read_image(ws.texture_views_dir / round_dir / f"{stem}_restored.png")
+        g = ren.render(cam, threads=2, spp=2)
+        seen = r.sum(-1) > 0
+        m = seen & np.isfinite(g.depth) & (g.depth > 0)
+        xs, ys = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+        X = cam.unproject(np.stack([xs, ys], -1), np.where(m, g.depth, 1.0))
+        m &= ((X[..., 0] >= aoi[0]) & (X[..., 0] <= aoi[2]) & (X[..., 1] >= aoi[1])
+              & (X[..., 1] <= aoi[3]))
+        if m.sum() < 100:
+            continue
+        n += 1
+        gt = g.rgb
+        ed += [float(((gt - r)[m] * (t - r)[m]).sum()), float(((t - r)[m] ** 2).sum())]
+        lr, lt, lg = (masked_lowpass(x, m, 4.0) for x in (r, t, gt))
+        bands = (("render: low frequencies", lr, lg), ("restored: low frequencies", lt, lg),
+                 ("render: detail", r - lr, gt - lg), ("restored: detail", t - lt, gt - lg))
+        for name, a, b in bands:
+            rows.setdefault(name, []).append((float(((a - b) ** 2)[m].mean()), float("nan")))
+        for a in (0.0, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0):
+            for sig in (0.0, 4.0):
+                v = make_target(r, t, seen, a, sig)
+                key = f"target, strength {a:g}" + (", low-freq anchor 4 px" if sig else "")
+                rows.setdefault(key, []).append((float(((v - gt) ** 2)[m].mean()),
+                                                 metrics.ssim(v, gt, m)))
+    lines = [f"{n} pseudo views; regression coefficient of the true error on the restorer's "
+             f"change (MSE-optimal strength): {ed[0] / max(ed[1], 1e-12):.3f}", "",
+             "| image vs ground truth | PSNR (dB, of the mean MSE) | SSIM |", "|---|---|---|"]
+    for name, v in rows.items():
+        a = np.array(v)
+        ss = "" if np.isnan(a[:, 1]).all() else f"{np.nanmean(a[:, 1]):.4f}"
+        lines.append(f"| {name} | {-10 * np.log10(a[:, 0].mean()):.3f} | {ss} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("workspace", type=Path)
@@ -52,6 +121,8 @@ def main() -> None:
     ap.add_argument("--preset", default="demo")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/texture.md"))
+    ap.add_argument("--pseudo-gt", action="store_true",
+                    help="score round-0 pseudo-view renders / restored images against GT")
     ap.add_argument("--no-run", action="store_true",
                     help="only tabulate the workspace's existing texture/metrics.json")
     ap.add_argument("--label", default="reconstructed mesh (geometry stage)",
@@ -59,6 +130,9 @@ def main() -> None:
     args = ap.parse_args()
 
     ws = Workspace(args.workspace)
+    if args.pseudo_gt:
+        print(pseudo_gt_table(ws, args.preset))
+        return
     label = args.label
     if args.gt_mesh:
         dst = ws.root.with_name(ws.root.name + "_gtmesh")

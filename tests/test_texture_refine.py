@@ -13,7 +13,7 @@ from o2g_warp.restorer.runtime import Restorer
 from o2g_warp.texture import paint, raster
 from o2g_warp.texture.config import TextureConfig
 from o2g_warp.texture.pseudo_views import drone_grid, scene_scaled
-from o2g_warp.texture.refine import refine
+from o2g_warp.texture.refine import make_target, masked_lowpass, refine
 from o2g_warp.texture.render import render_mesh
 
 
@@ -31,7 +31,7 @@ def test_refine_follows_the_restorer(tmp_path: Path) -> None:
     restorer = Restorer(model, tile=0, threads=1)
     cfg = TextureConfig(texture_size=size, refine_iterations=2, refine_steps=25,
                         refine_sat_weight=0.0, refine_lr=0.02, ssim_weight=0.0,
-                        views_per_step=2)
+                        views_per_step=2, refine_strength=1.0)
     out = tmp_path / "views"
     res = refine(tex, sat, pseudo, restorer, cfg, np.ones((len(cams), 3), np.float32),
                  np.zeros((len(cams), 3), np.float32), out_dir=out, progress=False)
@@ -48,6 +48,7 @@ def test_refine_follows_the_restorer(tmp_path: Path) -> None:
         for s in stems:
             assert (out / f"round{k}" / f"{s}_render.png").is_file()
             assert (out / f"round{k}" / f"{s}_restored.png").is_file()
+            assert (out / f"round{k}" / f"{s}_target.png").is_file()
         assert (out / f"round{k}_sheet.png").is_file()
 
 
@@ -128,3 +129,71 @@ def test_erode_keeps_interior_only() -> None:
     e = _erode(m, 3)
     assert e[:, :9].all() and not e[:, 9:].any()  # image borders are not eroded
     assert _erode(m, 0) is m
+
+
+def test_refine_strength_scales_the_restorers_pull(tmp_path: Path) -> None:
+    atlas = cube_atlas(1)
+    size = 64
+    gt = smooth_texture(size, seed=3, cells=8) * 0.6 + 0.3
+    cams = orbit_cameras(5.0, 40.0, 96, elevations=(-30, 30), azimuths=range(0, 360, 90))
+    imgs = [render_mesh(atlas.vertices, atlas.faces, atlas.uvs, gt, c)[0] for c in cams]
+    sat = paint.prepare_views(atlas, cams, imgs)
+    pseudo = paint.prepare_views(atlas, cams, [None] * len(cams))
+    tex, _ = paint.backproject(atlas, sat, size)
+    restorer = Restorer(tiny_onnx(tmp_path / "tiny.onnx", (1.0, 0.5, 1.0)), tile=0, threads=1)
+    ones, zeros = np.ones((len(cams), 3), np.float32), np.zeros((len(cams), 3), np.float32)
+    valid = raster.rasterize_uv(atlas.uvs, atlas.faces, size).face_id >= 0
+    drop = {}
+    for strength in (1.0, 0.5, 0.0):
+        cfg = TextureConfig(texture_size=size, refine_iterations=1, refine_steps=30,
+                            refine_sat_weight=0.0, refine_lr=0.02, ssim_weight=0.0,
+                            refine_strength=strength)
+        res = refine(tex, sat, pseudo, restorer, cfg, ones, zeros, progress=False)
+        drop[strength] = 1.0 - res.texture[valid][:, 1].mean() / tex[valid][:, 1].mean()
+        assert res.rounds[0]["target_change"] == pytest.approx(
+            strength * res.rounds[0]["restore_change"], rel=1e-3, abs=1e-6)
+    # the green target is 0.5, 0.75 and 1.0 times the render: the texture follows it
+    assert drop[1.0] > 0.3 and 0.12 < drop[0.5] < 0.7 * drop[1.0], drop
+    assert abs(drop[0.0]) < 0.01, drop
+
+
+def test_make_target_blend_and_lowfreq_anchor() -> None:
+    rng = np.random.default_rng(0)
+    h, w = 48, 64
+    mask = np.zeros((h, w), bool)
+    mask[4:44, 6:50] = True
+    render = (0.3 + 0.4 * rng.random((h, w, 3))).astype(np.float32)
+    restored = render + rng.normal(0, 0.05, (h, w, 3)).astype(np.float32)
+    m3 = mask[..., None]
+    np.testing.assert_allclose(make_target(render, restored, mask, 0.0), render * m3, atol=1e-6)
+    np.testing.assert_allclose(make_target(render, restored, mask, 1.0),
+                               np.clip(restored, 0, 1) * m3, atol=1e-6)
+    half = make_target(render, restored, mask, 0.5)
+    np.testing.assert_allclose(half, np.clip(0.5 * (render + restored), 0, 1) * m3, atol=1e-6)
+    # a colour shift is low frequency: the anchor removes it and keeps the render
+    shifted = render + np.array([0.1, -0.05, 0.02], np.float32)
+    anch = make_target(render, shifted, mask, 1.0, lowfreq_sigma_px=4.0)
+    np.testing.assert_allclose(anch[mask], render[mask], atol=1e-5)
+    # fine detail (a one-pixel checkerboard) passes through the anchor almost unchanged
+    yy, xx = np.mgrid[:h, :w]
+    detail = (0.05 * (((yy + xx) % 2) * 2 - 1))[..., None].astype(np.float32)
+    kept = make_target(render, render + detail, mask, 1.0, lowfreq_sigma_px=4.0) - render
+    inner = np.zeros_like(mask)
+    inner[12:36, 14:42] = True
+    corr = (kept[inner] * detail[inner]).sum() / (detail[inner] ** 2).sum()
+    assert corr > 0.9, corr
+
+
+def test_masked_lowpass_ignores_empty_pixels() -> None:
+    mask = np.zeros((40, 40), bool)
+    mask[10:30, 5:25] = True
+    img = np.where(mask[..., None], np.float32(0.6), np.float32(0.0)) * np.ones((1, 1, 3))
+    lp = masked_lowpass(img.astype(np.float32), mask, 3.0)
+    np.testing.assert_allclose(lp[mask], 0.6, atol=1e-5)  # no darkening at the silhouette
+    # a linear ramp is its own Gaussian blur away from the mask's border
+    ramp = np.linspace(0.2, 0.8, 40, dtype=np.float32)[None, :, None] * np.ones((40, 1, 3),
+                                                                                np.float32)
+    wide = np.zeros((40, 40), bool)
+    wide[:, 2:38] = True
+    lr = masked_lowpass(ramp * wide[..., None], wide, 3.0)
+    np.testing.assert_allclose(lr[:, 15:25], ramp[:, 15:25], atol=1e-4)

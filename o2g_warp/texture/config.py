@@ -31,10 +31,20 @@ class TextureConfig:
         refine_iterations: Render -> restore -> optimise rounds (paper: 2).
         refine_steps: Optimisation steps per refinement round.
         refine_lr: Texel learning rate during refinement (a fresh Adam takes steps of about
-            this size even where gradients are tiny, so it is kept below ``lr``).
+            this size even where gradients are tiny, so it is kept well below ``lr``; the
+            default was chosen on a development city, seed 10100, see
+            ``benchmarks/results/texture.md``).
         refine_sat_weight: Weight of the satellite loss kept during refinement.
         refine_mask_erode_px: Pseudo-view pixels within this distance of the background
             are left out of the refinement loss.
+        refine_strength: Fraction of the restorer's change (restored - render) kept in each
+            pseudo-view target: ``target = render + strength * (restored - render)``
+            (1 = the restored image itself). The default is where the targets of a
+            development city (seed 10100, not a benchmark scene) come closest to its
+            ground truth in PSNR and SSIM; see ``benchmarks/results/texture.md``.
+        refine_lowfreq_sigma_px: When > 0, the targets keep the render's low frequencies
+            (masked Gaussian of this sigma, pixels) and take only the restorer's detail
+            (high-pass transfer); 0 = off.
         pseudo_altitude_m: Pseudo drone altitude above ground (paper: about 450 m).
         pseudo_pitch_deg: Downward pitch of the pseudo drone cameras (paper: 45).
         pseudo_spacing_m: Grid spacing of the pseudo drone targets (paper: 150 m).
@@ -71,9 +81,11 @@ class TextureConfig:
     gain_reg: float = 0.01
     refine_iterations: int = 2
     refine_steps: int = 100
-    refine_lr: float = 0.003
+    refine_lr: float = 0.0005
     refine_sat_weight: float = 1.0
     refine_mask_erode_px: int = 3
+    refine_strength: float = 0.25
+    refine_lowfreq_sigma_px: float = 0.0
     pseudo_altitude_m: float = 450.0
     pseudo_pitch_deg: float = 45.0
     pseudo_spacing_m: float = 150.0
@@ -102,5 +114,10 @@ class TextureConfig:
             raise ValueError("pseudo_headings, pseudo_spacing_m and pseudo_altitude_m must be > 0")
         if self.threads < 1 or self.views_per_step < 1:
             raise ValueError("threads and views_per_step must be >= 1")
+        if not 0.0 <= self.refine_strength <= 1.0:
+            raise ValueError(f"refine_strength must be in [0, 1], got {self.refine_strength}")
+        if self.refine_lowfreq_sigma_px < 0:
+            raise ValueError("refine_lowfreq_sigma_px must be >= 0, got "
+                             f"{self.refine_lowfreq_sigma_px}")
         if self.test_view_scale <= 0:
             raise ValueError(f"test_view_scale must be > 0, got {self.test_view_scale}")

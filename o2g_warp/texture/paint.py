@@ -314,6 +314,16 @@ class OptimiseResult:
     step_s: float
 
 
+def _adam(groups: list[dict[str, object]]) -> torch.optim.Adam:
+    """Adam over parameter groups; the fused CPU kernel (one pass over the texels, about a
+    third of the element-wise implementation's time at 1024^2 x 3) where torch has it.
+    """
+    try:
+        return torch.optim.Adam(groups, fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.Adam(groups)
+
+
 def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: float = 0.01,
              gains: np.ndarray | None = None, biases: np.ndarray | None = None,
              learn_gain: bool = True, gain_lr: float = 0.002, gain_reg: float = 0.01,
@@ -325,8 +335,9 @@ def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: fl
     """Optimise the texture (and per-image gain/bias) against the views with Adam.
 
     Each step draws ``views_per_step`` views (a fresh shuffle per epoch), computes each
-    view's loss and gradient in a worker thread (the Warp launches release the GIL), sums
-    the weighted gradients and takes one Adam step; texels are clamped to [0, 1].
+    view's loss and gradient in one of ``threads`` worker threads (the Warp launches and
+    torch kernels release the GIL; each worker uses one torch thread), sums the weighted
+    gradients and takes one (fused) Adam step; texels are clamped to [0, 1].
 
     Args:
         texture: (S, S, 3) float32 start texture.
@@ -365,7 +376,7 @@ def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: fl
     groups = [{"params": [tex], "lr": lr}]
     if gain.requires_grad:
         groups.append({"params": [gain, bias], "lr": gain_lr})
-    opt = torch.optim.Adam(groups)
+    opt = _adam(groups)
     rng = np.random.default_rng(seed)
     masks = [v.mask if v.loss_mask is None else v.loss_mask & v.mask for v in views]
     cached = [(torch.from_numpy(np.ascontiguousarray(v.target, np.float32)),
@@ -404,9 +415,10 @@ def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: fl
         gr = torch.autograd.grad(loss, wrt, allow_unused=True)
         return float(loss.detach()), list(gr)
 
+    # One torch thread per worker while the views' gradients run, so that ``threads`` is the
+    # number of cores the step uses.
     old_threads = torch.get_num_threads()
-    if threads > 1:
-        torch.set_num_threads(1)
+    torch.set_num_threads(1)
     t0 = time.perf_counter()
     try:
         with ThreadPoolExecutor(max(1, threads)) as ex:
@@ -425,7 +437,10 @@ def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: fl
                     total += loss_v
                     for p, g in zip(wrt, gr, strict=True):
                         if g is not None:
-                            p.grad = g.clone() if p.grad is None else p.grad + g
+                            if p.grad is None:
+                                p.grad = g.clone()
+                            else:
+                                p.grad.add_(g)
                 if gain.requires_grad and gain_reg > 0:
                     reg = gain_reg * (((gain - 1.0) ** 2).mean() + (bias ** 2).mean())
                     reg.backward()

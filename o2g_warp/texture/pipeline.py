@@ -185,7 +185,14 @@ def _json_safe(obj: Any) -> Any:
 
 def run_texture(ws: Workspace, cfg: TextureConfig, progress: bool = True,
                 timer: Timer = _no_timer) -> dict[str, Any]:
-    """Run the whole appearance stage.
+    """Run the whole appearance stage on ``cfg.threads`` cores.
+
+    The parallel work: satellite and pseudo-view rasterization, pseudo-view renders and
+    test-view renders (one view per worker thread), the per-view forward/backward of each
+    optimisation step (one view per worker) and the restorer's network calls
+    (``cfg.threads`` onnxruntime threads). torch runs one intra-op thread per worker for the
+    whole stage: its OpenMP pool would otherwise multiply with the worker threads and spin
+    on the shared cores.
 
     Args:
         ws: The workspace.
@@ -196,6 +203,18 @@ def run_texture(ws: Workspace, cfg: TextureConfig, progress: bool = True,
     Returns:
         Summary (counts, losses, timings, test-view scores) for the manifest.
     """
+    import torch
+
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _run_texture(ws, cfg, progress, timer)
+    finally:
+        torch.set_num_threads(old_threads)
+
+
+def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
+                 timer: Timer) -> dict[str, Any]:
     from o2g_warp.export.obj import write_obj
     from o2g_warp.restorer.runtime import Restorer
 

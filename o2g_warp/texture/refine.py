@@ -1,9 +1,11 @@
 """Iterative texture refinement with the restorer (supplement B.3, D.15).
 
 Each round: render every pseudo drone view with the current texture, restore the renders
-with the ONNX restorer (onnxruntime, deterministic and single-step), and optimise the texture
-against the restored targets while keeping the satellite views' loss. The pseudo views are
-shuffled within each round. Renders and restored targets are written for inspection.
+with the ONNX restorer (onnxruntime, deterministic and single-step), turn the restored images
+into targets (:func:`make_target`: the restorer's change scaled by ``refine_strength``,
+optionally with the render's low frequencies kept) and optimise the texture against them while
+keeping the satellite views' loss. The pseudo views are shuffled within each round. Renders,
+restored images and targets are written for inspection.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from o2g_warp.atomic import save_image
 from o2g_warp.texture import paint
 from o2g_warp.texture.config import TextureConfig
 
-__all__ = ["RefineResult", "RestorerLike", "refine"]
+__all__ = ["RefineResult", "RestorerLike", "make_target", "masked_lowpass", "refine"]
 
 
 class RestorerLike(Protocol):
@@ -40,7 +42,8 @@ class RefineResult:
         gains: (N, 3) satellite gains after refinement.
         biases: (N, 3) satellite biases.
         losses: Loss per step, all rounds in order.
-        rounds: Per round: mean |restored - render| over covered pixels, and step time.
+        rounds: Per round: mean |restored - render| and |target - render| over covered
+            pixels, step time and final loss.
     """
 
     texture: np.ndarray
@@ -61,6 +64,53 @@ def _erode(mask: np.ndarray, px: int) -> np.ndarray:
     return np.asarray(binary_erosion(mask, iterations=px, border_value=1), bool)
 
 
+def masked_lowpass(img: np.ndarray, mask: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Gaussian low-pass of ``img`` over the pixels of ``mask`` only (normalised convolution:
+    empty pixels neither contribute nor dilute).
+
+    Args:
+        img: (H, W, C) float32 image.
+        mask: (H, W) bool valid pixels.
+        sigma_px: Gaussian standard deviation in pixels (> 0).
+
+    Returns:
+        (H, W, C) float32; 0 where no valid pixel is within reach of the kernel.
+    """
+    from scipy.ndimage import gaussian_filter
+
+    m = mask.astype(np.float32)
+    w = gaussian_filter(m, sigma_px, mode="constant")
+    out = np.stack([gaussian_filter(img[..., c] * m, sigma_px, mode="constant")
+                    for c in range(img.shape[2])], axis=-1)
+    return (out / np.maximum(w, 1e-6)[..., None]).astype(np.float32)
+
+
+def make_target(render: np.ndarray, restored: np.ndarray, mask: np.ndarray,
+                strength: float = 1.0, lowfreq_sigma_px: float = 0.0) -> np.ndarray:
+    """Refinement target of one pseudo view from its render and the restorer's output.
+
+    ``target = render + strength * (A(restored) - render)`` over ``mask`` (0 elsewhere),
+    with ``A(x) = x`` or, when ``lowfreq_sigma_px > 0``, ``A(x) = L(render) + x - L(x)``:
+    the render's low frequencies (masked Gaussian ``L``) with the restored image's detail.
+
+    Args:
+        render: (H, W, 3) float32 render of the current texture.
+        restored: (H, W, 3) float32 restorer output for it.
+        mask: (H, W) bool pixels that see the mesh.
+        strength: Fraction of the restorer's change kept (1 = the restored image itself).
+        lowfreq_sigma_px: Low-frequency anchor width in pixels (0 = off).
+
+    Returns:
+        (H, W, 3) float32 target in [0, 1].
+    """
+    t = restored
+    if lowfreq_sigma_px > 0 and mask.any():
+        t = masked_lowpass(render, mask, lowfreq_sigma_px) + restored - masked_lowpass(
+            restored, mask, lowfreq_sigma_px)
+    t = render + strength * (t - render)
+    return np.where(mask[..., None], np.clip(t, 0.0, 1.0), 0.0).astype(np.float32)
+
+
 def render_views(texture: np.ndarray, views: Sequence[paint.PaintView],
                  threads: int = 2) -> list[np.ndarray]:
     """Render prepared views with identity colour, ``threads`` views at a time."""
@@ -68,13 +118,16 @@ def render_views(texture: np.ndarray, views: Sequence[paint.PaintView],
         return list(ex.map(lambda v: paint.render_view(texture, v), views))
 
 
-def _contact_sheet(path: Path, rows: Sequence[tuple[np.ndarray, np.ndarray]],
+def _contact_sheet(path: Path, rows: Sequence[tuple[np.ndarray, ...]],
                    max_rows: int = 6) -> None:
-    """Save render | restored pairs stacked vertically (at most ``max_rows``)."""
+    """Save rows of images side by side (render | restored | target), stacked vertically.
+
+    At most ``max_rows`` rows are kept.
+    """
     sel = list(rows)[:max_rows]
     if not sel:
         return
-    tiles = [np.concatenate([a, b], axis=1) for a, b in sel]
+    tiles = [np.concatenate(list(r), axis=1) for r in sel]
     w = max(t.shape[1] for t in tiles)
     tiles = [np.pad(t, ((0, 4), (0, w - t.shape[1]), (0, 0)), constant_values=1.0)
              for t in tiles]
@@ -95,7 +148,8 @@ def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
         cfg: Stage config (steps, weights, learning rates, threads).
         gains: (N, 3) satellite gains from the base optimisation.
         biases: (N, 3) satellite biases.
-        out_dir: Where ``round<k>/<name>_render.png`` and ``_restored.png`` go (None: nowhere).
+        out_dir: Where ``round<k>/<name>_render.png``, ``_restored.png`` (restorer output)
+            and ``_target.png`` (what the loss uses) go (None: nowhere).
         progress: Progress bars on stderr.
 
     Returns:
@@ -112,20 +166,23 @@ def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
     for k in range(cfg.refine_iterations):
         renders = render_views(res.texture, pviews, cfg.threads)
         restored = restorer.restore(np.stack(renders).astype(np.float32))
-        diffs = []
-        pairs = []
+        diffs, tdiffs = [], []
+        rows = []
         for v, r, t in zip(pviews, renders, restored, strict=True):
             m = v.mask
             v.loss_mask = _erode(m, cfg.refine_mask_erode_px)
-            v.target = np.where(m[..., None], t, 0.0).astype(np.float32)
+            t = np.where(m[..., None], t, 0.0).astype(np.float32)
+            v.target = make_target(r, t, m, cfg.refine_strength, cfg.refine_lowfreq_sigma_px)
             diffs.append(float(np.abs(t - r)[m].mean()) if m.any() else 0.0)
-            pairs.append((r, v.target))
+            tdiffs.append(float(np.abs(v.target - r)[m].mean()) if m.any() else 0.0)
+            rows.append((r, t, v.target))
             if out_dir is not None:
                 stem = Path(v.name).stem
                 save_image(out_dir / f"round{k}" / f"{stem}_render.png", r)
-                save_image(out_dir / f"round{k}" / f"{stem}_restored.png", v.target)
+                save_image(out_dir / f"round{k}" / f"{stem}_restored.png", t)
+                save_image(out_dir / f"round{k}" / f"{stem}_target.png", v.target)
         if out_dir is not None:
-            _contact_sheet(out_dir / f"round{k}_sheet.png", pairs)
+            _contact_sheet(out_dir / f"round{k}_sheet.png", rows)
         views = pviews + (sviews if cfg.refine_sat_weight > 0 else [])
         opt = paint.optimise(
             res.texture, views, cfg.refine_steps, lr=cfg.refine_lr, gains=res.gains,
@@ -138,6 +195,7 @@ def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
         res.texture, res.gains, res.biases = opt.texture, opt.gains, opt.biases
         res.losses.extend(opt.losses)
         res.rounds.append({"restore_change": float(np.mean(diffs)) if diffs else 0.0,
+                           "target_change": float(np.mean(tdiffs)) if tdiffs else 0.0,
                            "step_s": opt.step_s,
                            "final_loss": opt.losses[-1] if opt.losses else float("nan")})
     return res

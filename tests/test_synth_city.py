@@ -14,6 +14,7 @@ from o2g_warp.geo import GeoFrame
 from o2g_warp.images import read_image
 from o2g_warp.pointcloud import read_points
 from o2g_warp.synth import materials as M
+from o2g_warp.synth import protocol
 from o2g_warp.synth.city import generate_city
 from o2g_warp.synth.config import SynthConfig
 from o2g_warp.synth.protocol import fov_from_gsd, grid_positions, satellite_cameras
@@ -78,6 +79,29 @@ def test_protocol_matches_paper_numbers():
     south = cams[0].forward
     west = cams[1].forward
     assert south[1] < 0 and abs(south[0]) < 1e-9 and west[0] < 0 and abs(west[1]) < 1e-9
+
+
+@pytest.mark.parametrize("aim", ["position", "target"])
+def test_test_views_on_the_grid_by_position_or_by_target(aim: str):
+    cfg = SynthConfig(test_altitudes_m=[100.0, 200.0], test_grid_half_m=60.0,
+                      test_grid_step_m=60.0, test_pitch_deg=45.0, test_aim=aim)
+    cams = protocol.test_cameras(cfg)
+    assert len(cams) == 18
+    grid = {(x, y) for x in (-60.0, 0.0, 60.0) for y in (-60.0, 0.0, 60.0)}
+    for c in cams:
+        gx, gy = c.meta["grid_xy"]
+        alt = c.meta["altitude_m"]
+        assert math.isclose(c.center[2], alt)
+        assert math.isclose(math.degrees(math.asin(-c.forward[2])), 45.0, abs_tol=1e-9)
+        if aim == "position":
+            assert np.allclose(c.center[:2], [gx, gy])
+        else:
+            # The optical axis meets the ground plane z = 0 at the grid point.
+            t = -c.center[2] / c.forward[2]
+            assert np.allclose((c.center + t * c.forward)[:2], [gx, gy], atol=1e-9)
+    assert {tuple(c.meta["grid_xy"]) for c in cams} == grid
+    with pytest.raises(ValueError, match="test_aim"):
+        SynthConfig(test_aim="sky")
 
 
 @pytest.fixture(scope="module")

@@ -45,6 +45,10 @@ class SynthConfig:
         test_pitch_deg: Downward pitch of test views.
         test_grid_half_m: Half side of the test camera-centre grid.
         test_grid_step_m: Spacing of the test camera-centre grid.
+        test_aim: What the test grid gives: ``"position"``, the camera centres (the
+            MatrixCity protocol); ``"target"``, the ground points (z = 0) the optical axes
+            hit, each camera set back along its heading by altitude / tan(pitch), so that
+            every test view looks into the scene whatever its size.
         test_spp: Samples per pixel along each axis for test views.
         gt_half_m: Half side of the ground-truth evaluation region.
         gt_points_per_m2: Density of the GT point cloud (points per square metre of surface).
@@ -83,6 +87,7 @@ class SynthConfig:
     test_pitch_deg: float = 45.0
     test_grid_half_m: float = 60.0
     test_grid_step_m: float = 60.0
+    test_aim: str = "position"
     test_spp: int = 2
     gt_half_m: float = 100.0
     gt_points_per_m2: float = 4.0
@@ -100,6 +105,8 @@ class SynthConfig:
         bad = [h for h in self.sat_headings if h not in HEADINGS]
         if bad or not self.sat_headings:
             raise ValueError(f"sat_headings {self.sat_headings!r}: use {', '.join(HEADINGS)}")
+        if self.test_aim not in ("position", "target"):
+            raise ValueError(f"test_aim must be 'position' or 'target', got {self.test_aim!r}")
         if self.sat_spp < 1 or self.test_spp < 1 or self.threads < 1:
             raise ValueError("sat_spp, test_spp and threads must be >= 1")
         if not 0 <= self.haze < 1:

@@ -88,11 +88,15 @@ def test_cameras(cfg: SynthConfig) -> list[PinholeCamera]:
         for y in g:
             for x in g:
                 hname = order[k % 4]
-                cam = tilted_camera(np.array([x, y, alt]), HEADINGS[hname], cfg.test_pitch_deg,
+                eye = np.array([x, y, alt])
+                if cfg.test_aim == "target":
+                    back = alt / math.tan(math.radians(cfg.test_pitch_deg))
+                    eye[:2] -= back * np.asarray(HEADINGS[hname], np.float64)
+                cam = tilted_camera(eye, HEADINGS[hname], cfg.test_pitch_deg,
                                     cfg.test_fov_deg, cfg.test_width, cfg.test_height,
                                     f"test_{round(alt):04d}m_{k:03d}.png")
                 cam.meta = {"heading": hname, "altitude_m": float(alt),
-                            "grid_xy": [float(x), float(y)]}
+                            "grid_xy": [float(x), float(y)], "aim": cfg.test_aim}
                 cams.append(cam)
                 k += 1
     return cams

@@ -3,22 +3,29 @@
 Run (from the repository root, venv active):
 
     python benchmarks/bench_geometry.py --steps 5 [--res 128 --grid 256 --raster 1024]
+    python benchmarks/bench_geometry.py --kernels --steps 3    # per-kernel CPU profile only
+    python benchmarks/bench_geometry.py --adam-ab --steps 8    # fused vs separate Adam only
 
 Measures, in one run on one synthetic tile (a field of random boxes):
 
 - our step with FlexiCubes (the method) and with marching cubes (the ablation), per part
   (Z-SDF, extraction, rasterization, losses, backward, Adam) and per FlexiCubes phase;
+- the dense PyTorch reference of our FlexiCubes step (``o2g_warp.geometry.torch_step``): the
+  Z-SDF on all (res+1)^3 corners, FlexiCubes over all res^3 cubes with the same tables and
+  weights, the same rasterization and losses, autograd, torch Adam (SparseAdam for the
+  FlexiCubes weights), with 1 and with 2 torch threads;
 - a dense PyTorch reference of the marching-cubes step: the Z-SDF on all (res+1)^3 corners,
   marching-cubes vertices by edge interpolation, the top-down rasterization (z-buffer by
   ``scatter_reduce``, barycentric interpolation), the same losses, autograd and torch Adam.
   Only the marching-cubes face table lookup is borrowed from Warp (its time is charged to the
-  torch step). There is no torch reference of the FlexiCubes step;
+  torch step);
 - a wall estimate for a 1 km^2 scene at paper settings: 4 tiles x 2000 steps, two tiles at a
   time on the two cores, and the peak resident memory of this process.
 
-Every figure is given as wall time and as process CPU time: all of it runs on one thread
-(torch is set to one thread), so on a shared, overloaded machine the CPU time is the better
-estimate of the wall time on an idle core.
+Every figure is given as wall time and as process CPU time: the Warp steps and the 1-thread
+torch steps run on one thread, so on a shared, overloaded machine the CPU time is the better
+estimate of the wall time on an idle core (for the 2-thread row the CPU time is the sum over
+both threads).
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import resource
 import time
 
@@ -37,6 +45,7 @@ from o2g_warp import warp_util
 from o2g_warp.geometry.config import GeometryConfig
 from o2g_warp.geometry.optimize import TileOptimizer, initial_heights
 from o2g_warp.geometry.targets import height_target
+from o2g_warp.geometry.torch_step import TorchFlexiStep
 from o2g_warp.geometry.zsdf import stencil_weights
 
 
@@ -240,7 +249,7 @@ class TorchStep:
 
 def time_warp(cfg: GeometryConfig, target, valid, steps: int) -> dict:
     opt = TileOptimizer(cfg, target, valid)
-    opt.step()  # compile / warm caches
+    first = opt.step()  # compile / warm caches; the loss of the first step is kept
     opt.part_seconds = dict.fromkeys(opt.part_seconds, 0.0)
     opt.part_cpu_seconds = dict.fromkeys(opt.part_cpu_seconds, 0.0)
     fc_laps: dict[str, float] = {}
@@ -258,7 +267,28 @@ def time_warp(cfg: GeometryConfig, target, valid, steps: int) -> dict:
             "parts_s": {k: v / steps for k, v in opt.part_seconds.items()},
             "parts_cpu_s": {k: v / steps for k, v in opt.part_cpu_seconds.items()},
             "flexicubes_phases_s": {k: v / steps for k, v in fc_laps.items()},
-            "triangles": m.num_triangles}
+            "triangles": m.num_triangles, "first_step_terms": first}
+
+
+def time_torch_fc(cfg: GeometryConfig, target, valid, steps: int, threads: int) -> dict:
+    """The dense torch FlexiCubes step, ``threads`` torch threads, one warm-up step."""
+    torch.set_num_threads(threads)
+    ts = TorchFlexiStep(cfg, target, valid, initial_heights(target, valid, cfg.grid_res))
+    first = ts.step()
+    ts.part_seconds = dict.fromkeys(ts.part_seconds, 0.0)
+    ts.part_cpu_seconds = dict.fromkeys(ts.part_cpu_seconds, 0.0)
+    t0 = time.perf_counter()
+    c0 = time.process_time()
+    for _ in range(steps):
+        ts.step()
+    out = {"step_s": (time.perf_counter() - t0) / steps,
+           "step_cpu_s": (time.process_time() - c0) / steps,
+           "parts_s": {k: v / steps for k, v in ts.part_seconds.items()},
+           "parts_cpu_s": {k: v / steps for k, v in ts.part_cpu_seconds.items()},
+           "triangles": int(ts.last["faces"].shape[0]), "threads": threads,
+           "first_step_terms": first}
+    torch.set_num_threads(1)
+    return out
 
 
 def time_merge_and_atlas(cfg: GeometryConfig, workers: int = 2) -> dict:
@@ -285,6 +315,98 @@ def time_merge_and_atlas(cfg: GeometryConfig, workers: int = 2) -> dict:
             "atlas_workers": workers, "atlas_vertices": len(at.vertices)}
 
 
+def time_flat_decimation(cfg: GeometryConfig, tol: float) -> dict:
+    """Merge of the 1 km^2 2 x 2 scene without and with the flat-region decimation."""
+    import trimesh
+
+    from o2g_warp.geometry.merge import merge_tiles
+    from o2g_warp.geometry.tiles import plan_tiles
+
+    tiles = plan_tiles((-500.0, -500.0, 500.0, 500.0), (0.0, 120.0), 2, cfg.overlap, cfg.z_pad)
+    heights = []
+    for i, _ in enumerate(tiles):
+        t, v = boxes_target(cfg.raster_res, seed=10 + i, n_points=1_000_000)
+        heights.append(initial_heights(t, v, cfg.grid_res))
+    out: dict = {"flat_tol_m": tol}
+    for name, ft in (("plain", 0.0), ("flat", tol)):
+        t0, c0 = time.perf_counter(), time.process_time()
+        m = merge_tiles(tiles, heights, cfg.k, cfg.extract_res, 2, True, ft)
+        out[name] = {"faces": len(m.faces), "merge_s": time.perf_counter() - t0,
+                     "merge_cpu_s": time.process_time() - c0,
+                     "watertight": bool(trimesh.Trimesh(m.vertices, m.faces,
+                                                        process=False).is_watertight)}
+    return out
+
+
+def profile_kernels(cfg: GeometryConfig, target, valid, steps: int) -> dict:
+    """CPU ms per step of every Warp kernel of our step (adjoint launches marked " ADJ").
+
+    Wraps ``wp.launch`` (Warp's CPU launches return when the kernel is done) for ``steps``
+    steps after two warm-up steps.
+    """
+    opt = TileOptimizer(cfg, target, valid)
+    opt.step()
+    opt.step()
+    ms: dict[str, float] = {}
+    calls: dict[str, int] = {}
+    launch = wp.launch
+
+    def timed_launch(kernel, *a, **kw):
+        c0 = time.process_time()
+        r = launch(kernel, *a, **kw)
+        key = kernel.key + (" ADJ" if kw.get("adjoint") else "")
+        ms[key] = ms.get(key, 0.0) + (time.process_time() - c0) * 1e3 / steps
+        calls[key] = calls.get(key, 0) + 1
+        return r
+
+    wp.launch = timed_launch
+    try:
+        c0 = time.process_time()
+        for _ in range(steps):
+            opt.step()
+        step_ms = (time.process_time() - c0) * 1e3 / steps
+    finally:
+        wp.launch = launch
+    return {"step_cpu_ms": step_ms, "kernels_cpu_ms": sum(ms.values()),
+            "launches_per_step": sum(calls.values()) / steps,
+            "per_kernel_cpu_ms": dict(sorted(ms.items(), key=lambda kv: -kv[1]))}
+
+
+def adam_ab(cfg: GeometryConfig, target, valid, steps: int) -> dict:
+    """Fused sparse Adam + gradient clearing (one launch) vs three Adam and three clearing
+    launches, two optimisers in one process, alternating; parameters compared bit for bit.
+    """
+    new = TileOptimizer(cfg, target, valid)
+    old = TileOptimizer(cfg, target, valid)
+    fb = old.forward_backward
+
+    def fb_separate():
+        terms, m = fb()
+        if m is not None:
+            m.in_cubes = None  # the step falls back to the separate launches
+        return terms, m
+
+    old.forward_backward = fb_separate
+    cpu = {"old": 0.0, "new": 0.0}
+    identical = True
+    for i in range(steps + 1):
+        order = (("old", old), ("new", new)) if i % 2 == 0 else (("new", new), ("old", old))
+        for name, opt in order:
+            c0 = time.process_time()
+            opt.step()
+            if i > 0:  # step 0 compiles
+                cpu[name] += time.process_time() - c0
+        identical &= all(np.array_equal(a.numpy(), b.numpy())
+                         for a, b in zip(old.params, new.params, strict=True))
+        if i == 0:
+            for opt in (old, new):
+                opt.part_cpu_seconds = dict.fromkeys(opt.part_cpu_seconds, 0.0)
+    return {"step_cpu_s_separate": cpu["old"] / steps, "step_cpu_s_fused": cpu["new"] / steps,
+            "adam_cpu_s_separate": old.part_cpu_seconds["adam"] / steps,
+            "adam_cpu_s_fused": new.part_cpu_seconds["adam"] / steps,
+            "parameters_identical": bool(identical)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=5)
@@ -292,22 +414,51 @@ def main() -> None:
     ap.add_argument("--grid", type=int, default=256)
     ap.add_argument("--raster", type=int, default=1024)
     ap.add_argument("--skip-torch", action="store_true")
+    ap.add_argument("--skip-mc", action="store_true", help="skip both marching-cubes rows")
+    ap.add_argument("--skip-steps", action="store_true", help="skip the step timings")
+    ap.add_argument("--flat-tol", type=float, default=0.0,
+                    help="also time the flat-region decimation of the 1 km^2 merge (metres)")
     ap.add_argument("--merge", action="store_true",
                     help="also time merge + atlas of a 1 km^2 2 x 2 scene")
+    ap.add_argument("--kernels", action="store_true",
+                    help="only the per-kernel CPU profile of our step")
+    ap.add_argument("--adam-ab", action="store_true",
+                    help="only fused vs separate sparse-Adam launches, alternating")
     args = ap.parse_args()
     warp_util.init()
     torch.set_num_threads(1)
     cfg = GeometryConfig(grid_res=args.grid, extract_res=args.res, raster_res=args.raster)
     target, valid = boxes_target(cfg.raster_res)
-    out: dict = {"settings": {"grid_res": cfg.grid_res, "extract_res": cfg.extract_res,
-                              "raster_res": cfg.raster_res, "steps_timed": args.steps,
-                              "torch_threads": torch.get_num_threads()}}
+    out: dict = {"load_average_start": list(os.getloadavg()),
+                 "settings": {"grid_res": cfg.grid_res, "extract_res": cfg.extract_res,
+                              "raster_res": cfg.raster_res, "steps_timed": args.steps}}
+    if args.flat_tol > 0:
+        out["flat_decimation_1km2"] = time_flat_decimation(cfg, args.flat_tol)
+        print(json.dumps(out["flat_decimation_1km2"], indent=1), flush=True)
+    if args.kernels or args.adam_ab:
+        fn = profile_kernels if args.kernels else adam_ab
+        out["kernels" if args.kernels else "adam_ab"] = fn(cfg, target, valid, args.steps)
+        out["load_average_end"] = list(os.getloadavg())
+        print(json.dumps(out, indent=1))
+        return
+    if args.skip_steps:
+        print("JSON", json.dumps(out))
+        return
     out["warp_flexicubes"] = time_warp(cfg, target, valid, args.steps)
     print(json.dumps(out["warp_flexicubes"], indent=1), flush=True)
-    mc_cfg = dataclasses.replace(cfg, extractor="mc", learn_weights=False)
-    out["warp_mc"] = time_warp(mc_cfg, target, valid, args.steps)
-    print(json.dumps(out["warp_mc"], indent=1), flush=True)
     if not args.skip_torch:
+        for threads in (1, 2):
+            key = f"torch_flexicubes_{threads}t"
+            out[key] = time_torch_fc(cfg, target, valid, args.steps, threads)
+            print(json.dumps(out[key], indent=1), flush=True)
+            for k in ("step_s", "step_cpu_s"):
+                out[f"speedup_fc_step_{threads}t_{k}"] = (out[key][k]
+                                                          / out["warp_flexicubes"][k])
+    mc_cfg = dataclasses.replace(cfg, extractor="mc", learn_weights=False)
+    if not args.skip_mc:
+        out["warp_mc"] = time_warp(mc_cfg, target, valid, args.steps)
+        print(json.dumps(out["warp_mc"], indent=1), flush=True)
+    if not args.skip_torch and not args.skip_mc:
         ts = TorchStep(mc_cfg, target, valid, initial_heights(target, valid, cfg.grid_res))
         ts.step()
         ts.parts, ts.parts_cpu = {}, {}
@@ -331,6 +482,7 @@ def main() -> None:
     for key in ("step_s", "step_cpu_s"):
         per_step = out["warp_flexicubes"][key]
         out[f"estimate_1km2_paper_min_from_{key}"] = 4 * 2000 * per_step / 2 / 60.0
+    out["load_average_end"] = list(os.getloadavg())
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(json.dumps({k: v for k, v in out.items() if not isinstance(v, dict)}, indent=1))
     print("JSON", json.dumps(out))

@@ -18,6 +18,12 @@ import warp as wp
 
 WEIGHT_SCALE = wp.constant(0.99)
 
+mat24 = wp.types.matrix(shape=(2, 4), dtype=float)
+"""Local store of 8 per-corner values of a cube (entry ``l`` at ``[l / 4, l % 4]``)."""
+
+mat34 = wp.types.matrix(shape=(3, 4), dtype=float)
+"""Local store of 12 per-edge values of a cube (entry ``e`` at ``[e / 4, e % 4]``)."""
+
 
 @wp.func
 def corner_flat(i: int, j: int, k: int, res: int) -> int:
@@ -157,12 +163,16 @@ def emit_columns(bits: wp.array2d(dtype=wp.uint32), res: int, words: int,
                  offsets: wp.array(dtype=wp.vec3i), active: wp.array(dtype=wp.int32),
                  config: wp.array(dtype=wp.int32), vert_offset: wp.array(dtype=wp.int32),
                  pair_cube: wp.array(dtype=wp.int32), pair_edge: wp.array(dtype=wp.int32),
-                 pair_vert: wp.array(dtype=wp.int32), vert_edges: wp.array(dtype=float)):
+                 pair_vert: wp.array(dtype=wp.int32), vert_edges: wp.array(dtype=float),
+                 active_config: wp.array(dtype=wp.int32),
+                 active_voff: wp.array(dtype=wp.int32)):
     """Second pass: list the active cubes, their configuration and first dual vertex, and one
     (cube, edge, vertex) *pair* per crossing edge of each cube.
 
     ``config`` and ``vert_offset`` are dense per cube but only written (and only valid) at
-    active cubes. ``vert_edges[v]`` counts the crossing edges of dual vertex v.
+    active cubes; ``active_config`` / ``active_voff`` hold the same per active cube (a
+    compact copy that later extractions with the same buffers do not overwrite).
+    ``vert_edges[v]`` counts the crossing edges of dual vertex v.
     """
     col = wp.tid()
     o = offsets[col]
@@ -189,6 +199,8 @@ def emit_columns(bits: wp.array2d(dtype=wp.uint32), res: int, words: int,
                         active[a] = c
                         config[c] = cfg
                         vert_offset[c] = v
+                        active_config[a] = cfg
+                        active_voff[a] = v
                         for p in range(n):
                             vert_edges[v + p] = 0.0
                         for e in range(12):
@@ -462,3 +474,262 @@ def split_quads_infer(quads: wp.array(dtype=wp.vec4i), quad_cubes: wp.array(dtyp
         tris[6 * q + 3] = vs[1]
         tris[6 * q + 4] = vs[2]
         tris[6 * q + 5] = vs[3]
+
+
+@wp.func
+def corner_of(l: int) -> wp.vec3i:
+    """Offset (dx, dy, dz) of local corner l = 4 dx + 2 dy + dz."""
+    return wp.vec3i(l / 4, (l / 2) % 2, l % 2)
+
+
+@wp.kernel(enable_backward=False)
+def cube_positions(sdf: wp.array(dtype=float), res: int, active: wp.array(dtype=wp.int32),
+                   active_config: wp.array(dtype=wp.int32),
+                   active_voff: wp.array(dtype=wp.int32),
+                   edge_patch: wp.array2d(dtype=wp.int32), beta: wp.array2d(dtype=float),
+                   use_beta: int, alpha: wp.array2d(dtype=float), use_alpha: int,
+                   inv_pairs: float, vertices: wp.array(dtype=wp.vec3),
+                   reg: wp.array(dtype=float)):
+    """Dual vertices and the regulariser, one thread per active cube (no tape; the adjoint
+    is :func:`cube_positions_backward`).
+
+    The arithmetic of ``pair_crossings`` / ``vertex_divide`` / ``pair_distances`` /
+    ``pair_deviation`` in the same order, with the sums of a cube's patches kept in
+    registers instead of atomics (all crossing edges of a dual vertex belong to its cube)
+    and the alpha-weighted corner values computed once per corner instead of once per edge.
+    """
+    a = wp.tid()
+    c = active[a]
+    ci = c / (res * res)
+    rem = c - ci * res * res
+    cj = rem / res
+    ck = rem - cj * res
+    cfg = active_config[a]
+    v0 = active_voff[a]
+    sc = mat24()
+    for l in range(8):
+        o = corner_of(l)
+        sv = sdf[corner_flat(ci + o[0], cj + o[1], ck + o[2], res)]
+        if use_alpha != 0:
+            sv = sv * map_beta_alpha(alpha[c, l])
+        sc[l / 4, l % 4] = sv
+    h = 2.0 / float(res)
+    ux = mat34()
+    uy = mat34()
+    uz = mat34()
+    nx = wp.vec4()
+    ny = wp.vec4()
+    nz = wp.vec4()
+    den = wp.vec4()
+    cnt = wp.vec4()
+    npatch = int(0)
+    for e in range(12):
+        p = edge_patch[cfg, e]
+        if p >= 0:
+            o0 = local_corner(e, 0)
+            o1 = local_corner(e, 1)
+            l0 = local_index(o0)
+            l1 = local_index(o1)
+            s0 = sc[l0 / 4, l0 % 4]
+            s1 = sc[l1 / 4, l1 % 4]
+            x0 = wp.vec3(-1.0 + h * float(ci + o0[0]), -1.0 + h * float(cj + o0[1]),
+                         -1.0 + h * float(ck + o0[2]))
+            x1 = wp.vec3(-1.0 + h * float(ci + o1[0]), -1.0 + h * float(cj + o1[1]),
+                         -1.0 + h * float(ck + o1[2]))
+            u = (x0 * s1 - x1 * s0) / (s1 - s0)
+            ux[e / 4, e % 4] = u[0]
+            uy[e / 4, e % 4] = u[1]
+            uz[e / 4, e % 4] = u[2]
+            b = float(1.0)
+            if use_beta != 0:
+                b = map_beta_alpha(beta[c, e])
+            bu = b * u
+            nx[p] += bu[0]
+            ny[p] += bu[1]
+            nz[p] += bu[2]
+            den[p] += b
+            cnt[p] += 1.0
+            npatch = wp.max(npatch, p + 1)
+    vx = wp.vec4()
+    vy = wp.vec4()
+    vz = wp.vec4()
+    for p in range(npatch):
+        vp = wp.vec3(nx[p], ny[p], nz[p]) / den[p]
+        vertices[v0 + p] = vp
+        vx[p] = vp[0]
+        vy[p] = vp[1]
+        vz[p] = vp[2]
+    dist = mat34()
+    dm = wp.vec4()
+    for e in range(12):
+        p = edge_patch[cfg, e]
+        if p >= 0:
+            d = wp.length(wp.vec3(ux[e / 4, e % 4], uy[e / 4, e % 4], uz[e / 4, e % 4])
+                          - wp.vec3(vx[p], vy[p], vz[p]))
+            dist[e / 4, e % 4] = d
+            dm[p] += d / cnt[p]
+    acc = float(0.0)
+    for e in range(12):
+        p = edge_patch[cfg, e]
+        if p >= 0:
+            acc += wp.abs(dist[e / 4, e % 4] - dm[p]) * inv_pairs
+    wp.atomic_add(reg, 0, acc)
+
+
+@wp.kernel(enable_backward=False)
+def cube_positions_backward(sdf: wp.array(dtype=float), res: int,
+                            active: wp.array(dtype=wp.int32),
+                            active_config: wp.array(dtype=wp.int32),
+                            active_voff: wp.array(dtype=wp.int32),
+                            edge_patch: wp.array2d(dtype=wp.int32),
+                            beta: wp.array2d(dtype=float), use_beta: int,
+                            alpha: wp.array2d(dtype=float), use_alpha: int, inv_pairs: float,
+                            vertices: wp.array(dtype=wp.vec3),
+                            vertices_grad: wp.array(dtype=wp.vec3),
+                            reg_grad: wp.array(dtype=float), sdf_grad: wp.array(dtype=float),
+                            beta_grad: wp.array2d(dtype=float),
+                            alpha_grad: wp.array2d(dtype=float), want_sdf: int,
+                            want_beta: int, want_alpha: int):
+    """Hand-written adjoint of :func:`cube_positions`, one thread per active cube.
+
+    With ``u_e = (x0 s1' - x1 s0') / D`` (``s' = alpha s``, ``D = s1' - s0'``), the dual
+    vertex ``v = sum beta_e u_e / sum beta_e`` and ``reg = sum |d_e - mean_p d| / pairs``
+    (``d_e = |u_e - v|``):
+    ``dreg/dd_e = (sgn_e - mean_p sgn) / pairs`` (``sgn`` of ``d_e - mean_p d``, +1 at 0, as
+    Warp's ``abs`` adjoint), ``dd_e/du_e = -dd_e/dv = (u_e - v) / d_e``,
+    ``dv/du_e = beta_e / sum beta``, ``dv/dbeta_e = (u_e - v) / sum beta``,
+    ``du/ds1' = (x0 - u) / D``, ``du/ds0' = (u - x1) / D``. ``sdf_grad`` gets one atomic per
+    corner (a corner is shared by eight cubes); a cube's weight rows are its own.
+    """
+    a = wp.tid()
+    c = active[a]
+    ci = c / (res * res)
+    rem = c - ci * res * res
+    cj = rem / res
+    ck = rem - cj * res
+    cfg = active_config[a]
+    v0 = active_voff[a]
+    g_reg = reg_grad[0] * inv_pairs
+    sr = mat24()
+    am = mat24()
+    for l in range(8):
+        o = corner_of(l)
+        sr[l / 4, l % 4] = sdf[corner_flat(ci + o[0], cj + o[1], ck + o[2], res)]
+        am[l / 4, l % 4] = 1.0
+        if use_alpha != 0:
+            am[l / 4, l % 4] = map_beta_alpha(alpha[c, l])
+    h = 2.0 / float(res)
+    # forward replay: distances and their patch means (the vertices are stored)
+    den = wp.vec4()
+    cnt = wp.vec4()
+    for e in range(12):
+        p = edge_patch[cfg, e]
+        if p >= 0:
+            b = float(1.0)
+            if use_beta != 0:
+                b = map_beta_alpha(beta[c, e])
+            den[p] += b
+            cnt[p] += 1.0
+    ux = mat34()
+    uy = mat34()
+    uz = mat34()
+    dist = mat34()
+    dm = wp.vec4()
+    for e in range(12):
+        p = edge_patch[cfg, e]
+        if p >= 0:
+            l0 = local_index(local_corner(e, 0))
+            l1 = local_index(local_corner(e, 1))
+            s0 = sr[l0 / 4, l0 % 4] * am[l0 / 4, l0 % 4]
+            s1 = sr[l1 / 4, l1 % 4] * am[l1 / 4, l1 % 4]
+            o0 = local_corner(e, 0)
+            o1 = local_corner(e, 1)
+            x0 = wp.vec3(-1.0 + h * float(ci + o0[0]), -1.0 + h * float(cj + o0[1]),
+                         -1.0 + h * float(ck + o0[2]))
+            x1 = wp.vec3(-1.0 + h * float(ci + o1[0]), -1.0 + h * float(cj + o1[1]),
+                         -1.0 + h * float(ck + o1[2]))
+            u = (x0 * s1 - x1 * s0) / (s1 - s0)
+            ux[e / 4, e % 4] = u[0]
+            uy[e / 4, e % 4] = u[1]
+            uz[e / 4, e % 4] = u[2]
+            d = wp.length(u - vertices[v0 + p])
+            dist[e / 4, e % 4] = d
+            dm[p] += d / cnt[p]
+    ssum = wp.vec4()
+    for e in range(12):
+        p = edge_patch[cfg, e]
+        if p >= 0:
+            if dist[e / 4, e % 4] - dm[p] < 0.0:
+                ssum[p] -= 1.0
+            else:
+                ssum[p] += 1.0
+    # reg -> d_e -> (u_e, v_p); the vertex adjoints gather first, then flow to the edges
+    gvx = wp.vec4()
+    gvy = wp.vec4()
+    gvz = wp.vec4()
+    for p in range(4):
+        if cnt[p] > 0.0:
+            g = vertices_grad[v0 + p]
+            gvx[p] = g[0]
+            gvy[p] = g[1]
+            gvz[p] = g[2]
+    gux = mat34()
+    guy = mat34()
+    guz = mat34()
+    if g_reg != 0.0:
+        for e in range(12):
+            p = edge_patch[cfg, e]
+            if p >= 0:
+                d = dist[e / 4, e % 4]
+                if d > 0.0:
+                    sg = float(1.0)
+                    if d - dm[p] < 0.0:
+                        sg = -1.0
+                    gd = g_reg * (sg - ssum[p] / cnt[p])
+                    u = wp.vec3(ux[e / 4, e % 4], uy[e / 4, e % 4], uz[e / 4, e % 4])
+                    n = (u - vertices[v0 + p]) * (gd / d)
+                    gux[e / 4, e % 4] = n[0]
+                    guy[e / 4, e % 4] = n[1]
+                    guz[e / 4, e % 4] = n[2]
+                    gvx[p] -= n[0]
+                    gvy[p] -= n[1]
+                    gvz[p] -= n[2]
+    gs = mat24()
+    for e in range(12):
+        p = edge_patch[cfg, e]
+        if p >= 0:
+            u = wp.vec3(ux[e / 4, e % 4], uy[e / 4, e % 4], uz[e / 4, e % 4])
+            gv = wp.vec3(gvx[p], gvy[p], gvz[p])
+            b = float(1.0)
+            if use_beta != 0:
+                t = wp.tanh(beta[c, e])
+                b = 1.0 + WEIGHT_SCALE * t
+                if want_beta != 0:
+                    gb = wp.dot(u - vertices[v0 + p], gv) / den[p]
+                    beta_grad[c, e] = beta_grad[c, e] + gb * WEIGHT_SCALE * (1.0 - t * t)
+            gu = wp.vec3(gux[e / 4, e % 4], guy[e / 4, e % 4], guz[e / 4, e % 4])
+            gu = gu + gv * (b / den[p])
+            o0 = local_corner(e, 0)
+            o1 = local_corner(e, 1)
+            l0 = local_index(o0)
+            l1 = local_index(o1)
+            s0 = sr[l0 / 4, l0 % 4] * am[l0 / 4, l0 % 4]
+            s1 = sr[l1 / 4, l1 % 4] * am[l1 / 4, l1 % 4]
+            x0 = wp.vec3(-1.0 + h * float(ci + o0[0]), -1.0 + h * float(cj + o0[1]),
+                         -1.0 + h * float(ck + o0[2]))
+            x1 = wp.vec3(-1.0 + h * float(ci + o1[0]), -1.0 + h * float(cj + o1[1]),
+                         -1.0 + h * float(ck + o1[2]))
+            dd = s1 - s0
+            gs[l1 / 4, l1 % 4] += wp.dot(gu, x0 - u) / dd
+            gs[l0 / 4, l0 % 4] += wp.dot(gu, u - x1) / dd
+    for l in range(8):
+        gl = gs[l / 4, l % 4]
+        if gl != 0.0:
+            o = corner_of(l)
+            if want_sdf != 0:
+                wp.atomic_add(sdf_grad, corner_flat(ci + o[0], cj + o[1], ck + o[2], res),
+                              gl * am[l / 4, l % 4])
+            if want_alpha != 0 and use_alpha != 0:
+                ta = wp.tanh(alpha[c, l])
+                alpha_grad[c, l] = (alpha_grad[c, l]
+                                    + gl * sr[l / 4, l % 4] * WEIGHT_SCALE * (1.0 - ta * ta))

@@ -3,8 +3,8 @@
 A mesh in tile-normalised coordinates [-1, 1]^3 is projected onto an R x R grid of the
 xy plane; pixel (u, v) has its centre at x = -1 + (2u + 1) / R, y = -1 + (2v + 1) / R
 (u along x, v along y, the indexing of eq. A1). Per pixel the top surface is found in two
-non-differentiable passes (``raster_zbuffer`` keeps the largest height with ``atomic_max``,
-``raster_resolve`` records which triangle produced it) and one differentiable pass
+non-differentiable passes (``raster_top`` keeps the largest (height, triangle id) key with
+one 64-bit ``atomic_max``, ``decode_top`` reads the triangle id back) and one differentiable pass
 (``raster_interpolate``) re-evaluates the barycentric height and the face normal of the
 winning triangle from the vertices, so Warp's tape carries gradients to the vertices without
 differentiating through the max.
@@ -53,10 +53,32 @@ def tri_pixel_height(a: wp.vec2, b: wp.vec2, c: wp.vec2, za: float, zb: float, z
     return wp.vec2(w0 * za + w1 * zb + w2 * zc, inside)
 
 
+TRI_BITS = wp.constant(wp.int64(8388608))
+"""``2^23``: the triangle id occupies the low 23 bits of a z-buffer key (< 8.4 M triangles)."""
+
+Z_LIMIT = wp.constant(549755813888.0)
+"""``2^39``: scaled heights are clamped to +-2^39, so ``key`` never overflows 64 bits."""
+
+EMPTY_KEY = wp.constant(wp.int64(-9223372036854775807))
+"""Key of a pixel no triangle covers (below every real key, which are >= -2^62)."""
+
+
+@wp.func
+def top_key(z: float, z_scale: float, f: int) -> wp.int64:
+    """Z-buffer key of triangle f at height z: larger z wins, equal z the larger id.
+
+    ``z_scale`` is a power of two with ``|z| z_scale <= 2^38`` (``raster.key_scale``), so
+    ``int64(z z_scale)`` keeps the order of all float32 heights above ``2^-15`` of the
+    height bound apart; closer heights count as a tie.
+    """
+    q = wp.clamp(z * z_scale, -Z_LIMIT, Z_LIMIT)
+    return wp.int64(q) * TRI_BITS + wp.int64(f)
+
+
 @wp.kernel
-def raster_zbuffer(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
-                   res: int, min_area: float, zbuf: wp.array2d(dtype=float)):
-    """Pass 1, one thread per triangle: the largest covering height per pixel.
+def raster_top(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32), res: int,
+               min_area: float, z_scale: float, keys: wp.array2d(dtype=wp.int64)):
+    """One thread per triangle: the top triangle per pixel as the largest (height, id) key.
 
     Args:
         verts: (V,) vertices, normalised coordinates.
@@ -64,16 +86,20 @@ def raster_zbuffer(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32
         res: Grid size R.
         min_area: Triangles whose doubled projected area (pixels^2) is below this are skipped
             (vertical facades cover no pixel centre).
-        zbuf: (R, R) output, initialised to a very low value by the caller.
+        z_scale: Height scale of the keys (see :func:`top_key`).
+        keys: (R, R) output, initialised to ``EMPTY_KEY`` by the caller.
     """
     f = wp.tid()
     ia = tris[3 * f]
     ib = tris[3 * f + 1]
     ic = tris[3 * f + 2]
     rf = float(res)
-    a = to_pixel(verts[ia], rf)
-    b = to_pixel(verts[ib], rf)
-    c = to_pixel(verts[ic], rf)
+    pa = verts[ia]
+    pb = verts[ib]
+    pc = verts[ic]
+    a = to_pixel(pa, rf)
+    b = to_pixel(pb, rf)
+    c = to_pixel(pc, rf)
     area = edge_fn(a, b, c)
     if wp.abs(area) < min_area:
         return
@@ -81,46 +107,23 @@ def raster_zbuffer(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32
     for u in range(box[0], box[1] + 1):
         for v in range(box[2], box[3] + 1):
             p = wp.vec2(float(u) + 0.5, float(v) + 0.5)
-            hz = tri_pixel_height(a, b, c, verts[ia][2], verts[ib][2], verts[ic][2], p, area)
+            hz = tri_pixel_height(a, b, c, pa[2], pb[2], pc[2], p, area)
             if hz[1] > 0.5:
-                wp.atomic_max(zbuf, u, v, hz[0])
+                wp.atomic_max(keys, u, v, top_key(hz[0], z_scale, f))
 
 
 @wp.kernel
-def raster_resolve(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
-                   res: int, min_area: float, zbuf: wp.array2d(dtype=float),
-                   tri_id: wp.array2d(dtype=wp.int32)):
-    """Pass 2, one thread per triangle: record the triangle whose height equals the z-buffer.
-
-    The height is recomputed with the same arithmetic as pass 1, so equality is exact; where
-    two triangles tie (a shared edge) either one is kept, both give the same height.
-
-    Args:
-        verts: (V,) vertices.
-        tris: (3F,) vertex indices.
-        res: Grid size R.
-        min_area: As in :func:`raster_zbuffer`.
-        zbuf: (R, R) heights from pass 1.
-        tri_id: (R, R) output, initialised to ``EMPTY_TRI``.
-    """
-    f = wp.tid()
-    ia = tris[3 * f]
-    ib = tris[3 * f + 1]
-    ic = tris[3 * f + 2]
-    rf = float(res)
-    a = to_pixel(verts[ia], rf)
-    b = to_pixel(verts[ib], rf)
-    c = to_pixel(verts[ic], rf)
-    area = edge_fn(a, b, c)
-    if wp.abs(area) < min_area:
-        return
-    box = pixel_box(a, b, c, res)
-    for u in range(box[0], box[1] + 1):
-        for v in range(box[2], box[3] + 1):
-            p = wp.vec2(float(u) + 0.5, float(v) + 0.5)
-            hz = tri_pixel_height(a, b, c, verts[ia][2], verts[ib][2], verts[ic][2], p, area)
-            if hz[1] > 0.5 and hz[0] >= zbuf[u, v]:
-                tri_id[u, v] = f
+def decode_top(keys: wp.array2d(dtype=wp.int64), tri_id: wp.array2d(dtype=wp.int32)):
+    """Triangle id per pixel from its key (``EMPTY_TRI`` where no triangle covers it)."""
+    u, v = wp.tid()
+    k = keys[u, v]
+    if k == EMPTY_KEY:
+        tri_id[u, v] = EMPTY_TRI
+    else:
+        t = k % TRI_BITS
+        if t < wp.int64(0):
+            t += TRI_BITS
+        tri_id[u, v] = int(t)
 
 
 @wp.kernel

@@ -4,6 +4,8 @@
 only given rows, as sparse Adam does:
 the FlexiCubes weights live on all res^3 cubes but only the ~2 % of cubes that the surface
 crosses receive a gradient, and their moments should not decay while the surface is away.
+``adam_rows_clear3`` does that for three row-aligned arrays at once and clears their gradient
+rows in the same pass (one launch per step for the three FlexiCubes weight arrays).
 """
 
 from __future__ import annotations
@@ -46,7 +48,7 @@ def adam_step_rows(param: wp.array(dtype=float), grad: wp.array(dtype=float),
                    m: wp.array(dtype=float), v: wp.array(dtype=float),
                    rows: wp.array(dtype=wp.int32), width: int, lr: float, beta1: float,
                    beta2: float, eps: float, bias1: float, bias2: float):
-    """Adam step on selected rows of a (N, width) parameter stored flat, one thread per entry.
+    """Adam step on selected rows of a (N, width) parameter stored flat, one thread per row.
 
     Args:
         param: (N * width,) parameters (updated).
@@ -63,10 +65,97 @@ def adam_step_rows(param: wp.array(dtype=float), grad: wp.array(dtype=float),
         bias2: ``1 - beta2^t``.
     """
     t = wp.tid()
-    i = rows[t / width] * width + t % width
-    g = grad[i]
-    mi = beta1 * m[i] + (1.0 - beta1) * g
-    vi = beta2 * v[i] + (1.0 - beta2) * g * g
-    m[i] = mi
-    v[i] = vi
-    param[i] = param[i] - lr * (mi / bias1) / (wp.sqrt(vi / bias2) + eps)
+    base = rows[t] * width
+    for j in range(width):
+        i = base + j
+        g = grad[i]
+        mi = beta1 * m[i] + (1.0 - beta1) * g
+        vi = beta2 * v[i] + (1.0 - beta2) * g * g
+        m[i] = mi
+        v[i] = vi
+        param[i] = param[i] - lr * (mi / bias1) / (wp.sqrt(vi / bias2) + eps)
+
+
+@wp.kernel
+def zero_rows(arr: wp.array(dtype=float), rows: wp.array(dtype=wp.int32), width: int):
+    """Set the given rows of a (N, width) array stored flat to zero, one thread per row.
+
+    Args:
+        arr: (N * width,) values (cleared in place at the rows).
+        rows: (K,) row indices.
+        width: Entries per row.
+    """
+    t = wp.tid()
+    base = rows[t] * width
+    for j in range(width):
+        arr[base + j] = 0.0
+
+
+@wp.func
+def _adam_row_and_clear(param: wp.array(dtype=float), grad: wp.array(dtype=float),
+                        m: wp.array(dtype=float), v: wp.array(dtype=float), base: int,
+                        width: int, update: int, lr: float, beta1: float, beta2: float,
+                        eps: float, bias1: float, bias2: float):
+    """Adam on entries ``base .. base + width - 1`` when ``update != 0``, then zero their
+    gradient (the arithmetic of :func:`adam_step_rows`).
+    """
+    for j in range(width):
+        i = base + j
+        if update != 0:
+            g = grad[i]
+            mi = beta1 * m[i] + (1.0 - beta1) * g
+            vi = beta2 * v[i] + (1.0 - beta2) * g * g
+            m[i] = mi
+            v[i] = vi
+            param[i] = param[i] - lr * (mi / bias1) / (wp.sqrt(vi / bias2) + eps)
+        grad[i] = 0.0
+
+
+@wp.kernel
+def adam_rows_clear3(p0: wp.array(dtype=float), g0: wp.array(dtype=float),
+                     m0: wp.array(dtype=float), v0: wp.array(dtype=float), w0: int,
+                     p1: wp.array(dtype=float), g1: wp.array(dtype=float),
+                     m1: wp.array(dtype=float), v1: wp.array(dtype=float), w1: int,
+                     p2: wp.array(dtype=float), g2: wp.array(dtype=float),
+                     m2: wp.array(dtype=float), v2: wp.array(dtype=float), w2: int,
+                     rows: wp.array(dtype=wp.int32), update: wp.array(dtype=wp.int32),
+                     lr: float, beta1: float, beta2: float, eps: float, bias1: float,
+                     bias2: float):
+    """Sparse Adam on three row-aligned parameters and the clearing of their gradient rows,
+    one thread per row (one launch in place of three :func:`adam_step_rows` and three
+    :func:`zero_rows`; the same arithmetic, so the same result bit for bit).
+
+    Row ``rows[t]`` of each parameter ``k`` (stored flat, ``w_k`` entries per row) gets an
+    Adam update when ``update[t] != 0``; its gradient entries are zeroed in every case.
+
+    Args:
+        p0: (N * w0,) first parameter (updated); likewise ``p1``, ``p2``.
+        g0: (N * w0,) its gradient (zeroed at the rows); likewise ``g1``, ``g2``.
+        m0: (N * w0,) first moments (updated); likewise ``m1``, ``m2``.
+        v0: (N * w0,) second moments (updated); likewise ``v1``, ``v2``.
+        w0: Entries per row of the first parameter; likewise ``w1``, ``w2``.
+        p1: See ``p0``.
+        g1: See ``g0``.
+        m1: See ``m0``.
+        v1: See ``v0``.
+        w1: See ``w0``.
+        p2: See ``p0``.
+        g2: See ``g0``.
+        m2: See ``m0``.
+        v2: See ``v0``.
+        w2: See ``w0``.
+        rows: (K,) row indices (e.g. the active cubes).
+        update: (K,) 1 = update the row (e.g. the cube is in a quad), 0 = only clear it.
+        lr: Learning rate.
+        beta1: First-moment decay.
+        beta2: Second-moment decay.
+        eps: Denominator epsilon.
+        bias1: ``1 - beta1^t``.
+        bias2: ``1 - beta2^t``.
+    """
+    t = wp.tid()
+    r = rows[t]
+    u = update[t]
+    _adam_row_and_clear(p0, g0, m0, v0, r * w0, w0, u, lr, beta1, beta2, eps, bias1, bias2)
+    _adam_row_and_clear(p1, g1, m1, v1, r * w1, w1, u, lr, beta1, beta2, eps, bias1, bias2)
+    _adam_row_and_clear(p2, g2, m2, v2, r * w2, w2, u, lr, beta1, beta2, eps, bias1, bias2)

@@ -509,3 +509,50 @@ def test_close_boundary_helper_closes_a_half_space() -> None:
     assert np.all((tm.bounds[0] > -1) & (tm.bounds[0] < -1 + h))
     assert np.all((tm.bounds[1][:2] < 1) & (tm.bounds[1][:2] > 1 - h))
     assert tm.bounds[1][2] == pytest.approx(0.137, abs=1e-5)
+
+
+def test_per_cube_positions_match_per_pair_kernels_and_their_adjoints() -> None:
+    """The fused per-cube kernel and its hand-written adjoint against the per-pair kernels
+    (same formulas, one thread per (cube, edge) pair, Warp's generated adjoints)."""
+    from o2g_warp.kernels import flexicubes as kf
+
+    sdf, beta, alpha, _ = _grad_setup(seed=5)
+    fc = FlexiCubes(RES)
+    arrs = [wp.array(x, dtype=float, requires_grad=True) for x in (sdf, beta, alpha)]
+    tape = wp.Tape()
+    with tape:
+        m = fc.extract(*arrs, None, training=True)
+    nd, x = m.num_dual, m.extra
+    rng = np.random.default_rng(6)
+    cv = rng.normal(size=(m.num_vertices, 3)).astype(np.float32)
+    cv[nd:] = 0.0  # the split vertices are not part of this phase
+    tape.backward(grads={m.vertices: wp.array(cv, dtype=wp.vec3),
+                         m.reg: wp.array([2.0], dtype=float)})
+    fused = [a.grad.numpy().copy() for a in arrs]
+
+    ref = [wp.array(x_, dtype=float, requires_grad=True) for x_ in (sdf, beta, alpha)]
+    p = x["pairs"]
+    ue = wp.zeros(p, dtype=wp.vec3, requires_grad=True)
+    num = wp.zeros(nd, dtype=wp.vec3, requires_grad=True)
+    den = wp.zeros(nd, dtype=float, requires_grad=True)
+    verts = wp.zeros(nd, dtype=wp.vec3, requires_grad=True)
+    dist = wp.zeros(p, dtype=float, requires_grad=True)
+    dmean = wp.zeros(nd, dtype=float, requires_grad=True)
+    reg = wp.zeros(1, dtype=float, requires_grad=True)
+    t2 = wp.Tape()
+    with t2:
+        wp.launch(kf.pair_crossings, dim=p,
+                  inputs=[ref[0], RES, x["pair_cube"], x["pair_edge"], x["pair_vert"], ref[1], 1,
+                          ref[2], 1], outputs=[ue, num, den])
+        wp.launch(kf.vertex_divide, dim=nd, inputs=[num, den], outputs=[verts])
+        wp.launch(kf.pair_distances, dim=p, inputs=[ue, x["pair_vert"], verts, x["vert_edges"]],
+                  outputs=[dist, dmean])
+        wp.launch(kf.pair_deviation, dim=p, inputs=[dist, x["pair_vert"], dmean, 1.0 / p],
+                  outputs=[reg])
+    np.testing.assert_allclose(m.vertices.numpy()[:nd], verts.numpy(), atol=1e-6)
+    assert float(m.reg.numpy()[0]) == pytest.approx(float(reg.numpy()[0]), rel=1e-5)
+    t2.backward(grads={verts: wp.array(cv[:nd], dtype=wp.vec3), reg: wp.array([2.0], dtype=float)})
+    for name, a, b in zip(("sdf", "beta", "alpha"), fused, ref, strict=True):
+        g = b.grad.numpy()
+        assert np.abs(g).max() > 0, name
+        np.testing.assert_allclose(a, g, atol=1e-4 * np.abs(g).max(), err_msg=name)

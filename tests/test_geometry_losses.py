@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import trimesh
 import warp as wp
 
 from o2g_warp import warp_util
 from o2g_warp.geometry import losses
+from o2g_warp.kernels import mesh_losses as mk
 
 
 def _scalar(arr: wp.array) -> float:
@@ -192,3 +194,56 @@ def test_mesh_forms_of_height_and_tv_losses_match_rendered_maps_and_fd():
                              - _scalar(both(vm, tri)[2 + which])) / (2 * eps)
         assert np.abs(num).max() > 1e-3
         np.testing.assert_allclose(grad, num, atol=3e-2 * np.abs(num).max())
+
+
+def test_fused_pixel_losses_match_separate_kernels_and_fd():
+    """``pixel_losses_mesh`` (one pass, hand-written adjoint) against the two auto-adjoint
+    kernels: same values and vertex gradients, and central differences."""
+    from o2g_warp.geometry.raster import top_triangles
+
+    warp_util.init()
+    v, f = _mesh(6, seed=8)
+    r = 28
+    rng = np.random.default_rng(9)
+    target = np.where(rng.random((r, r)) > 0.5, rng.uniform(-1.0, -0.6, (r, r)),
+                      rng.uniform(0.6, 1.0, (r, r))).astype(np.float32)
+    valid = (rng.random((r, r)) > 0.3).astype(np.uint8)
+    n = int(valid.sum())
+    fw = wp.array(f.reshape(-1), dtype=wp.int32)
+    tw, vw_ = wp.array(target, dtype=float), wp.array(valid)
+    tri = top_triangles(wp.array(v.astype(np.float32), dtype=wp.vec3), fw, r)
+    w_n = 3.0
+
+    def run(vn: np.ndarray, fused: bool) -> tuple[float, float, np.ndarray]:
+        vw = wp.array(vn.astype(np.float32), dtype=wp.vec3, requires_grad=True)
+        total = wp.zeros(1, dtype=float, requires_grad=True)
+        zero = wp.zeros(1, dtype=float, requires_grad=True)
+        tape = wp.Tape()
+        with tape:
+            if fused:
+                lh, ln = losses.pixel_losses_mesh(vw, fw, tri, tw, vw_, n)
+            else:
+                lh = losses.height_loss_mesh(vw, fw, tri, tw, vw_, n)
+                ln = losses.normal_tv_loss_mesh(vw, fw, tri)
+            wp.launch(mk.weighted_total, dim=1, inputs=[lh, zero, ln, zero, 0.0, w_n, 0.0],
+                      outputs=[total])
+        tape.backward(total)
+        return _scalar(lh), _scalar(ln), vw.grad.numpy().astype(np.float64)
+
+    lh_a, ln_a, g_a = run(v, True)
+    lh_b, ln_b, g_b = run(v, False)
+    assert lh_a == pytest.approx(lh_b, rel=1e-5) and ln_a == pytest.approx(ln_b, rel=1e-5)
+    assert ln_a > 1e-3
+    np.testing.assert_allclose(g_a, g_b, atol=1e-5 * np.abs(g_b).max())
+    eps = 1e-3
+    # central differences on the 16 largest gradient entries and 8 random ones
+    flat = np.abs(g_a).reshape(-1)
+    picks = np.r_[np.argsort(flat)[-16:], rng.choice(flat.size, 8, replace=False)]
+    for j in picks:
+        i, c = divmod(int(j), 3)
+        vp, vm = v.copy(), v.copy()
+        vp[i, c] += eps
+        vm[i, c] -= eps
+        fp, fm = run(vp, True), run(vm, True)
+        num = (fp[0] + w_n * fp[1] - fm[0] - w_n * fm[1]) / (2 * eps)
+        assert abs(g_a[i, c] - num) <= 3e-2 * flat.max(), (i, c, g_a[i, c], num)

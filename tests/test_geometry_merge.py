@@ -110,3 +110,40 @@ def test_naive_marching_cubes_baseline_is_watertight_and_follows_the_target():
     ref = _scene(xs[None, :], ys[:, None])
     # Flat tops and ground at the target heights; only the stair-stepped outlines differ.
     assert np.mean(np.abs(d.dsm - ref) < 1.0) > 0.85
+
+
+def test_flat_decimation_keeps_the_mesh_watertight_and_close():
+    from scipy.spatial import cKDTree
+
+    from o2g_warp.geometry.atlas import build_atlas
+    from o2g_warp.geometry.dsm import rasterize_dsm
+
+    n, g, res, tol = 2, 48, 32, 0.01
+    tiles = plan_tiles(AOI, ZR, n, 0.125, 0.05)
+    heights = [_tile_heights(s, g) for s in tiles]
+    full = merge_tiles(tiles, heights, k=80.0, res=res, n=n)
+    dec = merge_tiles(tiles, heights, k=80.0, res=res, n=n, flat_tol=tol)
+    mesh = trimesh.Trimesh(dec.vertices, dec.faces, process=False)
+    assert mesh.is_watertight and len(mesh.split(only_watertight=False)) == 1
+    assert len(dec.faces) < len(full.faces) / 4
+    assert mesh.volume == pytest.approx(
+        trimesh.Trimesh(full.vertices, full.faces, process=False).volume, rel=1e-4)
+    # Distance between the two surfaces, both ways, on dense surface samples.
+    ref = trimesh.Trimesh(full.vertices, full.faces, process=False)
+    a = trimesh.sample.sample_surface(mesh, 60000, seed=1)[0]
+    b = trimesh.sample.sample_surface(ref, 60000, seed=2)[0]
+    d_ab = cKDTree(np.vstack([b, full.vertices])).query(a)[0]
+    d_ba = cKDTree(np.vstack([a, dec.vertices])).query(b)[0]
+    spacing = 0.5 * np.sqrt(ref.area / 60000)  # sampling resolution of the check
+    assert max(np.percentile(d_ab, 99.9), np.percentile(d_ba, 99.9)) < tol + 4 * spacing
+    # The top surface seen from above stays put; only DSM cells whose centre lies at a
+    # facade (a height step) may flip between roof and ground.
+    d0 = rasterize_dsm(full.vertices, full.faces, 2.0, AOI).dsm
+    d1 = rasterize_dsm(dec.vertices, dec.faces, 2.0, AOI).dsm
+    ok = np.isfinite(d0) & np.isfinite(d1)
+    assert ok.mean() > 0.99 and np.mean(np.abs(d1 - d0)[ok] < 0.05) > 0.99
+    assert dec.is_bottom is not None and dec.is_bottom.sum() > 0
+    at = build_atlas(dec.vertices, dec.faces, dec.face_tile, texture_size=256, workers=1,
+                     hidden=dec.is_bottom)
+    np.testing.assert_array_equal(at.vertices, dec.vertices[at.vmapping])
+    assert at.uvs.min() >= 0 and at.uvs.max() <= 1

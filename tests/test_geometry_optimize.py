@@ -92,3 +92,54 @@ def test_adam_matches_closed_form_first_step():
     opt2.step([gq], rows=[wp.array(np.array([1, 3], np.int32), dtype=wp.int32)])
     np.testing.assert_allclose(q.numpy(), [[0, 0], [-0.1, -0.1], [0, 0], [-0.1, -0.1]],
                                atol=1e-5)
+
+
+def _adam_numpy(p, g, m, v, t, lr=0.01, b1=0.9, b2=0.999, eps=1e-8):
+    m = b1 * m + (1 - b1) * g
+    v = b2 * v + (1 - b2) * g * g
+    return p - lr * (m / (1 - b1**t)) / (np.sqrt(v / (1 - b2**t)) + eps), m, v
+
+
+def test_fused_sparse_adam_and_clear_matches_numpy_and_separate_launches():
+    import warp as wp
+
+    from o2g_warp import warp_util
+
+    warp_util.init()
+    rng = np.random.default_rng(3)
+    n = 9
+    shapes = [(5, 5), (n, 12), (n, 8), (n,)]
+    init = [rng.normal(size=s).astype(np.float32) for s in shapes]
+    rows = np.array([0, 2, 3, 7], np.int32)
+    update = np.array([1, 0, 1, 1], np.int32)
+    fused = [wp.array(a, dtype=float) for a in init]
+    sep = [wp.array(a, dtype=float) for a in init]
+    opt_f, opt_s = Adam(fused, lr=0.01), Adam(sep, lr=0.01)
+    ref_p = [a.astype(np.float64) for a in init]
+    ref_m = [np.zeros(s) for s in shapes]
+    ref_v = [np.zeros(s) for s in shapes]
+    upd_rows = rows[update != 0]
+    for t in (1, 2):
+        grads = [rng.normal(size=s).astype(np.float32) for s in shapes]
+        gf = [wp.array(g, dtype=float) for g in grads]
+        gs = [wp.array(g, dtype=float) for g in grads]
+        opt_f.step_rows_and_clear(gf, wp.array(rows, dtype=wp.int32),
+                                  wp.array(update, dtype=wp.int32))
+        opt_s.step(gs, [None] + [wp.array(upd_rows, dtype=wp.int32)] * 3)
+        for k in range(4):
+            sel = slice(None) if k == 0 else upd_rows
+            p, m, v = _adam_numpy(ref_p[k][sel], grads[k][sel].astype(np.float64),
+                                  ref_m[k][sel], ref_v[k][sel], t)
+            ref_p[k][sel], ref_m[k][sel], ref_v[k][sel] = p, m, v
+            np.testing.assert_allclose(fused[k].numpy(), ref_p[k], rtol=1e-5, atol=1e-6)
+            np.testing.assert_array_equal(fused[k].numpy(), sep[k].numpy())
+            np.testing.assert_array_equal(opt_f.m[k].numpy(), opt_s.m[k].numpy().ravel())
+            if k > 0:
+                # the rows' gradients are cleared (updated or not), the others kept
+                g_after = gf[k].numpy().reshape(n, -1)
+                assert not g_after[rows].any()
+                keep = np.setdiff1d(np.arange(n), rows)
+                np.testing.assert_array_equal(g_after[keep], grads[k].reshape(n, -1)[keep])
+    # rows without an update keep their parameters and moments
+    assert np.array_equal(fused[1].numpy()[2], init[1][2])
+    assert not opt_f.m[1].numpy().reshape(n, 12)[2].any()

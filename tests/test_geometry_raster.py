@@ -155,3 +155,19 @@ def test_odd_resolutions(res):
     ref = _reference(verts, faces, res)
     both = covered & np.isfinite(ref)
     np.testing.assert_allclose(height[both], ref[both], atol=1e-4)
+
+
+def test_top_triangle_keys_keep_their_order_at_any_height_scale():
+    """The 64-bit z-buffer keys scale with the heights: metres work like normalised units."""
+    from o2g_warp.geometry.raster import top_triangles
+
+    rng = np.random.default_rng(11)
+    v = rng.uniform(-1, 1, (400, 3)).astype(np.float32)
+    f = wp.array(rng.integers(0, 400, 900).astype(np.int32), dtype=wp.int32)
+    ref = top_triangles(wp.array(v, dtype=wp.vec3), f, 40).numpy()
+    assert (ref >= 0).mean() > 0.5
+    for scale, shift in ((512.0, 0.0), (1.0 / 64.0, 0.0), (1.0, 300.0)):
+        w = v.copy()
+        w[:, 2] = w[:, 2] * scale + shift
+        got = top_triangles(wp.array(w, dtype=wp.vec3), f, 40).numpy()
+        np.testing.assert_array_equal(got, ref)

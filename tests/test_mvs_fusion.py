@@ -125,3 +125,36 @@ def test_consistency_with_orbit_distance_cameras():
     X0 = maps[0].points()
     z_true = PLANE[0] * X0[..., 0] + PLANE[1] * X0[..., 1] + PLANE[2]
     assert np.abs(mean[inner][:, 2] - z_true[inner]).max() < 0.1
+
+
+def test_plane_fill_needs_its_own_consistency():
+    cams = satellite_rig(3, 48, gsd=0.5, altitude=500.0, baseline=80.0)
+    maps = [plane_map(c) for c in cams]
+    # View 1 sits 3 m too high everywhere (a wrong fill of its own); views 2 and 3 are right.
+    maps[1] = plane_map(cams[1], (PLANE[0], PLANE[1], PLANE[2] + 3.0))
+    high = plane_map(cams[0], (PLANE[0], PLANE[1], PLANE[2] + 3.0))
+    wrong = np.zeros(maps[0].depth.shape, bool)
+    wrong[8:18, 8:18] = True  # view 0's fill at view 1's wrong height: one view agrees
+    right = np.zeros_like(wrong)
+    right[26:40, 26:40] = True  # view 0's fill at the right height: two views agree
+    maps[0].depth[wrong] = high.depth[wrong]
+    maps[0].height[wrong] = high.height[wrong]
+    maps[0].planar = wrong | right
+    n, _ = consistency(maps[0], maps[1:], 1.0, 1.0)
+    assert (n[wrong] == 1).all() and (n[right] == 2).all()
+    cols = [np.full((48, 48, 3), 0.5, np.float32) for _ in cams]
+    nb = {k: [j for j in range(4) if j != k] for k in range(4)}
+    args = dict(min_consistent=1, max_reproj_px=1.0, max_depth_m=1.0, voxel_m=0.0,
+                outlier_k=0, outlier_std=2.0, normal_k=10)
+    _, loose = fuse(maps, cols, nb, **args)
+    strict_cloud, strict = fuse(maps, cols, nb, fill_min_consistent=2, **args)
+    v0, s0 = loose["per_view"]["view_00.png"], strict["per_view"]["view_00.png"]
+    assert v0["planar_kept"] == wrong.sum() + right.sum()
+    assert s0["planar_kept"] == right.sum()  # the inconsistent fill is dropped
+    assert v0["consistent"] - s0["consistent"] == wrong.sum()  # nothing else changes
+    # Without any plane mask the stricter setting changes nothing.
+    for m in maps:
+        m.planar = None
+    _, none = fuse(maps, cols, nb, fill_min_consistent=2, **args)
+    assert none["per_view"]["view_00.png"]["consistent"] == v0["consistent"]
+    assert len(strict_cloud) > 0

@@ -166,3 +166,26 @@ def test_segment_planes_fill_and_keep():
     z2[20, 20] = 13.0
     fit2 = fit_segment_planes(z2, gray, tol_m=1.0)
     assert np.isnan(fit2.height[30, 30]) and fit2.fitted == 1
+
+
+def test_textureless_segment_is_spanned_from_its_border():
+    rng = np.random.default_rng(1)
+    h, w = 60, 80
+    gray = rng.uniform(0.0, 1.0, (h, w))  # textured surroundings: edge pixels
+    gray[15:45, 20:60] = 0.5 + rng.normal(0, 0.001, (30, 40))  # a textureless pond
+    _, u = np.mgrid[0:h, 0:w]
+    plane = 4.0 + 0.02 * u
+    z = plane + rng.normal(0, 0.1, (h, w))
+    z[15:45, 20:60] = np.nan  # nothing matched inside
+    z[rng.random((h, w)) < 0.2] = np.nan
+    inside = np.zeros((h, w), bool)
+    inside[18:42, 23:57] = True
+    assert (segment_image(gray, 0.01, 40)[inside] > 0).all()
+    alone = fit_segment_planes(z, gray, tol_m=1.0)
+    assert np.isnan(alone.height[inside]).all()  # no interior samples: not filled
+    fit = fit_segment_planes(z, gray, tol_m=1.0, border_px=6)
+    assert fit.planar[inside].all()
+    assert np.abs(fit.height[inside] - plane[inside]).max() < 0.2
+    # Border pixels keep their own heights.
+    ring = np.isfinite(z) & ~fit.planar
+    np.testing.assert_array_equal(fit.height[ring], z[ring].astype(np.float32))

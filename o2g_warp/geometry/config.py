@@ -38,6 +38,9 @@ class GeometryConfig:
         merge_res: Cubes per axis and tile of the merged global extraction (0 = extract_res).
         decimate: Replace the flat bottom cap of the merged solid (two triangles per grid
             cell, never seen) by a fan over its outline; keeps the mesh watertight.
+        flat_tol_m: Decimate the flat regions of the merged mesh (roofs, ground, walls) by
+            quadric edge collapses whose error stays below this many metres; the mesh stays
+            watertight. 0 = off. Needs the ``pyfqmr`` package.
         atlas: Build the UV atlas (xatlas).
         atlas_workers: Processes charting sub-meshes in parallel.
         dsm_gsd_m: Ground sampling distance of the output DSM (metres).
@@ -65,6 +68,7 @@ class GeometryConfig:
     scheduler: str = ""
     merge_res: int = 0
     decimate: bool = True
+    flat_tol_m: float = 0.0
     atlas: bool = True
     atlas_workers: int = 2
     dsm_gsd_m: float = 0.5
@@ -82,5 +86,7 @@ class GeometryConfig:
             raise ValueError(f"overlap must be in [0, 0.5), got {self.overlap}")
         if self.lr <= 0 or self.k <= 0 or self.dsm_gsd_m <= 0:
             raise ValueError("lr, k and dsm_gsd_m must be positive")
+        if self.flat_tol_m < 0:
+            raise ValueError(f"flat_tol_m must be >= 0, got {self.flat_tol_m}")
         if self.merge_res < 0:
             raise ValueError(f"merge_res must be >= 0, got {self.merge_res}")

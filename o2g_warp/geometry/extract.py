@@ -28,12 +28,17 @@ class ExtractedMesh:
         triangles: (3F,) wp.int32 vertex indices.
         reg: (1,) float regulariser of the extraction (zero for marching cubes).
         cubes: (K,) int32 cubes whose weights the mesh depends on (FlexiCubes), or None.
+        touched: (A,) int32 cubes whose weight gradients a backward pass can write (the
+            active cubes, a superset of ``cubes``), or None.
+        in_cubes: (A,) int32, 1 where ``touched[t]`` is one of ``cubes``, or None.
     """
 
     vertices: wp.array
     triangles: wp.array
     reg: wp.array
     cubes: wp.array | None = None
+    touched: wp.array | None = None
+    in_cubes: wp.array | None = None
 
     @property
     def num_vertices(self) -> int:
@@ -116,14 +121,19 @@ class FlexiCubesExtractor:
         """
         m = self._fc.extract(sdf, beta=beta, alpha=alpha, gamma=gamma, training=training)
         qc = m.extra.get("quad_cubes")
-        cubes = None
+        cubes = in_cubes = None
+        active = m.extra.get("active")
         if qc is not None:
             q = qc.numpy().reshape(-1)
             mark = np.zeros(self.res**3, bool)
             mark[q[q >= 0]] = True
             cubes = wp.array(np.flatnonzero(mark).astype(np.int32), dtype=wp.int32,
                              device=warp_util.device())
-        return ExtractedMesh(m.vertices, m.triangles, m.reg, cubes)
+            if active is not None and int(np.count_nonzero(mark[active.numpy()])) == int(
+                    np.count_nonzero(mark)):
+                in_cubes = wp.array(mark[active.numpy()].astype(np.int32), dtype=wp.int32,
+                                    device=warp_util.device())
+        return ExtractedMesh(m.vertices, m.triangles, m.reg, cubes, active, in_cubes)
 
 
 def make_extractor(kind: str, res: int) -> MarchingCubesExtractor | FlexiCubesExtractor:

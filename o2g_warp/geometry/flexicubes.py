@@ -9,8 +9,10 @@ Our own implementation of FlexiCubes (Shen et al. 2023) for a ``res^3`` grid ove
    configuration and dual vertices (one per patch, from the generated tables); one quad per
    interior grid edge with a sign change, joining the dual vertices of the edge's four cubes,
    oriented counter-clockwise seen from the +s (air) side, so triangle normals point out.
-2. Positions, differentiable (recorded on the tape), one thread per (cube, crossing edge)
-   pair: the crossing point of edge (a, b) is
+2. Positions, differentiable, one thread per active cube (``kernels.flexicubes.cube_positions``
+   with its hand-written adjoint ``cube_positions_backward``, recorded on the tape with
+   ``Tape.record_func``; the per-pair kernels of the same formulas are kept as a reference):
+   the crossing point of edge (a, b) is
    ``u_e = (x_a alpha_b s_b - x_b alpha_a s_a) / (alpha_b s_b - alpha_a s_a)`` (the alphas
    of that cube's corners), the dual vertex is ``sum beta_e u_e / sum beta_e`` over its
    patch's edges. ``training=True`` splits every quad into four triangles around the
@@ -48,7 +50,7 @@ import warp as wp
 from o2g_warp import warp_util
 from o2g_warp.errors import InputError
 from o2g_warp.geometry import fc_tables
-from o2g_warp.geometry.zsdf import launch
+from o2g_warp.geometry.zsdf import active_tape, launch
 from o2g_warp.kernels import flexicubes as kf
 
 
@@ -228,10 +230,13 @@ class FlexiCubes:
         pair_edge = wp.empty(pairs, dtype=wp.int32, device=d)
         pair_vert = wp.empty(pairs, dtype=wp.int32, device=d)
         vert_edges = wp.empty(num_dual, dtype=float, device=d)
+        active_config = wp.empty(n_active, dtype=wp.int32, device=d)
+        active_voff = wp.empty(n_active, dtype=wp.int32, device=d)
         wp.launch(kf.emit_columns, dim=res * res,
                   inputs=[bits, res, words, self._num_patches, self._edge_patch, offsets],
                   outputs=[active, self._config, self._vert_offset, pair_cube, pair_edge,
-                           pair_vert, vert_edges], device=d, record_tape=False)
+                           pair_vert, vert_edges, active_config, active_voff], device=d,
+                  record_tape=False)
         quad_count = wp.empty(n_active, dtype=wp.int32, device=d)
         wp.launch(kf.count_quads, dim=n_active, inputs=[active, self._config, res],
                   outputs=[quad_count], device=d, record_tape=False)
@@ -249,21 +254,28 @@ class FlexiCubes:
 
         n_verts = num_dual + (nq if training else 0)
         vertices = wp.zeros(n_verts, dtype=wp.vec3, device=d, requires_grad=grad_v)
-        ue = wp.empty(pairs, dtype=wp.vec3, device=d, requires_grad=grad_v)
-        num = wp.zeros(num_dual, dtype=wp.vec3, device=d, requires_grad=grad_v)
-        den = wp.zeros(num_dual, dtype=float, device=d, requires_grad=grad_v)
-        launch(kf.pair_crossings, pairs,
-               [sdf, res, pair_cube, pair_edge, pair_vert,
-                beta if beta is not None else self._dummy12, int(beta is not None),
-                alpha if alpha is not None else self._dummy8, int(alpha is not None)],
-               [ue, num, den], d, tape)
-        launch(kf.vertex_divide, num_dual, [num, den], [vertices], d, tape)
-        dist = wp.empty(pairs, dtype=float, device=d, requires_grad=grad_v)
-        dmean = wp.zeros(num_dual, dtype=float, device=d, requires_grad=grad_v)
-        launch(kf.pair_distances, pairs, [ue, pair_vert, vertices, vert_edges], [dist, dmean],
-               d, tape)
-        launch(kf.pair_deviation, pairs, [dist, pair_vert, dmean, 1.0 / max(pairs, 1)], [reg],
-               d, tape)
+        beta_a = beta if beta is not None else self._dummy12
+        alpha_a = alpha if alpha is not None else self._dummy8
+        args = [sdf, res, active, active_config, active_voff, self._edge_patch, beta_a,
+                int(beta is not None), alpha_a, int(alpha is not None), 1.0 / max(pairs, 1)]
+        wp.launch(kf.cube_positions, dim=n_active, inputs=args, outputs=[vertices, reg],
+                  device=d, record_tape=False)
+        rec = active_tape() if tape is None else tape
+        if grad_v and rec is not None:
+            def backward() -> None:
+                grads = [sdf.grad if sdf.requires_grad else self._dummy1,
+                         beta.grad if beta is not None and beta.requires_grad else self._dummy12,
+                         alpha.grad if alpha is not None and alpha.requires_grad
+                         else self._dummy8]
+                wants = [int(sdf.requires_grad),
+                         int(beta is not None and beta.requires_grad),
+                         int(alpha is not None and alpha.requires_grad)]
+                wp.launch(kf.cube_positions_backward, dim=n_active,
+                          inputs=[*args, vertices, vertices.grad, reg.grad, *grads, *wants],
+                          device=d, record_tape=False)
+
+            rec.record_func(backward, [x for x in (sdf, beta, alpha, vertices, reg)
+                                       if x is not None and x.requires_grad])
         gam = gamma if gamma is not None else self._dummy1
         if training:
             tris = wp.empty(12 * nq, dtype=wp.int32, device=d)
@@ -287,6 +299,7 @@ class FlexiCubes:
                          open_edges=open_edge_count(sdf.numpy(), res),
                          extra={"active_cubes": n_active, "active": active, "pairs": pairs,
                                 "pair_cube": pair_cube, "pair_vert": pair_vert,
+                                "pair_edge": pair_edge, "vert_edges": vert_edges,
                                 "quad_cubes": quad_cubes})
 
 

@@ -140,3 +140,57 @@ def normal_tv_loss_mesh(verts: wp.array, tris: wp.array, tri_id: wp.array,
               inputs=[fn, tri_id, 1.0 / (r * max(r - 1, 1)), float(eps)], outputs=[loss],
               device=device)
     return loss
+
+
+def pixel_losses_mesh(verts: wp.array, tris: wp.array, tri_id: wp.array, target: wp.array,
+                      valid: wp.array, num_valid: int, empty_height: float = -1.0,
+                      eps: float = TV_EPS, tape: wp.Tape | None = None,
+                      ) -> tuple[wp.array, wp.array]:
+    """L_H and the normal TV in one pass over the pixels, with a hand-written adjoint.
+
+    Same values and gradients as :func:`height_loss_mesh` and :func:`normal_tv_loss_mesh`
+    (up to float summation order), at about half their cost: one read of the triangle ids,
+    and a backward kernel in place of Warp's generated adjoints.
+
+    Args:
+        verts: (V,) wp.vec3 vertices.
+        tris: (3F,) wp.int32 indices.
+        tri_id: (R, R) int32 top triangle per pixel (:func:`raster.top_triangles`).
+        target: (R, R) float target heights.
+        valid: (R, R) uint8 validity mask.
+        num_valid: |Omega|.
+        empty_height: Height of uncovered pixels.
+        eps: Added under the square root of the TV.
+        tape: Record on this tape instead of the active one.
+
+    Returns:
+        ``(L_H, L_Nrm)``, (1,) float arrays; recorded on the tape when ``verts`` requires grad.
+    """
+    from o2g_warp.geometry.zsdf import active_tape, launch
+
+    device = warp_util.device()
+    grad = bool(verts.requires_grad)
+    lh = _scalar(grad)
+    ln = _scalar(grad)
+    nf = tris.shape[0] // 3
+    if nf == 0:
+        return lh, ln
+    tape = active_tape() if tape is None else tape
+    fn = wp.zeros(nf, dtype=wp.vec3, device=device, requires_grad=grad)
+    launch(hk.face_normals, nf, [verts, tris], [fn], device, tape)
+    r = tri_id.shape[0]
+    inv_count = 1.0 / max(int(num_valid), 1)
+    inv_pairs = 1.0 / (r * max(r - 1, 1))
+    wp.launch(mk.pixel_losses, dim=r,
+              inputs=[verts, tris, tri_id, fn, target, valid, float(empty_height), inv_count,
+                      inv_pairs, float(eps)], outputs=[lh, ln], device=device,
+              record_tape=False)
+    if grad and tape is not None:
+        def backward() -> None:
+            wp.launch(mk.pixel_losses_backward, dim=r,
+                      inputs=[verts, tris, tri_id, fn, target, valid, inv_count, inv_pairs,
+                              float(eps), lh.grad, ln.grad],
+                      outputs=[verts.grad, fn.grad], device=device, record_tape=False)
+
+        tape.record_func(backward, [verts, fn])
+    return lh, ln

@@ -194,7 +194,7 @@ def face_tiles(vertices: np.ndarray, faces: np.ndarray, tiles: Sequence[TileSpec
 
 
 def merge_tiles(tiles: Sequence[TileSpec], heights: Sequence[np.ndarray], k: float, res: int,
-                n: int, decimate: bool = True) -> MergedMesh:
+                n: int, decimate: bool = True, flat_tol: float = 0.0) -> MergedMesh:
     """Blend the tiles' fields and extract one watertight world mesh.
 
     Args:
@@ -204,6 +204,8 @@ def merge_tiles(tiles: Sequence[TileSpec], heights: Sequence[np.ndarray], k: flo
         res: Cubes per axis of a tile box in the global grid.
         n: Divisions per axis.
         decimate: Replace the flat bottom cap by a fan (:func:`decimate_bottom`).
+        flat_tol: Decimate flat regions within this error (metres, :func:`decimate_flat`);
+            0 = off.
 
     Returns:
         The :class:`MergedMesh`.
@@ -218,7 +220,60 @@ def merge_tiles(tiles: Sequence[TileSpec], heights: Sequence[np.ndarray], k: flo
     bottom = np.zeros(len(f), bool)
     if decimate:
         v, f, bottom = decimate_bottom(v, f)
+    if flat_tol > 0.0:
+        v, f = decimate_flat(v, f, flat_tol)
+        bottom = bottom_faces(v, f) if decimate else np.zeros(len(f), bool)
     return MergedMesh(v, f, face_tiles(v, f, tiles, n), field.shape, bottom)
+
+
+def bottom_faces(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F,) bool: faces of the flat bottom cap (all corners on the lowest level, facing down)."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    tol = 1e-3 * max(1.0, float(np.ptp(v[:, 2])))
+    on = np.abs(v[:, 2] - v[:, 2].min()) <= tol
+    nrm = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    return on[f].all(1) & (nrm[:, 2] < 0)  # type: ignore[no-any-return]
+
+
+def decimate_flat(vertices: np.ndarray, faces: np.ndarray,
+                  tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Merge the many small triangles of flat regions (roofs, ground, facades) into few.
+
+    Quadric edge collapses (``pyfqmr``'s lossless mode) that are only taken while a
+    collapse's quadric error, the sum of squared distances to the planes of the faces around
+    it, stays below ``tol^2``: planar regions are decimated, curved and stepped parts keep
+    their triangles, and the surface moves by about ``tol`` at most
+    (``tests/test_geometry_merge.py`` measures it). The mesh is kept as it is when the result
+    is not watertight.
+
+    Args:
+        vertices: (V, 3) world vertices (metres).
+        faces: (F, 3) faces of a closed mesh.
+        tol: Error bound (metres, > 0).
+
+    Returns:
+        ``(vertices (V', 3) float64, faces (F', 3) int32)``.
+
+    Raises:
+        ImportError: When ``pyfqmr`` is not installed.
+    """
+    import trimesh
+
+    try:
+        import pyfqmr
+    except ImportError as e:
+        raise ImportError("geometry flat_tol_m > 0 needs the pyfqmr package "
+                          "(pip install pyfqmr)") from e
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int32)
+    simp = pyfqmr.Simplify()
+    simp.setMesh(v, f)
+    simp.simplify_mesh_lossless(verbose=False, epsilon=float(tol) ** 2)
+    v2, f2, _ = simp.getMesh()
+    if len(f2) == 0 or not trimesh.Trimesh(v2, f2, process=False).is_watertight:
+        return v, f
+    return np.asarray(v2, np.float64), np.asarray(f2, np.int32)
 
 
 def scene_box(tiles: Sequence[TileSpec]) -> Box:
@@ -297,7 +352,8 @@ def decimate_bottom(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray
 
 def merge_arrays(boxes: np.ndarray, cores: np.ndarray, grid_pos: np.ndarray,
                  heights: np.ndarray, k: np.ndarray, res: np.ndarray, n: np.ndarray,
-                 decimate: np.ndarray) -> dict[str, np.ndarray]:
+                 decimate: np.ndarray, flat_tol: np.ndarray | None = None,
+                 ) -> dict[str, np.ndarray]:
     """:func:`merge_tiles` with array arguments and results (an engine array task).
 
     Args:
@@ -309,6 +365,7 @@ def merge_arrays(boxes: np.ndarray, cores: np.ndarray, grid_pos: np.ndarray,
         res: Cubes per axis and tile of the merged extraction.
         n: Tiles per axis.
         decimate: Whether to decimate the bottom cap.
+        flat_tol: Error bound of the flat-region decimation (metres; absent or 0 = off).
 
     Returns:
         ``vertices``, ``faces``, ``face_tile``, ``grid_shape`` and ``is_bottom`` (empty
@@ -318,7 +375,8 @@ def merge_arrays(boxes: np.ndarray, cores: np.ndarray, grid_pos: np.ndarray,
                       tuple(float(c) for c in core),  # type: ignore[arg-type]
                       Box.from_list(box))
              for box, core, (ix, iy) in zip(boxes, cores, grid_pos, strict=True)]
-    m = merge_tiles(specs, list(heights), float(k), int(res), int(n), bool(decimate))
+    m = merge_tiles(specs, list(heights), float(k), int(res), int(n), bool(decimate),
+                    0.0 if flat_tol is None else float(flat_tol))
     return {"vertices": m.vertices, "faces": m.faces, "face_tile": m.face_tile,
             "grid_shape": np.asarray(m.grid_shape, np.int64),
             "is_bottom": (np.zeros(0, bool) if m.is_bottom is None else m.is_bottom)}

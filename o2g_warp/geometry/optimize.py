@@ -5,8 +5,9 @@ or marching cubes for the ablation) -> top triangle per pixel of the R x R grid 
 ``L = L_H + w_lap L_Lap + w_nrm L_Nrm + w_reg L_reg`` -> backward to H (and the FlexiCubes
 weights) -> Adam. Everything is in the tile's normalised frame [-1, 1]^3. L_H and L_Nrm are
 evaluated straight from the mesh and the per-pixel triangle ids (the rendered height and
-normal maps are barycentric heights and face normals of those triangles), which keeps two
-per-pixel maps off the tape; ``tests/test_geometry_losses.py`` checks both forms agree.
+normal maps are barycentric heights and face normals of those triangles), in one pass over
+the pixels with a hand-written adjoint (``losses.pixel_losses_mesh``), which keeps two
+per-pixel maps off the tape; ``tests/test_geometry_losses.py`` checks the forms agree.
 
 The paper does not say how H starts; ``init="target"`` starts from the target's cell maxima
 (holes filled with the nearest valid cell), ``"flat"`` from the median target height.
@@ -57,6 +58,39 @@ class Adam:
         self.lr, self.betas, self.eps = lr, betas, eps
         self.t = 0
 
+    def step_rows_and_clear(self, grads: list[wp.array], rows: wp.array,
+                            update: wp.array) -> None:
+        """One update of a dense first parameter and three row-aligned sparse ones.
+
+        The first parameter (the heights) gets a dense update; the other three (the
+        FlexiCubes weights) are updated at the rows ``rows[t]`` with ``update[t] != 0``, and
+        their gradients are zeroed at all ``rows`` in the same launch
+        (``kernels.optim.adam_rows_clear3``). Same arithmetic as :meth:`step` with
+        ``rows[update != 0]`` followed by clearing those gradient rows.
+
+        Args:
+            grads: The four gradients, same order and shapes as the parameters.
+            rows: (K,) int32 rows of the sparse parameters (ascending, unique).
+            update: (K,) int32 1 = update the row, 0 = only clear its gradient.
+        """
+        if len(self.params) != 4 or len(grads) != 4:
+            raise ValueError("step_rows_and_clear takes one dense and three row parameters")
+        self.t += 1
+        b1, b2 = self.betas
+        bias = (1.0 - b1**self.t, 1.0 - b2**self.t)
+        p = self.params[0]
+        wp.launch(ko.adam_step, dim=p.shape[0],
+                  inputs=[p, grads[0].flatten(), self.m[0], self.v[0], self.lr, b1, b2,
+                          self.eps, *bias, 0], device=p.device, record_tape=False)
+        if rows.shape[0] == 0:
+            return
+        args: list[Any] = []
+        for k in range(1, 4):
+            args += [self.params[k], grads[k].flatten(), self.m[k], self.v[k], self.widths[k]]
+        wp.launch(ko.adam_rows_clear3, dim=rows.shape[0],
+                  inputs=[*args, rows, update, self.lr, b1, b2, self.eps, *bias],
+                  device=p.device, record_tape=False)
+
     def step(self, grads: list[wp.array], rows: list[wp.array | None] | None = None) -> None:
         """Apply one update.
 
@@ -75,7 +109,7 @@ class Adam:
                           inputs=[p, g.flatten(), m, v, self.lr, b1, b2, self.eps, *bias, 0],
                           device=p.device, record_tape=False)
             elif r.shape[0] > 0:
-                wp.launch(ko.adam_step_rows, dim=r.shape[0] * w,
+                wp.launch(ko.adam_step_rows, dim=r.shape[0],
                           inputs=[p, g.flatten(), m, v, r, w, self.lr, b1, b2, self.eps,
                                   *bias], device=p.device, record_tape=False)
 
@@ -198,12 +232,14 @@ class TileOptimizer:
         self.part_cpu_seconds[part] += time.process_time() - c0
         return out
 
-    def step(self) -> dict[str, float]:
-        """One Adam step.
+    def forward_backward(self) -> tuple[dict[str, float], ExtractedMesh | None]:
+        """Forward pass and backward pass of one step, without the update.
+
+        Leaves the gradients in the parameters' ``.grad`` (cleared by :meth:`step`).
 
         Returns:
-            The loss terms of this step before the update ("total", "height", "lap", "nrm",
-            "reg"); an empty dict when the mesh has no triangle (nothing to update).
+            The loss terms ("total", "height", "lap", "nrm", "reg") and the mesh; an empty
+            dict and ``None`` when the mesh has no triangle.
         """
         cfg = self.cfg
         tape = wp.Tape()
@@ -211,20 +247,20 @@ class TileOptimizer:
             sdf = self._timed("sdf", self.sdf)
             m = self._timed("extract", lambda: self.mesh(sdf))
             if m.num_triangles == 0:
-                return {}
+                return {}, None
             if self._zbuf is None:
-                self._zbuf = wp.empty((cfg.raster_res, cfg.raster_res), dtype=float,
+                self._zbuf = wp.empty((cfg.raster_res, cfg.raster_res), dtype=wp.int64,
                                       device=self.device)
                 self._tri_id = wp.empty((cfg.raster_res, cfg.raster_res), dtype=wp.int32,
                                         device=self.device)
             tri_id = self._timed("raster", lambda: top_triangles(
-                m.vertices, m.triangles, cfg.raster_res, self._zbuf, self._tri_id))
+                m.vertices, m.triangles, cfg.raster_res, self._zbuf, self._tri_id, 1.0))
 
             def _losses() -> tuple[wp.array, ...]:
-                lh = losses.height_loss_mesh(m.vertices, m.triangles, tri_id, self.target,
-                                             self.valid, self.num_valid, EMPTY_HEIGHT)
+                lh, ln = losses.pixel_losses_mesh(m.vertices, m.triangles, tri_id,
+                                                  self.target, self.valid, self.num_valid,
+                                                  EMPTY_HEIGHT)
                 ll = losses.laplacian_loss(m.vertices, m.triangles)
-                ln = losses.normal_tv_loss_mesh(m.vertices, m.triangles, tri_id)
                 total = wp.zeros(1, dtype=float, device=self.device, requires_grad=True)
                 wp.launch(mk.weighted_total, dim=1,
                           inputs=[lh, ll, ln, m.reg, cfg.w_lap, cfg.w_nrm, cfg.w_reg],
@@ -233,17 +269,55 @@ class TileOptimizer:
 
             total, lh, ll, ln = self._timed("losses", _losses)
         self._timed("backward", lambda: tape.backward(total))
+        return {"total": float(total.numpy()[0]), "height": float(lh.numpy()[0]),
+                "lap": float(ll.numpy()[0]), "nrm": float(ln.numpy()[0]),
+                "reg": float(m.reg.numpy()[0])}, m
+
+    def _clear_grads(self, m: ExtractedMesh) -> None:
+        """Zero the parameters' gradients for the next step.
+
+        Only the parameters persist across steps (every other array on the tape is new each
+        step), and of the FlexiCubes weights only the rows of the active cubes can hold a
+        gradient, so only those rows are cleared (not all ``res^3`` rows, as
+        ``wp.Tape.zero`` would).
+        """
+        self.heights.grad.zero_()
+        touched = m.touched
+        for w in self.weights.values():
+            if touched is None:
+                w.grad.zero_()
+            elif touched.shape[0] > 0:
+                width = int(np.prod(w.shape[1:])) if w.ndim > 1 else 1
+                wp.launch(ko.zero_rows, dim=touched.shape[0],
+                          inputs=[w.grad.flatten(), touched, width], device=self.device,
+                          record_tape=False)
+
+    def step(self) -> dict[str, float]:
+        """One Adam step.
+
+        Returns:
+            The loss terms of this step before the update ("total", "height", "lap", "nrm",
+            "reg"); an empty dict when the mesh has no triangle (nothing to update).
+        """
+        terms, m = self.forward_backward()
+        if m is None:
+            return {}
         grads = [p.grad for p in self.params]
+        if len(self.weights) == 3 and m.touched is not None and m.in_cubes is not None:
+            # update and clear in one launch; only the heights' gradient is left to clear
+            self._timed("adam", lambda: self.adam.step_rows_and_clear(grads, m.touched,
+                                                                      m.in_cubes))
+            self._timed("adam", self.heights.grad.zero_)
+            self.steps_done += 1
+            return terms
         rows: list[wp.array | None] = [None]
         if self.weights:
             cubes = m.cubes if m.cubes is not None else wp.zeros(0, dtype=wp.int32)
             rows += [cubes] * len(self.weights)
         self._timed("adam", lambda: self.adam.step(grads, rows))
-        tape.zero()
+        self._timed("adam", lambda: self._clear_grads(m))
         self.steps_done += 1
-        return {"total": float(total.numpy()[0]), "height": float(lh.numpy()[0]),
-                "lap": float(ll.numpy()[0]), "nrm": float(ln.numpy()[0]),
-                "reg": float(m.reg.numpy()[0])}
+        return terms
 
     def run(self, steps: int | None = None, progress: bool = False,
             desc: str = "tile") -> TileResult:

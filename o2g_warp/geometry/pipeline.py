@@ -143,13 +143,15 @@ def optimise_and_merge(xyz: np.ndarray, frame: GeoFrame, cfg: GeometryConfig, ti
             heights.append(h)
         res = cfg.merge_res or cfg.extract_res
         if cfg.engine == "process":
-            merged = merge_tiles(specs, heights, cfg.k, res, cfg.tiles, cfg.decimate)
+            merged = merge_tiles(specs, heights, cfg.k, res, cfg.tiles, cfg.decimate,
+                                 cfg.flat_tol_m)
         else:
             call: dict[str, Any] = {"boxes": np.array([s.box.to_list() for s in specs]),
                     "cores": np.array([s.core for s in specs]),
                     "grid_pos": np.array([(s.ix, s.iy) for s in specs]),
                     "heights": np.stack(heights), "k": np.float64(cfg.k), "res": np.int64(res),
-                    "n": np.int64(cfg.tiles), "decimate": np.bool_(cfg.decimate)}
+                    "n": np.int64(cfg.tiles), "decimate": np.bool_(cfg.decimate),
+                    "flat_tol": np.float64(cfg.flat_tol_m)}
             out = map_arrays("o2g_warp.geometry.merge:merge_arrays", [call], ["merge"],
                              tiles_dir.parent / "merge_task", engine_config(cfg), desc="merge")
             merged = merged_from_arrays(out[0])

@@ -1,6 +1,6 @@
 """Height-map rendering of a mesh onto the R x R supervision grid (eqs. A3-A4), op API.
 
-:func:`rasterize_heightmap` runs the three passes of :mod:`o2g_warp.kernels.heightmap`.
+:func:`rasterize_heightmap` runs the passes of :mod:`o2g_warp.kernels.heightmap`.
 Call it inside a ``wp.Tape`` to get gradients of the height and normal maps w.r.t. the
 vertices: only the last pass is recorded as differentiable, the first two only choose
 which triangle each pixel shows.
@@ -28,7 +28,7 @@ class HeightMap:
         height: (R, R) float heights, normalised z; ``EMPTY_HEIGHT`` where uncovered.
         normal: (R, R) vec3 unit normals pointing up.
         tri_id: (R, R) int32 triangle per pixel, -1 where uncovered.
-        zbuf: (R, R) float top height of the first pass (internal; kept for reuse).
+        zbuf: (R, R) int64 z-buffer keys of the first pass (internal; kept for reuse).
     """
 
     height: wp.array
@@ -41,34 +41,58 @@ class HeightMap:
         return self.height.numpy(), self.normal.numpy(), self.tri_id.numpy()
 
 
+def key_scale(z_bound: float) -> float:
+    """Height scale of the z-buffer keys: the power of two ``s`` with ``z_bound s <= 2^38``.
+
+    Args:
+        z_bound: Bound on ``|z|`` of the vertices (> 0).
+
+    Returns:
+        ``2^(38 - ceil(log2 z_bound))`` (exact multiplications in float32).
+    """
+    return float(2.0 ** (38 - int(np.ceil(np.log2(max(float(z_bound), 1.0e-30))))))
+
+
 def top_triangles(verts: wp.array, tris: wp.array, res: int,
-                  zbuf: wp.array | None = None, tri_id: wp.array | None = None) -> wp.array:
-    """Passes 1-2 only: the triangle each pixel shows from above (not differentiable).
+                  zbuf: wp.array | None = None, tri_id: wp.array | None = None,
+                  z_bound: float | None = None) -> wp.array:
+    """The triangle each pixel shows from above (not differentiable).
+
+    The highest triangle at the pixel centre wins; of triangles at the same height (a
+    shared edge) the one with the larger id.
 
     Args:
         verts: (V,) wp.vec3 vertices in normalised coordinates.
         tris: (3F,) wp.int32 vertex indices.
         res: Grid size R.
-        zbuf: Optional (R, R) float scratch buffer to reuse.
+        zbuf: Optional (R, R) int64 scratch buffer (z-buffer keys) to reuse.
         tri_id: Optional (R, R) int32 output buffer to reuse.
+        z_bound: Bound on the vertices' ``|z|`` (1 for meshes inside [-1, 1]^3); ``None``
+            = measured from ``verts``.
 
     Returns:
         (R, R) int32 triangle ids, -1 where uncovered.
     """
     device = warp_util.device()
-    if zbuf is None:
-        zbuf = wp.empty((res, res), dtype=float, device=device)
+    num_tris = tris.shape[0] // 3
+    if num_tris >= int(hk.TRI_BITS):
+        raise ValueError(f"{num_tris} triangles: the rasterizer takes at most "
+                         f"{int(hk.TRI_BITS) - 1}")
+    if zbuf is None or zbuf.dtype != wp.int64:
+        zbuf = wp.empty((res, res), dtype=wp.int64, device=device)
     if tri_id is None:
         tri_id = wp.empty((res, res), dtype=wp.int32, device=device)
-    zbuf.fill_(-1.0e30)
-    tri_id.fill_(hk.EMPTY_TRI)
-    num_tris = tris.shape[0] // 3
+    zbuf.fill_(int(hk.EMPTY_KEY))
     if num_tris > 0:
+        if z_bound is None:
+            z = verts.numpy().reshape(-1, 3)[:, 2]
+            z_bound = float(np.abs(z).max()) if len(z) else 1.0
         min_area = 1.0e-9
-        wp.launch(hk.raster_zbuffer, dim=num_tris, inputs=[verts, tris, res, min_area],
-                  outputs=[zbuf], device=device, record_tape=False)
-        wp.launch(hk.raster_resolve, dim=num_tris, inputs=[verts, tris, res, min_area, zbuf],
-                  outputs=[tri_id], device=device, record_tape=False)
+        wp.launch(hk.raster_top, dim=num_tris,
+                  inputs=[verts, tris, res, min_area, key_scale(z_bound)], outputs=[zbuf],
+                  device=device, record_tape=False)
+    wp.launch(hk.decode_top, dim=(res, res), inputs=[zbuf], outputs=[tri_id], device=device,
+              record_tape=False)
     return tri_id
 
 
@@ -97,7 +121,7 @@ def rasterize_heightmap(verts: wp.array, tris: wp.array, res: int,
         zbuf, height, normal = out.zbuf, out.height, out.normal
         tri_id = top_triangles(verts, tris, res, zbuf, out.tri_id)
     else:
-        zbuf = wp.empty((res, res), dtype=float, device=device)
+        zbuf = wp.empty((res, res), dtype=wp.int64, device=device)
         tri_id = top_triangles(verts, tris, res, zbuf)
         height = wp.zeros((res, res), dtype=float, device=device, requires_grad=requires_grad)
         normal = wp.zeros((res, res), dtype=wp.vec3, device=device,

@@ -67,9 +67,17 @@ _RING = {
 }
 
 
+def _rows(w: torch.Tensor, idx: torch.Tensor, sparse: bool) -> torch.Tensor:
+    """``w[idx]``; as an embedding lookup with a sparse gradient when ``sparse``."""
+    if not sparse:
+        return w[idx]
+    return torch.nn.functional.embedding(idx, w, sparse=True)
+
+
 def flexicubes_torch(sdf: torch.Tensor, res: int, beta: torch.Tensor | None = None,
                      alpha: torch.Tensor | None = None, gamma: torch.Tensor | None = None,
-                     training: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                     training: bool = True, sparse_weights: bool = False,
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Dense FlexiCubes: every cube is classified with tensor ops, then active ones gathered.
 
     Args:
@@ -77,8 +85,11 @@ def flexicubes_torch(sdf: torch.Tensor, res: int, beta: torch.Tensor | None = No
         res: Cubes per axis.
         beta: ``(res^3, 12)`` raw edge weights or ``None``.
         alpha: ``(res^3, 8)`` raw corner weights or ``None``.
-        gamma: ``(res^3,)`` raw split weights or ``None``.
+        gamma: ``(res^3,)`` raw split weights (``(res^3, 1)`` with ``sparse_weights``) or
+            ``None``.
         training: Four triangles per quad (split vertex) or two (gamma diagonal).
+        sparse_weights: Gather the weight rows as embedding lookups, so their gradients are
+            sparse (only the rows of active cubes; for ``torch.optim.SparseAdam``).
 
     Returns:
         vertices ``(n, 3)``, faces ``(m, 3)`` int64 and the scalar regulariser L_dev.
@@ -110,7 +121,7 @@ def flexicubes_torch(sdf: torch.Tensor, res: int, beta: torch.Tensor | None = No
     flat = (pc[..., 0] * r1 + pc[..., 1]) * r1 + pc[..., 2]
     sc = sdf[flat]                                                    # (A, 8)
     if alpha is not None:
-        sc = sc * (1.0 + WEIGHT_SCALE * torch.tanh(alpha[active]))
+        sc = sc * (1.0 + WEIGHT_SCALE * torch.tanh(_rows(alpha, active, sparse_weights)))
     xc = -1.0 + 2.0 * pc.to(sdf.dtype) / res
     s0, s1 = sc[:, ec[:, 0]], sc[:, ec[:, 1]]
     x0, x1 = xc[:, ec[:, 0]], xc[:, ec[:, 1]]
@@ -120,7 +131,8 @@ def flexicubes_torch(sdf: torch.Tensor, res: int, beta: torch.Tensor | None = No
 
     a_of_v = torch.repeat_interleave(torch.arange(len(active)), nva)
     mask = (ep[a_of_v] == patch_of_v[:, None]).to(sdf.dtype)          # (V, 12)
-    bw = mask if beta is None else mask * (1.0 + WEIGHT_SCALE * torch.tanh(beta[cube_of_v]))
+    bw = mask if beta is None else mask * (
+        1.0 + WEIGHT_SCALE * torch.tanh(_rows(beta, cube_of_v, sparse_weights)))
     uev = ue[a_of_v]
     vd = (bw[..., None] * uev).sum(1) / bw.sum(1, keepdim=True)
     dist = torch.linalg.norm(uev - vd[:, None, :], dim=-1)
@@ -165,7 +177,8 @@ def flexicubes_torch(sdf: torch.Tensor, res: int, beta: torch.Tensor | None = No
     if gamma is None:
         g = torch.ones((len(quad_all), 4), dtype=sdf.dtype)
     else:
-        g = WEIGHT_SCALE * torch.sigmoid(gamma[cube_all]) + (1.0 - WEIGHT_SCALE) / 2
+        gq = _rows(gamma, cube_all.reshape(-1), sparse_weights).reshape(-1, 4)
+        g = WEIGHT_SCALE * torch.sigmoid(gq) + (1.0 - WEIGHT_SCALE) / 2
     g02 = g[:, 0] * g[:, 2]
     g13 = g[:, 1] * g[:, 3]
     if training:

@@ -51,12 +51,17 @@ class MVSConfig:
         segment_tol_m: Inlier distance to a segment plane (metres).
         segment_min_inliers: Smallest inlier fraction of a segment's matched heights.
         segment_min_valid: Smallest fraction of a segment's pixels with a matched height.
+        segment_border_px: Matched edge pixels within this distance of a segment (pixels)
+            join its plane samples, so textureless segments are spanned from their outline
+            (0 = interior samples only, the earlier behaviour).
         max_volume_mb: Memory bound of one view's cost volume and buffers (MiB); the
             reference is processed in row strips that fit (0 = whole image).
         strip_overlap: Rows added on each side of a strip (at least ``ncc_radius``).
         min_confidence: Smallest NCC at the chosen height for a pixel to be kept.
         min_views_seen: Smallest number of neighbours that observed the chosen height.
         min_consistent: Geometric consistency: other views' depth maps that must agree.
+        fill_min_consistent: Agreeing depth maps a pixel needs whose height is a
+            segment-plane fill of a hole (0 = ``min_consistent``).
         max_reproj_px: Consistency: round-trip reprojection error bound (pixels).
         max_depth_m: Consistency: depth disagreement bound along the source ray (metres).
         voxel_m: Fusion voxel size (metres; 0 = half the median GSD).
@@ -107,11 +112,13 @@ class MVSConfig:
     segment_tol_m: float = 1.0
     segment_min_inliers: float = 0.5
     segment_min_valid: float = 0.2
+    segment_border_px: int = 0
     max_volume_mb: float = 2048.0
     strip_overlap: int = 16
     min_confidence: float = 0.3
     min_views_seen: int = 1
     min_consistent: int = 1
+    fill_min_consistent: int = 0
     max_reproj_px: float = 1.0
     max_depth_m: float = 1.5
     voxel_m: float = 0.0
@@ -141,6 +148,8 @@ class MVSConfig:
                              "refine_max_steps >= 3")
         if self.segment_min_px < 1 or self.segment_tol_m <= 0 or self.segment_edge <= 0:
             raise ValueError("segment_min_px must be >= 1, segment_tol_m and segment_edge > 0")
+        if self.segment_border_px < 0 or self.fill_min_consistent < 0:
+            raise ValueError("segment_border_px and fill_min_consistent must be >= 0")
         if self.max_volume_mb < 0 or self.strip_overlap < 0:
             raise ValueError("max_volume_mb and strip_overlap must be >= 0")
         if self.num_planes < 0 or self.num_planes == 1:

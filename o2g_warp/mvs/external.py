@@ -148,9 +148,10 @@ def load_depths(folder: str | os.PathLike[str], cameras: Sequence[PinholeCamera]
                         raise InputError(path, f"no 'depth' array (has {', '.join(z.files)})")
                     depth = np.asarray(z["depth"], np.float64)
                     conf = np.asarray(z["confidence"], np.float32) if "confidence" in z else None
+                    planar = np.asarray(z["planar"], bool) if "planar" in z else None
             else:
                 depth = np.asarray(np.load(path), np.float64)
-                conf = None
+                conf = planar = None
         except (OSError, ValueError) as e:
             raise InputError(path, f"cannot read depth map ({e})") from e
         depth = np.squeeze(depth)
@@ -171,7 +172,9 @@ def load_depths(folder: str | os.PathLike[str], cameras: Sequence[PinholeCamera]
                       height=np.full((h, w), np.nan, np.float32),
                       confidence=(conf if conf is not None and conf.shape == (h, w)
                                   else valid.astype(np.float32)),
-                      views=np.zeros((h, w), np.float32))
+                      views=np.zeros((h, w), np.float32),
+                      planar=(planar & valid if planar is not None and planar.shape == (h, w)
+                              else None))
         pts = dm.points()
         dm.height = pts[..., 2].astype(np.float32)
         maps.append(dm)

@@ -2,7 +2,10 @@
 
 1. Geometric consistency: a pixel survives when at least ``min_consistent`` other depth
    maps agree (forward-backward reprojection, :func:`o2g_warp.kernels.stereo.depth_consistency`);
-   its point becomes the mean of its own and the agreeing views' points.
+   its point becomes the mean of its own and the agreeing views' points. Pixels whose
+   height is a segment-plane hole fill (``DepthMap.planar``) can be held to a stricter
+   ``fill_min_consistent``: a plane extrapolated into a textureless segment is only kept
+   where other views' depth maps put the surface at the same place.
 2. Voxel merge: points in one voxel are averaged (position, colour).
 3. Statistical outlier removal on the mean distance to the k nearest neighbours.
 4. PCA normals, oriented up (towards the sky, where satellites look from).
@@ -139,7 +142,7 @@ def fuse(depth_maps: Sequence[DepthMap], colours: Sequence[np.ndarray],
          neighbours: dict[int, list[int]], *, min_consistent: int, max_reproj_px: float,
          max_depth_m: float, voxel_m: float, outlier_k: int, outlier_std: float,
          normal_k: int, aoi: tuple[float, float, float, float] | None = None,
-         ) -> tuple[PointCloud, dict[str, object]]:
+         fill_min_consistent: int = 0) -> tuple[PointCloud, dict[str, object]]:
     """Fuse depth maps into one cloud.
 
     Args:
@@ -154,6 +157,9 @@ def fuse(depth_maps: Sequence[DepthMap], colours: Sequence[np.ndarray],
         outlier_std: Outlier threshold (standard deviations).
         normal_k: Neighbours of the PCA normals.
         aoi: Optional (xmin, ymin, xmax, ymax) crop in world metres.
+        fill_min_consistent: Agreeing maps a plane-filled pixel (``DepthMap.planar``)
+            needs; 0 = the same as ``min_consistent``. Ignored when ``min_consistent``
+            is 0 (no consistency check at all).
 
     Returns:
         The cloud (colours uint8, normals float32) and statistics per step.
@@ -166,11 +172,16 @@ def fuse(depth_maps: Sequence[DepthMap], colours: Sequence[np.ndarray],
         others = [depth_maps[j] for j in neighbours.get(i, []) if j != i]
         if min_consistent > 0:
             n, mean = consistency(dm, others, max_reproj_px, max_depth_m)
-            keep = valid & (n >= min_consistent)
+            need = np.full(valid.shape, min_consistent, np.int32)
+            if fill_min_consistent > 0 and dm.planar is not None:
+                need[dm.planar] = fill_min_consistent
+            keep = valid & (n >= need)
         else:
             mean, keep = dm.points(), valid
         keep &= np.all(np.isfinite(mean), axis=-1)
         per_view[dm.name] = {"valid": int(valid.sum()), "consistent": int(keep.sum())}
+        if dm.planar is not None:
+            per_view[dm.name]["planar_kept"] = int((keep & dm.planar).sum())
         pts.append(mean[keep])
         cols.append(np.asarray(colours[i], np.float64)[keep])
     xyz = np.concatenate(pts) if pts else np.zeros((0, 3))

@@ -118,10 +118,12 @@ def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfi
             fit = fit_segment_planes(dm.height, gray, edge=cfg.segment_edge,
                                      min_size=cfg.segment_min_px,
                                      min_valid=cfg.segment_min_valid, tol_m=cfg.segment_tol_m,
-                                     min_inliers=cfg.segment_min_inliers)
+                                     min_inliers=cfg.segment_min_inliers,
+                                     border_px=cfg.segment_border_px)
+            filled = fit.planar & ~np.isfinite(dm.height)
             info.update(segments=fit.segments, planes_fitted=fit.fitted,
-                        planar_px=int(fit.planar.sum()))
-            dm = with_heights(dm, fit.height)
+                        planar_px=int(fit.planar.sum()), filled_px=int(filled.sum()))
+            dm = with_heights(dm, fit.height, planar=filled)
         planes_info[scene.names[i]] = info
         return dm
 
@@ -153,9 +155,11 @@ def write_outputs(ws: Workspace, result: MVSResult, scene: MVSScene, cfg: MVSCon
         with atomic_dir(ws.mvs_depth_dir) as tmp:
             for dm in result.depth_maps:
                 c = dm.camera
+                extra = {} if dm.planar is None else {"planar": dm.planar}
                 np.savez_compressed(tmp / f"{Path(dm.name).stem}.npz", depth=dm.depth,
                                     height=dm.height, confidence=dm.confidence, views=dm.views,
-                                    K=c.K, R=c.R, t=c.t, size=np.array([c.width, c.height]))
+                                    K=c.K, R=c.R, t=c.t, size=np.array([c.width, c.height]),
+                                    **extra)
     write_ply(ws.mvs_points, result.cloud)
     cell = cfg.dsm_cell_m if cfg.dsm_cell_m > 0 else scene.gsd_m()
     dsm, ortho = rasterize_dsm(result.cloud.xyz, scene.geo.aoi, cell, result.cloud.rgb)
@@ -232,7 +236,8 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
                                  min_consistent=min_consistent, max_reproj_px=cfg.max_reproj_px,
                                  max_depth_m=cfg.max_depth_m, voxel_m=_voxel(cfg, scene),
                                  outlier_k=cfg.outlier_k, outlier_std=cfg.outlier_std,
-                                 normal_k=cfg.normal_k, aoi=scene.geo.aoi)
+                                 normal_k=cfg.normal_k, aoi=scene.geo.aoi,
+                                 fill_min_consistent=cfg.fill_min_consistent)
         stats.update(fstats)
     if len(cloud) < cfg.min_points:
         raise InputError(ws.sparse_dir, f"the fused cloud has {len(cloud)} points (< "

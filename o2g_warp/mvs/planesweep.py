@@ -88,6 +88,8 @@ class DepthMap:
         height: (H, W) float32 world height of the point (metres); NaN where invalid.
         confidence: (H, W) float32 NCC at the chosen height, in [-1, 1].
         views: (H, W) float32 number of neighbours that observed the chosen height.
+        planar: Optional (H, W) bool, pixels whose height is a segment-plane fill of a
+            hole (no accepted match of their own); fusion may check them harder.
     """
 
     name: str
@@ -96,6 +98,7 @@ class DepthMap:
     height: np.ndarray
     confidence: np.ndarray
     views: np.ndarray
+    planar: np.ndarray | None = None
 
     def points(self) -> np.ndarray:
         """(H, W, 3) float64 world points of every pixel (NaN where invalid)."""
@@ -514,13 +517,21 @@ def depth_from_height(camera: PinholeCamera, height: np.ndarray) -> np.ndarray:
         return (height - camera.center[2]) / dz
 
 
-def with_heights(dm: DepthMap, height: np.ndarray) -> DepthMap:
-    """A copy of ``dm`` with new heights (NaN = invalid) and the matching depths."""
+def with_heights(dm: DepthMap, height: np.ndarray, planar: np.ndarray | None = None
+                 ) -> DepthMap:
+    """A copy of ``dm`` with new heights (NaN = invalid) and the matching depths.
+
+    ``planar`` optionally replaces the (H, W) bool plane-fill mask (else ``dm.planar``
+    is kept); it is cleared where the new height is invalid.
+    """
     depth = depth_from_height(dm.camera, np.asarray(height, np.float64))
     valid = np.isfinite(depth) & (depth > 0)
+    if planar is None:
+        planar = dm.planar
     return DepthMap(name=dm.name, camera=dm.camera, depth=np.where(valid, depth, 0.0),
                     height=np.where(valid, height, np.nan).astype(np.float32),
-                    confidence=dm.confidence, views=dm.views)
+                    confidence=dm.confidence, views=dm.views,
+                    planar=None if planar is None else planar & valid)
 
 
 def parallax_per_m(ref: PinholeCamera, sources: Sequence[PinholeCamera], z_lo: float,

@@ -8,6 +8,11 @@ least squares, Tukey weights) to the valid matched heights. When most samples ag
 the plane, the segment's agreeing pixels and its holes take the plane's height; pixels
 that disagree keep their own height (a chimney, a car). Only the images and the matched
 heights are used.
+
+A segment that is textureless throughout (water, a lawn, a plain roof) has few matched
+heights inside; with ``border_px`` > 0 the matched heights of the edge pixels within
+``border_px`` of the segment (its outline, where the texture is) join its samples, so the
+plane can be spanned from the border. Border pixels keep their own heights.
 """
 
 from __future__ import annotations
@@ -82,7 +87,8 @@ def _weighted_planes(lab: np.ndarray, u: np.ndarray, v: np.ndarray, z: np.ndarra
 
 def fit_segment_planes(height: np.ndarray, gray: np.ndarray, *, edge: float = 0.01,
                        min_size: int = 40, min_valid: float = 0.2, tol_m: float = 1.0,
-                       min_inliers: float = 0.5, iterations: int = 6) -> SegmentFit:
+                       min_inliers: float = 0.5, iterations: int = 6,
+                       border_px: int = 0) -> SegmentFit:
     """Replace the heights of weakly textured segments by robust planes.
 
     Args:
@@ -94,6 +100,10 @@ def fit_segment_planes(height: np.ndarray, gray: np.ndarray, *, edge: float = 0.
         tol_m: Inlier distance to the plane (metres); also the Tukey scale floor.
         min_inliers: Smallest inlier fraction of the valid samples to accept the plane.
         iterations: Reweighting iterations.
+        border_px: Edge pixels (label 0) within this many pixels of a segment add their
+            matched heights to its samples (0 = interior samples only). ``min_valid``
+            then counts samples against the segment plus its border. An edge pixel near
+            several segments joins the one with the highest label only.
 
     Returns:
         The fit; ``height`` is the input where no plane was accepted.
@@ -107,12 +117,16 @@ def fit_segment_planes(height: np.ndarray, gray: np.ndarray, *, edge: float = 0.
     if n == 0:
         return SegmentFit(out, labels, np.zeros(hgt.shape, bool), 0, 0)
     rows, cols = np.indices(hgt.shape)
-    sel = (labels > 0) & np.isfinite(hgt)
-    lab = labels[sel]
+    sample_lab = labels
+    if border_px > 0:
+        grown = ndimage.grey_dilation(labels, size=2 * border_px + 1, mode="nearest")
+        sample_lab = np.where(labels > 0, labels, grown)
+    sel = (sample_lab > 0) & np.isfinite(hgt)
+    lab = sample_lab[sel]
     u = cols[sel].astype(np.float64)
     v = rows[sel].astype(np.float64)
     z = hgt[sel]
-    size = np.bincount(labels.ravel(), minlength=n + 1)
+    size = np.bincount(sample_lab.ravel(), minlength=n + 1)
     nvalid = np.bincount(lab, minlength=n + 1)
     # Centre the pixel coordinates per segment: better conditioned normal equations.
     cu = np.bincount(lab, weights=u, minlength=n + 1) / np.maximum(nvalid, 1)

@@ -52,7 +52,8 @@ def main(args: argparse.Namespace) -> int:
 
     for alt, kinds in summary["test_views"].get("by_altitude", {}).items():
         b, r = kinds["base"], kinds["refined"]
-        line += (f"\n  test {alt} m: PSNR base {num(b['psnr'], 2)} -> refined "
+        label = "held-out views" if alt == "other" else f"{alt} m"
+        line += (f"\n  test {label}: PSNR base {num(b['psnr'], 2)} -> refined "
                  f"{num(r['psnr'], 2)} dB, SSIM {num(b['ssim'], 3)} -> {num(r['ssim'], 3)}")
     print(line, file=sys.stderr)
     return 0

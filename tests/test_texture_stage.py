@@ -36,6 +36,9 @@ def make_test_cameras() -> list[PinholeCamera]:
                                   f"test_{int(alt)}m_{i}.png")
         c.meta = {"altitude_m": alt}
         cams.append(c)
+    # A view without a nominal altitude, like a held-out satellite view of a real scene.
+    cams.append(PinholeCamera.look_at([0.0, -20.0, 60.0], [0, 0, 0], [0, 0, 1], 50.0, 96, 64,
+                                      "held_out.png"))
     return cams
 
 
@@ -80,14 +83,15 @@ def test_stage_runs_and_skips(city_ws, capsys: pytest.CaptureFixture[str]) -> No
             assert img.shape == (32, 48, 3)
     assert len(list((ws.texture_views_dir / "round1").glob("*_restored.png"))) == 4
     m = json.loads(ws.texture_metrics.read_text())
-    assert set(m["test_views"]["by_altitude"]) == {"20", "40"}
+    assert list(m["test_views"]["by_altitude"]) == ["20", "40", "other"]
     b = m["test_views"]["by_altitude"]["20"]["base"]
     assert b["psnr_mesh"] > 15.0, b  # the toy texture is recovered, roughly, from 5 views
     assert m["satellite_views"] == 5 and m["pseudo_views"] == 4
     obj = ws.texture_mesh.read_text()
     assert obj.startswith("mtllib mesh.mtl") and "\nvt " in obj and "\nf " in obj
     assert "map_Kd texture.png" in ws.texture_mtl.read_text()
-    capsys.readouterr()
+    err = capsys.readouterr().err
+    assert "test 20 m: PSNR" in err and "test held-out views: PSNR" in err
     assert cli.main(argv) == 0
     assert "up to date" in capsys.readouterr().err
 

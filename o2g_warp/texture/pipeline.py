@@ -109,6 +109,8 @@ def render_test_views(ws: Workspace, atlas: paint.Atlas, textures: dict[str, np.
     Returns:
         ``{"views": n, "render_s_per_mpix": s, "by_altitude": {alt: {kind: {psnr, ssim,
         psnr_mesh, ssim_mesh}}}, "per_view": [...]}``; empty when no test cameras exist.
+        ``alt`` is the nominal altitude in metres (``"20"``), or ``"other"`` for views
+        without one (held-out satellite views).
     """
     from o2g_warp import metrics
     from o2g_warp.images import read_image
@@ -145,9 +147,11 @@ def render_test_views(ws: Workspace, atlas: paint.Atlas, textures: dict[str, np.
             gt = read_image(gt_path)
             if gt.shape[:2] != (cam.height, cam.width):
                 gt = _resize(gt, cam.width, cam.height)
+        alt_m = cam.meta.get("altitude_m")
+        # Views without a nominal altitude (held-out satellite views) form one group.
         row: dict[str, Any] = {"name": cam.name,
-                               "altitude_m": cam.meta.get("altitude_m",
-                                                          round(float(cam.center[2]), 1)),
+                               "group": "other" if alt_m is None else f"{float(alt_m):g}",
+                               "altitude_m": None if alt_m is None else float(alt_m),
                                "coverage": float(res["mask"].mean())}
         if gt is not None:
             for k, img in res["renders"].items():
@@ -159,11 +163,13 @@ def render_test_views(ws: Workspace, atlas: paint.Atlas, textures: dict[str, np.
             grid_rows.append((cam.name, gt, res["renders"].get("base"),
                               res["renders"].get("refined")))  # type: ignore[arg-type]
     by_alt: dict[str, dict[str, dict[str, float]]] = {}
-    for alt in sorted({r["altitude_m"] for r in per_view}):
-        rows = [r for r in per_view if r["altitude_m"] == alt and "base" in r]
+    groups = sorted({r["group"] for r in per_view},
+                    key=lambda g: (g == "other", float(g) if g != "other" else 0.0))
+    for group in groups:
+        rows = [r for r in per_view if r["group"] == group and "base" in r]
         if not rows:
             continue
-        by_alt[f"{alt:g}"] = {k: {m: float(np.nanmean([r[k][m] for r in rows]))
+        by_alt[group] = {k: {m: float(np.nanmean([r[k][m] for r in rows]))
                                   for m in ("psnr", "ssim", "psnr_mesh", "ssim_mesh")}
                               for k in textures}
     if grid_rows:

@@ -303,10 +303,11 @@ class TileOptimizer:
         if m is None:
             return {}
         grads = [p.grad for p in self.params]
-        if len(self.weights) == 3 and m.touched is not None and m.in_cubes is not None:
+        touched, in_cubes = m.touched, m.in_cubes
+        if len(self.weights) == 3 and touched is not None and in_cubes is not None:
             # update and clear in one launch; only the heights' gradient is left to clear
-            self._timed("adam", lambda: self.adam.step_rows_and_clear(grads, m.touched,
-                                                                      m.in_cubes))
+            self._timed("adam", lambda: self.adam.step_rows_and_clear(grads, touched,
+                                                                      in_cubes))
             self._timed("adam", self.heights.grad.zero_)
             self.steps_done += 1
             return terms

@@ -155,11 +155,13 @@ def write_outputs(ws: Workspace, result: MVSResult, scene: MVSScene, cfg: MVSCon
         with atomic_dir(ws.mvs_depth_dir) as tmp:
             for dm in result.depth_maps:
                 c = dm.camera
-                extra = {} if dm.planar is None else {"planar": dm.planar}
-                np.savez_compressed(tmp / f"{Path(dm.name).stem}.npz", depth=dm.depth,
-                                    height=dm.height, confidence=dm.confidence, views=dm.views,
-                                    K=c.K, R=c.R, t=c.t, size=np.array([c.width, c.height]),
-                                    **extra)
+                arrays: dict[str, np.ndarray] = {
+                    "depth": dm.depth, "height": dm.height, "confidence": dm.confidence,
+                    "views": dm.views, "K": c.K, "R": c.R, "t": c.t,
+                    "size": np.array([c.width, c.height])}
+                if dm.planar is not None:
+                    arrays["planar"] = dm.planar
+                np.savez_compressed(tmp / f"{Path(dm.name).stem}.npz", **arrays)  # type: ignore[arg-type]
     write_ply(ws.mvs_points, result.cloud)
     cell = cfg.dsm_cell_m if cfg.dsm_cell_m > 0 else scene.gsd_m()
     dsm, ortho = rasterize_dsm(result.cloud.xyz, scene.geo.aoi, cell, result.cloud.rgb)

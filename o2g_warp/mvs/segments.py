@@ -116,7 +116,8 @@ def fit_segment_planes(height: np.ndarray, gray: np.ndarray, *, edge: float = 0.
     out = hgt.astype(np.float32)
     if n == 0:
         return SegmentFit(out, labels, np.zeros(hgt.shape, bool), 0, 0)
-    rows, cols = np.indices(hgt.shape)
+    grid = np.indices(hgt.shape)
+    rows, cols = grid[0], grid[1]
     sample_lab = labels
     if border_px > 0:
         grown = ndimage.grey_dilation(labels, size=2 * border_px + 1, mode="nearest")

@@ -177,6 +177,14 @@ class Workspace:
         return self.root / "mvs" / "depth"
 
     @property
+    def mvs_partial_dir(self) -> Path:
+        """Depth maps of the views an unfinished run has swept (``<image stem>.npz`` with a
+        key of config, neighbours and image content), so that an interrupted stage resumes
+        view by view; removed when the stage has written its outputs.
+        """
+        return self.root / "mvs" / "partial"
+
+    @property
     def mvs_dsm_png(self) -> Path:
         """DSM picture of the fused cloud."""
         return self.root / "mvs" / "dsm.png"

@@ -52,6 +52,7 @@ def test_stage_writes_cloud_depths_picture_and_skips(ws, capsys):
     man = json.loads(ws.manifest("mvs").read_text())
     assert man["extra"]["points"] == len(pc)
     assert {"load", "sweep", "fusion", "write"} <= set(man["steps_s"])
+    assert not ws.mvs_partial_dir.exists()  # per-view resume files go once the stage is done
     capsys.readouterr()
     assert cli(["mvs", "-w", str(ws.root), "--preset", "test", "-q"]) == 0
     assert "up to date" in capsys.readouterr().err
@@ -201,3 +202,40 @@ def test_evaluate_synthetic_on_crafted_truth(ws):
     m = evaluate_synthetic(ws, bad, gsd_m=0.5)
     assert m["median_abs_height_err_m"] > 1.8 and m["completeness_1m"] < 0.01
     assert m["median_abs_height_err_gsd"] == pytest.approx(m["median_abs_height_err_m"] / 0.5)
+
+
+def test_sweep_resumes_view_by_view(ws, monkeypatch):
+    import dataclasses
+
+    from o2g_warp import config as cfgmod
+    from o2g_warp.mvs import pipeline
+    from o2g_warp.mvs.scene import load_scene
+
+    cfg = cfgmod.resolve("mvs", "test", None, [])
+    scene = load_scene(ws, cfg.image_scale, cfg.max_views,
+                       cfg.refine_scale if cfg.refine else None)
+    nb, _ = pipeline.neighbours_or_fail(ws, scene, cfg)
+    part = ws.mvs_partial_dir
+    maps1, refs1, _ = pipeline.sweep_views(scene, nb, cfg, progress=False, resume_dir=part)
+    assert len(list(part.glob("*.npz"))) == len(refs1) == 4
+
+    def swept_again(*_args, **_kwargs):
+        raise AssertionError("swept again")
+
+    monkeypatch.setattr(pipeline.PlaneSweep, "run", swept_again)
+    maps2, refs2, info = pipeline.sweep_views(scene, nb, cfg, progress=False, resume_dir=part)
+    assert refs2 == refs1 and all(v["resumed"] for v in info.values())
+    for a, b in zip(maps1, maps2, strict=True):
+        assert a.name == b.name
+        np.testing.assert_array_equal(a.depth, b.depth)
+        np.testing.assert_array_equal(a.height, b.height)
+        np.testing.assert_array_equal(a.confidence, b.confidence)
+        np.testing.assert_array_equal(a.camera.K, b.camera.K)
+        np.testing.assert_array_equal(a.camera.t, b.camera.t)
+    # A changed setting, or a changed image, invalidates the saved views.
+    cfg2 = dataclasses.replace(cfg, ncc_radius=cfg.ncc_radius + 1)
+    with pytest.raises(AssertionError, match="swept again"):
+        pipeline.sweep_views(scene, nb, cfg2, progress=False, resume_dir=part)
+    scene.images[1] = scene.images[1] * 0.5
+    with pytest.raises(AssertionError, match="swept again"):
+        pipeline.sweep_views(scene, nb, cfg, progress=False, resume_dir=part)

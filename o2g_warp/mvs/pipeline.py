@@ -9,7 +9,10 @@ cloud (``points``) or external depth maps (``depths``) replace the sweep.
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import json
 import os
+import shutil
 import sys
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -21,8 +24,10 @@ from typing import Any
 import numpy as np
 import warp as wp
 
+from o2g_warp import config as cfgmod
 from o2g_warp import warp_util
-from o2g_warp.atomic import atomic_dir
+from o2g_warp.atomic import atomic_dir, save_npz
+from o2g_warp.cameras import PinholeCamera
 from o2g_warp.errors import InputError
 from o2g_warp.kernels import stereo as stereo_kernels
 from o2g_warp.mvs import external
@@ -86,9 +91,61 @@ def neighbours_or_fail(ws: Workspace, scene: MVSScene, cfg: MVSConfig
     return neighbours, scores
 
 
+def _digest(a: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
+
+
+def _view_key(cfg: MVSConfig, scene: MVSScene, i: int, nbrs: list[int],
+              digests: list[str]) -> str:
+    """Key of one view's sweep: everything its depth map depends on (not ``threads``)."""
+    conf = {k: v for k, v in cfgmod.to_dict(cfg).items() if k != "threads"}
+    views = [i, *nbrs]
+    blob = {"config": conf, "views": [scene.names[j] for j in views],
+            "images": [digests[j] for j in views],
+            "cameras": [scene.cameras[j].to_dict() for j in views],
+            "z_range": list(scene.geo.z_range)}
+    return hashlib.sha256(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _save_partial(folder: Path, dm: DepthMap, key: str, info: dict[str, Any]) -> None:
+    arrays: dict[str, np.ndarray] = {
+        "key": np.array(key), "info": np.array(json.dumps(info, default=float)),
+        "camera": np.array(json.dumps(dm.camera.to_dict())), "depth": dm.depth,
+        "height": dm.height, "confidence": dm.confidence, "views": dm.views}
+    if dm.planar is not None:
+        arrays["planar"] = dm.planar
+    save_npz(folder / f"{Path(dm.name).stem}.npz", **arrays)
+
+
+def _load_partial(folder: Path, name: str, key: str) -> tuple[DepthMap, dict[str, Any]] | None:
+    path = folder / f"{Path(name).stem}.npz"
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as z:
+            if str(z["key"]) != key:
+                return None
+            cam = PinholeCamera.from_dict(json.loads(str(z["camera"])))
+            dm = DepthMap(name, cam, z["depth"], z["height"], z["confidence"], z["views"],
+                          z["planar"] if "planar" in z.files else None)
+            return dm, json.loads(str(z["info"]))
+    except (OSError, KeyError, ValueError, InputError):
+        return None  # unreadable or from an older layout: sweep the view again
+
+
 def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfig,
-                progress: bool = True) -> tuple[list[DepthMap], list[int], dict[str, Any]]:
+                progress: bool = True, resume_dir: Path | None = None
+                ) -> tuple[list[DepthMap], list[int], dict[str, Any]]:
     """Plane-sweep every view that has neighbours, ``cfg.threads`` views at a time.
+
+    Args:
+        scene: The loaded scene.
+        neighbours: Neighbour indices per view.
+        cfg: Stage config.
+        progress: Show a progress bar.
+        resume_dir: When given, each finished view's depth map is saved there with a key of
+            everything it depends on, and views whose saved key matches are loaded instead
+            of swept again (an interrupted run resumes view by view).
 
     Returns:
         depth maps, the scene index of each, and plane settings per view.
@@ -102,7 +159,24 @@ def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfi
     refs = [i for i in range(len(scene.cameras)) if neighbours[i]]
     planes_info: dict[str, Any] = {}
 
+    digests: list[str] = []
+    if resume_dir is not None:
+        digests = [_digest(g) + (_digest(fine[j]) if fine else "") for j, g in enumerate(grays)]
+
     def one(i: int) -> DepthMap:
+        key = ""
+        if resume_dir is not None:
+            key = _view_key(cfg, scene, i, neighbours[i], digests)
+            done = _load_partial(resume_dir, scene.names[i], key)
+            if done is not None:
+                planes_info[scene.names[i]] = {**done[1], "resumed": True}
+                return done[0]
+        dm = _sweep_one(i)
+        if resume_dir is not None:
+            _save_partial(resume_dir, dm, key, planes_info[scene.names[i]])
+        return dm
+
+    def _sweep_one(i: int) -> DepthMap:
         srcs = [(scene.cameras[j], grays[j]) for j in neighbours[i]]
         planes = auto_planes(scene.cameras[i], [c for c, _ in srcs], scene.geo.z_range, cfg)
         info: dict[str, Any] = {"z0": planes.z0, "dz": planes.dz, "n": planes.n,
@@ -223,7 +297,8 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
         else:
             neighbours, _ = neighbours_or_fail(ws, scene, cfg)
             with timer("sweep"):
-                maps, refs, planes = sweep_views(scene, neighbours, cfg, progress)
+                maps, refs, planes = sweep_views(scene, neighbours, cfg, progress,
+                                                 ws.mvs_partial_dir if write else None)
             stats["planes"] = planes
         colours = [resize(scene.images[r], m.depth.shape[1], m.depth.shape[0])
                    if scene.images[r].shape[:2] != m.depth.shape else scene.images[r]
@@ -252,4 +327,5 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
     if write:
         with timer("write"):
             write_outputs(ws, result, scene, cfg)
+        shutil.rmtree(ws.mvs_partial_dir, ignore_errors=True)
     return result

@@ -26,6 +26,15 @@ mat34 = wp.types.matrix(shape=(3, 4), dtype=float)
 
 
 @wp.func
+def cube_ijk(c: int, res: int) -> wp.vec3i:
+    """Grid coordinates (i, j, k) of the cube with flat index ``c = (i res + j) res + k``."""
+    ci = c / (res * res)
+    rem = c - ci * res * res
+    cj = rem / res
+    return wp.vec3i(ci, cj, rem - cj * res)
+
+
+@wp.func
 def corner_flat(i: int, j: int, k: int, res: int) -> int:
     """Flat index of grid corner (i, j, k)."""
     r1 = res + 1
@@ -245,10 +254,10 @@ def count_quads(active: wp.array(dtype=wp.int32), config: wp.array(dtype=wp.int3
     """
     a = wp.tid()
     c = active[a]
-    ci = c / (res * res)
-    rem = c - ci * res * res
-    cj = rem / res
-    ck = rem - cj * res
+    ijk = cube_ijk(c, res)
+    ci = ijk[0]
+    cj = ijk[1]
+    ck = ijk[2]
     cfg = config[c]
     n = int(0)
     for axis in range(3):
@@ -314,10 +323,10 @@ def write_quads(active: wp.array(dtype=wp.int32), config: wp.array(dtype=wp.int3
     """Emit each owned crossing edge's quad, oriented CCW seen from the +s (outside) side."""
     a = wp.tid()
     c = active[a]
-    ci = c / (res * res)
-    rem = c - ci * res * res
-    cj = rem / res
-    ck = rem - cj * res
+    ijk = cube_ijk(c, res)
+    ci = ijk[0]
+    cj = ijk[1]
+    ck = ijk[2]
     cfg = config[c]
     o = quad_offset[a]
     for axis in range(3):
@@ -371,10 +380,10 @@ def pair_crossings(sdf: wp.array(dtype=float), res: int, pair_cube: wp.array(dty
     i = wp.tid()
     c = pair_cube[i]
     e = pair_edge[i]
-    ci = c / (res * res)
-    rem = c - ci * res * res
-    cj = rem / res
-    ck = rem - cj * res
+    ijk = cube_ijk(c, res)
+    ci = ijk[0]
+    cj = ijk[1]
+    ck = ijk[2]
     u = crossing_point(sdf, alpha, use_alpha, c, ci, cj, ck, e, res)
     ue[i] = u
     b = float(1.0)
@@ -500,10 +509,10 @@ def cube_positions(sdf: wp.array(dtype=float), res: int, active: wp.array(dtype=
     """
     a = wp.tid()
     c = active[a]
-    ci = c / (res * res)
-    rem = c - ci * res * res
-    cj = rem / res
-    ck = rem - cj * res
+    ijk = cube_ijk(c, res)
+    ci = ijk[0]
+    cj = ijk[1]
+    ck = ijk[2]
     cfg = active_config[a]
     v0 = active_voff[a]
     sc = mat24()
@@ -603,10 +612,10 @@ def cube_positions_backward(sdf: wp.array(dtype=float), res: int,
     """
     a = wp.tid()
     c = active[a]
-    ci = c / (res * res)
-    rem = c - ci * res * res
-    cj = rem / res
-    ck = rem - cj * res
+    ijk = cube_ijk(c, res)
+    ci = ijk[0]
+    cj = ijk[1]
+    ck = ijk[2]
     cfg = active_config[a]
     v0 = active_voff[a]
     g_reg = reg_grad[0] * inv_pairs

@@ -13,6 +13,18 @@ from __future__ import annotations
 import warp as wp
 
 
+@wp.func
+def adam_entry(param: wp.array(dtype=float), m: wp.array(dtype=float),
+               v: wp.array(dtype=float), i: int, g: float, lr: float, beta1: float,
+               beta2: float, eps: float, bias1: float, bias2: float):
+    """The Adam update of entry ``i`` for gradient ``g`` (moments and parameter in place)."""
+    mi = beta1 * m[i] + (1.0 - beta1) * g
+    vi = beta2 * v[i] + (1.0 - beta2) * g * g
+    m[i] = mi
+    v[i] = vi
+    param[i] = param[i] - lr * (mi / bias1) / (wp.sqrt(vi / bias2) + eps)
+
+
 @wp.kernel
 def adam_step(param: wp.array(dtype=float), grad: wp.array(dtype=float),
               m: wp.array(dtype=float), v: wp.array(dtype=float), lr: float, beta1: float,
@@ -36,11 +48,7 @@ def adam_step(param: wp.array(dtype=float), grad: wp.array(dtype=float),
     g = grad[i]
     if lazy != 0 and g == 0.0:
         return
-    mi = beta1 * m[i] + (1.0 - beta1) * g
-    vi = beta2 * v[i] + (1.0 - beta2) * g * g
-    m[i] = mi
-    v[i] = vi
-    param[i] = param[i] - lr * (mi / bias1) / (wp.sqrt(vi / bias2) + eps)
+    adam_entry(param, m, v, i, g, lr, beta1, beta2, eps, bias1, bias2)
 
 
 @wp.kernel
@@ -69,11 +77,7 @@ def adam_step_rows(param: wp.array(dtype=float), grad: wp.array(dtype=float),
     for j in range(width):
         i = base + j
         g = grad[i]
-        mi = beta1 * m[i] + (1.0 - beta1) * g
-        vi = beta2 * v[i] + (1.0 - beta2) * g * g
-        m[i] = mi
-        v[i] = vi
-        param[i] = param[i] - lr * (mi / bias1) / (wp.sqrt(vi / bias2) + eps)
+        adam_entry(param, m, v, i, g, lr, beta1, beta2, eps, bias1, bias2)
 
 
 @wp.kernel
@@ -103,11 +107,7 @@ def _adam_row_and_clear(param: wp.array(dtype=float), grad: wp.array(dtype=float
         i = base + j
         if update != 0:
             g = grad[i]
-            mi = beta1 * m[i] + (1.0 - beta1) * g
-            vi = beta2 * v[i] + (1.0 - beta2) * g * g
-            m[i] = mi
-            v[i] = vi
-            param[i] = param[i] - lr * (mi / bias1) / (wp.sqrt(vi / bias2) + eps)
+            adam_entry(param, m, v, i, g, lr, beta1, beta2, eps, bias1, bias2)
         grad[i] = 0.0
 
 

@@ -107,14 +107,19 @@ def _view_key(cfg: MVSConfig, scene: MVSScene, i: int, nbrs: list[int],
     return hashlib.sha256(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def _save_partial(folder: Path, dm: DepthMap, key: str, info: dict[str, Any]) -> None:
-    arrays: dict[str, np.ndarray] = {
-        "key": np.array(key), "info": np.array(json.dumps(info, default=float)),
-        "camera": np.array(json.dumps(dm.camera.to_dict())), "depth": dm.depth,
-        "height": dm.height, "confidence": dm.confidence, "views": dm.views}
+def _depth_arrays(dm: DepthMap) -> dict[str, np.ndarray]:
+    """The per-pixel arrays of a depth map as saved in its ``.npz``."""
+    arrays = {"depth": dm.depth, "height": dm.height, "confidence": dm.confidence,
+              "views": dm.views}
     if dm.planar is not None:
         arrays["planar"] = dm.planar
-    save_npz(folder / f"{Path(dm.name).stem}.npz", **arrays)
+    return arrays
+
+
+def _save_partial(folder: Path, dm: DepthMap, key: str, info: dict[str, Any]) -> None:
+    save_npz(folder / f"{Path(dm.name).stem}.npz", key=np.array(key),
+             info=np.array(json.dumps(info, default=float)),
+             camera=np.array(json.dumps(dm.camera.to_dict())), **_depth_arrays(dm))
 
 
 def _load_partial(folder: Path, name: str, key: str) -> tuple[DepthMap, dict[str, Any]] | None:
@@ -229,13 +234,9 @@ def write_outputs(ws: Workspace, result: MVSResult, scene: MVSScene, cfg: MVSCon
         with atomic_dir(ws.mvs_depth_dir) as tmp:
             for dm in result.depth_maps:
                 c = dm.camera
-                arrays: dict[str, np.ndarray] = {
-                    "depth": dm.depth, "height": dm.height, "confidence": dm.confidence,
-                    "views": dm.views, "K": c.K, "R": c.R, "t": c.t,
-                    "size": np.array([c.width, c.height])}
-                if dm.planar is not None:
-                    arrays["planar"] = dm.planar
-                np.savez_compressed(tmp / f"{Path(dm.name).stem}.npz", **arrays)  # type: ignore[arg-type]
+                np.savez_compressed(tmp / f"{Path(dm.name).stem}.npz",
+                                    K=c.K, R=c.R, t=c.t, size=np.array([c.width, c.height]),
+                                    **_depth_arrays(dm))  # type: ignore[arg-type]
     write_ply(ws.mvs_points, result.cloud)
     cell = cfg.dsm_cell_m if cfg.dsm_cell_m > 0 else scene.gsd_m()
     dsm, ortho = rasterize_dsm(result.cloud.xyz, scene.geo.aoi, cell, result.cloud.rgb)

@@ -115,10 +115,16 @@ def save_npy(path: str | os.PathLike[str], array: np.ndarray) -> None:
         np.save(f, np.asarray(array))
 
 
-def save_npz(path: str | os.PathLike[str], **arrays: np.ndarray) -> None:
-    """Save arrays as a compressed ``.npz`` atomically."""
+def save_npz(path: str | os.PathLike[str], *, compressed: bool = True,
+             **arrays: np.ndarray) -> None:
+    """Save arrays as an ``.npz`` atomically (zlib-compressed unless ``compressed=False``,
+    which suits gigabytes of float state that compress poorly).
+    """
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        np.savez_compressed(f, **arrays)  # type: ignore[arg-type]
+        if compressed:
+            np.savez_compressed(f, **arrays)  # type: ignore[arg-type]
+        else:
+            np.savez(f, **arrays)  # type: ignore[arg-type]
 
 
 def save_image(path: str | os.PathLike[str], image: np.ndarray) -> None:

@@ -263,6 +263,13 @@ class Workspace:
         return self.root / "texture" / "test_views"
 
     @property
+    def texture_partial_dir(self) -> Path:
+        """Resume points of an unfinished texture run (finished phases and optimiser
+        checkpoints, keyed by config and inputs); removed when the stage completes.
+        """
+        return self.root / "texture" / "partial"
+
+    @property
     def texture_mtl(self) -> Path:
         """Material file of the textured OBJ (refers to ``texture.png``)."""
         return self.root / "texture" / "mesh.mtl"

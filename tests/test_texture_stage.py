@@ -75,6 +75,7 @@ def test_stage_runs_and_skips(city_ws, capsys: pytest.CaptureFixture[str]) -> No
               ws.texture_pictures_dir / "loss.png", ws.texture_pictures_dir / "test_views.png",
               ws.manifest("texture")):
         assert p.is_file(), p
+    assert not ws.texture_partial_dir.exists()  # resume points go once the stage is done
     tex = read_image(ws.texture_image)
     assert tex.shape == (128, 128, 3)
     for kind in ("base", "refined"):
@@ -102,3 +103,52 @@ def test_stage_without_atlas(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert cli.main(["texture", "-w", str(tmp_path), "--preset", "test", "-q"]) == 2
     err = capsys.readouterr().err
     assert "atlas.npz" in err and "o2g geometry" in err
+
+
+def test_interrupted_stage_resumes(city_ws, tmp_path: Path,
+                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    import shutil
+
+    from o2g_warp.texture import paint
+
+    ws0, model = city_ws
+    copies = []
+    for name in ("whole", "resumed"):
+        root = tmp_path / name
+        shutil.copytree(ws0.root, root, ignore=shutil.ignore_patterns("texture"))
+        copies.append(Workspace(root))
+    argv = ["texture", "--preset", "test", "-q", "--set", f'restorer_model="{model}"',
+            "--set", "checkpoint_s=0"]
+    assert cli.main([*argv, "-w", str(copies[0].root)]) == 0
+
+    real = paint.optimise
+    calls = {"n": 0}
+
+    class Stop(Exception):
+        pass
+
+    def stop_in_round1(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 2:  # base, then the first refinement round: stop at its step 3
+            def cb(step: int, _loss: float) -> None:
+                if step == 2:
+                    raise Stop
+            k["callback"] = cb
+        return real(*a, **k)
+
+    monkeypatch.setattr(paint, "optimise", stop_in_round1)
+    with pytest.raises(Stop):
+        cli.main([*argv, "-w", str(copies[1].root)])
+    partial = copies[1].texture_partial_dir
+    assert sorted(p.name for p in partial.iterdir()) == ["base.npz", "round0_ckpt.npz"]
+    assert not copies[1].texture_image.exists()
+    monkeypatch.setattr(paint, "optimise", real)
+    assert cli.main([*argv, "-w", str(copies[1].root)]) == 0
+    assert not partial.exists()
+    for p in ("texture.png", "texture_base.png"):
+        a, b = (read_image(c.root / "texture" / p) for c in copies)
+        assert np.array_equal(a, b), p
+    m = [json.loads(c.texture_metrics.read_text()) for c in copies]
+    for mm in m:
+        mm["test_views"].pop("render_s_per_mpix")
+    assert m[0]["test_views"] == m[1]["test_views"]  # the scores, not the timing

@@ -62,6 +62,9 @@ class TextureConfig:
         test_view_scale: Scale of the held-out test-view renders relative to their cameras.
         threads: Worker threads (Warp launches use one core each).
         seed: Seed of the view shuffling.
+        checkpoint_s: Wall seconds between saves of the optimiser state inside a phase
+            (``texture/partial/``, see :mod:`o2g_warp.texture.checkpoint`); 0 = after
+            every step. Finished phases are always kept until the stage completes.
     """
 
     texture_size: int = 2048
@@ -102,6 +105,7 @@ class TextureConfig:
     test_view_scale: float = 1.0
     threads: int = 2
     seed: int = 0
+    checkpoint_s: float = 600.0
 
     def __post_init__(self) -> None:
         if self.texture_size < 8:
@@ -119,5 +123,7 @@ class TextureConfig:
         if self.refine_lowfreq_sigma_px < 0:
             raise ValueError("refine_lowfreq_sigma_px must be >= 0, got "
                              f"{self.refine_lowfreq_sigma_px}")
+        if self.checkpoint_s < 0:
+            raise ValueError(f"checkpoint_s must be >= 0, got {self.checkpoint_s}")
         if self.test_view_scale <= 0:
             raise ValueError(f"test_view_scale must be > 0, got {self.test_view_scale}")

@@ -29,6 +29,7 @@ from o2g_warp.cameras import PinholeCamera
 from o2g_warp.errors import InputError
 from o2g_warp.kernels import raster as rk
 from o2g_warp.texture import raster
+from o2g_warp.texture.checkpoint import Checkpoint
 from o2g_warp.texture.losses import view_loss
 
 __all__ = ["Atlas", "PaintView", "backproject", "fill_holes", "load_atlas", "optimise",
@@ -331,7 +332,8 @@ def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: fl
              ssim_window: int = 11, ssim_crop: int = 256, threads: int = 2, seed: int = 0,
              desc: str = "texture",
              progress: bool = True,
-             callback: Callable[[int, float], None] | None = None) -> OptimiseResult:
+             callback: Callable[[int, float], None] | None = None,
+             checkpoint: Checkpoint | None = None) -> OptimiseResult:
     """Optimise the texture (and per-image gain/bias) against the views with Adam.
 
     Each step draws ``views_per_step`` views (a fresh shuffle per epoch), computes each
@@ -360,6 +362,9 @@ def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: fl
         desc: Progress-bar label.
         progress: Show a progress bar (stderr).
         callback: Called as ``callback(step, loss)`` after each step.
+        checkpoint: Save the whole state there every ``checkpoint.every_s`` seconds, and
+            start from it when it exists with the same key (the result is then the same
+            as an uninterrupted run's).
 
     Returns:
         The :class:`OptimiseResult`.
@@ -385,6 +390,11 @@ def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: fl
     hit_pixels = [(ys * 8, xs * 8) for ys, xs in hit_pixels]
     order: list[int] = []
     losses: list[float] = []
+    start = 0
+    if checkpoint is not None:
+        resumed = checkpoint.load([tex, gain, bias], opt, rng)
+        if resumed is not None:
+            start, order, losses = resumed
 
     def pick_crop(i: int) -> tuple[int, int, int, int] | None:
         v = views[i]
@@ -419,10 +429,11 @@ def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: fl
     # number of cores the step uses.
     old_threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    t0 = time.perf_counter()
+    t0 = t_saved = time.perf_counter()
     try:
         with ThreadPoolExecutor(max(1, threads)) as ex:
-            bar = tqdm(range(steps), desc=desc, disable=not progress, leave=False)
+            bar = tqdm(range(start, steps), desc=desc, disable=not progress, leave=False,
+                       initial=start, total=steps)
             for step in bar:
                 batch = []
                 for _ in range(min(views_per_step, len(views))):
@@ -452,11 +463,15 @@ def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: fl
                 losses.append(total / max(len(batch), 1))
                 if progress and step % 10 == 0:
                     bar.set_postfix(loss=f"{losses[-1]:.4f}")
+                if (checkpoint is not None and step + 1 < steps
+                        and time.perf_counter() - t_saved >= checkpoint.every_s):
+                    checkpoint.save(step + 1, [tex, gain, bias], opt, rng, order, losses)
+                    t_saved = time.perf_counter()
                 if callback is not None:
                     callback(step, losses[-1])
     finally:
         torch.set_num_threads(old_threads)
-    dt = (time.perf_counter() - t0) / max(steps, 1)
+    dt = (time.perf_counter() - t0) / max(steps - start, 1)
     return OptimiseResult(tex.detach().numpy().copy(), gain.detach().numpy().copy(),
                           bias.detach().numpy().copy(), losses, dt)
 

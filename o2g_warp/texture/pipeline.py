@@ -10,6 +10,7 @@ restored targets (``texture/views/``), the held-out test-view renders
 from __future__ import annotations
 
 import contextlib
+import shutil
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -19,10 +20,12 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from o2g_warp import config as cfgmod
 from o2g_warp.atomic import save_image, write_json
 from o2g_warp.cameras import PinholeCamera, load_cameras
 from o2g_warp.errors import InputError
 from o2g_warp.texture import paint, pictures, raster
+from o2g_warp.texture.checkpoint import Checkpoint, load_phase, save_phase, stage_key
 from o2g_warp.texture.config import TextureConfig
 from o2g_warp.texture.pseudo_views import drone_grid, scene_scaled
 from o2g_warp.texture.refine import refine
@@ -235,13 +238,27 @@ def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
     with timer("backproject"):
         tex0, weight = paint.backproject(atlas, sat, cfg.texture_size, cfg.backproject_power,
                                          cfg.backproject_min_cos, cfg.visibility_tol_px)
+    partial = ws.texture_partial_dir
+    key = stage_key(cfgmod.to_dict(cfg),
+                    [ws.geometry_atlas, restorer.model_path,
+                     *[ws.images_dir / c.name for c in cams],
+                     *sorted(p for p in ws.sparse_dir.iterdir() if p.is_file())])
     with timer("optimise_base"):
-        base = paint.optimise(
-            tex0, sat, cfg.sat_steps, lr=cfg.lr, learn_gain=cfg.gain_bias, gain_lr=cfg.gain_lr,
-            gain_reg=cfg.gain_reg, views_per_step=cfg.views_per_step, mse_weight=cfg.mse_weight,
-            ssim_weight=cfg.ssim_weight, ssim_window=cfg.ssim_window, ssim_crop=cfg.ssim_crop,
-            threads=cfg.threads,
-            seed=cfg.seed, desc="texture: base", progress=progress)
+        done = load_phase(partial / "base.npz", key)
+        if done is None:
+            base = paint.optimise(
+                tex0, sat, cfg.sat_steps, lr=cfg.lr, learn_gain=cfg.gain_bias,
+                gain_lr=cfg.gain_lr, gain_reg=cfg.gain_reg, views_per_step=cfg.views_per_step,
+                mse_weight=cfg.mse_weight, ssim_weight=cfg.ssim_weight,
+                ssim_window=cfg.ssim_window, ssim_crop=cfg.ssim_crop, threads=cfg.threads,
+                seed=cfg.seed, desc="texture: base", progress=progress,
+                checkpoint=Checkpoint(partial / "base_ckpt.npz", key, cfg.checkpoint_s))
+            save_phase(partial / "base.npz", key, base.texture, base.gains, base.biases,
+                       base.losses, {"step_s": base.step_s})
+            (partial / "base_ckpt.npz").unlink(missing_ok=True)
+        else:
+            base = paint.OptimiseResult(done["texture"], done["gains"], done["biases"],
+                                        done["losses"], float(done["info"]["step_s"]))
         save_image(ws.texture_base_image, base.texture)
     with timer("rasterize_pseudo"):
         aoi = None
@@ -254,7 +271,7 @@ def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
                                      gain_indices=[-1] * len(pcams), source=ws.geometry_atlas)
     with timer("refine"):
         ref = refine(base.texture, sat, pseudo, restorer, cfg, base.gains, base.biases,
-                     out_dir=ws.texture_views_dir, progress=progress)
+                     out_dir=ws.texture_views_dir, progress=progress, resume=(partial, key))
         save_image(ws.texture_image, ref.texture)
     with timer("write_mesh"):
         write_obj(ws.texture_mesh, ws.texture_mtl, atlas.vertices, atlas.faces, atlas.uvs,
@@ -283,4 +300,5 @@ def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
     summary = _json_safe(summary)
     write_json(ws.texture_metrics, {**summary,
                                     "per_view": _json_safe(tests.get("per_view", []))})
+    shutil.rmtree(partial, ignore_errors=True)
     return summary

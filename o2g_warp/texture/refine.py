@@ -20,6 +20,7 @@ import numpy as np
 
 from o2g_warp.atomic import save_image
 from o2g_warp.texture import paint
+from o2g_warp.texture.checkpoint import Checkpoint, load_phase, save_phase
 from o2g_warp.texture.config import TextureConfig
 
 __all__ = ["RefineResult", "RestorerLike", "make_target", "masked_lowpass", "refine"]
@@ -137,7 +138,7 @@ def _contact_sheet(path: Path, rows: Sequence[tuple[np.ndarray, ...]],
 def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
            pseudo_views: Sequence[paint.PaintView], restorer: RestorerLike, cfg: TextureConfig,
            gains: np.ndarray, biases: np.ndarray, out_dir: Path | None = None,
-           progress: bool = True) -> RefineResult:
+           progress: bool = True, resume: tuple[Path, str] | None = None) -> RefineResult:
     """Render -> restore -> optimise, ``cfg.refine_iterations`` times.
 
     Args:
@@ -151,6 +152,10 @@ def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
         out_dir: Where ``round<k>/<name>_render.png``, ``_restored.png`` (restorer output)
             and ``_target.png`` (what the loss uses) go (None: nowhere).
         progress: Progress bars on stderr.
+        resume: ``(folder, key)``: each finished round is saved as ``round<k>.npz`` and
+            the optimiser state inside a round as ``round<k>_ckpt.npz`` (every
+            ``cfg.checkpoint_s`` seconds); rounds found there with this key are not run
+            again (see :mod:`o2g_warp.texture.checkpoint`).
 
     Returns:
         The :class:`RefineResult`.
@@ -164,6 +169,13 @@ def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
     for v in sviews:
         v.weight = cfg.refine_sat_weight
     for k in range(cfg.refine_iterations):
+        if resume is not None:
+            done = load_phase(resume[0] / f"round{k}.npz", resume[1])
+            if done is not None:
+                res.texture, res.gains, res.biases = done["texture"], done["gains"], done["biases"]
+                res.losses.extend(done["losses"])
+                res.rounds.append(done["info"])
+                continue
         renders = render_views(res.texture, pviews, cfg.threads)
         restored = restorer.restore(np.stack(renders).astype(np.float32))
         diffs, tdiffs = [], []
@@ -191,11 +203,17 @@ def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
             mse_weight=cfg.mse_weight, ssim_weight=cfg.ssim_weight, ssim_window=cfg.ssim_window,
             ssim_crop=cfg.ssim_crop, threads=cfg.threads, seed=cfg.seed + 1000 * (k + 1),
             desc=f"refine {k + 1}",
-            progress=progress)
+            progress=progress,
+            checkpoint=None if resume is None else Checkpoint(
+                resume[0] / f"round{k}_ckpt.npz", resume[1], cfg.checkpoint_s))
         res.texture, res.gains, res.biases = opt.texture, opt.gains, opt.biases
         res.losses.extend(opt.losses)
         res.rounds.append({"restore_change": float(np.mean(diffs)) if diffs else 0.0,
                            "target_change": float(np.mean(tdiffs)) if tdiffs else 0.0,
                            "step_s": opt.step_s,
                            "final_loss": opt.losses[-1] if opt.losses else float("nan")})
+        if resume is not None:
+            save_phase(resume[0] / f"round{k}.npz", resume[1], res.texture, res.gains,
+                       res.biases, opt.losses, res.rounds[-1])
+            (resume[0] / f"round{k}_ckpt.npz").unlink(missing_ok=True)
     return res

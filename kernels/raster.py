@@ -9,8 +9,11 @@ barycentrics in a per-pixel pass (``raster_bary``). Texture coordinates follow O
 convention: ``uv = (0, 0)`` is the bottom-left corner of the texture image, so texel row ``r``
 covers ``v`` in ``[1 - (r + 1) / H, 1 - r / H]``.
 
-Only ``sample_texture`` is differentiated (w.r.t. the texture and the per-view gain and bias);
-the rasterization is fixed for a fixed mesh and camera and is not differentiated.
+Only ``sample_texture`` is differentiated (w.r.t. the texture and the per-view gain and bias),
+by the hand-written adjoint ``sample_texture_backward``, recorded on the tape with
+``Tape.record_func``; the rasterization is fixed for a fixed mesh and camera and is not
+differentiated. Both texture kernels run over a list of pixels, which the optimiser sorts by
+texel so that the reads and the gradient scatter of a 8192^2 texture run along memory.
 """
 
 from __future__ import annotations
@@ -172,18 +175,53 @@ def interpolate_attr(attr: wp.array2d(dtype=float), faces: wp.array(dtype=wp.vec
 
 @wp.kernel
 def sample_texture(tex: wp.array2d(dtype=wp.vec3), uv: wp.array2d(dtype=wp.vec2),
-                   face_id: wp.array2d(dtype=wp.int32), gain: wp.array(dtype=wp.vec3),
+                   pixels: wp.array(dtype=wp.int32), gain: wp.array(dtype=wp.vec3),
                    bias: wp.array(dtype=wp.vec3), view: int, out: wp.array2d(dtype=wp.vec3)):
-    """Per pixel: ``gain[view] * bilinear(tex, uv) + bias[view]`` where a face is visible,
-    0 elsewhere. Differentiable w.r.t. ``tex``, ``gain`` and ``bias``.
+    """``out = gain[view] * bilinear(tex, uv) + bias[view]`` at the listed pixels.
+
+    Launch dim (P,). ``pixels`` holds flat indices ``y * W + x`` of the pixels that see a
+    face, in any order; listed in texel order, the texture reads run along memory. Pixels
+    not listed are left as they are (the caller zeroes ``out``).
     """
-    y, x = wp.tid()
-    if face_id[y, x] < 0:
-        out[y, x] = wp.vec3(0.0)
-        return
+    k = wp.tid()
+    q = pixels[k]
+    y = q // uv.shape[1]
+    x = q - y * uv.shape[1]
     p = uv[y, x]
-    c = bilinear(tex, p[0], p[1])
-    out[y, x] = wp.cw_mul(gain[view], c) + bias[view]
+    out[y, x] = wp.cw_mul(gain[view], bilinear(tex, p[0], p[1])) + bias[view]
+
+
+@wp.kernel
+def sample_texture_backward(tex: wp.array2d(dtype=wp.vec3), uv: wp.array2d(dtype=wp.vec2),
+                            pixels: wp.array(dtype=wp.int32), gain: wp.array(dtype=wp.vec3),
+                            view: int, grad_out: wp.array2d(dtype=wp.vec3),
+                            tex_grad: wp.array2d(dtype=wp.vec3),
+                            gain_grad: wp.array(dtype=wp.vec3),
+                            bias_grad: wp.array(dtype=wp.vec3)):
+    """Adjoint of :func:`sample_texture`: per listed pixel, ``gain * grad_out`` is added to
+    the four bilinear taps of ``tex_grad``, ``grad_out * bilinear(tex)`` to
+    ``gain_grad[view]`` and ``grad_out`` to ``bias_grad[view]``. Launch dim (P,).
+    """
+    k = wp.tid()
+    q = pixels[k]
+    y = q // uv.shape[1]
+    x = q - y * uv.shape[1]
+    g = grad_out[y, x]
+    p = uv[y, x]
+    x0, x1, y0, y1, ax, ay = bilinear_taps(tex.shape[0], tex.shape[1], p[0] * float(tex.shape[1]),
+                                           (1.0 - p[1]) * float(tex.shape[0]))
+    t00 = tex[y0, x0]
+    t01 = tex[y0, x1]
+    t10 = tex[y1, x0]
+    t11 = tex[y1, x1]
+    c = (1.0 - ay) * ((1.0 - ax) * t00 + ax * t01) + ay * ((1.0 - ax) * t10 + ax * t11)
+    wp.atomic_add(gain_grad, view, wp.cw_mul(g, c))
+    wp.atomic_add(bias_grad, view, g)
+    gt = wp.cw_mul(gain[view], g)
+    wp.atomic_add(tex_grad, y0, x0, ((1.0 - ax) * (1.0 - ay)) * gt)
+    wp.atomic_add(tex_grad, y0, x1, (ax * (1.0 - ay)) * gt)
+    wp.atomic_add(tex_grad, y1, x0, ((1.0 - ax) * ay) * gt)
+    wp.atomic_add(tex_grad, y1, x1, (ax * ay) * gt)
 
 
 @wp.func
@@ -208,10 +246,11 @@ def project_vertices(cam: Camera, verts: wp.array(dtype=wp.vec3), out: wp.array(
 
 
 @wp.func
-def bilinear_img(img: wp.array2d(dtype=wp.vec3), px: float, py: float) -> wp.vec3:
-    """Bilinear image lookup at continuous pixel coordinates (centres at +0.5)."""
-    h = img.shape[0]
-    w = img.shape[1]
+def bilinear_taps(h: int, w: int, px: float, py: float):
+    """The four taps of a bilinear lookup at continuous pixel coordinates (centres at
+    +0.5) in an ``h`` x ``w`` image, clamped to the edge: ``x0, x1, y0, y1`` and the
+    weights ``ax, ay`` of ``x1`` and ``y1``.
+    """
     fx = px - 0.5
     fy = py - 0.5
     x0f = wp.floor(fx)
@@ -222,6 +261,13 @@ def bilinear_img(img: wp.array2d(dtype=wp.vec3), px: float, py: float) -> wp.vec
     x1 = wp.clamp(int(x0f) + 1, 0, w - 1)
     y0 = wp.clamp(int(y0f), 0, h - 1)
     y1 = wp.clamp(int(y0f) + 1, 0, h - 1)
+    return x0, x1, y0, y1, ax, ay
+
+
+@wp.func
+def bilinear_img(img: wp.array2d(dtype=wp.vec3), px: float, py: float) -> wp.vec3:
+    """Bilinear image lookup at continuous pixel coordinates (centres at +0.5)."""
+    x0, x1, y0, y1, ax, ay = bilinear_taps(img.shape[0], img.shape[1], px, py)
     top = (1.0 - ax) * img[y0, x0] + ax * img[y0, x1]
     bot = (1.0 - ax) * img[y1, x0] + ax * img[y1, x1]
     return (1.0 - ay) * top + ay * bot

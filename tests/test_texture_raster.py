@@ -196,3 +196,46 @@ def test_gradients_match_finite_differences() -> None:
         an = float(param.grad[idx])
         num = fd(param, idx)
         assert abs(an - num) <= 2e-3 * max(1.0, abs(num)), (idx, an, num)
+
+
+def test_texel_sorted_pixels_and_gradient_buffer() -> None:
+    """The texel-sorted pixel list gives the image-order result (the gradient up to the
+    order of float additions), and a caller's gradient buffer is added into and handed back.
+    """
+    rng = np.random.default_rng(2)
+    th, tw, h, w = 16, 20, 24, 30
+    tex0 = torch.tensor(rng.random((th, tw, 3)), dtype=torch.float32)
+    uv = rng.uniform(0.0, 1.0, (h, w, 2)).astype(np.float32)
+    fid = np.where(rng.random((h, w)) < 0.8, 3, -1).astype(np.int32)
+    wts = torch.tensor(rng.random((h, w, 3)), dtype=torch.float32)
+    gain = torch.tensor([[1.1, 0.9, 1.0]], requires_grad=True)
+    bias = torch.tensor([[0.02, 0.0, -0.03]], requires_grad=True)
+    plain = raster.pixel_list(fid)
+    srt = raster.pixel_list(fid, (th, tw), uv)
+    assert np.array_equal(plain, np.flatnonzero(fid.ravel() >= 0))
+    assert sorted(srt.tolist()) == plain.tolist() and not np.array_equal(srt, plain)
+    # the sort key is the first tap's texel, non-decreasing along the list
+    q = uv.reshape(-1, 2)[srt]
+    key = (np.clip(np.floor((1 - q[:, 1]) * th - 0.5), 0, th - 1) * tw
+           + np.clip(np.floor(q[:, 0] * tw - 0.5), 0, tw - 1))
+    assert np.all(np.diff(key) >= 0)
+
+    grads = []
+    for pix in (None, srt):
+        tex = tex0.clone().requires_grad_(True)
+        img = raster.texture_torch(tex, gain, bias, 0, uv, fid, pixels=pix)
+        (wts * img).sum().backward()
+        grads.append((img.detach(), tex.grad.clone(), gain.grad.clone(), bias.grad.clone()))
+        gain.grad = bias.grad = None
+    assert torch.equal(grads[0][0], grads[1][0])
+    for a, b in zip(grads[0][1:], grads[1][1:], strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+    buf = torch.full((th, tw, 3), 0.5)
+    tex = tex0.clone().requires_grad_(True)
+    img = raster.texture_torch(tex, gain, bias, 0, uv, fid, tex_grad=buf, pixels=srt)
+    (g,) = torch.autograd.grad((wts * img).sum(), [tex])
+    assert g.data_ptr() == buf.data_ptr()
+    torch.testing.assert_close(buf - 0.5, grads[1][1], rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="tex_grad"):
+        raster.texture_torch(tex, gain, bias, 0, uv, fid, tex_grad=torch.zeros(3, 3, 3))

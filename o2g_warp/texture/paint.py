@@ -6,8 +6,9 @@
    push-pull so that bilinear lookups at chart borders stay sensible.
 2. :func:`optimise`: Adam on the texels (and a per-image colour gain and bias) against the
    views, loss ``a * MSE + b * (1 - SSIM)`` over the pixels that see the mesh. The texture
-   lookup runs in Warp under a tape (:func:`o2g_warp.texture.raster.texture_torch`); the loss
-   and SSIM (kornia) run in PyTorch and hand their image gradient back to the tape.
+   lookup runs in Warp under a tape (:func:`o2g_warp.texture.raster.texture_torch`, over each
+   view's pixels sorted by texel); the loss and SSIM (kornia) run in PyTorch and hand their
+   image gradient back to the tape.
 """
 
 from __future__ import annotations
@@ -155,6 +156,17 @@ class PaintView:
             self._wp["uv"] = wp.array(np.ascontiguousarray(self.uv), dtype=wp.vec2, device=dev)
             self._wp["fid"] = wp.array(self.face_id, dtype=wp.int32, device=dev)
         return self._wp["uv"], self._wp["fid"]
+
+    def texel_pixels(self, tex_shape: tuple[int, ...]) -> wp.array:
+        """(P,) int32 Warp array of the pixels that see the mesh, sorted by texel of an
+        (Ht, Wt, ...) texture (:func:`o2g_warp.texture.raster.pixel_list`; created once per
+        texture size).
+        """
+        key = f"pix{tex_shape[0]}x{tex_shape[1]}"
+        if key not in self._wp:
+            pix = raster.pixel_list(self.face_id, (tex_shape[0], tex_shape[1]), self.uv)
+            self._wp[key] = wp.array(pix, dtype=wp.int32, device=warp_util.device())
+        return self._wp[key]
 
 
 def prepare_views(atlas: Atlas, cameras: Sequence[PinholeCamera],
@@ -410,20 +422,32 @@ def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: fl
         x0 = min(max(cx - cw // 2, 0), w - cw)
         return (y0, x0, ch, cw)
 
-    def grad_of(job: tuple[int, tuple[int, int, int, int] | None]
-                ) -> tuple[float, list[torch.Tensor | None]]:
-        i, crop = job
-        v = views[i]
-        uv_w, fid_w = v.warp_inputs()
-        if v.gain_index >= 0:
-            pred = raster.texture_torch(tex, gain, bias, v.gain_index, uv_w, fid_w)
-        else:
-            pred = raster.texture_torch(tex, ident_g, ident_b, 0, uv_w, fid_w)
-        tgt, m = cached[i]
-        loss = v.weight * view_loss(pred, tgt, m, mse_weight, ssim_weight, ssim_window, crop)
-        wrt = [tex] + ([gain, bias] if gain.requires_grad else [])
-        gr = torch.autograd.grad(loss, wrt, allow_unused=True)
-        return float(loss.detach()), list(gr)
+    # The texture gradient of the views of one step lands in ``nbuf`` texture-sized buffers
+    # (the first is ``tex.grad``), one per worker, each filled by its share of the views in
+    # a fixed order: no texture-sized allocation per view, and a deterministic sum.
+    nbuf = max(1, min(threads, views_per_step, len(views)))
+    tex.grad = torch.zeros_like(tex)
+    bufs = [tex.grad] + [torch.zeros_like(tex) for _ in range(nbuf - 1)]
+
+    def grads_of(jobs: list[tuple[int, tuple[int, int, int, int] | None]], buf: torch.Tensor
+                 ) -> list[tuple[float, list[torch.Tensor | None]]]:
+        out = []
+        for i, crop in jobs:
+            v = views[i]
+            uv_w, fid_w = v.warp_inputs()
+            pix = v.texel_pixels(tex.shape)
+            if v.gain_index >= 0:
+                pred = raster.texture_torch(tex, gain, bias, v.gain_index, uv_w, fid_w, buf, pix)
+            else:
+                pred = raster.texture_torch(tex, ident_g, ident_b, 0, uv_w, fid_w, buf, pix)
+            tgt, m = cached[i]
+            loss = v.weight * view_loss(pred, tgt, m, mse_weight, ssim_weight, ssim_window, crop)
+            wrt = [tex] + ([gain, bias] if gain.requires_grad else [])
+            gr = torch.autograd.grad(loss, wrt, allow_unused=True)
+            if gr[0] is not None and gr[0].data_ptr() != buf.data_ptr():
+                buf.add_(gr[0])  # not handed through unchanged (never seen; kept for safety)
+            out.append((float(loss.detach()), list(gr[1:])))
+        return out
 
     # One torch thread per worker while the views' gradients run, so that ``threads`` is the
     # number of cores the step uses.
@@ -440,13 +464,20 @@ def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: fl
                     if not order:
                         order = list(rng.permutation(len(views)))
                     batch.append(order.pop())
-                results = list(ex.map(grad_of, [(i, pick_crop(i)) for i in batch]))
-                opt.zero_grad(set_to_none=False)
+                jobs = [(i, pick_crop(i)) for i in batch]
+                tex.grad.zero_()
+                shares = list(ex.map(grads_of, [jobs[b::nbuf] for b in range(nbuf)], bufs))
+                for b in bufs[1:]:
+                    tex.grad.add_(b)
+                    b.zero_()
+                for p in (gain, bias):
+                    if p.grad is not None:
+                        p.grad.zero_()
                 total = 0.0
-                wrt = [tex] + ([gain, bias] if gain.requires_grad else [])
-                for loss_v, gr in results:
+                small = [gain, bias] if gain.requires_grad else []
+                for loss_v, gr in (shares[j % nbuf][j // nbuf] for j in range(len(jobs))):
                     total += loss_v
-                    for p, g in zip(wrt, gr, strict=True):
+                    for p, g in zip(small, gr, strict=True):
                         if g is not None:
                             if p.grad is None:
                                 p.grad = g.clone()
@@ -488,7 +519,7 @@ def render_view(texture: np.ndarray, view: PaintView, gain: np.ndarray | None = 
     b = torch.zeros(1, 3) if bias is None else torch.as_tensor(bias, dtype=torch.float32).view(1, 3)
     with torch.no_grad():
         out = raster.texture_torch(torch.from_numpy(np.ascontiguousarray(texture, np.float32)),
-                                   g, b, 0, uv_w, fid_w)
+                                   g, b, 0, uv_w, fid_w, pixels=view.texel_pixels(texture.shape))
     return out.numpy()
 
 

@@ -4,8 +4,8 @@ In the spirit of nvdiffrast's three ops. :func:`rasterize` resolves visibility (
 perspective-correct barycentrics, depth) once for a fixed mesh and camera;
 :func:`interpolate` blends per-vertex attributes; :func:`texture` and
 :func:`texture_torch` do the bilinear lookup. Only the texture lookup is differentiable:
-:func:`texture_torch` records the Warp kernel on a ``wp.Tape`` inside a
-``torch.autograd.Function`` so that a loss computed in PyTorch (MSE, SSIM) sends its image
+:func:`texture_torch` records the lookup's hand-written adjoint kernel on a ``wp.Tape`` inside
+a ``torch.autograd.Function`` so that a loss computed in PyTorch (MSE, SSIM) sends its image
 gradient back through the tape to the texels and to the per-view gain and bias.
 
 Conventions: pixel centres at integer + 0.5 (OpenCV/COLMAP), ``uv = (0, 0)`` at the
@@ -26,8 +26,8 @@ from o2g_warp import warp_util
 from o2g_warp.cameras import PinholeCamera
 from o2g_warp.kernels import raster as rk
 
-__all__ = ["Rasterized", "camera_struct", "interpolate", "rasterize", "rasterize_projected",
-           "rasterize_uv", "texture", "texture_torch"]
+__all__ = ["Rasterized", "camera_struct", "interpolate", "pixel_list", "rasterize",
+           "rasterize_projected", "rasterize_uv", "texture", "texture_torch"]
 
 _TIE_REL = 1e-6
 
@@ -225,37 +225,71 @@ def texture(tex: np.ndarray, uv: np.ndarray, face_id: np.ndarray,
     return out.numpy()
 
 
+def pixel_list(face_id: np.ndarray, tex_shape: tuple[int, int] | None = None,
+               uv: np.ndarray | None = None) -> np.ndarray:
+    """Flat indices ``y * W + x`` of the pixels that see a face, for the texture kernels.
+
+    Args:
+        face_id: (H, W) int32 face ids, -1 = empty.
+        tex_shape: With ``uv``: sort the pixels by the texel of their first bilinear tap in
+            an (Ht, Wt) texture, so that the texture reads and the gradient scatter run
+            along memory (about 3x faster at 8192^2 than image order).
+        uv: (H, W, 2) texture coordinates, needed for the sort.
+
+    Returns:
+        (P,) int32.
+    """
+    pix = np.flatnonzero(np.asarray(face_id).ravel() >= 0)
+    if tex_shape is not None and uv is not None and len(pix):
+        ht, wt = tex_shape
+        q = np.asarray(uv, np.float32).reshape(-1, 2)[pix]
+        x0 = np.clip(np.floor(q[:, 0] * np.float32(wt) - np.float32(0.5)), 0, wt - 1)
+        y0 = np.clip(np.floor((np.float32(1) - q[:, 1]) * np.float32(ht) - np.float32(0.5)),
+                     0, ht - 1)
+        pix = pix[np.argsort(y0.astype(np.int64) * wt + x0.astype(np.int64), kind="stable")]
+    return pix.astype(np.int32)
+
+
 class _TextureFn(torch.autograd.Function):
-    """Texture lookup whose backward replays the Warp kernel's adjoint on a tape."""
+    """Texture lookup; its backward runs the hand-written adjoint kernel through a
+    ``wp.Tape`` (recorded with ``Tape.record_func``).
+    """
 
     @staticmethod
     def forward(ctx: Any, tex: torch.Tensor, gain: torch.Tensor, bias: torch.Tensor,
-                view: int, uv_w: wp.array, fid_w: wp.array) -> torch.Tensor:
+                view: int, uv_w: wp.array, pix_w: wp.array,
+                tex_grad: torch.Tensor | None) -> torch.Tensor:
         dev = warp_util.device()
-        h, w = fid_w.shape
+        h, w = uv_w.shape
         need_grad = any(ctx.needs_input_grad[:3])
         tex_d, gain_d, bias_d = tex.detach(), gain.detach(), bias.detach()
         if need_grad:
-            grads = (torch.zeros_like(tex_d), torch.zeros_like(gain_d), torch.zeros_like(bias_d))
+            grads = (torch.zeros_like(tex_d) if tex_grad is None else tex_grad,
+                     torch.zeros_like(gain_d), torch.zeros_like(bias_d))
             tw = wp.from_torch(tex_d, dtype=wp.vec3, requires_grad=True, grad=grads[0])
             gw = wp.from_torch(gain_d, dtype=wp.vec3, requires_grad=True, grad=grads[1])
             bw = wp.from_torch(bias_d, dtype=wp.vec3, requires_grad=True, grad=grads[2])
-            out = wp.zeros((h, w), dtype=wp.vec3, device=dev, requires_grad=True)
-            inputs = [tw, uv_w, fid_w, gw, bw, int(view)]
-            wp.launch(rk.sample_texture, dim=(h, w), inputs=inputs, outputs=[out], device=dev)
-            # Warp allows one active ``with tape`` per process; views run in worker threads,
-            # so each records its launch on its own tape explicitly.
-            tape = wp.Tape()
-            tape.record_launch(rk.sample_texture, (h, w), 0, inputs, [out], dev, 256)
-            ctx.tape, ctx.out, ctx.grads = tape, out, grads
-            ctx.keep = (tw, gw, bw, tex_d, gain_d, bias_d)
         else:
             tw = wp.from_torch(tex_d, dtype=wp.vec3)
             gw = wp.from_torch(gain_d, dtype=wp.vec3)
             bw = wp.from_torch(bias_d, dtype=wp.vec3)
-            out = wp.empty((h, w), dtype=wp.vec3, device=dev)
-            wp.launch(rk.sample_texture, dim=(h, w),
-                      inputs=[tw, uv_w, fid_w, gw, bw, int(view)], outputs=[out], device=dev)
+        out = wp.zeros((h, w), dtype=wp.vec3, device=dev, requires_grad=need_grad)
+        wp.launch(rk.sample_texture, dim=pix_w.shape[0],
+                  inputs=[tw, uv_w, pix_w, gw, bw, int(view)], outputs=[out], device=dev,
+                  record_tape=False)
+        if need_grad:
+            # Warp allows one active ``with tape`` per process; views run in worker threads,
+            # so each records on its own tape explicitly.
+            tape = wp.Tape()
+
+            def adjoint() -> None:
+                wp.launch(rk.sample_texture_backward, dim=pix_w.shape[0],
+                          inputs=[tw, uv_w, pix_w, gw, int(view), out.grad],
+                          outputs=[tw.grad, gw.grad, bw.grad], device=dev, record_tape=False)
+
+            tape.record_func(adjoint, [tw, gw, bw])
+            ctx.tape, ctx.out, ctx.grads = tape, out, grads
+            ctx.keep = (tw, gw, bw, uv_w, pix_w, tex_d, gain_d, bias_d)
         return wp.to_torch(out).clone()
 
     @staticmethod
@@ -265,11 +299,13 @@ class _TextureFn(torch.autograd.Function):
         tex_g, gain_g, bias_g = ctx.grads
         # Drop the tape without Tape.reset(): that would zero the gradients handed back.
         ctx.tape = ctx.out = ctx.keep = None
-        return tex_g, gain_g, bias_g, None, None, None
+        return tex_g, gain_g, bias_g, None, None, None, None
 
 
 def texture_torch(tex: torch.Tensor, gain: torch.Tensor, bias: torch.Tensor, view: int,
-                  uv: np.ndarray | wp.array, face_id: np.ndarray | wp.array) -> torch.Tensor:
+                  uv: np.ndarray | wp.array, face_id: np.ndarray | wp.array,
+                  tex_grad: torch.Tensor | None = None,
+                  pixels: np.ndarray | wp.array | None = None) -> torch.Tensor:
     """Differentiable bilinear lookup with per-view colour: ``gain[view] * tex(uv) + bias[view]``.
 
     Args:
@@ -278,7 +314,14 @@ def texture_torch(tex: torch.Tensor, gain: torch.Tensor, bias: torch.Tensor, vie
         bias: (N, 3) per-view biases.
         view: Row of ``gain``/``bias`` to use.
         uv: (H, W, 2) texture coordinates (NumPy or a Warp ``vec2`` array).
-        face_id: (H, W) int32 face ids, -1 = empty (NumPy or Warp array).
+        face_id: (H, W) int32 face ids, -1 = empty (NumPy or Warp array); not read when
+            ``pixels`` is given.
+        tex_grad: Optional (Ht, Wt, 3) float32 contiguous buffer the texture gradient is
+            added into (and handed back as the gradient) instead of a fresh zeroed tensor:
+            an optimiser that keeps one per worker saves allocating and page-faulting a
+            texture-sized array per view (800 MB at 8192^2). The caller zeroes it.
+        pixels: Optional (P,) int32 :func:`pixel_list` of the pixels that see a face (the
+            texel-sorted list of a prepared view); default: computed from ``face_id``.
 
     Returns:
         (H, W, 3) float32 image; 0 at empty pixels.
@@ -287,9 +330,17 @@ def texture_torch(tex: torch.Tensor, gain: torch.Tensor, bias: torch.Tensor, vie
     dev = warp_util.device()
     if tex.ndim != 3 or tex.shape[2] != 3:
         raise ValueError(f"texture must have shape (Ht, Wt, 3), got {tuple(tex.shape)}")
+    if tex_grad is not None and (tex_grad.shape != tex.shape or tex_grad.dtype != torch.float32
+                                 or not tex_grad.is_contiguous()):
+        raise ValueError(f"tex_grad must be a contiguous float32 {tuple(tex.shape)} tensor")
     uv_w = uv if isinstance(uv, wp.array) else wp.array(
         np.ascontiguousarray(uv, dtype=np.float32), dtype=wp.vec2, device=dev)
-    fid_w = face_id if isinstance(face_id, wp.array) else wp.array(
-        np.ascontiguousarray(face_id, dtype=np.int32), dtype=wp.int32, device=dev)
+    if pixels is None:
+        fid = face_id.numpy() if isinstance(face_id, wp.array) else np.asarray(face_id)
+        if fid.shape != tuple(uv_w.shape):
+            raise ValueError(f"face_id {fid.shape} and uv {tuple(uv_w.shape)} differ in size")
+        pixels = pixel_list(fid)
+    pix_w = pixels if isinstance(pixels, wp.array) else wp.array(
+        np.ascontiguousarray(pixels, dtype=np.int32), dtype=wp.int32, device=dev)
     return _TextureFn.apply(tex.contiguous(), gain.contiguous(), bias.contiguous(), int(view),
-                            uv_w, fid_w)  # type: ignore[no-any-return]
+                            uv_w, pix_w, tex_grad)  # type: ignore[no-any-return]

@@ -119,8 +119,12 @@ def render_views(texture: np.ndarray, views: Sequence[paint.PaintView],
         return list(ex.map(lambda v: paint.render_view(texture, v), views))
 
 
+SHEET_ROWS = 6
+"""Pseudo views shown on a round's contact sheet."""
+
+
 def _contact_sheet(path: Path, rows: Sequence[tuple[np.ndarray, ...]],
-                   max_rows: int = 6) -> None:
+                   max_rows: int = SHEET_ROWS) -> None:
     """Save rows of images side by side (render | restored | target), stacked vertically.
 
     At most ``max_rows`` rows are kept.
@@ -176,23 +180,30 @@ def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
                 res.losses.extend(done["losses"])
                 res.rounds.append(done["info"])
                 continue
-        renders = render_views(res.texture, pviews, cfg.threads)
-        restored = restorer.restore(np.stack(renders).astype(np.float32))
         diffs, tdiffs = [], []
-        rows = []
-        for v, r, t in zip(pviews, renders, restored, strict=True):
-            m = v.mask
-            v.loss_mask = _erode(m, cfg.refine_mask_erode_px)
-            t = np.where(m[..., None], t, 0.0).astype(np.float32)
-            v.target = make_target(r, t, m, cfg.refine_strength, cfg.refine_lowfreq_sigma_px)
-            diffs.append(float(np.abs(t - r)[m].mean()) if m.any() else 0.0)
-            tdiffs.append(float(np.abs(v.target - r)[m].mean()) if m.any() else 0.0)
-            rows.append((r, t, v.target))
-            if out_dir is not None:
-                stem = Path(v.name).stem
-                save_image(out_dir / f"round{k}" / f"{stem}_render.png", r)
-                save_image(out_dir / f"round{k}" / f"{stem}_restored.png", t)
-                save_image(out_dir / f"round{k}" / f"{stem}_target.png", v.target)
+        rows: list[tuple[np.ndarray, ...]] = []
+        # A few views at a time: at paper size (196 views of 1024^2) the renders and
+        # restored images of a whole round would hold several GB at once.
+        chunk = 4 * max(1, cfg.threads)
+        for c0 in range(0, len(pviews), chunk):
+            part = pviews[c0:c0 + chunk]
+            renders = render_views(res.texture, part, cfg.threads)
+            restored = restorer.restore(np.stack(renders).astype(np.float32))
+            for v, r, t in zip(part, renders, restored, strict=True):
+                m = v.mask
+                v.loss_mask = _erode(m, cfg.refine_mask_erode_px)
+                t = np.where(m[..., None], t, 0.0).astype(np.float32)
+                v.target = make_target(r, t, m, cfg.refine_strength,
+                                       cfg.refine_lowfreq_sigma_px)
+                diffs.append(float(np.abs(t - r)[m].mean()) if m.any() else 0.0)
+                tdiffs.append(float(np.abs(v.target - r)[m].mean()) if m.any() else 0.0)
+                if len(rows) < SHEET_ROWS:
+                    rows.append((r, t, v.target))
+                if out_dir is not None:
+                    stem = Path(v.name).stem
+                    save_image(out_dir / f"round{k}" / f"{stem}_render.png", r)
+                    save_image(out_dir / f"round{k}" / f"{stem}_restored.png", t)
+                    save_image(out_dir / f"round{k}" / f"{stem}_target.png", v.target)
         if out_dir is not None:
             _contact_sheet(out_dir / f"round{k}_sheet.png", rows)
         views = pviews + (sviews if cfg.refine_sat_weight > 0 else [])

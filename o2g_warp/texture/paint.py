@@ -153,8 +153,12 @@ class PaintView:
         """The uv and face-id maps as Warp arrays (created once)."""
         if not self._wp:
             dev = warp_util.device()
-            self._wp["uv"] = wp.array(np.ascontiguousarray(self.uv), dtype=wp.vec2, device=dev)
-            self._wp["fid"] = wp.array(self.face_id, dtype=wp.int32, device=dev)
+            # On the CPU device the Warp arrays share the NumPy memory (no copy).
+            share = str(dev).startswith("cpu")
+            self.uv = np.ascontiguousarray(self.uv, dtype=np.float32)
+            self.face_id = np.ascontiguousarray(self.face_id, dtype=np.int32)
+            self._wp["uv"] = wp.array(self.uv, dtype=wp.vec2, device=dev, copy=not share)
+            self._wp["fid"] = wp.array(self.face_id, dtype=wp.int32, device=dev, copy=not share)
         return self._wp["uv"], self._wp["fid"]
 
     def texel_pixels(self, tex_shape: tuple[int, ...]) -> wp.array:
@@ -396,8 +400,11 @@ def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: fl
     opt = _adam(groups)
     rng = np.random.default_rng(seed)
     masks = [v.mask if v.loss_mask is None else v.loss_mask & v.mask for v in views]
+    # Masks stay bool (1 byte per pixel) and become float per use: at paper size the
+    # float copies of all views' masks would hold about 1 GB.
     cached = [(torch.from_numpy(np.ascontiguousarray(v.target, np.float32)),
-               torch.from_numpy(m.astype(np.float32))) for v, m in zip(views, masks, strict=True)]
+               torch.from_numpy(np.ascontiguousarray(m)))
+              for v, m in zip(views, masks, strict=True)]
     hit_pixels = [np.nonzero(m[::8, ::8]) for m in masks]
     hit_pixels = [(ys * 8, xs * 8) for ys, xs in hit_pixels]
     order: list[int] = []
@@ -440,7 +447,8 @@ def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: fl
                 pred = raster.texture_torch(tex, gain, bias, v.gain_index, uv_w, fid_w, buf, pix)
             else:
                 pred = raster.texture_torch(tex, ident_g, ident_b, 0, uv_w, fid_w, buf, pix)
-            tgt, m = cached[i]
+            tgt, mb = cached[i]
+            m = mb.to(torch.float32)
             loss = v.weight * view_loss(pred, tgt, m, mse_weight, ssim_weight, ssim_window, crop)
             wrt = [tex] + ([gain, bias] if gain.requires_grad else [])
             gr = torch.autograd.grad(loss, wrt, allow_unused=True)

@@ -283,15 +283,17 @@ def bilinear(tex: wp.array2d(dtype=wp.vec3), u: float, v: float) -> wp.vec3:
 def backproject(cam: Camera, pos: wp.array2d(dtype=wp.vec3), nrm: wp.array2d(dtype=wp.vec3),
                 texel_face: wp.array2d(dtype=wp.int32), image: wp.array2d(dtype=wp.vec3),
                 view_face: wp.array2d(dtype=wp.int32), view_depth: wp.array2d(dtype=float),
-                min_cos: float, power: float, tol_px: float,
+                min_cos: float, power: float, tol_px: float, row0: int,
                 acc: wp.array2d(dtype=wp.vec3), wsum: wp.array2d(dtype=float)):
     """Per texel: add the image colour seen at the texel's surface point, weighted by
     ``cos(view angle) ** power``, when the point is in view and not occluded.
 
     The point is visible when its depth is within ``tol_px`` pixel footprints (divided by
-    the cosine, for grazing views) of the view's depth buffer at its pixel.
+    the cosine, for grazing views) of the view's depth buffer at its pixel. Launch dim
+    (rows, W) over texel rows ``row0 ..`` (bands of rows can run in separate threads).
     """
-    r, s = wp.tid()
+    rr, s = wp.tid()
+    r = rr + row0
     if texel_face[r, s] < 0:
         return
     X = pos[r, s]

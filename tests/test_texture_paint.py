@@ -126,3 +126,12 @@ def test_image_camera_size_mismatch(cube_scene) -> None:
     atlas, _, cams, imgs, _ = cube_scene
     with pytest.raises(InputError, match="camera is 128x128"):
         paint.prepare_views(atlas, cams[:1], [imgs[0][:100]])
+
+
+def test_backproject_row_bands_equal_one_launch(cube_scene) -> None:
+    atlas, gt, cams, imgs, _valid = cube_scene
+    views = paint.prepare_views(atlas, cams, imgs)
+    one = paint.backproject(atlas, views, gt.shape[0], threads=1)
+    for th in (2, 3):
+        banded = paint.backproject(atlas, views, gt.shape[0], threads=th)
+        assert np.array_equal(one[0], banded[0]) and np.array_equal(one[1], banded[1])

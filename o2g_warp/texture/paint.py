@@ -265,9 +265,12 @@ def fill_holes(texture: np.ndarray, valid: np.ndarray) -> np.ndarray:
 
 def backproject(atlas: Atlas, views: Sequence[PaintView], size: int, power: float = 2.0,
                 min_cos: float = 0.05, tol_px: float = 2.0,
-                gains: np.ndarray | None = None, biases: np.ndarray | None = None
-                ) -> tuple[np.ndarray, np.ndarray]:
+                gains: np.ndarray | None = None, biases: np.ndarray | None = None,
+                threads: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Visibility-aware, view-angle-weighted back-projection of the views onto the atlas.
+
+    Each view is painted by ``threads`` launches over bands of texel rows at once (each
+    texel belongs to one band, so the sums are those of one launch).
 
     Args:
         atlas: Mesh with UVs.
@@ -278,6 +281,7 @@ def backproject(atlas: Atlas, views: Sequence[PaintView], size: int, power: floa
         tol_px: Depth-test tolerance in pixel footprints.
         gains: Optional (N, 3) per gain index; colours are divided by it before painting.
         biases: Optional (N, 3) subtracted before the division.
+        threads: Row bands painted at once (one core each).
 
     Returns:
         texture: (size, size, 3) float32 in [0, 1], holes filled.
@@ -295,17 +299,24 @@ def backproject(atlas: Atlas, views: Sequence[PaintView], size: int, power: floa
     tf_w = wp.array(ur.face_id, dtype=wp.int32, device=dev)
     acc = wp.zeros((size, size), dtype=wp.vec3, device=dev)
     wsum = wp.zeros((size, size), dtype=float, device=dev)
-    for v in views:
-        img = v.target
-        if v.gain_index >= 0 and gains is not None and biases is not None:
-            img = (img - biases[v.gain_index]) / np.maximum(gains[v.gain_index], 1e-3)
-        wp.launch(rk.backproject, dim=(size, size),
-                  inputs=[raster.camera_struct(v.camera), pos_w, nrm_w, tf_w,
-                          wp.array(np.ascontiguousarray(img, np.float32), dtype=wp.vec3,
-                                   device=dev),
-                          wp.array(v.face_id, dtype=wp.int32, device=dev),
-                          wp.array(v.depth, dtype=float, device=dev),
-                          float(min_cos), float(power), float(tol_px), acc, wsum], device=dev)
+    bands = np.linspace(0, size, max(1, min(threads, size)) + 1).round().astype(int)
+    with ThreadPoolExecutor(len(bands) - 1) as ex:
+        for v in views:
+            img = v.target
+            if v.gain_index >= 0 and gains is not None and biases is not None:
+                img = (img - biases[v.gain_index]) / np.maximum(gains[v.gain_index], 1e-3)
+            args = [raster.camera_struct(v.camera), pos_w, nrm_w, tf_w,
+                    wp.array(np.ascontiguousarray(img, np.float32), dtype=wp.vec3, device=dev),
+                    wp.array(v.face_id, dtype=wp.int32, device=dev),
+                    wp.array(v.depth, dtype=float, device=dev),
+                    float(min_cos), float(power), float(tol_px)]
+
+            def band(k: int, args: list[object] = args) -> None:
+                r0, r1 = int(bands[k]), int(bands[k + 1])
+                wp.launch(rk.backproject, dim=(r1 - r0, size), inputs=[*args, r0, acc, wsum],
+                          device=dev)
+
+            list(ex.map(band, range(len(bands) - 1)))
     weight = wsum.numpy()
     tex = acc.numpy() / np.maximum(weight, 1e-12)[..., None]
     tex = fill_holes(np.clip(tex, 0.0, 1.0).astype(np.float32), weight > 0)

@@ -237,7 +237,8 @@ def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
         sat = paint.prepare_views(atlas, cams, imgs, cfg.threads, source=ws.sparse_dir)
     with timer("backproject"):
         tex0, weight = paint.backproject(atlas, sat, cfg.texture_size, cfg.backproject_power,
-                                         cfg.backproject_min_cos, cfg.visibility_tol_px)
+                                         cfg.backproject_min_cos, cfg.visibility_tol_px,
+                                         threads=cfg.threads)
     partial = ws.texture_partial_dir
     key = stage_key(cfgmod.to_dict(cfg),
                     [ws.geometry_atlas, restorer.model_path,

@@ -484,32 +484,38 @@ def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: fl
                         order = list(rng.permutation(len(views)))
                     batch.append(order.pop())
                 jobs = [(i, pick_crop(i)) for i in batch]
-                tex.grad.zero_()
                 shares = list(ex.map(grads_of, [jobs[b::nbuf] for b in range(nbuf)], bufs))
-                for b in bufs[1:]:
-                    tex.grad.add_(b)
-                    b.zero_()
-                for p in (gain, bias):
-                    if p.grad is not None:
-                        p.grad.zero_()
-                total = 0.0
-                small = [gain, bias] if gain.requires_grad else []
-                for loss_v, gr in (shares[j % nbuf][j // nbuf] for j in range(len(jobs))):
-                    total += loss_v
-                    for p, g in zip(small, gr, strict=True):
-                        if g is not None:
-                            if p.grad is None:
-                                p.grad = g.clone()
-                            else:
-                                p.grad.add_(g)
-                if gain.requires_grad and gain_reg > 0:
-                    reg = gain_reg * (((gain - 1.0) ** 2).mean() + (bias ** 2).mean())
-                    reg.backward()
-                opt.step()
-                with torch.no_grad():
-                    tex.clamp_(0.0, 1.0)
-                    if gain.requires_grad:
-                        gain.clamp_(0.2, 5.0)
+                # The texture-sized element-wise work (gradient sum, Adam, clamp, clearing)
+                # is memory-bound; the workers are idle now, so torch takes all the threads.
+                torch.set_num_threads(max(1, threads))
+                try:
+                    for b in bufs[1:]:
+                        tex.grad.add_(b)
+                        b.zero_()
+                    for p in (gain, bias):
+                        if p.grad is not None:
+                            p.grad.zero_()
+                    total = 0.0
+                    small = [gain, bias] if gain.requires_grad else []
+                    for loss_v, gr in (shares[j % nbuf][j // nbuf] for j in range(len(jobs))):
+                        total += loss_v
+                        for p, g in zip(small, gr, strict=True):
+                            if g is not None:
+                                if p.grad is None:
+                                    p.grad = g.clone()
+                                else:
+                                    p.grad.add_(g)
+                    if gain.requires_grad and gain_reg > 0:
+                        reg = gain_reg * (((gain - 1.0) ** 2).mean() + (bias ** 2).mean())
+                        reg.backward()
+                    opt.step()
+                    with torch.no_grad():
+                        tex.clamp_(0.0, 1.0)
+                        if gain.requires_grad:
+                            gain.clamp_(0.2, 5.0)
+                    tex.grad.zero_()
+                finally:
+                    torch.set_num_threads(1)
                 losses.append(total / max(len(batch), 1))
                 if progress and step % 10 == 0:
                     bar.set_postfix(loss=f"{losses[-1]:.4f}")

@@ -115,16 +115,18 @@ def save_npy(path: str | os.PathLike[str], array: np.ndarray) -> None:
         np.save(f, np.asarray(array))
 
 
-def save_npz(path: str | os.PathLike[str], *, compressed: bool = True,
-             **arrays: np.ndarray) -> None:
-    """Save arrays as an ``.npz`` atomically (zlib-compressed unless ``compressed=False``,
-    which suits gigabytes of float state that compress poorly).
+def save_npz(path: str | os.PathLike[str], **arrays: np.ndarray) -> None:
+    """Save arrays as a compressed ``.npz`` atomically."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, **arrays)  # type: ignore[arg-type]
+
+
+def save_npz_raw(path: str | os.PathLike[str], **arrays: np.ndarray) -> None:
+    """Save arrays as an uncompressed ``.npz`` atomically (gigabytes of float state, which
+    compress poorly and slowly).
     """
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        if compressed:
-            np.savez_compressed(f, **arrays)  # type: ignore[arg-type]
-        else:
-            np.savez(f, **arrays)  # type: ignore[arg-type]
+        np.savez(f, **arrays)  # type: ignore[arg-type]
 
 
 def save_image(path: str | os.PathLike[str], image: np.ndarray) -> None:

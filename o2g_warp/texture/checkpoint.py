@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from o2g_warp.atomic import save_npz
+from o2g_warp.atomic import save_npz_raw
 
 __all__ = ["Checkpoint", "file_digest", "load_phase", "save_phase", "stage_key"]
 
@@ -63,7 +63,7 @@ def save_phase(path: Path, key: str, texture: np.ndarray, gains: np.ndarray,
         losses: Loss per step of the phase.
         info: JSON-serialisable extras (step time, round statistics).
     """
-    save_npz(path, compressed=False, key=np.array(key), texture=texture, gains=gains,
+    save_npz_raw(path, key=np.array(key), texture=texture, gains=gains,
              biases=biases, losses=np.asarray(losses, np.float64),
              info=np.array(json.dumps(info, default=float)))
 
@@ -111,7 +111,7 @@ class Checkpoint:
         meta = {"step": step, "order": [int(i) for i in order],
                 "rng": rng.bit_generator.state, "groups": sd["param_groups"],
                 "state_keys": {str(pid): list(st) for pid, st in sd["state"].items()}}
-        save_npz(self.path, compressed=False, key=np.array(self.key),
+        save_npz_raw(self.path, key=np.array(self.key),
                  meta=np.array(json.dumps(meta)), losses=np.asarray(losses, np.float64),
                  **arrays)
 

@@ -449,7 +449,7 @@ def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: fl
 
     def grads_of(jobs: list[tuple[int, tuple[int, int, int, int] | None]], buf: torch.Tensor
                  ) -> list[tuple[float, list[torch.Tensor | None]]]:
-        out = []
+        out: list[tuple[float, list[torch.Tensor | None]]] = []
         for i, crop in jobs:
             v = views[i]
             uv_w, fid_w = v.warp_inputs()

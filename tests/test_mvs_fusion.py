@@ -158,3 +158,20 @@ def test_plane_fill_needs_its_own_consistency():
     _, none = fuse(maps, cols, nb, fill_min_consistent=2, **args)
     assert none["per_view"]["view_00.png"]["consistent"] == v0["consistent"]
     assert len(strict_cloud) > 0
+
+
+def test_voxel_merge_matches_rowwise_reference():
+    """The packed-key merge gives the voxels, order and means of a row-wise unique."""
+    rng = np.random.default_rng(5)
+    xyz = rng.normal(0, 20, (20000, 3)) + np.array([500.0, -300.0, 10.0])
+    rgb = rng.random((20000, 3))
+    m, c, n = voxel_merge(xyz, rgb, 0.7)
+    keys = np.floor((xyz - xyz.min(axis=0)) / 0.7).astype(np.int64)
+    _, inv, cnt = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    ref_xyz = np.zeros((len(cnt), 3))
+    ref_rgb = np.zeros((len(cnt), 3))
+    np.add.at(ref_xyz, inv.ravel(), xyz)
+    np.add.at(ref_rgb, inv.ravel(), rgb)
+    assert np.array_equal(n, cnt)
+    np.testing.assert_allclose(m, ref_xyz / cnt[:, None], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(c, ref_rgb / cnt[:, None], rtol=0, atol=1e-12)

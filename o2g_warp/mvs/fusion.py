@@ -81,12 +81,20 @@ def voxel_merge(xyz: np.ndarray, rgb: np.ndarray, voxel_m: float
     if voxel_m <= 0 or len(xyz) == 0:
         return xyz, rgb, np.ones(len(xyz), np.int64)
     keys = np.floor((xyz - xyz.min(axis=0)) / voxel_m).astype(np.int64)
-    _, inv, cnt = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    # One int64 per voxel, x major: the same voxels in the same (lexicographic) order as a
+    # row-wise unique of the (N, 3) keys, with a fraction of its memory and time.
+    span = keys.max(axis=0) + 1
+    if float(span[0]) * float(span[1]) * float(span[2]) < 2.0**62:
+        flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+        del keys
+        _, inv, cnt = np.unique(flat, return_inverse=True, return_counts=True)
+    else:
+        _, inv, cnt = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
     inv = inv.ravel()
-    out_xyz = np.zeros((len(cnt), 3))
-    out_rgb = np.zeros((len(cnt), 3))
-    np.add.at(out_xyz, inv, xyz)
-    np.add.at(out_rgb, inv, rgb)
+    m = len(cnt)
+    out_xyz = np.stack([np.bincount(inv, weights=xyz[:, c], minlength=m) for c in range(3)], 1)
+    out_rgb = np.stack([np.bincount(inv, weights=np.asarray(rgb[:, c], np.float64), minlength=m)
+                        for c in range(rgb.shape[1])], 1)
     return out_xyz / cnt[:, None], out_rgb / cnt[:, None], cnt
 
 

@@ -79,7 +79,7 @@ def voxel_merge(xyz: np.ndarray, rgb: np.ndarray, voxel_m: float
         xyz (M, 3) float64, rgb (M, 3) float64, support (M,) int points per voxel.
     """
     if voxel_m <= 0 or len(xyz) == 0:
-        return xyz, rgb, np.ones(len(xyz), np.int64)
+        return xyz, np.asarray(rgb, np.float64), np.ones(len(xyz), np.int64)
     keys = np.floor((xyz - xyz.min(axis=0)) / voxel_m).astype(np.int64)
     # One int64 per voxel, x major: the same voxels in the same (lexicographic) order as a
     # row-wise unique of the (N, 3) keys, with a fraction of its memory and time.
@@ -191,9 +191,11 @@ def fuse(depth_maps: Sequence[DepthMap], colours: Sequence[np.ndarray],
         if dm.planar is not None:
             per_view[dm.name]["planar_kept"] = int((keep & dm.planar).sum())
         pts.append(mean[keep])
-        cols.append(np.asarray(colours[i], np.float64)[keep])
+        # float32 is the images' own precision; the merge sums in float64.
+        cols.append(np.asarray(colours[i], np.float32)[keep])
     xyz = np.concatenate(pts) if pts else np.zeros((0, 3))
-    rgb = np.concatenate(cols) if cols else np.zeros((0, 3))
+    rgb = np.concatenate(cols) if cols else np.zeros((0, 3), np.float32)
+    del pts, cols
     stats: dict[str, object] = {"per_view": per_view, "consistent_points": len(xyz)}
     if aoi is not None and len(xyz):
         x0, y0, x1, y1 = aoi

@@ -12,6 +12,7 @@ Writes benchmarks/results/paper_<preset>.md and .json (command, machine, date, f
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import os
 import platform
@@ -50,6 +51,7 @@ def main() -> None:
            a.preset]
     for o in a.overrides:
         cmd += ["--set", o]
+    started = time.time()
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True)
     run_wall = time.perf_counter() - t0
@@ -86,11 +88,24 @@ def main() -> None:
     for name, f, p, r, cdn, cdm, cells in rows:
         lines.append("| " + " | ".join([name, _fmt(f), _fmt(p), _fmt(r), _fmt(cdn, 4),
                                         _fmt(cdm, 2), *cells]) + " |")
-    stage_rows = ["| stage | wall (s) | peak RSS (MiB) |", "|---|---|---|"]
+    stage_rows = ["| stage | wall (s) | peak RSS (MiB) | ran |", "|---|---|---|---|"]
     for stage in ("synth", "mvs", "geometry", "texture", "export", "eval"):
         man = read_manifest(ws.stage_dir(stage)) or {}
+        when = "this run"
+        try:
+            fin = datetime.datetime.strptime(man["finished"], "%Y-%m-%dT%H:%M:%S%z")
+            if fin.timestamp() < started:
+                when = f"earlier (finished {man['finished']}, up to date)"
+        except (KeyError, ValueError):
+            when = "?"
         stage_rows.append(f"| {stage} | {_fmt(man.get('wall_s'), 1)} | "
-                          f"{_fmt(man.get('peak_rss_mb'), 0)} |")
+                          f"{_fmt(man.get('peak_rss_mb'), 0)} | {when} |")
+    tex_extra = (read_manifest(ws.stage_dir("texture")) or {}).get("extra", {})
+    if tex_extra.get("resumed"):
+        parts = ", ".join(f"{k} {v:.0f} s" for k, v in tex_extra.get("phase_wall_s", {}).items())
+        stage_rows += ["", "The texture stage resumed an interrupted run from "
+                       "`texture/partial/`; its wall time above is the last part's. "
+                       f"Optimisation wall time per phase, all parts: {parts}."]
     cpu = platform.processor() or platform.machine()
     machine = f"{os.cpu_count()} cores, {_mem_gib():.0f} GiB, {cpu}, no GPU"
     cmdline = " ".join(["python", "benchmarks/bench_paper.py", "--out", str(a.out), "--preset",
@@ -100,7 +115,8 @@ def main() -> None:
           f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}  ",
           f"d_tau = {f1['d_tau']} normalised = {f1['tau_m']:.2f} m "
           f"({g['normalisation']['scale_m']:.1f} m per unit).", "", *lines, "",
-          f"Pipeline wall time {run_wall:.0f} s; baselines {base_wall:.0f} s.", "",
+          f"Pipeline wall time {run_wall:.0f} s (the stages that ran in this invocation); "
+          f"baselines {base_wall:.0f} s.", "",
           *stage_rows, "",
           "Paper (MatrixCity-Satellite, its own data and GPU): F1 0.643, CD 0.036; MC-128 F1 "
           "0.279, MC-256 0.412. Our synthetic city stands in for MatrixCity (not available); "

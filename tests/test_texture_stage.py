@@ -149,6 +149,9 @@ def test_interrupted_stage_resumes(city_ws, tmp_path: Path,
         a, b = (read_image(c.root / "texture" / p) for c in copies)
         assert np.array_equal(a, b), p
     m = [json.loads(c.texture_metrics.read_text()) for c in copies]
+    assert not m[0]["resumed"] and m[1]["resumed"]
+    assert set(m[1]["phase_wall_s"]) == {"base", "refine 1", "refine 2"}
+    assert all(t > 0 for t in m[1]["phase_wall_s"].values())
     for mm in m:
         mm["test_views"].pop("render_s_per_mpix")
     assert m[0]["test_views"] == m[1]["test_views"]  # the scores, not the timing

@@ -100,15 +100,18 @@ class Checkpoint:
     every_s: float = 600.0
 
     def save(self, step: int, params: list[torch.Tensor], opt: torch.optim.Optimizer,
-             rng: np.random.Generator, order: list[int], losses: list[float]) -> None:
-        """Write the state after ``step`` steps (atomically, uncompressed)."""
+             rng: np.random.Generator, order: list[int], losses: list[float],
+             elapsed_s: float = 0.0) -> None:
+        """Write the state after ``step`` steps (atomically, uncompressed); ``elapsed_s``
+        is the phase's wall time so far, over all parts of an interrupted run.
+        """
         arrays: dict[str, np.ndarray] = {
             f"param{i}": p.detach().numpy() for i, p in enumerate(params)}
         sd = opt.state_dict()
         for pid, st in sd["state"].items():
             for name, val in st.items():
                 arrays[f"opt{pid}_{name}"] = torch.as_tensor(val).detach().numpy()
-        meta = {"step": step, "order": [int(i) for i in order],
+        meta = {"step": step, "order": [int(i) for i in order], "elapsed_s": float(elapsed_s),
                 "rng": rng.bit_generator.state, "groups": sd["param_groups"],
                 "state_keys": {str(pid): list(st) for pid, st in sd["state"].items()}}
         save_npz_raw(self.path, key=np.array(self.key),
@@ -116,9 +119,10 @@ class Checkpoint:
                  **arrays)
 
     def load(self, params: list[torch.Tensor], opt: torch.optim.Optimizer,
-             rng: np.random.Generator) -> tuple[int, list[int], list[float]] | None:
-        """Restore the state in place; returns (steps done, queued views, losses), or None
-        when there is no checkpoint with this key (then nothing is changed).
+             rng: np.random.Generator) -> tuple[int, list[int], list[float], float] | None:
+        """Restore the state in place; returns (steps done, queued views, losses, wall
+        seconds so far), or None when there is no checkpoint with this key (then nothing is
+        changed).
         """
         if not self.path.is_file():
             return None
@@ -141,4 +145,5 @@ class Checkpoint:
                 p.copy_(torch.from_numpy(v))
         opt.load_state_dict({"state": state, "param_groups": meta["groups"]})
         rng.bit_generator.state = meta["rng"]
-        return int(meta["step"]), [int(i) for i in meta["order"]], losses
+        return (int(meta["step"]), [int(i) for i in meta["order"]], losses,
+                float(meta.get("elapsed_s", 0.0)))

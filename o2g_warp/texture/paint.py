@@ -333,6 +333,9 @@ class OptimiseResult:
         biases: (N, 3) per-image biases.
         losses: Mean loss per step.
         step_s: Mean wall time per step (s).
+        wall_s: Wall time of the whole optimisation (s), over all parts when it was
+            resumed from a checkpoint.
+        resumed: Whether it started from a checkpoint.
     """
 
     texture: np.ndarray
@@ -340,6 +343,8 @@ class OptimiseResult:
     biases: np.ndarray
     losses: list[float]
     step_s: float
+    wall_s: float = 0.0
+    resumed: bool = False
 
 
 def _adam(groups: list[dict[str, object]]) -> torch.optim.Adam:
@@ -420,11 +425,11 @@ def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: fl
     hit_pixels = [(ys * 8, xs * 8) for ys, xs in hit_pixels]
     order: list[int] = []
     losses: list[float] = []
-    start = 0
+    start, prior_s = 0, 0.0
     if checkpoint is not None:
-        resumed = checkpoint.load([tex, gain, bias], opt, rng)
-        if resumed is not None:
-            start, order, losses = resumed
+        state = checkpoint.load([tex, gain, bias], opt, rng)
+        if state is not None:
+            start, order, losses, prior_s = state
 
     def pick_crop(i: int) -> tuple[int, int, int, int] | None:
         v = views[i]
@@ -521,15 +526,17 @@ def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: fl
                     bar.set_postfix(loss=f"{losses[-1]:.4f}")
                 if (checkpoint is not None and step + 1 < steps
                         and time.perf_counter() - t_saved >= checkpoint.every_s):
-                    checkpoint.save(step + 1, [tex, gain, bias], opt, rng, order, losses)
+                    checkpoint.save(step + 1, [tex, gain, bias], opt, rng, order, losses,
+                                    prior_s + time.perf_counter() - t0)
                     t_saved = time.perf_counter()
                 if callback is not None:
                     callback(step, losses[-1])
     finally:
         torch.set_num_threads(old_threads)
-    dt = (time.perf_counter() - t0) / max(steps - start, 1)
+    run_s = time.perf_counter() - t0
     return OptimiseResult(tex.detach().numpy().copy(), gain.detach().numpy().copy(),
-                          bias.detach().numpy().copy(), losses, dt)
+                          bias.detach().numpy().copy(), losses, run_s / max(steps - start, 1),
+                          prior_s + run_s, start > 0)
 
 
 def render_view(texture: np.ndarray, view: PaintView, gain: np.ndarray | None = None,

@@ -255,11 +255,14 @@ def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
                 seed=cfg.seed, desc="texture: base", progress=progress,
                 checkpoint=Checkpoint(partial / "base_ckpt.npz", key, cfg.checkpoint_s))
             save_phase(partial / "base.npz", key, base.texture, base.gains, base.biases,
-                       base.losses, {"step_s": base.step_s})
+                       base.losses, {"step_s": base.step_s, "wall_s": base.wall_s,
+                                     "resumed": base.resumed})
             (partial / "base_ckpt.npz").unlink(missing_ok=True)
         else:
+            info = done["info"]
             base = paint.OptimiseResult(done["texture"], done["gains"], done["biases"],
-                                        done["losses"], float(done["info"]["step_s"]))
+                                        done["losses"], float(info["step_s"]),
+                                        float(info.get("wall_s", 0.0)), True)
         save_image(ws.texture_base_image, base.texture)
     with timer("rasterize_pseudo"):
         aoi = None
@@ -293,6 +296,12 @@ def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
         "texels_painted": float((weight > 0).mean()),
         "base_loss": [base.losses[0], base.losses[-1]] if base.losses else [],
         "step_s_base": base.step_s, "refine_rounds": ref.rounds,
+        # Optimisation wall time per phase over all parts of an interrupted run, and
+        # whether any phase came (wholly or partly) from texture/partial/.
+        "phase_wall_s": {"base": base.wall_s,
+                         **{f"refine {k + 1}": r.get("wall_s", 0.0)
+                            for k, r in enumerate(ref.rounds)}},
+        "resumed": base.resumed or any(r.get("resumed", False) for r in ref.rounds),
         "gains": base.gains.tolist(), "biases": base.biases.tolist(),
         "restorer": str(restorer.model_path),
         "test_views": {k: v for k, v in tests.items() if k != "per_view"},

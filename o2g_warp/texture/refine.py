@@ -44,7 +44,8 @@ class RefineResult:
         biases: (N, 3) satellite biases.
         losses: Loss per step, all rounds in order.
         rounds: Per round: mean |restored - render| and |target - render| over covered
-            pixels, step time and final loss.
+            pixels, step time, wall time (over all parts of an interrupted run), whether it
+            was resumed, and final loss.
     """
 
     texture: np.ndarray
@@ -178,7 +179,7 @@ def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
             if done is not None:
                 res.texture, res.gains, res.biases = done["texture"], done["gains"], done["biases"]
                 res.losses.extend(done["losses"])
-                res.rounds.append(done["info"])
+                res.rounds.append({**done["info"], "resumed": True})
                 continue
         diffs, tdiffs = [], []
         rows: list[tuple[np.ndarray, ...]] = []
@@ -221,7 +222,8 @@ def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
         res.losses.extend(opt.losses)
         res.rounds.append({"restore_change": float(np.mean(diffs)) if diffs else 0.0,
                            "target_change": float(np.mean(tdiffs)) if tdiffs else 0.0,
-                           "step_s": opt.step_s,
+                           "step_s": opt.step_s, "wall_s": opt.wall_s,
+                           "resumed": opt.resumed,
                            "final_loss": opt.losses[-1] if opt.losses else float("nan")})
         if resume is not None:
             save_phase(resume[0] / f"round{k}.npz", resume[1], res.texture, res.gains,

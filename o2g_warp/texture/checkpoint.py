@@ -9,9 +9,11 @@ shared machine. Two kinds of file live in ``texture/partial/`` while the stage r
   gains, biases, both Adam moments and step counts, the view-order generator and the views
   still queued in this epoch), written every ``checkpoint_s`` seconds of wall time.
 
-Every file carries a key of everything its numbers depend on (config without the thread
-count, atlas, satellite images, restorer); a file with another key is ignored. Resuming
-from a checkpoint gives the same texels bit for bit as an uninterrupted run (tested).
+Every file carries a key of what its numbers depend on (config without the thread count,
+atlas, satellite images, cameras, restorer); a file with another key is ignored. Resuming
+from a checkpoint with the same thread count gives the same texels bit for bit as an
+uninterrupted run (tested); with another thread count the gradients of a step are summed
+in another order, so the texels agree only to rounding.
 The folder is removed when the stage has written its outputs.
 """
 

@@ -129,6 +129,21 @@ def save_npz_raw(path: str | os.PathLike[str], **arrays: np.ndarray) -> None:
         np.savez(f, **arrays)  # type: ignore[arg-type]
 
 
+def load_keyed_npz(path: str | os.PathLike[str], key: str) -> dict[str, np.ndarray] | None:
+    """All arrays of an ``.npz`` resume file whose ``key`` array equals ``key``; None when
+    the file is missing, unreadable or carries another key (then the work is redone).
+    """
+    if not os.path.isfile(path):
+        return None
+    try:
+        with np.load(path) as z:
+            if str(z["key"]) != key:
+                return None
+            return {name: z[name] for name in z.files}
+    except (OSError, KeyError, ValueError):
+        return None
+
+
 def save_image(path: str | os.PathLike[str], image: np.ndarray) -> None:
     """Save an image atomically; the format follows the suffix.
 

@@ -26,7 +26,7 @@ import warp as wp
 
 from o2g_warp import config as cfgmod
 from o2g_warp import warp_util
-from o2g_warp.atomic import atomic_dir, save_npz
+from o2g_warp.atomic import atomic_dir, load_keyed_npz, save_npz
 from o2g_warp.cameras import PinholeCamera
 from o2g_warp.errors import InputError
 from o2g_warp.kernels import stereo as stereo_kernels
@@ -123,19 +123,16 @@ def _save_partial(folder: Path, dm: DepthMap, key: str, info: dict[str, Any]) ->
 
 
 def _load_partial(folder: Path, name: str, key: str) -> tuple[DepthMap, dict[str, Any]] | None:
-    path = folder / f"{Path(name).stem}.npz"
-    if not path.is_file():
+    z = load_keyed_npz(folder / f"{Path(name).stem}.npz", key)
+    if z is None:
         return None
     try:
-        with np.load(path) as z:
-            if str(z["key"]) != key:
-                return None
-            cam = PinholeCamera.from_dict(json.loads(str(z["camera"])))
-            dm = DepthMap(name, cam, z["depth"], z["height"], z["confidence"], z["views"],
-                          z["planar"] if "planar" in z.files else None)
-            return dm, json.loads(str(z["info"]))
-    except (OSError, KeyError, ValueError, InputError):
-        return None  # unreadable or from an older layout: sweep the view again
+        cam = PinholeCamera.from_dict(json.loads(str(z["camera"])))
+        dm = DepthMap(name, cam, z["depth"], z["height"], z["confidence"], z["views"],
+                      z.get("planar"))
+        return dm, json.loads(str(z["info"]))
+    except (KeyError, ValueError, InputError):
+        return None  # from an older layout: sweep the view again
 
 
 def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfig,

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,18 +28,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from o2g_warp.atomic import save_npz_raw
+from o2g_warp.atomic import load_keyed_npz, save_npz_raw
+from o2g_warp.manifest import file_digest
 
-__all__ = ["Checkpoint", "file_digest", "load_phase", "save_phase", "stage_key"]
-
-
-def file_digest(path: str | os.PathLike[str], chunk: int = 1 << 22) -> str:
-    """SHA-256 of a file's bytes (hex)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
+__all__ = ["Checkpoint", "load_phase", "save_phase", "stage_key"]
 
 
 def stage_key(config: dict[str, Any], files: list[Path]) -> str:
@@ -74,16 +65,14 @@ def load_phase(path: Path, key: str) -> dict[str, Any] | None:
     """A phase written by :func:`save_phase` with this key, else None (missing, another
     key, unreadable).
     """
-    if not path.is_file():
+    z = load_keyed_npz(path, key)
+    if z is None:
         return None
     try:
-        with np.load(path) as z:
-            if str(z["key"]) != key:
-                return None
-            return {"texture": z["texture"].astype(np.float32), "gains": z["gains"],
-                    "biases": z["biases"], "losses": z["losses"].tolist(),
-                    "info": json.loads(str(z["info"]))}
-    except (OSError, KeyError, ValueError):
+        return {"texture": z["texture"].astype(np.float32), "gains": z["gains"],
+                "biases": z["biases"], "losses": z["losses"].tolist(),
+                "info": json.loads(str(z["info"]))}
+    except (KeyError, ValueError):
         return None
 
 

@@ -59,15 +59,17 @@ def test_optimise_resumes_bit_for_bit(views, tmp_path: Path) -> None:
 
 def test_phase_files_keyed(tmp_path: Path) -> None:
     tex = np.random.default_rng(0).random((8, 8, 3)).astype(np.float32)
-    save_phase(tmp_path / "p.npz", "k1", tex, np.ones((2, 3)), np.zeros((2, 3)), [0.5, 0.25],
+    (tmp_path / "p_ckpt.npz").write_bytes(b"an older checkpoint of phase p")
+    save_phase(tmp_path, "p", "k1", tex, np.ones((2, 3)), np.zeros((2, 3)), [0.5, 0.25],
                {"step_s": 0.1, "final_loss": float("nan")})
-    got = load_phase(tmp_path / "p.npz", "k1")
+    assert not (tmp_path / "p_ckpt.npz").exists()  # the finished phase supersedes it
+    got = load_phase(tmp_path, "p", "k1")
     assert got is not None and np.array_equal(got["texture"], tex)
     assert got["losses"] == [0.5, 0.25] and got["info"]["step_s"] == 0.1
-    assert load_phase(tmp_path / "p.npz", "k2") is None
-    assert load_phase(tmp_path / "missing.npz", "k1") is None
+    assert load_phase(tmp_path, "p", "k2") is None
+    assert load_phase(tmp_path, "missing", "k1") is None
     (tmp_path / "bad.npz").write_bytes(b"not an npz")
-    assert load_phase(tmp_path / "bad.npz", "k1") is None
+    assert load_phase(tmp_path, "bad", "k1") is None
 
 
 def test_refine_resumes_rounds(views, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

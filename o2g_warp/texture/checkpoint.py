@@ -31,7 +31,7 @@ import torch
 from o2g_warp.atomic import load_keyed_npz, save_npz_raw
 from o2g_warp.manifest import file_digest
 
-__all__ = ["Checkpoint", "load_phase", "save_phase", "stage_key"]
+__all__ = ["Checkpoint", "load_phase", "phase_checkpoint", "save_phase", "stage_key"]
 
 
 def stage_key(config: dict[str, Any], files: list[Path]) -> str:
@@ -43,12 +43,19 @@ def stage_key(config: dict[str, Any], files: list[Path]) -> str:
     return hashlib.sha256(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def save_phase(path: Path, key: str, texture: np.ndarray, gains: np.ndarray,
+def phase_checkpoint(folder: Path, phase: str, key: str, every_s: float) -> Checkpoint:
+    """The optimiser checkpoint of ``phase`` (``<folder>/<phase>_ckpt.npz``)."""
+    return Checkpoint(folder / f"{phase}_ckpt.npz", key, every_s)
+
+
+def save_phase(folder: Path, phase: str, key: str, texture: np.ndarray, gains: np.ndarray,
                biases: np.ndarray, losses: list[float], info: dict[str, Any]) -> None:
-    """Write one finished phase (uncompressed: float texels compress poorly).
+    """Write one finished phase as ``<folder>/<phase>.npz`` (uncompressed: float texels
+    compress poorly) and remove its optimiser checkpoint, which it supersedes.
 
     Args:
-        path: ``.npz`` file.
+        folder: The resume folder (``texture/partial/``).
+        phase: ``base`` or ``round<k>``.
         key: :func:`stage_key` of the run.
         texture: (S, S, 3) float32 texels.
         gains: (N, 3) per-image gains.
@@ -56,16 +63,17 @@ def save_phase(path: Path, key: str, texture: np.ndarray, gains: np.ndarray,
         losses: Loss per step of the phase.
         info: JSON-serialisable extras (step time, round statistics).
     """
-    save_npz_raw(path, key=np.array(key), texture=texture, gains=gains,
-             biases=biases, losses=np.asarray(losses, np.float64),
-             info=np.array(json.dumps(info, default=float)))
+    save_npz_raw(folder / f"{phase}.npz", key=np.array(key), texture=texture, gains=gains,
+                 biases=biases, losses=np.asarray(losses, np.float64),
+                 info=np.array(json.dumps(info, default=float)))
+    (folder / f"{phase}_ckpt.npz").unlink(missing_ok=True)
 
 
-def load_phase(path: Path, key: str) -> dict[str, Any] | None:
+def load_phase(folder: Path, phase: str, key: str) -> dict[str, Any] | None:
     """A phase written by :func:`save_phase` with this key, else None (missing, another
     key, unreadable).
     """
-    z = load_keyed_npz(path, key)
+    z = load_keyed_npz(folder / f"{phase}.npz", key)
     if z is None:
         return None
     try:
@@ -105,9 +113,8 @@ class Checkpoint:
         meta = {"step": step, "order": [int(i) for i in order], "elapsed_s": float(elapsed_s),
                 "rng": rng.bit_generator.state, "groups": sd["param_groups"],
                 "state_keys": {str(pid): list(st) for pid, st in sd["state"].items()}}
-        save_npz_raw(self.path, key=np.array(self.key),
-                 meta=np.array(json.dumps(meta)), losses=np.asarray(losses, np.float64),
-                 **arrays)
+        save_npz_raw(self.path, key=np.array(self.key), meta=np.array(json.dumps(meta)),
+                     losses=np.asarray(losses, np.float64), **arrays)
 
     def load(self, params: list[torch.Tensor], opt: torch.optim.Optimizer,
              rng: np.random.Generator) -> tuple[int, list[int], list[float], float] | None:
@@ -115,19 +122,17 @@ class Checkpoint:
         seconds so far), or None when there is no checkpoint with this key (then nothing is
         changed).
         """
-        if not self.path.is_file():
+        z = load_keyed_npz(self.path, self.key)
+        if z is None:
             return None
         try:
-            with np.load(self.path) as z:
-                if str(z["key"]) != self.key:
-                    return None
-                meta = json.loads(str(z["meta"]))
-                values = [z[f"param{i}"] for i in range(len(params))]
-                state = {int(pid): {name: torch.from_numpy(z[f"opt{pid}_{name}"].copy())
-                                    for name in names}
-                         for pid, names in meta["state_keys"].items()}
-                losses = z["losses"].tolist()
-        except (OSError, KeyError, ValueError):
+            meta = json.loads(str(z["meta"]))
+            values = [z[f"param{i}"] for i in range(len(params))]
+            state = {int(pid): {name: torch.from_numpy(z[f"opt{pid}_{name}"])
+                                for name in names}
+                     for pid, names in meta["state_keys"].items()}
+            losses = z["losses"].tolist()
+        except (KeyError, ValueError):
             return None
         if any(v.shape != tuple(p.shape) for v, p in zip(values, params, strict=True)):
             return None

@@ -467,9 +467,9 @@ def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: fl
             m = mb.to(torch.float32)
             loss = v.weight * view_loss(pred, tgt, m, mse_weight, ssim_weight, ssim_window, crop)
             wrt = [tex] + ([gain, bias] if gain.requires_grad else [])
+            # The texture's gradient is ``buf`` itself (the lookup's adjoint adds into it);
+            # only the gain and bias gradients are taken from the result.
             gr = torch.autograd.grad(loss, wrt, allow_unused=True)
-            if gr[0] is not None and gr[0].data_ptr() != buf.data_ptr():
-                buf.add_(gr[0])  # not handed through unchanged (never seen; kept for safety)
             out.append((float(loss.detach()), list(gr[1:])))
         return out
 

@@ -25,7 +25,7 @@ from o2g_warp.atomic import save_image, write_json
 from o2g_warp.cameras import PinholeCamera, load_cameras
 from o2g_warp.errors import InputError
 from o2g_warp.texture import paint, pictures, raster
-from o2g_warp.texture.checkpoint import Checkpoint, load_phase, save_phase, stage_key
+from o2g_warp.texture.checkpoint import load_phase, phase_checkpoint, save_phase, stage_key
 from o2g_warp.texture.config import TextureConfig
 from o2g_warp.texture.pseudo_views import drone_grid, scene_scaled
 from o2g_warp.texture.refine import refine
@@ -245,7 +245,7 @@ def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
                      *[ws.images_dir / c.name for c in cams],
                      *sorted(p for p in ws.sparse_dir.iterdir() if p.is_file())])
     with timer("optimise_base"):
-        done = load_phase(partial / "base.npz", key)
+        done = load_phase(partial, "base", key)
         if done is None:
             base = paint.optimise(
                 tex0, sat, cfg.sat_steps, lr=cfg.lr, learn_gain=cfg.gain_bias,
@@ -253,11 +253,10 @@ def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
                 mse_weight=cfg.mse_weight, ssim_weight=cfg.ssim_weight,
                 ssim_window=cfg.ssim_window, ssim_crop=cfg.ssim_crop, threads=cfg.threads,
                 seed=cfg.seed, desc="texture: base", progress=progress,
-                checkpoint=Checkpoint(partial / "base_ckpt.npz", key, cfg.checkpoint_s))
-            save_phase(partial / "base.npz", key, base.texture, base.gains, base.biases,
+                checkpoint=phase_checkpoint(partial, "base", key, cfg.checkpoint_s))
+            save_phase(partial, "base", key, base.texture, base.gains, base.biases,
                        base.losses, {"step_s": base.step_s, "wall_s": base.wall_s,
                                      "resumed": base.resumed})
-            (partial / "base_ckpt.npz").unlink(missing_ok=True)
         else:
             info = done["info"]
             base = paint.OptimiseResult(done["texture"], done["gains"], done["biases"],

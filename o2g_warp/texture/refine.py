@@ -20,7 +20,7 @@ import numpy as np
 
 from o2g_warp.atomic import save_image
 from o2g_warp.texture import paint
-from o2g_warp.texture.checkpoint import Checkpoint, load_phase, save_phase
+from o2g_warp.texture.checkpoint import load_phase, phase_checkpoint, save_phase
 from o2g_warp.texture.config import TextureConfig
 
 __all__ = ["RefineResult", "RestorerLike", "make_target", "masked_lowpass", "refine"]
@@ -175,7 +175,7 @@ def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
         v.weight = cfg.refine_sat_weight
     for k in range(cfg.refine_iterations):
         if resume is not None:
-            done = load_phase(resume[0] / f"round{k}.npz", resume[1])
+            done = load_phase(resume[0], f"round{k}", resume[1])
             if done is not None:
                 res.texture, res.gains, res.biases = done["texture"], done["gains"], done["biases"]
                 res.losses.extend(done["losses"])
@@ -216,8 +216,8 @@ def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
             ssim_crop=cfg.ssim_crop, threads=cfg.threads, seed=cfg.seed + 1000 * (k + 1),
             desc=f"refine {k + 1}",
             progress=progress,
-            checkpoint=None if resume is None else Checkpoint(
-                resume[0] / f"round{k}_ckpt.npz", resume[1], cfg.checkpoint_s))
+            checkpoint=None if resume is None else phase_checkpoint(
+                resume[0], f"round{k}", resume[1], cfg.checkpoint_s))
         res.texture, res.gains, res.biases = opt.texture, opt.gains, opt.biases
         res.losses.extend(opt.losses)
         res.rounds.append({"restore_change": float(np.mean(diffs)) if diffs else 0.0,
@@ -226,7 +226,6 @@ def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
                            "resumed": opt.resumed,
                            "final_loss": opt.losses[-1] if opt.losses else float("nan")})
         if resume is not None:
-            save_phase(resume[0] / f"round{k}.npz", resume[1], res.texture, res.gains,
+            save_phase(resume[0], f"round{k}", resume[1], res.texture, res.gains,
                        res.biases, opt.losses, res.rounds[-1])
-            (resume[0] / f"round{k}_ckpt.npz").unlink(missing_ok=True)
     return res

@@ -89,6 +89,22 @@ def satellite_rig(n_side: int = 2, size: int = 96, gsd: float = 0.5, altitude: f
                                   name=f"view_{i:02d}.png") for i, e in enumerate(eyes)]
 
 
+TILTED_PLANE = (0.12, -0.06, 4.0)
+"""``z = a x + b y + c`` of the crafted tilted-plane scene."""
+
+
+def tilted_plane_scene() -> tuple[list[PinholeCamera], list[np.ndarray]]:
+    """Four 80x80 satellite views of :data:`TILTED_PLANE` with a different gain and bias
+    per view (acquisitions on different dates).
+    """
+    cams = satellite_rig(3, 80, gsd=0.5, altitude=500.0, baseline=100.0)
+    tex = Texture(seed=5, cell_m=0.9)
+    looks = [(1.0, 0.0), (0.7, 0.15), (1.25, -0.1), (0.9, 0.05)]
+    imgs = [render_plane(c, tex, *TILTED_PLANE, gain=g, bias=b)
+            for c, (g, b) in zip(cams, looks, strict=True)]
+    return cams, imgs
+
+
 def make_workspace(root, cameras: list[PinholeCamera], images: list[np.ndarray],
                    aoi: tuple[float, float, float, float] = (-15.0, -15.0, 15.0, 15.0),
                    z_range: tuple[float, float] = (-6.0, 18.0), views: dict | None = None):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import warp as wp
-from mvs_scene_util import Texture, intersect_plane, render_plane, satellite_rig
+from mvs_scene_util import TILTED_PLANE, intersect_plane, tilted_plane_scene
 from test_mvs_kernels import DEV, arr, bilinear_ref, rig
 
 from o2g_warp.kernels import stereo as K
@@ -23,16 +23,12 @@ from o2g_warp.mvs.planesweep import (
 )
 from o2g_warp.mvs.segments import fit_segment_planes, segment_image
 
-PLANE = (0.12, -0.06, 4.0)
+PLANE = TILTED_PLANE
 
 
 @pytest.fixture(scope="module")
 def scene():
-    cams = satellite_rig(3, 80, gsd=0.5, altitude=500.0, baseline=100.0)
-    tex = Texture(seed=5, cell_m=0.9)
-    looks = [(1.0, 0.0), (0.7, 0.15), (1.25, -0.1), (0.9, 0.05)]
-    imgs = [render_plane(c, tex, *PLANE, gain=g, bias=b) for c, (g, b) in zip(cams, looks,
-                                                                               strict=True)]
+    cams, imgs = tilted_plane_scene()
     return cams, [to_gray(i) for i in imgs]
 
 

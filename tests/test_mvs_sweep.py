@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from mvs_scene_util import Texture, intersect_plane, render_plane, satellite_rig
+from mvs_scene_util import TILTED_PLANE, intersect_plane, satellite_rig, tilted_plane_scene
 
 from o2g_warp.mvs.config import MVSConfig
 from o2g_warp.mvs.planesweep import PlaneSweep, auto_planes, box_stats, to_gray
 from o2g_warp.mvs.selection import footprint_overlap, select_neighbours
 
-PLANE = (0.12, -0.06, 4.0)  # z = a x + b y + c
+PLANE = TILTED_PLANE  # z = a x + b y + c
 
 
 def truth_height(cam, a, b, c):
@@ -20,13 +20,7 @@ def truth_height(cam, a, b, c):
 
 @pytest.fixture(scope="module")
 def scene():
-    cams = satellite_rig(3, 80, gsd=0.5, altitude=500.0, baseline=100.0)
-    tex = Texture(seed=5, cell_m=0.9)
-    # Different gain and bias per view: acquisitions on different dates.
-    looks = [(1.0, 0.0), (0.7, 0.15), (1.25, -0.1), (0.9, 0.05)]
-    imgs = [render_plane(c, tex, *PLANE, gain=g, bias=b) for c, (g, b) in zip(cams, looks,
-                                                                               strict=True)]
-    return cams, imgs
+    return tilted_plane_scene()
 
 
 @pytest.mark.parametrize(("sgm_paths", "best_k"), [(0, 0), (8, 0), (4, 2)])

@@ -17,15 +17,24 @@ from o2g_warp.texture.refine import make_target, masked_lowpass, refine
 from o2g_warp.texture.render import render_mesh
 
 
-def test_refine_follows_the_restorer(tmp_path: Path) -> None:
+def cube_scene(seed: int) -> tuple[paint.Atlas, int, np.ndarray, list,
+                                   list[paint.PaintView], list[paint.PaintView], np.ndarray]:
+    """A cube with a smooth 64^2 texture ``gt`` seen by 8 orbit cameras: the satellite views,
+    the same cameras as pseudo views (no targets yet) and the back-projected start texture.
+    """
     atlas = cube_atlas(1)
     size = 64
-    gt = smooth_texture(size, seed=1, cells=8) * 0.6 + 0.3
+    gt = smooth_texture(size, seed=seed, cells=8) * 0.6 + 0.3
     cams = orbit_cameras(5.0, 40.0, 96, elevations=(-30, 30), azimuths=range(0, 360, 90))
     imgs = [render_mesh(atlas.vertices, atlas.faces, atlas.uvs, gt, c)[0] for c in cams]
     sat = paint.prepare_views(atlas, cams, imgs)
     pseudo = paint.prepare_views(atlas, cams, [None] * len(cams))
     tex, _ = paint.backproject(atlas, sat, size)
+    return atlas, size, gt, cams, sat, pseudo, tex
+
+
+def test_refine_follows_the_restorer(tmp_path: Path) -> None:
+    atlas, size, _gt, cams, sat, pseudo, tex = cube_scene(1)
     # the "restorer" halves green and blue: the refined texture must follow it there
     model = tiny_onnx(tmp_path / "tiny.onnx", (1.0, 0.5, 0.5))
     restorer = Restorer(model, tile=0, threads=1)
@@ -53,14 +62,7 @@ def test_refine_follows_the_restorer(tmp_path: Path) -> None:
 
 
 def test_refine_keeps_satellite_loss(tmp_path: Path) -> None:
-    atlas = cube_atlas(1)
-    size = 64
-    gt = smooth_texture(size, seed=2, cells=8) * 0.6 + 0.3
-    cams = orbit_cameras(5.0, 40.0, 96, elevations=(-30, 30), azimuths=range(0, 360, 90))
-    imgs = [render_mesh(atlas.vertices, atlas.faces, atlas.uvs, gt, c)[0] for c in cams]
-    sat = paint.prepare_views(atlas, cams, imgs)
-    pseudo = paint.prepare_views(atlas, cams, [None] * len(cams))
-    tex, _ = paint.backproject(atlas, sat, size)
+    atlas, size, gt, cams, sat, pseudo, tex = cube_scene(2)
     model = tiny_onnx(tmp_path / "tiny.onnx", (1.0, 0.5, 0.5))
     cfg_free = TextureConfig(texture_size=size, refine_iterations=1, refine_steps=25,
                              refine_sat_weight=0.0, refine_lr=0.02, ssim_weight=0.0,
@@ -132,14 +134,7 @@ def test_erode_keeps_interior_only() -> None:
 
 
 def test_refine_strength_scales_the_restorers_pull(tmp_path: Path) -> None:
-    atlas = cube_atlas(1)
-    size = 64
-    gt = smooth_texture(size, seed=3, cells=8) * 0.6 + 0.3
-    cams = orbit_cameras(5.0, 40.0, 96, elevations=(-30, 30), azimuths=range(0, 360, 90))
-    imgs = [render_mesh(atlas.vertices, atlas.faces, atlas.uvs, gt, c)[0] for c in cams]
-    sat = paint.prepare_views(atlas, cams, imgs)
-    pseudo = paint.prepare_views(atlas, cams, [None] * len(cams))
-    tex, _ = paint.backproject(atlas, sat, size)
+    atlas, size, _gt, cams, sat, pseudo, tex = cube_scene(3)
     restorer = Restorer(tiny_onnx(tmp_path / "tiny.onnx", (1.0, 0.5, 1.0)), tile=0, threads=1)
     ones, zeros = np.ones((len(cams), 3), np.float32), np.zeros((len(cams), 3), np.float32)
     valid = raster.rasterize_uv(atlas.uvs, atlas.faces, size).face_id >= 0

@@ -93,7 +93,7 @@ def voxel_merge(xyz: np.ndarray, rgb: np.ndarray, voxel_m: float
     inv = inv.ravel()
     m = len(cnt)
     out_xyz = np.stack([np.bincount(inv, weights=xyz[:, c], minlength=m) for c in range(3)], 1)
-    out_rgb = np.stack([np.bincount(inv, weights=np.asarray(rgb[:, c], np.float64), minlength=m)
+    out_rgb = np.stack([np.bincount(inv, weights=rgb[:, c], minlength=m)
                         for c in range(rgb.shape[1])], 1)
     return out_xyz / cnt[:, None], out_rgb / cnt[:, None], cnt
 

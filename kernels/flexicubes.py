@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import warp as wp
 
+from o2g_warp.kernels.zsdf import fast_tanh
+
 WEIGHT_SCALE = wp.constant(0.99)
 
 mat24 = wp.types.matrix(shape=(2, 4), dtype=float)
@@ -67,7 +69,7 @@ def local_index(off: wp.vec3i) -> int:
 @wp.func
 def map_beta_alpha(raw: float) -> float:
     """Edge / corner weight from its raw parameter: 1 + 0.99 tanh(raw)."""
-    return 1.0 + WEIGHT_SCALE * wp.tanh(raw)
+    return 1.0 + WEIGHT_SCALE * fast_tanh(raw)
 
 
 @wp.func
@@ -443,6 +445,67 @@ def quad_centres(vertices: wp.array(dtype=wp.vec3), quads: wp.array(dtype=wp.vec
     out[first + q] = (d02 * g02 + d13 * g13) / (g02 + g13)
 
 
+@wp.kernel(enable_backward=False)
+def quad_centres_backward(vertices: wp.array(dtype=wp.vec3), quads: wp.array(dtype=wp.vec4i),
+                          quad_cubes: wp.array(dtype=wp.vec4i), gamma: wp.array(dtype=float),
+                          use_gamma: int, first: int, want_gamma: int,
+                          vertices_grad: wp.array(dtype=wp.vec3),
+                          gamma_grad: wp.array(dtype=float)):
+    """Hand-written adjoint of :func:`quad_centres` (the split vertices read from
+    ``vertices_grad[first + q]``, their four quad corners and, with ``want_gamma``, the raw
+    gamma of the four cubes added to).
+
+    With ``G = g02 + g13`` and the split vertex ``m``: ``dm/dv0 = dm/dv2 = g02 / (2 G)``,
+    ``dm/dv1 = dm/dv3 = g13 / (2 G)``, ``dm/dg02 = (d02 - m) / G``, ``dm/dg13 = (d13 - m) / G``;
+    ``g02 = mg(c0) mg(c2)`` with ``mg(x) = 0.005 + 0.99 sigmoid(x)``,
+    ``mg'(x) = 0.99 sigmoid(x) (1 - sigmoid(x))``.
+    """
+    q = wp.tid()
+    gm = vertices_grad[first + q]
+    if gm[0] == 0.0 and gm[1] == 0.0 and gm[2] == 0.0:
+        return
+    vs = quads[q]
+    cs = quad_cubes[q]
+    m0 = float(1.0)
+    m1 = float(1.0)
+    m2 = float(1.0)
+    m3 = float(1.0)
+    if use_gamma != 0:
+        m0 = map_gamma(gamma[cs[0]])
+        m1 = map_gamma(gamma[cs[1]])
+        m2 = map_gamma(gamma[cs[2]])
+        m3 = map_gamma(gamma[cs[3]])
+    g02 = m0 * m2
+    g13 = m1 * m3
+    inv = 1.0 / (g02 + g13)
+    a02 = gm * (0.5 * g02 * inv)
+    a13 = gm * (0.5 * g13 * inv)
+    wp.atomic_add(vertices_grad, vs[0], a02)
+    wp.atomic_add(vertices_grad, vs[2], a02)
+    wp.atomic_add(vertices_grad, vs[1], a13)
+    wp.atomic_add(vertices_grad, vs[3], a13)
+    if use_gamma != 0 and want_gamma != 0:
+        d02 = (vertices[vs[0]] + vertices[vs[2]]) * 0.5
+        d13 = (vertices[vs[1]] + vertices[vs[3]]) * 0.5
+        mv = (d02 * g02 + d13 * g13) * inv
+        b02 = wp.dot(gm, d02 - mv) * inv
+        b13 = wp.dot(gm, d13 - mv) * inv
+        for i in range(4):
+            x = gamma[cs[i]]
+            sg = 1.0 / (1.0 + wp.exp(-x))
+            dmg = WEIGHT_SCALE * sg * (1.0 - sg)
+            g = float(0.0)
+            if i == 0:
+                g = b02 * m2
+            elif i == 2:
+                g = b02 * m0
+            elif i == 1:
+                g = b13 * m3
+            else:
+                g = b13 * m1
+            wp.atomic_add(gamma_grad, cs[i], g * dmg)
+
+
 @wp.kernel
 def split_quads_train(quads: wp.array(dtype=wp.vec4i), first: int,
                       tris: wp.array(dtype=wp.int32)):
@@ -621,12 +684,17 @@ def cube_positions_backward(sdf: wp.array(dtype=float), res: int,
     g_reg = reg_grad[0] * inv_pairs
     sr = mat24()
     am = mat24()
+    # tanh of the raw weights, kept for their derivatives 1 - tanh^2
+    ta = mat24()
+    tb = mat34()
     for l in range(8):
         o = corner_of(l)
         sr[l / 4, l % 4] = sdf[corner_flat(ci + o[0], cj + o[1], ck + o[2], res)]
         am[l / 4, l % 4] = 1.0
         if use_alpha != 0:
-            am[l / 4, l % 4] = map_beta_alpha(alpha[c, l])
+            t = fast_tanh(alpha[c, l])
+            ta[l / 4, l % 4] = t
+            am[l / 4, l % 4] = 1.0 + WEIGHT_SCALE * t
     h = 2.0 / float(res)
     # forward replay: distances and their patch means (the vertices are stored)
     den = wp.vec4()
@@ -636,7 +704,9 @@ def cube_positions_backward(sdf: wp.array(dtype=float), res: int,
         if p >= 0:
             b = float(1.0)
             if use_beta != 0:
-                b = map_beta_alpha(beta[c, e])
+                t = fast_tanh(beta[c, e])
+                tb[e / 4, e % 4] = t
+                b = 1.0 + WEIGHT_SCALE * t
             den[p] += b
             cnt[p] += 1.0
     ux = mat34()
@@ -711,7 +781,7 @@ def cube_positions_backward(sdf: wp.array(dtype=float), res: int,
             gv = wp.vec3(gvx[p], gvy[p], gvz[p])
             b = float(1.0)
             if use_beta != 0:
-                t = wp.tanh(beta[c, e])
+                t = tb[e / 4, e % 4]
                 b = 1.0 + WEIGHT_SCALE * t
                 if want_beta != 0:
                     gb = wp.dot(u - vertices[v0 + p], gv) / den[p]
@@ -739,6 +809,6 @@ def cube_positions_backward(sdf: wp.array(dtype=float), res: int,
                 wp.atomic_add(sdf_grad, corner_flat(ci + o[0], cj + o[1], ck + o[2], res),
                               gl * am[l / 4, l % 4])
             if want_alpha != 0 and use_alpha != 0:
-                ta = wp.tanh(alpha[c, l])
+                t = ta[l / 4, l % 4]
                 alpha_grad[c, l] = (alpha_grad[c, l]
-                                    + gl * sr[l / 4, l % 4] * WEIGHT_SCALE * (1.0 - ta * ta))
+                                    + gl * sr[l / 4, l % 4] * WEIGHT_SCALE * (1.0 - t * t))

@@ -56,6 +56,9 @@ def tri_pixel_height(a: wp.vec2, b: wp.vec2, c: wp.vec2, za: float, zb: float, z
 TRI_BITS = wp.constant(wp.int64(8388608))
 """``2^23``: the triangle id occupies the low 23 bits of a z-buffer key (< 8.4 M triangles)."""
 
+TRI_MASK = wp.constant(wp.int64(8388607))
+"""``2^23 - 1``: ``key & TRI_MASK`` is the triangle id (two's complement keeps the low bits)."""
+
 Z_LIMIT = wp.constant(549755813888.0)
 """``2^39``: scaled heights are clamped to +-2^39, so ``key`` never overflows 64 bits."""
 
@@ -104,26 +107,30 @@ def raster_top(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32), r
     if wp.abs(area) < min_area:
         return
     box = pixel_box(a, b, c, res)
+    inv = 1.0 / area
     for u in range(box[0], box[1] + 1):
         for v in range(box[2], box[3] + 1):
             p = wp.vec2(float(u) + 0.5, float(v) + 0.5)
-            hz = tri_pixel_height(a, b, c, pa[2], pb[2], pc[2], p, area)
-            if hz[1] > 0.5:
-                wp.atomic_max(keys, u, v, top_key(hz[0], z_scale, f))
+            w0 = edge_fn(b, c, p) * inv
+            w1 = edge_fn(c, a, p) * inv
+            w2 = 1.0 - w0 - w1
+            if w0 >= -1.0e-6 and w1 >= -1.0e-6 and w2 >= -1.0e-6:
+                wp.atomic_max(keys, u, v, top_key(w0 * pa[2] + w1 * pb[2] + w2 * pc[2],
+                                                  z_scale, f))
 
 
 @wp.kernel
 def decode_top(keys: wp.array2d(dtype=wp.int64), tri_id: wp.array2d(dtype=wp.int32)):
-    """Triangle id per pixel from its key (``EMPTY_TRI`` where no triangle covers it)."""
-    u, v = wp.tid()
-    k = keys[u, v]
-    if k == EMPTY_KEY:
-        tri_id[u, v] = EMPTY_TRI
-    else:
-        t = k % TRI_BITS
-        if t < wp.int64(0):
-            t += TRI_BITS
-        tri_id[u, v] = int(t)
+    """Triangle id per pixel from its key (``EMPTY_TRI`` where no triangle covers it); one
+    thread per row.
+    """
+    u = wp.tid()
+    for v in range(keys.shape[1]):
+        k = keys[u, v]
+        if k == EMPTY_KEY:
+            tri_id[u, v] = EMPTY_TRI
+        else:
+            tri_id[u, v] = int(k & TRI_MASK)
 
 
 @wp.kernel
@@ -187,6 +194,50 @@ def face_normals(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
         normals[f] = n / ln
     else:
         normals[f] = wp.vec3(0.0, 0.0, 1.0)
+
+
+@wp.kernel(enable_backward=False)
+def face_normals_backward(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
+                          normals_grad: wp.array(dtype=wp.vec3), scale: wp.array(dtype=float),
+                          verts_grad: wp.array(dtype=wp.vec3)):
+    """Hand-written adjoint of :func:`face_normals` for the normal gradient
+    ``g = scale[0] normals_grad``; faces without a gradient are skipped.
+
+    With ``c = (b - a) x (c - a)``, ``s`` its orientation sign and ``n = s c / |c|``:
+    ``dL/dc = s (g - n (n . g)) / |c|``, then ``dL/db = (c - a) x dL/dc``,
+    ``dL/dc_v = dL/dc x (b - a)`` and ``dL/da = -(dL/db + dL/dc_v)``.
+
+    Args:
+        verts: (V,) vertices.
+        tris: (3F,) vertex indices.
+        normals_grad: (F,) gradient w.r.t. the normals, up to ``scale``.
+        scale: (1,) factor of ``normals_grad``.
+        verts_grad: (V,) vertex gradients (added to).
+    """
+    f = wp.tid()
+    g = normals_grad[f]
+    if g[0] == 0.0 and g[1] == 0.0 and g[2] == 0.0:
+        return
+    g = g * scale[0]
+    ia = tris[3 * f]
+    ib = tris[3 * f + 1]
+    ic = tris[3 * f + 2]
+    pa = verts[ia]
+    e1 = verts[ib] - pa
+    e2 = verts[ic] - pa
+    n = wp.cross(e1, e2)
+    sg = 1.0
+    if n[2] < 0.0:
+        sg = -1.0
+    ln = wp.length(n)
+    if ln > 0.0:
+        nu = n / ln
+        gc = (g - nu * wp.dot(nu, g)) * (sg / ln)
+        g1 = wp.cross(e2, gc)
+        g2 = wp.cross(gc, e1)
+        wp.atomic_add(verts_grad, ib, g1)
+        wp.atomic_add(verts_grad, ic, g2)
+        wp.atomic_sub(verts_grad, ia, g1 + g2)
 
 
 @wp.kernel

@@ -1,18 +1,22 @@
 """Geometry losses of the Z-SDF optimisation (supplement eqs. A4-A6), Warp kernels.
 
 - ``height_l1``: L_H, mean absolute height error over the valid target cells (A4).
-- ``laplacian_accumulate`` + ``laplacian_loss``: uniform Laplacian (A5). Neighbour sums are
+- ``laplacian_accumulate`` + ``laplacian_loss``: uniform Laplacian (A5), with a hand-written
+  adjoint (``laplacian_backward_vertices`` + ``laplacian_backward_triangles``). Neighbour sums are
   gathered per triangle, so on a closed manifold every neighbour is counted exactly twice
   (once per incident triangle) and the average is the uniform 1-ring mean; on open borders a
   border neighbour counts once.
 - ``normal_tv``: total variation of the rendered normal map (A6), with a small epsilon
   inside the square root so that the gradient at zero difference is zero, not NaN.
 
-- ``pixel_losses`` + ``pixel_losses_backward``: L_H and the normal TV of face normals in one
-  per-row pass over the pixels, with a hand-written adjoint (the optimisation loop's form).
+- ``pixel_losses``: L_H and the normal TV of face normals and their gradients in one
+  per-row pass over the pixels (the optimisation loop's form).
 
 Every kernel adds its term into a one-element ``loss`` array with ``atomic_add``.
 """
+
+# Warp needs typed constructors (int(0), float(1.0)) for locals that are reassigned.
+# ruff: noqa: UP018, RUF046
 
 from __future__ import annotations
 
@@ -39,28 +43,18 @@ def height_l1(pred: wp.array2d(dtype=float), target: wp.array2d(dtype=float),
         wp.atomic_add(loss, 0, wp.abs(pred[u, v] - target[u, v]) * inv_count)
 
 
-@wp.kernel
-def laplacian_count(tris: wp.array(dtype=wp.int32), count: wp.array(dtype=float)):
-    """Neighbour counts per vertex (two per incident triangle); not differentiated.
-
-    Args:
-        tris: (3F,) vertex indices.
-        count: (V,) output, zero-initialised.
-    """
-    f = wp.tid()
-    for c in range(3):
-        wp.atomic_add(count, tris[3 * f + c], 2.0)
-
-
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def laplacian_accumulate(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
-                         nsum: wp.array(dtype=wp.vec3)):
-    """Sum of neighbour positions per vertex, gathered per triangle.
+                         nsum: wp.array(dtype=wp.vec3), count: wp.array(dtype=float)):
+    """Sum of neighbour positions and neighbour count (two per incident triangle) per
+    vertex, gathered per triangle; not recorded on a tape (the adjoint is
+    :func:`laplacian_backward_vertices` + :func:`laplacian_backward_triangles`).
 
     Args:
         verts: (V,) vertices.
         tris: (3F,) vertex indices.
         nsum: (V,) output, zero-initialised.
+        count: (V,) output, zero-initialised.
     """
     f = wp.tid()
     ia = tris[3 * f]
@@ -72,9 +66,12 @@ def laplacian_accumulate(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp
     wp.atomic_add(nsum, ia, pb + pc)
     wp.atomic_add(nsum, ib, pa + pc)
     wp.atomic_add(nsum, ic, pa + pb)
+    wp.atomic_add(count, ia, 2.0)
+    wp.atomic_add(count, ib, 2.0)
+    wp.atomic_add(count, ic, 2.0)
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def laplacian_loss(verts: wp.array(dtype=wp.vec3), nsum: wp.array(dtype=wp.vec3),
                    count: wp.array(dtype=float), inv_num: float, loss: wp.array(dtype=float)):
     """Eq. A5: ``loss += inv_num * |v_i - mean of neighbours|^2`` (vertices in no triangle skip).
@@ -82,7 +79,7 @@ def laplacian_loss(verts: wp.array(dtype=wp.vec3), nsum: wp.array(dtype=wp.vec3)
     Args:
         verts: (V,) vertices.
         nsum: (V,) neighbour sums from :func:`laplacian_accumulate`.
-        count: (V,) neighbour counts from :func:`laplacian_count`.
+        count: (V,) neighbour counts from :func:`laplacian_accumulate`.
         inv_num: 1 / |V|.
         loss: (1,) accumulator.
     """
@@ -91,6 +88,57 @@ def laplacian_loss(verts: wp.array(dtype=wp.vec3), nsum: wp.array(dtype=wp.vec3)
     if n > 0.0:
         r = verts[i] - nsum[i] / n
         wp.atomic_add(loss, 0, wp.dot(r, r) * inv_num)
+
+
+@wp.kernel(enable_backward=False)
+def laplacian_backward_vertices(verts: wp.array(dtype=wp.vec3), nsum: wp.array(dtype=wp.vec3),
+                                count: wp.array(dtype=float), inv_num: float,
+                                adj_loss: wp.array(dtype=float),
+                                verts_grad: wp.array(dtype=wp.vec3),
+                                q: wp.array(dtype=wp.vec3)):
+    """Adjoint of :func:`laplacian_loss`, per vertex: with ``r_i = v_i - nsum_i / n_i`` and
+    ``g_i = 2 adj inv_num r_i``, ``dL/dv_i += g_i`` and ``q_i = dL/dnsum_i = -g_i / n_i``.
+
+    Args:
+        verts: (V,) vertices.
+        nsum: (V,) neighbour sums.
+        count: (V,) neighbour counts.
+        inv_num: 1 / |V|.
+        adj_loss: (1,) gradient of the objective w.r.t. the loss.
+        verts_grad: (V,) vertex gradients (added to).
+        q: (V,) output: gradient w.r.t. the neighbour sums (0 for vertices in no triangle).
+    """
+    i = wp.tid()
+    n = count[i]
+    if n > 0.0:
+        g = (verts[i] - nsum[i] / n) * (2.0 * adj_loss[0] * inv_num)
+        verts_grad[i] = verts_grad[i] + g
+        q[i] = -g / n
+    else:
+        q[i] = wp.vec3()
+
+
+@wp.kernel(enable_backward=False)
+def laplacian_backward_triangles(tris: wp.array(dtype=wp.int32), q: wp.array(dtype=wp.vec3),
+                                 verts_grad: wp.array(dtype=wp.vec3)):
+    """Adjoint of :func:`laplacian_accumulate`: each vertex of a triangle gets the ``q`` of
+    the other two (``nsum_a`` holds ``v_b + v_c``, and so on).
+
+    Args:
+        tris: (3F,) vertex indices.
+        q: (V,) gradient w.r.t. the neighbour sums.
+        verts_grad: (V,) vertex gradients (added to).
+    """
+    f = wp.tid()
+    ia = tris[3 * f]
+    ib = tris[3 * f + 1]
+    ic = tris[3 * f + 2]
+    qa = q[ia]
+    qb = q[ib]
+    qc = q[ic]
+    wp.atomic_add(verts_grad, ia, qb + qc)
+    wp.atomic_add(verts_grad, ib, qa + qc)
+    wp.atomic_add(verts_grad, ic, qa + qb)
 
 
 @wp.func
@@ -182,38 +230,48 @@ def normal_tv_faces(face_n: wp.array(dtype=wp.vec3), tri_id: wp.array2d(dtype=wp
 
 
 @wp.func
-def _face_tv(face_n: wp.array(dtype=wp.vec3), f: int, g: int, eps: float) -> float:
-    """TV term of a neighbour pair showing triangles f and g (zero unless both differ, >= 0)."""
+def _face_tv_pair(n_f: wp.vec3, face_n: wp.array(dtype=wp.vec3), f: int, g: int, eps: float,
+                  want_grad: int, scale: float, face_grad: wp.array(dtype=wp.vec3)) -> float:
+    """TV term of a neighbour pair showing triangles f (normal ``n_f``) and g (zero unless
+    both differ, >= 0); with ``want_grad`` its gradient times ``scale`` is added to
+    ``face_grad``.
+    """
     out = wp.float32(0.0)
     if g >= 0 and g != f:
-        out = _tv_pair(face_n[f], face_n[g], eps)
+        d = n_f - face_n[g]
+        out = wp.sqrt(wp.dot(d, d) + eps)
+        if want_grad != 0:
+            gd = d * (scale / out)
+            wp.atomic_add(face_grad, f, gd)
+            wp.atomic_sub(face_grad, g, gd)
     return out
 
 
-@wp.func
-def _face_tv_adj(face_n: wp.array(dtype=wp.vec3), f: int, g: int, eps: float, scale: float,
-                 face_grad: wp.array(dtype=wp.vec3)):
-    """Adjoint of :func:`_face_tv` times ``scale``, added to ``face_grad``."""
-    if g >= 0 and g != f:
-        d = face_n[f] - face_n[g]
-        gd = d * (scale / wp.sqrt(wp.dot(d, d) + eps))
-        wp.atomic_add(face_grad, f, gd)
-        wp.atomic_sub(face_grad, g, gd)
-
-
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def pixel_losses(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
                  tri_id: wp.array2d(dtype=wp.int32), face_n: wp.array(dtype=wp.vec3),
                  target: wp.array2d(dtype=float), valid: wp.array2d(dtype=wp.uint8),
                  empty_height: float, inv_count: float, inv_pairs: float, eps: float,
-                 lh: wp.array(dtype=float), tv: wp.array(dtype=float)):
-    """Eqs. A4 and A6 in one pass, one thread per pixel row u (not recorded on a tape).
+                 want_grad: int, lh: wp.array(dtype=float), tv: wp.array(dtype=float),
+                 verts_unit: wp.array(dtype=wp.vec3), face_unit: wp.array(dtype=wp.vec3)):
+    """Eqs. A4 and A6 in one pass, one thread per pixel row u, with their gradients.
 
     ``lh += inv_count |h - target|`` over valid pixels (``h`` the barycentric height of the
     pixel's top triangle, ``empty_height`` where none) and ``tv += inv_pairs |n_f - n_g|_eps``
     over neighbour pairs showing different triangles (the forms of ``heightmap.height_l1_fused``
-    and :func:`normal_tv_faces`); each row adds its sums once. The adjoint is
-    :func:`pixel_losses_backward`.
+    and :func:`normal_tv_faces`); each row adds its sums once.
+
+    The derivatives of both sums do not depend on the loss values, so with ``want_grad`` the
+    same pass adds ``d lh / d verts`` to ``verts_unit`` and ``d tv / d face_n`` to
+    ``face_unit``; a tape's backward only scales them by the incoming adjoints
+    (:func:`add_scaled_vec3`). Not recorded on a tape. A row's consecutive pixels of one
+    triangle reuse its vertices.
+
+    With pixel coordinates ``a, b, c`` of the triangle, ``A = E(a, b, c)``,
+    ``w0 = E(b, c, p) / A``, ``w1 = E(c, a, p) / A`` and
+    ``h = zc + w0 (za - zc) + w1 (zb - zc)``: ``dh/dz = (w0, w1, 1 - w0 - w1)`` and
+    ``dh/dxy = (g0 dE(b,c,p) + g1 dE(c,a,p) - (g0 w0 + g1 w1) dA) / A`` with
+    ``g0 = za - zc``, ``g1 = zb - zc``; d|x|/dx is +1 at 0 (as Warp's ``abs`` adjoint).
 
     Args:
         verts: (V,) vertices.
@@ -226,113 +284,91 @@ def pixel_losses(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
         inv_count: 1 / |Omega|.
         inv_pairs: 1 / (R (R - 1)).
         eps: Added under the square root of the TV.
+        want_grad: 1 to add the gradients.
         lh: (1,) height-loss accumulator.
         tv: (1,) normal-TV accumulator.
+        verts_unit: (V,) d lh / d verts, added to (not read without ``want_grad``).
+        face_unit: (F,) d tv / d face_n, added to (not read without ``want_grad``).
     """
     u = wp.tid()
     r = tri_id.shape[0]
     rf = float(r)
+    half = 0.5 * rf
     acc_h = wp.float32(0.0)
     acc_n = wp.float32(0.0)
+    cf = int(-1)
+    ia = int(0)
+    ib = int(0)
+    ic = int(0)
+    pa = wp.vec3()
+    pb = wp.vec3()
+    pc = wp.vec3()
+    a = wp.vec2()
+    b = wp.vec2()
+    c = wp.vec2()
+    area = float(1.0)
     for v in range(r):
         f = tri_id[u, v]
         if valid[u, v] != wp.uint8(0):
             h = empty_height
             if f >= 0:
-                pa = verts[tris[3 * f]]
-                pb = verts[tris[3 * f + 1]]
-                pc = verts[tris[3 * f + 2]]
-                a = hk.to_pixel(pa, rf)
-                b = hk.to_pixel(pb, rf)
-                c = hk.to_pixel(pc, rf)
-                h = hk.tri_pixel_height(a, b, c, pa[2], pb[2], pc[2],
-                                        wp.vec2(float(u) + 0.5, float(v) + 0.5),
-                                        hk.edge_fn(a, b, c))[0]
+                if f != cf:
+                    cf = f
+                    ia = tris[3 * f]
+                    ib = tris[3 * f + 1]
+                    ic = tris[3 * f + 2]
+                    pa = verts[ia]
+                    pb = verts[ib]
+                    pc = verts[ic]
+                    a = hk.to_pixel(pa, rf)
+                    b = hk.to_pixel(pb, rf)
+                    c = hk.to_pixel(pc, rf)
+                    area = hk.edge_fn(a, b, c)
+                p = wp.vec2(float(u) + 0.5, float(v) + 0.5)
+                w0 = hk.edge_fn(b, c, p) / area
+                w1 = hk.edge_fn(c, a, p) / area
+                h = w0 * pa[2] + w1 * pb[2] + (1.0 - w0 - w1) * pc[2]
+                if want_grad != 0:
+                    s = inv_count
+                    if h - target[u, v] < 0.0:
+                        s = -inv_count
+                    g0 = pa[2] - pc[2]
+                    g1 = pb[2] - pc[2]
+                    hh = g0 * w0 + g1 * w1
+                    k = s * half / area
+                    # d/da: e1 = E(c, a, p) and A; d/db: e0 = E(b, c, p) and A; d/dc: both
+                    da = wp.vec2(g1 * (p[1] - c[1]) - hh * (b[1] - c[1]),
+                                 g1 * (c[0] - p[0]) - hh * (c[0] - b[0])) * k
+                    db = wp.vec2(g0 * (c[1] - p[1]) - hh * (c[1] - a[1]),
+                                 g0 * (p[0] - c[0]) - hh * (a[0] - c[0])) * k
+                    dc = wp.vec2(g0 * (p[1] - b[1]) + g1 * (a[1] - p[1]) - hh * (a[1] - b[1]),
+                                 g0 * (b[0] - p[0]) + g1 * (p[0] - a[0]) - hh * (b[0] - a[0]))
+                    dc = dc * k
+                    wp.atomic_add(verts_unit, ia, wp.vec3(da[0], da[1], s * w0))
+                    wp.atomic_add(verts_unit, ib, wp.vec3(db[0], db[1], s * w1))
+                    wp.atomic_add(verts_unit, ic, wp.vec3(dc[0], dc[1], s * (1.0 - w0 - w1)))
             acc_h += wp.abs(h - target[u, v])
         if f >= 0:
+            n_f = face_n[f]
             if u + 1 < r:
-                acc_n += _face_tv(face_n, f, tri_id[u + 1, v], eps)
+                acc_n += _face_tv_pair(n_f, face_n, f, tri_id[u + 1, v], eps, want_grad,
+                                       inv_pairs, face_unit)
             if v + 1 < r:
-                acc_n += _face_tv(face_n, f, tri_id[u, v + 1], eps)
+                acc_n += _face_tv_pair(n_f, face_n, f, tri_id[u, v + 1], eps, want_grad,
+                                       inv_pairs, face_unit)
     wp.atomic_add(lh, 0, acc_h * inv_count)
     wp.atomic_add(tv, 0, acc_n * inv_pairs)
 
 
 @wp.kernel
-def pixel_losses_backward(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
-                          tri_id: wp.array2d(dtype=wp.int32), face_n: wp.array(dtype=wp.vec3),
-                          target: wp.array2d(dtype=float), valid: wp.array2d(dtype=wp.uint8),
-                          inv_count: float, inv_pairs: float, eps: float,
-                          adj_lh: wp.array(dtype=float), adj_tv: wp.array(dtype=float),
-                          verts_grad: wp.array(dtype=wp.vec3),
-                          face_grad: wp.array(dtype=wp.vec3)):
-    """Hand-written adjoint of :func:`pixel_losses`, one thread per pixel row u.
-
-    With pixel coordinates ``a, b, c`` of the triangle, ``A = E(a, b, c)``,
-    ``w0 = E(b, c, p) / A``, ``w1 = E(c, a, p) / A`` and
-    ``h = zc + w0 (za - zc) + w1 (zb - zc)``: ``dh/dz = (w0, w1, 1 - w0 - w1)`` and
-    ``dh/dxy = (g0 dE(b,c,p) + g1 dE(c,a,p) - (g0 w0 + g1 w1) dA) / A`` with
-    ``g0 = za - zc``, ``g1 = zb - zc``; d|x|/dx is +1 at 0 (as Warp's ``abs`` adjoint).
+def add_scaled_vec3(src: wp.array(dtype=wp.vec3), scale: wp.array(dtype=float),
+                    dst: wp.array(dtype=wp.vec3)):
+    """``dst += scale[0] * src`` (the tape backward of :func:`pixel_losses`).
 
     Args:
-        verts: (V,) vertices.
-        tris: (3F,) vertex indices.
-        tri_id: (R, R) top triangle per pixel.
-        face_n: (F,) unit face normals.
-        target: (R, R) target heights.
-        valid: (R, R) validity mask.
-        inv_count: 1 / |Omega|.
-        inv_pairs: 1 / (R (R - 1)).
-        eps: As in the forward pass.
-        adj_lh: (1,) gradient of the objective w.r.t. the height loss.
-        adj_tv: (1,) gradient of the objective w.r.t. the TV loss.
-        verts_grad: (V,) vertex gradients (added to).
-        face_grad: (F,) face-normal gradients (added to).
+        src: (N,) unit-seed gradients.
+        scale: (1,) incoming adjoint.
+        dst: (N,) gradient accumulator.
     """
-    u = wp.tid()
-    r = tri_id.shape[0]
-    rf = float(r)
-    gh = adj_lh[0] * inv_count
-    gn = adj_tv[0] * inv_pairs
-    half = 0.5 * rf
-    for v in range(r):
-        f = tri_id[u, v]
-        if f < 0:
-            continue
-        if valid[u, v] != wp.uint8(0) and gh != 0.0:
-            ia = tris[3 * f]
-            ib = tris[3 * f + 1]
-            ic = tris[3 * f + 2]
-            pa = verts[ia]
-            pb = verts[ib]
-            pc = verts[ic]
-            a = hk.to_pixel(pa, rf)
-            b = hk.to_pixel(pb, rf)
-            c = hk.to_pixel(pc, rf)
-            p = wp.vec2(float(u) + 0.5, float(v) + 0.5)
-            area = hk.edge_fn(a, b, c)
-            w0 = hk.edge_fn(b, c, p) / area
-            w1 = hk.edge_fn(c, a, p) / area
-            h = w0 * pa[2] + w1 * pb[2] + (1.0 - w0 - w1) * pc[2]
-            s = gh
-            if h - target[u, v] < 0.0:
-                s = -gh
-            g0 = pa[2] - pc[2]
-            g1 = pb[2] - pc[2]
-            hh = g0 * w0 + g1 * w1
-            k = s * half / area
-            # d/da: e1 = E(c, a, p) and A; d/db: e0 = E(b, c, p) and A; d/dc: e0, e1 and A
-            da = wp.vec2(g1 * (p[1] - c[1]) - hh * (b[1] - c[1]),
-                         g1 * (c[0] - p[0]) - hh * (c[0] - b[0])) * k
-            db = wp.vec2(g0 * (c[1] - p[1]) - hh * (c[1] - a[1]),
-                         g0 * (p[0] - c[0]) - hh * (a[0] - c[0])) * k
-            dc = wp.vec2(g0 * (p[1] - b[1]) + g1 * (a[1] - p[1]) - hh * (a[1] - b[1]),
-                         g0 * (b[0] - p[0]) + g1 * (p[0] - a[0]) - hh * (b[0] - a[0])) * k
-            wp.atomic_add(verts_grad, ia, wp.vec3(da[0], da[1], s * w0))
-            wp.atomic_add(verts_grad, ib, wp.vec3(db[0], db[1], s * w1))
-            wp.atomic_add(verts_grad, ic, wp.vec3(dc[0], dc[1], s * (1.0 - w0 - w1)))
-        if gn != 0.0:
-            if u + 1 < r:
-                _face_tv_adj(face_n, f, tri_id[u + 1, v], eps, gn, face_grad)
-            if v + 1 < r:
-                _face_tv_adj(face_n, f, tri_id[u, v + 1], eps, gn, face_grad)
+    i = wp.tid()
+    dst[i] = dst[i] + src[i] * scale[0]

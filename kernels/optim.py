@@ -96,54 +96,49 @@ def zero_rows(arr: wp.array(dtype=float), rows: wp.array(dtype=wp.int32), width:
 
 
 @wp.func
-def _adam_row_and_clear(param: wp.array(dtype=float), grad: wp.array(dtype=float),
-                        m: wp.array(dtype=float), v: wp.array(dtype=float), base: int,
-                        width: int, update: int, lr: float, beta1: float, beta2: float,
-                        eps: float, bias1: float, bias2: float):
-    """Adam on entries ``base .. base + width - 1`` when ``update != 0``, then zero their
-    gradient (the arithmetic of :func:`adam_step_rows`).
+def _adam_entry_and_clear(param: wp.array(dtype=float), grad: wp.array(dtype=float),
+                          m: wp.array(dtype=float), v: wp.array(dtype=float), i: int,
+                          update: int, lr: float, beta1: float, beta2: float, eps: float,
+                          bias1: float, bias2: float):
+    """Adam on entry ``i`` when ``update != 0`` (the arithmetic of :func:`adam_step_rows`),
+    then zero its gradient.
     """
-    for j in range(width):
-        i = base + j
-        if update != 0:
-            g = grad[i]
-            adam_entry(param, m, v, i, g, lr, beta1, beta2, eps, bias1, bias2)
-        grad[i] = 0.0
+    if update != 0:
+        adam_entry(param, m, v, i, grad[i], lr, beta1, beta2, eps, bias1, bias2)
+    grad[i] = 0.0
 
 
 @wp.kernel
 def adam_rows_clear3(p0: wp.array(dtype=float), g0: wp.array(dtype=float),
-                     m0: wp.array(dtype=float), v0: wp.array(dtype=float), w0: int,
+                     m0: wp.array(dtype=float), v0: wp.array(dtype=float),
                      p1: wp.array(dtype=float), g1: wp.array(dtype=float),
-                     m1: wp.array(dtype=float), v1: wp.array(dtype=float), w1: int,
+                     m1: wp.array(dtype=float), v1: wp.array(dtype=float),
                      p2: wp.array(dtype=float), g2: wp.array(dtype=float),
-                     m2: wp.array(dtype=float), v2: wp.array(dtype=float), w2: int,
+                     m2: wp.array(dtype=float), v2: wp.array(dtype=float),
                      rows: wp.array(dtype=wp.int32), update: wp.array(dtype=wp.int32),
                      lr: float, beta1: float, beta2: float, eps: float, bias1: float,
                      bias2: float):
-    """Sparse Adam on three row-aligned parameters and the clearing of their gradient rows,
-    one thread per row (one launch in place of three :func:`adam_step_rows` and three
-    :func:`zero_rows`; the same arithmetic, so the same result bit for bit).
+    """Sparse Adam on the three FlexiCubes weight arrays (12, 8 and 1 entries per cube) and
+    the clearing of their gradient rows, one thread per row (one launch in place of three
+    :func:`adam_step_rows` and three :func:`zero_rows`; the same arithmetic, so the same
+    result bit for bit). The row widths are fixed so that the loops unroll.
 
-    Row ``rows[t]`` of each parameter ``k`` (stored flat, ``w_k`` entries per row) gets an
-    Adam update when ``update[t] != 0``; its gradient entries are zeroed in every case.
+    Row ``rows[t]`` of each parameter gets an Adam update when ``update[t] != 0``; its
+    gradient entries are zeroed in every case.
 
     Args:
-        p0: (N * w0,) first parameter (updated); likewise ``p1``, ``p2``.
-        g0: (N * w0,) its gradient (zeroed at the rows); likewise ``g1``, ``g2``.
-        m0: (N * w0,) first moments (updated); likewise ``m1``, ``m2``.
-        v0: (N * w0,) second moments (updated); likewise ``v1``, ``v2``.
-        w0: Entries per row of the first parameter; likewise ``w1``, ``w2``.
+        p0: (N * 12,) beta (updated); ``p1`` (N * 8,) alpha, ``p2`` (N,) gamma.
+        g0: Its gradient (zeroed at the rows); likewise ``g1``, ``g2``.
+        m0: Its first moments (updated); likewise ``m1``, ``m2``.
+        v0: Its second moments (updated); likewise ``v1``, ``v2``.
         p1: See ``p0``.
         g1: See ``g0``.
         m1: See ``m0``.
         v1: See ``v0``.
-        w1: See ``w0``.
         p2: See ``p0``.
         g2: See ``g0``.
         m2: See ``m0``.
         v2: See ``v0``.
-        w2: See ``w0``.
         rows: (K,) row indices (e.g. the active cubes).
         update: (K,) 1 = update the row (e.g. the cube is in a quad), 0 = only clear it.
         lr: Learning rate.
@@ -156,6 +151,10 @@ def adam_rows_clear3(p0: wp.array(dtype=float), g0: wp.array(dtype=float),
     t = wp.tid()
     r = rows[t]
     u = update[t]
-    _adam_row_and_clear(p0, g0, m0, v0, r * w0, w0, u, lr, beta1, beta2, eps, bias1, bias2)
-    _adam_row_and_clear(p1, g1, m1, v1, r * w1, w1, u, lr, beta1, beta2, eps, bias1, bias2)
-    _adam_row_and_clear(p2, g2, m2, v2, r * w2, w2, u, lr, beta1, beta2, eps, bias1, bias2)
+    for j in range(12):
+        _adam_entry_and_clear(p0, g0, m0, v0, r * 12 + j, u, lr, beta1, beta2, eps, bias1,
+                              bias2)
+    for j in range(8):
+        _adam_entry_and_clear(p1, g1, m1, v1, r * 8 + j, u, lr, beta1, beta2, eps, bias1,
+                              bias2)
+    _adam_entry_and_clear(p2, g2, m2, v2, r, u, lr, beta1, beta2, eps, bias1, bias2)

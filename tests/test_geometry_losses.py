@@ -197,7 +197,7 @@ def test_mesh_forms_of_height_and_tv_losses_match_rendered_maps_and_fd():
 
 
 def test_fused_pixel_losses_match_separate_kernels_and_fd():
-    """``pixel_losses_mesh`` (one pass, hand-written adjoint) against the two auto-adjoint
+    """``pixel_losses_mesh`` (one pass that also gives the gradients) against the two auto-adjoint
     kernels: same values and vertex gradients, and central differences."""
     from o2g_warp.geometry.raster import top_triangles
 
@@ -247,3 +247,31 @@ def test_fused_pixel_losses_match_separate_kernels_and_fd():
         fp, fm = run(vp, True), run(vm, True)
         num = (fp[0] + w_n * fp[1] - fm[0] - w_n * fm[1]) / (2 * eps)
         assert abs(g_a[i, c] - num) <= 3e-2 * flat.max(), (i, c, g_a[i, c], num)
+
+
+def test_face_normals_backward_matches_generated_adjoint():
+    """The hand-written face-normal adjoint against Warp's generated one, with some faces
+    flipped (downward normals) and some without a gradient."""
+    from o2g_warp.kernels import heightmap as hk
+
+    warp_util.init()
+    v, f = _mesh(6, seed=3)
+    f[::5] = f[::5, ::-1]
+    nf = f.shape[0]
+    rng = np.random.default_rng(4)
+    g = rng.normal(size=(nf, 3)).astype(np.float32)
+    g[::3] = 0.0
+    fw = wp.array(f.reshape(-1), dtype=wp.int32)
+    vw = wp.array(v.astype(np.float32), dtype=wp.vec3, requires_grad=True)
+    fn = wp.zeros(nf, dtype=wp.vec3, requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        wp.launch(hk.face_normals, dim=nf, inputs=[vw, fw], outputs=[fn])
+    tape.backward(grads={fn: wp.array(g, dtype=wp.vec3)})
+    ref = vw.grad.numpy().copy()
+    ours = wp.zeros_like(vw.grad)
+    wp.launch(hk.face_normals_backward, dim=nf,
+              inputs=[vw, fw, wp.array(g / 2.0, dtype=wp.vec3), wp.array([2.0], dtype=float)],
+              outputs=[ours])
+    assert np.abs(ref).max() > 0.1
+    np.testing.assert_allclose(ours.numpy(), ref, atol=1e-5 * np.abs(ref).max())

@@ -50,7 +50,7 @@ import warp as wp
 from o2g_warp import warp_util
 from o2g_warp.errors import InputError
 from o2g_warp.geometry import fc_tables
-from o2g_warp.geometry.zsdf import active_tape, launch
+from o2g_warp.geometry.zsdf import active_tape
 from o2g_warp.kernels import flexicubes as kf
 
 
@@ -280,9 +280,20 @@ class FlexiCubes:
         if training:
             tris = wp.empty(12 * nq, dtype=wp.int32, device=d)
             if nq:
-                launch(kf.quad_centres, nq,
-                       [vertices, quads, quad_cubes, gam, int(gamma is not None), num_dual],
-                       [vertices], d, tape)
+                qargs = [vertices, quads, quad_cubes, gam, int(gamma is not None), num_dual]
+                wp.launch(kf.quad_centres, dim=nq, inputs=qargs, outputs=[vertices], device=d,
+                          record_tape=False)
+                if grad_v and rec is not None:
+                    want_g = gamma is not None and gamma.requires_grad
+
+                    def backward_centres() -> None:
+                        wp.launch(kf.quad_centres_backward, dim=nq,
+                                  inputs=[*qargs, int(want_g), vertices.grad,
+                                          gamma.grad if want_g else self._dummy1],
+                                  device=d, record_tape=False)
+
+                    rec.record_func(backward_centres, [x for x in (vertices, gamma)
+                                                       if x is not None and x.requires_grad])
                 wp.launch(kf.split_quads_train, dim=nq, inputs=[quads, num_dual],
                           outputs=[tris], device=d, record_tape=False)
             n_tris = 4 * nq

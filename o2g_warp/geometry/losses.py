@@ -40,16 +40,20 @@ def height_loss(pred: wp.array, target: wp.array, valid: wp.array, num_valid: in
     return loss
 
 
-def laplacian_loss(verts: wp.array, tris: wp.array) -> wp.array:
+def laplacian_loss(verts: wp.array, tris: wp.array, tape: wp.Tape | None = None) -> wp.array:
     """Uniform Laplacian (eq. A5): mean squared distance of a vertex to its 1-ring mean.
 
     Args:
         verts: (V,) wp.vec3 vertices.
         tris: (3F,) wp.int32 indices.
+        tape: Record on this tape instead of the active one.
 
     Returns:
-        (1,) float array.
+        (1,) float array; recorded on the tape (with a hand-written adjoint) when ``verts``
+        requires grad.
     """
+    from o2g_warp.geometry.zsdf import active_tape
+
     device = warp_util.device()
     n = verts.shape[0]
     loss = _scalar(verts.requires_grad)
@@ -57,13 +61,22 @@ def laplacian_loss(verts: wp.array, tris: wp.array) -> wp.array:
         return loss
     nf = tris.shape[0] // 3
     count = wp.zeros(n, dtype=float, device=device)
-    wp.launch(mk.laplacian_count, dim=nf, inputs=[tris], outputs=[count], device=device,
-              record_tape=False)
-    nsum = wp.zeros(n, dtype=wp.vec3, device=device, requires_grad=verts.requires_grad)
-    wp.launch(mk.laplacian_accumulate, dim=nf, inputs=[verts, tris], outputs=[nsum],
-              device=device)
+    nsum = wp.zeros(n, dtype=wp.vec3, device=device)
+    wp.launch(mk.laplacian_accumulate, dim=nf, inputs=[verts, tris], outputs=[nsum, count],
+              device=device, record_tape=False)
     wp.launch(mk.laplacian_loss, dim=n, inputs=[verts, nsum, count, 1.0 / n],
-              outputs=[loss], device=device)
+              outputs=[loss], device=device, record_tape=False)
+    tape = active_tape() if tape is None else tape
+    if verts.requires_grad and tape is not None:
+        def backward() -> None:
+            q = wp.empty(n, dtype=wp.vec3, device=device)
+            wp.launch(mk.laplacian_backward_vertices, dim=n,
+                      inputs=[verts, nsum, count, 1.0 / n, loss.grad],
+                      outputs=[verts.grad, q], device=device, record_tape=False)
+            wp.launch(mk.laplacian_backward_triangles, dim=nf, inputs=[tris, q],
+                      outputs=[verts.grad], device=device, record_tape=False)
+
+        tape.record_func(backward, [verts])
     return loss
 
 
@@ -146,11 +159,11 @@ def pixel_losses_mesh(verts: wp.array, tris: wp.array, tri_id: wp.array, target:
                       valid: wp.array, num_valid: int, empty_height: float = -1.0,
                       eps: float = TV_EPS, tape: wp.Tape | None = None,
                       ) -> tuple[wp.array, wp.array]:
-    """L_H and the normal TV in one pass over the pixels, with a hand-written adjoint.
+    """L_H and the normal TV, and their gradients, in one pass over the pixels.
 
     Same values and gradients as :func:`height_loss_mesh` and :func:`normal_tv_loss_mesh`
-    (up to float summation order), at about half their cost: one read of the triangle ids,
-    and a backward kernel in place of Warp's generated adjoints.
+    (up to float summation order), at a fraction of their cost: one read of the triangle ids,
+    which also yields the gradients (the tape's backward only scales them).
 
     Args:
         verts: (V,) wp.vec3 vertices.
@@ -166,7 +179,7 @@ def pixel_losses_mesh(verts: wp.array, tris: wp.array, tri_id: wp.array, target:
     Returns:
         ``(L_H, L_Nrm)``, (1,) float arrays; recorded on the tape when ``verts`` requires grad.
     """
-    from o2g_warp.geometry.zsdf import active_tape, launch
+    from o2g_warp.geometry.zsdf import active_tape
 
     device = warp_util.device()
     grad = bool(verts.requires_grad)
@@ -176,21 +189,27 @@ def pixel_losses_mesh(verts: wp.array, tris: wp.array, tri_id: wp.array, target:
     if nf == 0:
         return lh, ln
     tape = active_tape() if tape is None else tape
-    fn = wp.zeros(nf, dtype=wp.vec3, device=device, requires_grad=grad)
-    launch(hk.face_normals, nf, [verts, tris], [fn], device, tape)
+    fn = wp.zeros(nf, dtype=wp.vec3, device=device)
+    wp.launch(hk.face_normals, dim=nf, inputs=[verts, tris], outputs=[fn], device=device,
+              record_tape=False)
     r = tri_id.shape[0]
     inv_count = 1.0 / max(int(num_valid), 1)
     inv_pairs = 1.0 / (r * max(r - 1, 1))
+    record = grad and tape is not None
+    # d lh / d verts and d tv / d face_n come out of the forward pass (see the kernel); the
+    # face normals' adjoint is hand-written too, and skips the faces no pixel pair saw
+    vu = wp.zeros(verts.shape[0] if record else 0, dtype=wp.vec3, device=device)
+    fu = wp.zeros(nf if record else 0, dtype=wp.vec3, device=device)
     wp.launch(mk.pixel_losses, dim=r,
               inputs=[verts, tris, tri_id, fn, target, valid, float(empty_height), inv_count,
-                      inv_pairs, float(eps)], outputs=[lh, ln], device=device,
-              record_tape=False)
-    if grad and tape is not None:
+                      inv_pairs, float(eps), int(record)], outputs=[lh, ln, vu, fu],
+              device=device, record_tape=False)
+    if record:
         def backward() -> None:
-            wp.launch(mk.pixel_losses_backward, dim=r,
-                      inputs=[verts, tris, tri_id, fn, target, valid, inv_count, inv_pairs,
-                              float(eps), lh.grad, ln.grad],
-                      outputs=[verts.grad, fn.grad], device=device, record_tape=False)
+            wp.launch(mk.add_scaled_vec3, dim=vu.shape[0], inputs=[vu, lh.grad],
+                      outputs=[verts.grad], device=device, record_tape=False)
+            wp.launch(hk.face_normals_backward, dim=nf, inputs=[verts, tris, fu, ln.grad],
+                      outputs=[verts.grad], device=device, record_tape=False)
 
-        tape.record_func(backward, [verts, fn])
+        tape.record_func(backward, [verts])
     return lh, ln

@@ -6,7 +6,7 @@ or marching cubes for the ablation) -> top triangle per pixel of the R x R grid 
 weights) -> Adam. Everything is in the tile's normalised frame [-1, 1]^3. L_H and L_Nrm are
 evaluated straight from the mesh and the per-pixel triangle ids (the rendered height and
 normal maps are barycentric heights and face normals of those triangles), in one pass over
-the pixels with a hand-written adjoint (``losses.pixel_losses_mesh``), which keeps two
+the pixels that also yields their gradients (``losses.pixel_losses_mesh``), which keeps two
 per-pixel maps off the tape; ``tests/test_geometry_losses.py`` checks the forms agree.
 
 The paper does not say how H starts; ``init="target"`` starts from the target's cell maxima
@@ -73,8 +73,9 @@ class Adam:
             rows: (K,) int32 rows of the sparse parameters (ascending, unique).
             update: (K,) int32 1 = update the row, 0 = only clear its gradient.
         """
-        if len(self.params) != 4 or len(grads) != 4:
-            raise ValueError("step_rows_and_clear takes one dense and three row parameters")
+        if len(self.params) != 4 or len(grads) != 4 or self.widths[1:] != [12, 8, 1]:
+            raise ValueError("step_rows_and_clear takes the heights and the three FlexiCubes "
+                             "weight arrays (12, 8 and 1 entries per cube)")
         self.t += 1
         b1, b2 = self.betas
         bias = (1.0 - b1**self.t, 1.0 - b2**self.t)
@@ -86,7 +87,7 @@ class Adam:
             return
         args: list[Any] = []
         for k in range(1, 4):
-            args += [self.params[k], grads[k].flatten(), self.m[k], self.v[k], self.widths[k]]
+            args += [self.params[k], grads[k].flatten(), self.m[k], self.v[k]]
         wp.launch(ko.adam_rows_clear3, dim=rows.shape[0],
                   inputs=[*args, rows, update, self.lr, b1, b2, self.eps, *bias],
                   device=p.device, record_tape=False)

@@ -91,7 +91,7 @@ def top_triangles(verts: wp.array, tris: wp.array, res: int,
         wp.launch(hk.raster_top, dim=num_tris,
                   inputs=[verts, tris, res, min_area, key_scale(z_bound)], outputs=[zbuf],
                   device=device, record_tape=False)
-    wp.launch(hk.decode_top, dim=(res, res), inputs=[zbuf], outputs=[tri_id], device=device,
+    wp.launch(hk.decode_top, dim=res, inputs=[zbuf], outputs=[tri_id], device=device,
               record_tape=False)
     return tri_id
 

@@ -284,12 +284,13 @@ class FlexiCubes:
                 wp.launch(kf.quad_centres, dim=nq, inputs=qargs, outputs=[vertices], device=d,
                           record_tape=False)
                 if grad_v and rec is not None:
-                    want_g = gamma is not None and gamma.requires_grad
+                    gamma_grad = (gamma.grad if gamma is not None and gamma.requires_grad
+                                  else None)
 
                     def backward_centres() -> None:
                         wp.launch(kf.quad_centres_backward, dim=nq,
-                                  inputs=[*qargs, int(want_g), vertices.grad,
-                                          gamma.grad if want_g else self._dummy1],
+                                  inputs=[*qargs, int(gamma_grad is not None), vertices.grad,
+                                          self._dummy1 if gamma_grad is None else gamma_grad],
                                   device=d, record_tape=False)
 
                     rec.record_func(backward_centres, [x for x in (vertices, gamma)

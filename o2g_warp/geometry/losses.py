@@ -204,7 +204,7 @@ def pixel_losses_mesh(verts: wp.array, tris: wp.array, tri_id: wp.array, target:
               inputs=[verts, tris, tri_id, fn, target, valid, float(empty_height), inv_count,
                       inv_pairs, float(eps), int(record)], outputs=[lh, ln, vu, fu],
               device=device, record_tape=False)
-    if record:
+    if record and tape is not None:
         def backward() -> None:
             wp.launch(mk.add_scaled_vec3, dim=vu.shape[0], inputs=[vu, lh.grad],
                       outputs=[verts.grad], device=device, record_tape=False)

@@ -10,6 +10,7 @@ restored targets (``texture/views/``), the held-out test-view renders
 from __future__ import annotations
 
 import contextlib
+import gc
 import shutil
 import sys
 import time
@@ -135,10 +136,8 @@ def render_test_views(ws: Workspace, atlas: paint.Atlas, textures: dict[str, np.
         out = {k: raster.texture(t, uv, r.face_id) for k, t in texs.items()}
         return {"cam": cam, "mask": r.mask, "renders": out, "s": time.perf_counter() - t0}
 
-    with ThreadPoolExecutor(max(1, cfg.threads)) as ex:
-        results = list(tqdm(ex.map(one, cams), total=len(cams), desc="texture: test views",
-                            disable=not progress, file=sys.stderr, leave=False))
-    for res in results:
+    def handle(res: dict[str, Any]) -> None:
+        nonlocal t_render, mpix
         cam = res["cam"]
         t_render += res["s"]
         mpix += cam.width * cam.height / 1e6
@@ -165,6 +164,17 @@ def render_test_views(ws: Workspace, atlas: paint.Atlas, textures: dict[str, np.
         if len(grid_rows) < 4:
             grid_rows.append((cam.name, gt, res["renders"].get("base"),
                               res["renders"].get("refined")))  # type: ignore[arg-type]
+
+    # A few views in flight at a time: at 1920 x 1080 each view's renders take 50 MB, and a
+    # paper-size test set holds 162 views.
+    chunk = 2 * max(1, cfg.threads)
+    with ThreadPoolExecutor(max(1, cfg.threads)) as ex, \
+            tqdm(total=len(cams), desc="texture: test views", disable=not progress,
+                 file=sys.stderr, leave=False) as bar:
+        for i in range(0, len(cams), chunk):
+            for res in ex.map(one, cams[i:i + chunk]):
+                handle(res)
+                bar.update()
     by_alt: dict[str, dict[str, dict[str, float]]] = {}
     groups = sorted({r["group"] for r in per_view},
                     key=lambda g: (g == "other", float(g) if g != "other" else 0.0))
@@ -276,6 +286,11 @@ def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
         ref = refine(base.texture, sat, pseudo, restorer, cfg, base.gains, base.biases,
                      out_dir=ws.texture_views_dir, progress=progress, resume=(partial, key))
         save_image(ws.texture_image, ref.texture)
+    # The prepared satellite and pseudo views (several GB at paper size) are done with.
+    n_sat, n_pseudo = len(sat), len(pseudo)
+    painted = float((weight > 0).mean())
+    del sat, pseudo, tex0, weight
+    gc.collect()
     with timer("write_mesh"):
         write_obj(ws.texture_mesh, ws.texture_mtl, atlas.vertices, atlas.faces, atlas.uvs,
                   ws.texture_image.name)
@@ -290,9 +305,9 @@ def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
                                                                (k + 1) * cfg.refine_steps]
                                  for k in range(cfg.refine_iterations)}})
     summary: dict[str, Any] = {
-        "satellite_views": len(sat), "satellite_views_dropped": len(cams) - len(sat),
-        "pseudo_views": len(pseudo), "texture_size": cfg.texture_size,
-        "texels_painted": float((weight > 0).mean()),
+        "satellite_views": n_sat, "satellite_views_dropped": len(cams) - n_sat,
+        "pseudo_views": n_pseudo, "texture_size": cfg.texture_size,
+        "texels_painted": painted,
         "base_loss": [base.losses[0], base.losses[-1]] if base.losses else [],
         "step_s_base": base.step_s, "refine_rounds": ref.rounds,
         # Optimisation wall time per phase over all parts of an interrupted run, and

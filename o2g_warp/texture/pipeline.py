@@ -129,19 +129,17 @@ def render_test_views(ws: Workspace, atlas: paint.Atlas, textures: dict[str, np.
     t_render, mpix = 0.0, 0.0
     texs = {k: np.ascontiguousarray(t, np.float32) for k, t in textures.items()}
 
-    def one(cam: PinholeCamera) -> dict[str, Any]:
+    def one(item: tuple[int, PinholeCamera]) -> dict[str, Any]:
+        """Render, save and score one view (in a worker thread); the images are kept only
+        for the first views, which the picture shows.
+        """
+        i, cam = item
         t0 = time.perf_counter()
         r = raster.rasterize(atlas.vertices, atlas.faces, cam, threads=1)
         uv = raster.interpolate(atlas.uvs, atlas.faces, r)
-        out = {k: raster.texture(t, uv, r.face_id) for k, t in texs.items()}
-        return {"cam": cam, "mask": r.mask, "renders": out, "s": time.perf_counter() - t0}
-
-    def handle(res: dict[str, Any]) -> None:
-        nonlocal t_render, mpix
-        cam = res["cam"]
-        t_render += res["s"]
-        mpix += cam.width * cam.height / 1e6
-        for k, img in res["renders"].items():
+        renders = {k: raster.texture(t, uv, r.face_id) for k, t in texs.items()}
+        seconds = time.perf_counter() - t0
+        for k, img in renders.items():
             save_image(ws.texture_test_views_dir / k / cam.name, img)
         gt_path = ws.gt_test_images_dir / cam.name
         gt = None
@@ -154,26 +152,31 @@ def render_test_views(ws: Workspace, atlas: paint.Atlas, textures: dict[str, np.
         row: dict[str, Any] = {"name": cam.name,
                                "group": "other" if alt_m is None else f"{float(alt_m):g}",
                                "altitude_m": None if alt_m is None else float(alt_m),
-                               "coverage": float(res["mask"].mean())}
+                               "coverage": float(r.mask.mean())}
         if gt is not None:
-            for k, img in res["renders"].items():
+            for k, img in renders.items():
                 row[k] = {"psnr": metrics.psnr(img, gt), "ssim": metrics.ssim(img, gt),
-                          "psnr_mesh": metrics.psnr(img, gt, res["mask"]),
-                          "ssim_mesh": metrics.ssim(img, gt, res["mask"])}
-        per_view.append(row)
-        if len(grid_rows) < 4:
-            grid_rows.append((cam.name, gt, res["renders"].get("base"),
-                              res["renders"].get("refined")))  # type: ignore[arg-type]
+                          "psnr_mesh": metrics.psnr(img, gt, r.mask),
+                          "ssim_mesh": metrics.ssim(img, gt, r.mask)}
+        shown = ((cam.name, gt, renders.get("base"), renders.get("refined")) if i < 4
+                 else None)
+        return {"row": row, "s": seconds, "mpix": cam.width * cam.height / 1e6,
+                "shown": shown}
 
     # A few views in flight at a time: at 1920 x 1080 each view's renders take 50 MB, and a
     # paper-size test set holds 162 views.
     chunk = 2 * max(1, cfg.threads)
+    items = list(enumerate(cams))
     with ThreadPoolExecutor(max(1, cfg.threads)) as ex, \
             tqdm(total=len(cams), desc="texture: test views", disable=not progress,
                  file=sys.stderr, leave=False) as bar:
-        for i in range(0, len(cams), chunk):
-            for res in ex.map(one, cams[i:i + chunk]):
-                handle(res)
+        for c0 in range(0, len(items), chunk):
+            for res in ex.map(one, items[c0:c0 + chunk]):
+                t_render += res["s"]
+                mpix += res["mpix"]
+                per_view.append(res["row"])
+                if res["shown"] is not None:
+                    grid_rows.append(res["shown"])
                 bar.update()
     by_alt: dict[str, dict[str, dict[str, float]]] = {}
     groups = sorted({r["group"] for r in per_view},

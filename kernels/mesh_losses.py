@@ -43,6 +43,23 @@ def height_l1(pred: wp.array2d(dtype=float), target: wp.array2d(dtype=float),
         wp.atomic_add(loss, 0, wp.abs(pred[u, v] - target[u, v]) * inv_count)
 
 
+@wp.func
+def _add_other_two(tris: wp.array(dtype=wp.int32), f: int, src: wp.array(dtype=wp.vec3),
+                   dst: wp.array(dtype=wp.vec3)):
+    """Each vertex of triangle f gets the ``src`` values of the other two added to ``dst``
+    (the neighbour sum of :func:`laplacian_accumulate`, and its own adjoint).
+    """
+    ia = tris[3 * f]
+    ib = tris[3 * f + 1]
+    ic = tris[3 * f + 2]
+    sa = src[ia]
+    sb = src[ib]
+    sc = src[ic]
+    wp.atomic_add(dst, ia, sb + sc)
+    wp.atomic_add(dst, ib, sa + sc)
+    wp.atomic_add(dst, ic, sa + sb)
+
+
 @wp.kernel(enable_backward=False)
 def laplacian_accumulate(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
                          nsum: wp.array(dtype=wp.vec3), count: wp.array(dtype=float)):
@@ -57,18 +74,9 @@ def laplacian_accumulate(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp
         count: (V,) output, zero-initialised.
     """
     f = wp.tid()
-    ia = tris[3 * f]
-    ib = tris[3 * f + 1]
-    ic = tris[3 * f + 2]
-    pa = verts[ia]
-    pb = verts[ib]
-    pc = verts[ic]
-    wp.atomic_add(nsum, ia, pb + pc)
-    wp.atomic_add(nsum, ib, pa + pc)
-    wp.atomic_add(nsum, ic, pa + pb)
-    wp.atomic_add(count, ia, 2.0)
-    wp.atomic_add(count, ib, 2.0)
-    wp.atomic_add(count, ic, 2.0)
+    _add_other_two(tris, f, verts, nsum)
+    for c in range(3):
+        wp.atomic_add(count, tris[3 * f + c], 2.0)
 
 
 @wp.kernel(enable_backward=False)
@@ -129,16 +137,7 @@ def laplacian_backward_triangles(tris: wp.array(dtype=wp.int32), q: wp.array(dty
         q: (V,) gradient w.r.t. the neighbour sums.
         verts_grad: (V,) vertex gradients (added to).
     """
-    f = wp.tid()
-    ia = tris[3 * f]
-    ib = tris[3 * f + 1]
-    ic = tris[3 * f + 2]
-    qa = q[ia]
-    qb = q[ib]
-    qc = q[ic]
-    wp.atomic_add(verts_grad, ia, qb + qc)
-    wp.atomic_add(verts_grad, ib, qa + qc)
-    wp.atomic_add(verts_grad, ic, qa + qb)
+    _add_other_two(tris, wp.tid(), q, verts_grad)
 
 
 @wp.func

@@ -119,6 +119,15 @@ def raster_top(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32), r
                                                   z_scale, f))
 
 
+@wp.func
+def key_tri(k: wp.int64) -> int:
+    """The triangle id of a z-buffer key (``EMPTY_TRI`` for ``EMPTY_KEY``)."""
+    f = int(EMPTY_TRI)
+    if k != EMPTY_KEY:
+        f = int(k & TRI_MASK)
+    return f
+
+
 @wp.kernel
 def decode_top(keys: wp.array2d(dtype=wp.int64), tri_id: wp.array2d(dtype=wp.int32)):
     """Triangle id per pixel from its key (``EMPTY_TRI`` where no triangle covers it); one
@@ -126,11 +135,20 @@ def decode_top(keys: wp.array2d(dtype=wp.int64), tri_id: wp.array2d(dtype=wp.int
     """
     u = wp.tid()
     for v in range(keys.shape[1]):
-        k = keys[u, v]
-        if k == EMPTY_KEY:
-            tri_id[u, v] = EMPTY_TRI
-        else:
-            tri_id[u, v] = int(k & TRI_MASK)
+        tri_id[u, v] = key_tri(keys[u, v])
+
+
+@wp.kernel
+def encode_ids(tri_id: wp.array2d(dtype=wp.int32), keys: wp.array2d(dtype=wp.int64)):
+    """Keys that decode to the given triangle ids (height 0; ``EMPTY_KEY`` where negative),
+    one thread per pixel.
+    """
+    u, v = wp.tid()
+    f = tri_id[u, v]
+    k = wp.int64(EMPTY_KEY)
+    if f >= 0:
+        k = wp.int64(f)
+    keys[u, v] = k
 
 
 @wp.kernel

@@ -246,9 +246,18 @@ def _face_tv_pair(n_f: wp.vec3, face_n: wp.array(dtype=wp.vec3), f: int, g: int,
     return out
 
 
+@wp.func
+def _flush_vertex_grads(dst: wp.array(dtype=wp.vec3), ia: int, ib: int, ic: int, ga: wp.vec3,
+                        gb: wp.vec3, gc: wp.vec3):
+    """Add a triangle's summed vertex gradients to ``dst``."""
+    wp.atomic_add(dst, ia, ga)
+    wp.atomic_add(dst, ib, gb)
+    wp.atomic_add(dst, ic, gc)
+
+
 @wp.kernel(enable_backward=False)
 def pixel_losses(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
-                 tri_id: wp.array2d(dtype=wp.int32), face_n: wp.array(dtype=wp.vec3),
+                 keys: wp.array2d(dtype=wp.int64), face_n: wp.array(dtype=wp.vec3),
                  target: wp.array2d(dtype=float), valid: wp.array2d(dtype=wp.uint8),
                  empty_height: float, inv_count: float, inv_pairs: float, eps: float,
                  want_grad: int, lh: wp.array(dtype=float), tv: wp.array(dtype=float),
@@ -264,7 +273,7 @@ def pixel_losses(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
     same pass adds ``d lh / d verts`` to ``verts_unit`` and ``d tv / d face_n`` to
     ``face_unit``; a tape's backward only scales them by the incoming adjoints
     (:func:`add_scaled_vec3`). Not recorded on a tape. A row's consecutive pixels of one
-    triangle reuse its vertices.
+    triangle reuse its vertices and sum their vertex gradients before adding them.
 
     With pixel coordinates ``a, b, c`` of the triangle, ``A = E(a, b, c)``,
     ``w0 = E(b, c, p) / A``, ``w1 = E(c, a, p) / A`` and
@@ -275,7 +284,7 @@ def pixel_losses(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
     Args:
         verts: (V,) vertices.
         tris: (3F,) vertex indices.
-        tri_id: (R, R) top triangle per pixel (negative = empty).
+        keys: (R, R) z-buffer keys of the top triangle per pixel (``heightmap.key_tri``).
         face_n: (F,) unit face normals.
         target: (R, R) target heights.
         valid: (R, R) 1 where the target holds points.
@@ -290,7 +299,7 @@ def pixel_losses(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
         face_unit: (F,) d tv / d face_n, added to (not read without ``want_grad``).
     """
     u = wp.tid()
-    r = tri_id.shape[0]
+    r = keys.shape[0]
     rf = float(r)
     half = 0.5 * rf
     acc_h = wp.float32(0.0)
@@ -305,13 +314,22 @@ def pixel_losses(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
     a = wp.vec2()
     b = wp.vec2()
     c = wp.vec2()
-    area = float(1.0)
+    inv_area = float(1.0)
+    # the current triangle's vertex gradients, summed over its run of pixels in this row
+    ga = wp.vec3()
+    gb = wp.vec3()
+    gc = wp.vec3()
     for v in range(r):
-        f = tri_id[u, v]
+        f = hk.key_tri(keys[u, v])
         if valid[u, v] != wp.uint8(0):
             h = empty_height
             if f >= 0:
                 if f != cf:
+                    if want_grad != 0 and cf >= 0:
+                        _flush_vertex_grads(verts_unit, ia, ib, ic, ga, gb, gc)
+                        ga = wp.vec3()
+                        gb = wp.vec3()
+                        gc = wp.vec3()
                     cf = f
                     ia = tris[3 * f]
                     ib = tris[3 * f + 1]
@@ -322,10 +340,10 @@ def pixel_losses(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
                     a = hk.to_pixel(pa, rf)
                     b = hk.to_pixel(pb, rf)
                     c = hk.to_pixel(pc, rf)
-                    area = hk.edge_fn(a, b, c)
+                    inv_area = 1.0 / hk.edge_fn(a, b, c)
                 p = wp.vec2(float(u) + 0.5, float(v) + 0.5)
-                w0 = hk.edge_fn(b, c, p) / area
-                w1 = hk.edge_fn(c, a, p) / area
+                w0 = hk.edge_fn(b, c, p) * inv_area
+                w1 = hk.edge_fn(c, a, p) * inv_area
                 h = w0 * pa[2] + w1 * pb[2] + (1.0 - w0 - w1) * pc[2]
                 if want_grad != 0:
                     s = inv_count
@@ -334,27 +352,27 @@ def pixel_losses(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
                     g0 = pa[2] - pc[2]
                     g1 = pb[2] - pc[2]
                     hh = g0 * w0 + g1 * w1
-                    k = s * half / area
+                    k = s * half * inv_area
                     # d/da: e1 = E(c, a, p) and A; d/db: e0 = E(b, c, p) and A; d/dc: both
-                    da = wp.vec2(g1 * (p[1] - c[1]) - hh * (b[1] - c[1]),
-                                 g1 * (c[0] - p[0]) - hh * (c[0] - b[0])) * k
-                    db = wp.vec2(g0 * (c[1] - p[1]) - hh * (c[1] - a[1]),
-                                 g0 * (p[0] - c[0]) - hh * (a[0] - c[0])) * k
-                    dc = wp.vec2(g0 * (p[1] - b[1]) + g1 * (a[1] - p[1]) - hh * (a[1] - b[1]),
-                                 g0 * (b[0] - p[0]) + g1 * (p[0] - a[0]) - hh * (b[0] - a[0]))
-                    dc = dc * k
-                    wp.atomic_add(verts_unit, ia, wp.vec3(da[0], da[1], s * w0))
-                    wp.atomic_add(verts_unit, ib, wp.vec3(db[0], db[1], s * w1))
-                    wp.atomic_add(verts_unit, ic, wp.vec3(dc[0], dc[1], s * (1.0 - w0 - w1)))
+                    ga += wp.vec3((g1 * (p[1] - c[1]) - hh * (b[1] - c[1])) * k,
+                                  (g1 * (c[0] - p[0]) - hh * (c[0] - b[0])) * k, s * w0)
+                    gb += wp.vec3((g0 * (c[1] - p[1]) - hh * (c[1] - a[1])) * k,
+                                  (g0 * (p[0] - c[0]) - hh * (a[0] - c[0])) * k, s * w1)
+                    gc += wp.vec3((g0 * (p[1] - b[1]) + g1 * (a[1] - p[1])
+                                   - hh * (a[1] - b[1])) * k,
+                                  (g0 * (b[0] - p[0]) + g1 * (p[0] - a[0])
+                                   - hh * (b[0] - a[0])) * k, s * (1.0 - w0 - w1))
             acc_h += wp.abs(h - target[u, v])
         if f >= 0:
             n_f = face_n[f]
             if u + 1 < r:
-                acc_n += _face_tv_pair(n_f, face_n, f, tri_id[u + 1, v], eps, want_grad,
+                acc_n += _face_tv_pair(n_f, face_n, f, hk.key_tri(keys[u + 1, v]), eps, want_grad,
                                        inv_pairs, face_unit)
             if v + 1 < r:
-                acc_n += _face_tv_pair(n_f, face_n, f, tri_id[u, v + 1], eps, want_grad,
+                acc_n += _face_tv_pair(n_f, face_n, f, hk.key_tri(keys[u, v + 1]), eps, want_grad,
                                        inv_pairs, face_unit)
+    if want_grad != 0 and cf >= 0:
+        _flush_vertex_grads(verts_unit, ia, ib, ic, ga, gb, gc)
     wp.atomic_add(lh, 0, acc_h * inv_count)
     wp.atomic_add(tv, 0, acc_n * inv_pairs)
 

@@ -15,20 +15,23 @@ import warp as wp
 
 @wp.func
 def adam_entry(param: wp.array(dtype=float), m: wp.array(dtype=float),
-               v: wp.array(dtype=float), i: int, g: float, lr: float, beta1: float,
-               beta2: float, eps: float, bias1: float, bias2: float):
-    """The Adam update of entry ``i`` for gradient ``g`` (moments and parameter in place)."""
+               v: wp.array(dtype=float), i: int, g: float, step: float, beta1: float,
+               beta2: float, eps: float, rsb2: float):
+    """The Adam update of entry ``i`` for gradient ``g`` (moments and parameter in place):
+    ``p -= step m / (sqrt(v) rsb2 + eps)`` with the bias corrections folded into
+    ``step = lr / (1 - beta1^t)`` and ``rsb2 = 1 / sqrt(1 - beta2^t)`` (torch's form).
+    """
     mi = beta1 * m[i] + (1.0 - beta1) * g
     vi = beta2 * v[i] + (1.0 - beta2) * g * g
     m[i] = mi
     v[i] = vi
-    param[i] = param[i] - lr * (mi / bias1) / (wp.sqrt(vi / bias2) + eps)
+    param[i] = param[i] - step * mi / (wp.sqrt(vi) * rsb2 + eps)
 
 
 @wp.kernel
 def adam_step(param: wp.array(dtype=float), grad: wp.array(dtype=float),
-              m: wp.array(dtype=float), v: wp.array(dtype=float), lr: float, beta1: float,
-              beta2: float, eps: float, bias1: float, bias2: float, lazy: int):
+              m: wp.array(dtype=float), v: wp.array(dtype=float), step: float, beta1: float,
+              beta2: float, eps: float, rsb2: float, lazy: int):
     """One Adam step in place.
 
     Args:
@@ -36,26 +39,25 @@ def adam_step(param: wp.array(dtype=float), grad: wp.array(dtype=float),
         grad: (N,) gradients.
         m: (N,) first moments (updated).
         v: (N,) second moments (updated).
-        lr: Learning rate.
+        step: ``lr / (1 - beta1^t)`` (learning rate over the first bias correction).
         beta1: First-moment decay.
         beta2: Second-moment decay.
         eps: Denominator epsilon.
-        bias1: ``1 - beta1^t``.
-        bias2: ``1 - beta2^t``.
+        rsb2: ``1 / sqrt(1 - beta2^t)``.
         lazy: 1 = skip entries with zero gradient.
     """
     i = wp.tid()
     g = grad[i]
     if lazy != 0 and g == 0.0:
         return
-    adam_entry(param, m, v, i, g, lr, beta1, beta2, eps, bias1, bias2)
+    adam_entry(param, m, v, i, g, step, beta1, beta2, eps, rsb2)
 
 
 @wp.kernel
 def adam_step_rows(param: wp.array(dtype=float), grad: wp.array(dtype=float),
                    m: wp.array(dtype=float), v: wp.array(dtype=float),
-                   rows: wp.array(dtype=wp.int32), width: int, lr: float, beta1: float,
-                   beta2: float, eps: float, bias1: float, bias2: float):
+                   rows: wp.array(dtype=wp.int32), width: int, step: float, beta1: float,
+                   beta2: float, eps: float, rsb2: float):
     """Adam step on selected rows of a (N, width) parameter stored flat, one thread per row.
 
     Args:
@@ -65,19 +67,18 @@ def adam_step_rows(param: wp.array(dtype=float), grad: wp.array(dtype=float),
         v: (N * width,) second moments (updated).
         rows: (K,) row indices to update (e.g. the cubes the surface crosses).
         width: Entries per row.
-        lr: Learning rate.
+        step: ``lr / (1 - beta1^t)`` (learning rate over the first bias correction).
         beta1: First-moment decay.
         beta2: Second-moment decay.
         eps: Denominator epsilon.
-        bias1: ``1 - beta1^t``.
-        bias2: ``1 - beta2^t``.
+        rsb2: ``1 / sqrt(1 - beta2^t)``.
     """
     t = wp.tid()
     base = rows[t] * width
     for j in range(width):
         i = base + j
         g = grad[i]
-        adam_entry(param, m, v, i, g, lr, beta1, beta2, eps, bias1, bias2)
+        adam_entry(param, m, v, i, g, step, beta1, beta2, eps, rsb2)
 
 
 @wp.kernel
@@ -98,13 +99,13 @@ def zero_rows(arr: wp.array(dtype=float), rows: wp.array(dtype=wp.int32), width:
 @wp.func
 def _adam_entry_and_clear(param: wp.array(dtype=float), grad: wp.array(dtype=float),
                           m: wp.array(dtype=float), v: wp.array(dtype=float), i: int,
-                          update: int, lr: float, beta1: float, beta2: float, eps: float,
-                          bias1: float, bias2: float):
+                          update: int, step: float, beta1: float, beta2: float, eps: float,
+                          rsb2: float):
     """Adam on entry ``i`` when ``update != 0`` (the arithmetic of :func:`adam_step_rows`),
     then zero its gradient.
     """
     if update != 0:
-        adam_entry(param, m, v, i, grad[i], lr, beta1, beta2, eps, bias1, bias2)
+        adam_entry(param, m, v, i, grad[i], step, beta1, beta2, eps, rsb2)
     grad[i] = 0.0
 
 
@@ -116,8 +117,7 @@ def adam_rows_clear3(p0: wp.array(dtype=float), g0: wp.array(dtype=float),
                      p2: wp.array(dtype=float), g2: wp.array(dtype=float),
                      m2: wp.array(dtype=float), v2: wp.array(dtype=float),
                      rows: wp.array(dtype=wp.int32), update: wp.array(dtype=wp.int32),
-                     lr: float, beta1: float, beta2: float, eps: float, bias1: float,
-                     bias2: float):
+                     step: float, beta1: float, beta2: float, eps: float, rsb2: float):
     """Sparse Adam on the three FlexiCubes weight arrays (12, 8 and 1 entries per cube) and
     the clearing of their gradient rows, one thread per row (one launch in place of three
     :func:`adam_step_rows` and three :func:`zero_rows`; the same arithmetic, so the same
@@ -141,20 +141,19 @@ def adam_rows_clear3(p0: wp.array(dtype=float), g0: wp.array(dtype=float),
         v2: See ``v0``.
         rows: (K,) row indices (e.g. the active cubes).
         update: (K,) 1 = update the row (e.g. the cube is in a quad), 0 = only clear it.
-        lr: Learning rate.
+        step: ``lr / (1 - beta1^t)`` (learning rate over the first bias correction).
         beta1: First-moment decay.
         beta2: Second-moment decay.
         eps: Denominator epsilon.
-        bias1: ``1 - beta1^t``.
-        bias2: ``1 - beta2^t``.
+        rsb2: ``1 / sqrt(1 - beta2^t)``.
     """
     t = wp.tid()
     r = rows[t]
     u = update[t]
     for j in range(12):
-        _adam_entry_and_clear(p0, g0, m0, v0, r * 12 + j, u, lr, beta1, beta2, eps, bias1,
-                              bias2)
+        _adam_entry_and_clear(p0, g0, m0, v0, r * 12 + j, u, step, beta1, beta2, eps,
+                              rsb2)
     for j in range(8):
-        _adam_entry_and_clear(p1, g1, m1, v1, r * 8 + j, u, lr, beta1, beta2, eps, bias1,
-                              bias2)
-    _adam_entry_and_clear(p2, g2, m2, v2, r, u, lr, beta1, beta2, eps, bias1, bias2)
+        _adam_entry_and_clear(p1, g1, m1, v1, r * 8 + j, u, step, beta1, beta2, eps,
+                              rsb2)
+    _adam_entry_and_clear(p2, g2, m2, v2, r, u, step, beta1, beta2, eps, rsb2)

@@ -212,16 +212,18 @@ def test_fused_pixel_losses_match_separate_kernels_and_fd():
     fw = wp.array(f.reshape(-1), dtype=wp.int32)
     tw, vw_ = wp.array(target, dtype=float), wp.array(valid)
     tri = top_triangles(wp.array(v.astype(np.float32), dtype=wp.vec3), fw, r)
+    keys = top_triangles(wp.array(v.astype(np.float32), dtype=wp.vec3), fw, r, decode=False)
+    assert keys.dtype == wp.int64
     w_n = 3.0
 
-    def run(vn: np.ndarray, fused: bool) -> tuple[float, float, np.ndarray]:
+    def run(vn: np.ndarray, fused: bool, top: wp.array = tri) -> tuple[float, float, np.ndarray]:
         vw = wp.array(vn.astype(np.float32), dtype=wp.vec3, requires_grad=True)
         total = wp.zeros(1, dtype=float, requires_grad=True)
         zero = wp.zeros(1, dtype=float, requires_grad=True)
         tape = wp.Tape()
         with tape:
             if fused:
-                lh, ln = losses.pixel_losses_mesh(vw, fw, tri, tw, vw_, n)
+                lh, ln = losses.pixel_losses_mesh(vw, fw, top, tw, vw_, n)
             else:
                 lh = losses.height_loss_mesh(vw, fw, tri, tw, vw_, n)
                 ln = losses.normal_tv_loss_mesh(vw, fw, tri)
@@ -232,6 +234,8 @@ def test_fused_pixel_losses_match_separate_kernels_and_fd():
 
     lh_a, ln_a, g_a = run(v, True)
     lh_b, ln_b, g_b = run(v, False)
+    lh_k, ln_k, g_k = run(v, True, keys)  # the undecoded keys give the same pass
+    assert (lh_k, ln_k) == (lh_a, ln_a) and np.array_equal(g_k, g_a)
     assert lh_a == pytest.approx(lh_b, rel=1e-5) and ln_a == pytest.approx(ln_b, rel=1e-5)
     assert ln_a > 1e-3
     np.testing.assert_allclose(g_a, g_b, atol=1e-5 * np.abs(g_b).max())

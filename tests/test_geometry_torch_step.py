@@ -9,6 +9,7 @@ import torch
 from o2g_warp.geometry.config import GeometryConfig
 from o2g_warp.geometry.optimize import TileOptimizer
 from o2g_warp.geometry.torch_step import TorchFlexiStep, top_triangles_torch
+from o2g_warp.kernels import heightmap as hk
 
 
 def _setup(seed: int = 0) -> tuple[GeometryConfig, np.ndarray, np.ndarray, np.ndarray]:
@@ -48,7 +49,8 @@ def test_same_mesh_loss_and_gradient_as_warp_step() -> None:
     v, f = mesh.to_numpy()
     np.testing.assert_array_equal(f, out["faces"].numpy())
     np.testing.assert_allclose(v, out["vertices"].detach().numpy(), atol=2e-5)
-    tri_ours = ours._tri_id.numpy().reshape(-1)
+    keys = ours._zbuf.numpy().reshape(-1)  # the step keeps the undecoded z-buffer keys
+    tri_ours = np.where(keys == int(hk.EMPTY_KEY), -1, keys & int(hk.TRI_MASK))
     assert np.mean(tri_ours == out["tri_id"].numpy()) > 0.995
     for k in ("total", "height", "lap", "nrm", "reg"):
         assert terms[k] == pytest.approx(out[k].item(), rel=2e-3, abs=1e-6), k

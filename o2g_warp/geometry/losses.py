@@ -155,7 +155,7 @@ def normal_tv_loss_mesh(verts: wp.array, tris: wp.array, tri_id: wp.array,
     return loss
 
 
-def pixel_losses_mesh(verts: wp.array, tris: wp.array, tri_id: wp.array, target: wp.array,
+def pixel_losses_mesh(verts: wp.array, tris: wp.array, top: wp.array, target: wp.array,
                       valid: wp.array, num_valid: int, empty_height: float = -1.0,
                       eps: float = TV_EPS, tape: wp.Tape | None = None,
                       ) -> tuple[wp.array, wp.array]:
@@ -168,7 +168,8 @@ def pixel_losses_mesh(verts: wp.array, tris: wp.array, tri_id: wp.array, target:
     Args:
         verts: (V,) wp.vec3 vertices.
         tris: (3F,) wp.int32 indices.
-        tri_id: (R, R) int32 top triangle per pixel (:func:`raster.top_triangles`).
+        top: (R, R) top triangle per pixel (:func:`raster.top_triangles`): int32 ids, or
+            the int64 z-buffer keys (``decode=False``), which the kernel decodes itself.
         target: (R, R) float target heights.
         valid: (R, R) uint8 validity mask.
         num_valid: |Omega|.
@@ -192,7 +193,12 @@ def pixel_losses_mesh(verts: wp.array, tris: wp.array, tri_id: wp.array, target:
     fn = wp.zeros(nf, dtype=wp.vec3, device=device)
     wp.launch(hk.face_normals, dim=nf, inputs=[verts, tris], outputs=[fn], device=device,
               record_tape=False)
-    r = tri_id.shape[0]
+    r = top.shape[0]
+    keys = top
+    if top.dtype != wp.int64:
+        keys = wp.empty(top.shape, dtype=wp.int64, device=device)
+        wp.launch(hk.encode_ids, dim=top.shape, inputs=[top], outputs=[keys], device=device,
+                  record_tape=False)
     inv_count = 1.0 / max(int(num_valid), 1)
     inv_pairs = 1.0 / (r * max(r - 1, 1))
     record = grad and tape is not None
@@ -201,7 +207,7 @@ def pixel_losses_mesh(verts: wp.array, tris: wp.array, tri_id: wp.array, target:
     vu = wp.zeros(verts.shape[0] if record else 0, dtype=wp.vec3, device=device)
     fu = wp.zeros(nf if record else 0, dtype=wp.vec3, device=device)
     wp.launch(mk.pixel_losses, dim=r,
-              inputs=[verts, tris, tri_id, fn, target, valid, float(empty_height), inv_count,
+              inputs=[verts, tris, keys, fn, target, valid, float(empty_height), inv_count,
                       inv_pairs, float(eps), int(record)], outputs=[lh, ln, vu, fu],
               device=device, record_tape=False)
     if record and tape is not None:

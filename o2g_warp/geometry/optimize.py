@@ -58,6 +58,12 @@ class Adam:
         self.lr, self.betas, self.eps = lr, betas, eps
         self.t = 0
 
+    def _advance(self) -> tuple[float, float, float, float]:
+        """Count a step; returns ``(beta1, beta2, lr / (1 - beta1^t), 1 / sqrt(1 - beta2^t))``."""
+        self.t += 1
+        b1, b2 = self.betas
+        return b1, b2, self.lr / (1.0 - b1**self.t), 1.0 / float(np.sqrt(1.0 - b2**self.t))
+
     def step_rows_and_clear(self, grads: list[wp.array], rows: wp.array,
                             update: wp.array) -> None:
         """One update of a dense first parameter and three row-aligned sparse ones.
@@ -76,20 +82,18 @@ class Adam:
         if len(self.params) != 4 or len(grads) != 4 or self.widths[1:] != [12, 8, 1]:
             raise ValueError("step_rows_and_clear takes the heights and the three FlexiCubes "
                              "weight arrays (12, 8 and 1 entries per cube)")
-        self.t += 1
-        b1, b2 = self.betas
-        bias = (1.0 - b1**self.t, 1.0 - b2**self.t)
+        b1, b2, step, rsb2 = self._advance()
         p = self.params[0]
         wp.launch(ko.adam_step, dim=p.shape[0],
-                  inputs=[p, grads[0].flatten(), self.m[0], self.v[0], self.lr, b1, b2,
-                          self.eps, *bias, 0], device=p.device, record_tape=False)
+                  inputs=[p, grads[0].flatten(), self.m[0], self.v[0], step, b1, b2,
+                          self.eps, rsb2, 0], device=p.device, record_tape=False)
         if rows.shape[0] == 0:
             return
         args: list[Any] = []
         for k in range(1, 4):
             args += [self.params[k], grads[k].flatten(), self.m[k], self.v[k]]
         wp.launch(ko.adam_rows_clear3, dim=rows.shape[0],
-                  inputs=[*args, rows, update, self.lr, b1, b2, self.eps, *bias],
+                  inputs=[*args, rows, update, step, b1, b2, self.eps, rsb2],
                   device=p.device, record_tape=False)
 
     def step(self, grads: list[wp.array], rows: list[wp.array | None] | None = None) -> None:
@@ -99,20 +103,18 @@ class Adam:
             grads: Gradients, same order and shapes as the parameters.
             rows: Per parameter, (K,) int32 rows to update, or None for all entries.
         """
-        self.t += 1
-        b1, b2 = self.betas
-        bias = (1.0 - b1**self.t, 1.0 - b2**self.t)
+        b1, b2, step, rsb2 = self._advance()
         rows = rows or [None] * len(self.params)
         for p, g, m, v, w, r in zip(self.params, grads, self.m, self.v, self.widths, rows,
                                     strict=True):
             if r is None:
                 wp.launch(ko.adam_step, dim=p.shape[0],
-                          inputs=[p, g.flatten(), m, v, self.lr, b1, b2, self.eps, *bias, 0],
+                          inputs=[p, g.flatten(), m, v, step, b1, b2, self.eps, rsb2, 0],
                           device=p.device, record_tape=False)
             elif r.shape[0] > 0:
                 wp.launch(ko.adam_step_rows, dim=r.shape[0],
-                          inputs=[p, g.flatten(), m, v, r, w, self.lr, b1, b2, self.eps,
-                                  *bias], device=p.device, record_tape=False)
+                          inputs=[p, g.flatten(), m, v, r, w, step, b1, b2, self.eps,
+                                  rsb2], device=p.device, record_tape=False)
 
 
 def initial_heights(target: np.ndarray, valid: np.ndarray, grid_res: int,
@@ -212,7 +214,6 @@ class TileOptimizer:
         self.part_cpu_seconds = dict.fromkeys(PARTS, 0.0)
         self.steps_done = 0
         self._zbuf: wp.array | None = None
-        self._tri_id: wp.array | None = None
 
     def sdf(self) -> wp.array:
         """Z-SDF on the (res+1)^3 extraction corners (recorded on an active tape)."""
@@ -252,13 +253,12 @@ class TileOptimizer:
             if self._zbuf is None:
                 self._zbuf = wp.empty((cfg.raster_res, cfg.raster_res), dtype=wp.int64,
                                       device=self.device)
-                self._tri_id = wp.empty((cfg.raster_res, cfg.raster_res), dtype=wp.int32,
-                                        device=self.device)
-            tri_id = self._timed("raster", lambda: top_triangles(
-                m.vertices, m.triangles, cfg.raster_res, self._zbuf, self._tri_id, 1.0))
+            keys = self._timed("raster", lambda: top_triangles(
+                m.vertices, m.triangles, cfg.raster_res, self._zbuf, z_bound=1.0,
+                decode=False))
 
             def _losses() -> tuple[wp.array, ...]:
-                lh, ln = losses.pixel_losses_mesh(m.vertices, m.triangles, tri_id,
+                lh, ln = losses.pixel_losses_mesh(m.vertices, m.triangles, keys,
                                                   self.target, self.valid, self.num_valid,
                                                   EMPTY_HEIGHT)
                 ll = losses.laplacian_loss(m.vertices, m.triangles)

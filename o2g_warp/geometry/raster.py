@@ -55,7 +55,7 @@ def key_scale(z_bound: float) -> float:
 
 def top_triangles(verts: wp.array, tris: wp.array, res: int,
                   zbuf: wp.array | None = None, tri_id: wp.array | None = None,
-                  z_bound: float | None = None) -> wp.array:
+                  z_bound: float | None = None, decode: bool = True) -> wp.array:
     """The triangle each pixel shows from above (not differentiable).
 
     The highest triangle at the pixel centre wins; of triangles at the same height (a
@@ -69,9 +69,12 @@ def top_triangles(verts: wp.array, tris: wp.array, res: int,
         tri_id: Optional (R, R) int32 output buffer to reuse.
         z_bound: Bound on the vertices' ``|z|`` (1 for meshes inside [-1, 1]^3); ``None``
             = measured from ``verts``.
+        decode: False = return the z-buffer keys themselves (consumers that decode them on
+            the fly, ``heightmap.key_tri``, save a pass over the pixels).
 
     Returns:
-        (R, R) int32 triangle ids, -1 where uncovered.
+        (R, R) int32 triangle ids, -1 where uncovered; or with ``decode=False`` the (R, R)
+        int64 keys (``zbuf``).
     """
     device = warp_util.device()
     num_tris = tris.shape[0] // 3
@@ -80,7 +83,7 @@ def top_triangles(verts: wp.array, tris: wp.array, res: int,
                          f"{int(hk.TRI_BITS) - 1}")
     if zbuf is None or zbuf.dtype != wp.int64:
         zbuf = wp.empty((res, res), dtype=wp.int64, device=device)
-    if tri_id is None:
+    if tri_id is None and decode:
         tri_id = wp.empty((res, res), dtype=wp.int32, device=device)
     zbuf.fill_(int(hk.EMPTY_KEY))
     if num_tris > 0:
@@ -91,6 +94,8 @@ def top_triangles(verts: wp.array, tris: wp.array, res: int,
         wp.launch(hk.raster_top, dim=num_tris,
                   inputs=[verts, tris, res, min_area, key_scale(z_bound)], outputs=[zbuf],
                   device=device, record_tape=False)
+    if not decode:
+        return zbuf
     wp.launch(hk.decode_top, dim=res, inputs=[zbuf], outputs=[tri_id], device=device,
               record_tape=False)
     return tri_id

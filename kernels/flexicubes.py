@@ -80,18 +80,26 @@ def map_gamma(raw: float) -> float:
 
 @wp.kernel
 def sign_bits(sdf: wp.array(dtype=float), res: int, words: int,
-              bits: wp.array2d(dtype=wp.uint32)):
-    """Inside bits (s < 0) of each corner column: bit k of ``bits[col, k // 32]``."""
+              bits: wp.array2d(dtype=wp.uint32), bad: wp.array(dtype=wp.int32)):
+    """Inside bits (s < 0) of each corner column: bit k of ``bits[col, k // 32]``; the
+    column's NaN or infinite values are counted into ``bad[0]``.
+    """
     col = wp.tid()
     base = col * (res + 1)
+    nbad = int(0)
     for w in range(words):
         m = wp.uint32(0)
         for b in range(32):
             k = w * 32 + b
             if k <= res:
-                if sdf[base + k] < 0.0:
+                s = sdf[base + k]
+                if s < 0.0:
                     m = m | (wp.uint32(1) << wp.uint32(b))
+                if not wp.isfinite(s):
+                    nbad += 1
         bits[col, w] = m
+    if nbad > 0:
+        wp.atomic_add(bad, 0, nbad)
 
 
 @wp.func
@@ -821,3 +829,33 @@ def cube_positions_backward(sdf: wp.array(dtype=float), res: int,
                 t = ta[l / 4, l % 4]
                 alpha_grad[c, l] = (alpha_grad[c, l]
                                     + gl * sr[l / 4, l % 4] * WEIGHT_SCALE * (1.0 - t * t))
+
+
+@wp.kernel
+def mark_quad_cubes(quad_cubes: wp.array(dtype=wp.vec4i), mark: wp.array(dtype=wp.int32),
+                    counts: wp.array(dtype=wp.int32)):
+    """Set ``mark[c] = 1`` for the four cubes ``c >= 0`` of each quad, counting the distinct
+    cubes into ``counts[0]``. Launch dim (Q,); ``mark`` (res^3,) zero before.
+    """
+    q = quad_cubes[wp.tid()]
+    for j in range(4):
+        c = q[j]
+        if c >= 0:
+            if mark[c] == 0:
+                mark[c] = 1
+                wp.atomic_add(counts, 0, 1)
+
+
+@wp.kernel
+def gather_marks(active: wp.array(dtype=wp.int32), mark: wp.array(dtype=wp.int32),
+                 marked: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32)):
+    """``marked[a] = mark[active[a]]``, counted into ``counts[1]``, and the mark cleared
+    (``mark`` is zero again where the marked cubes are all active). Launch dim (A,).
+    """
+    a = wp.tid()
+    c = active[a]
+    m = mark[c]
+    marked[a] = m
+    if m != 0:
+        mark[c] = 0
+        wp.atomic_add(counts, 1, 1)

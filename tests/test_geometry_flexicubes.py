@@ -298,8 +298,41 @@ def test_bad_shapes_raise() -> None:
 def test_nan_sdf_raises() -> None:
     s = np.ones(125, np.float32)
     s[7] = np.nan
-    with pytest.raises(InputError, match="NaN"):
+    s[90] = -np.inf
+    with pytest.raises(InputError, match="sdf has 2 NaN or infinite values"):
         FlexiCubes(4).extract(wp.array(s, dtype=float))
+
+
+@pytest.mark.parametrize("stray", [False, True])
+def test_quad_cube_marks_match_numpy(stray: bool) -> None:
+    """``mark_quad_cubes`` + ``gather_marks`` against NumPy: the distinct quad cubes, which
+    active cubes they are, and the scratch left zero; with ``stray`` one quad cube is not
+    active (the counts disagree and the caller falls back)."""
+    from o2g_warp.kernels import flexicubes as kf
+
+    warp_util.init()
+    rng = np.random.default_rng(3)
+    n = 6**3
+    active = np.sort(rng.choice(n, 60, replace=False)).astype(np.int32)
+    qc = rng.choice(active, (40, 4)).astype(np.int32)
+    qc[rng.random((40, 4)) < 0.2] = -1
+    if stray:
+        qc[5, 2] = int(np.setdiff1d(np.arange(n), active)[0])
+    mark = wp.zeros(n, dtype=wp.int32)
+    counts = wp.zeros(2, dtype=wp.int32)
+    marked = wp.empty(len(active), dtype=wp.int32)
+    wp.launch(kf.mark_quad_cubes, dim=len(qc), inputs=[wp.array(qc, dtype=wp.vec4i)],
+              outputs=[mark, counts])
+    wp.launch(kf.gather_marks, dim=len(active), inputs=[wp.array(active)],
+              outputs=[mark, marked, counts])
+    ref = np.unique(qc[qc >= 0])
+    n_marked, n_in = counts.numpy()
+    assert n_marked == len(ref)
+    np.testing.assert_array_equal(marked.numpy(), np.isin(active, ref).astype(np.int32))
+    assert n_in == int(np.isin(active, ref).sum())
+    assert (n_marked == n_in) is not stray
+    left = mark.numpy()
+    assert left.sum() == (1 if stray else 0)
 
 
 def test_empty_field_gives_empty_mesh() -> None:

@@ -17,6 +17,7 @@ import numpy as np
 import warp as wp
 
 from o2g_warp import warp_util
+from o2g_warp.kernels import flexicubes as kf
 
 
 @dataclass
@@ -103,6 +104,7 @@ class FlexiCubesExtractor:
 
         self.res = int(res)
         self._fc = FlexiCubes(self.res)
+        self._mark: wp.array | None = None
 
     def extract(self, sdf: wp.array, beta: wp.array | None = None,
                 alpha: wp.array | None = None, gamma: wp.array | None = None,
@@ -123,16 +125,29 @@ class FlexiCubesExtractor:
         qc = m.extra.get("quad_cubes")
         cubes = in_cubes = None
         active = m.extra.get("active")
-        if qc is not None:
+        dev = warp_util.device()
+        if qc is not None and active is not None:
+            # the quads' cubes marked on a res^3 scratch kept zero between calls
+            if self._mark is None:
+                self._mark = wp.zeros(self.res**3, dtype=wp.int32, device=dev)
+            counts = wp.zeros(2, dtype=wp.int32, device=dev)
+            marked = wp.empty(active.shape[0], dtype=wp.int32, device=dev)
+            if qc.shape[0] > 0:
+                wp.launch(kf.mark_quad_cubes, dim=qc.shape[0], inputs=[qc],
+                          outputs=[self._mark, counts], device=dev, record_tape=False)
+            if active.shape[0] > 0:
+                wp.launch(kf.gather_marks, dim=active.shape[0], inputs=[active],
+                          outputs=[self._mark, marked, counts], device=dev, record_tape=False)
+            n_marked, n_in = (int(x) for x in counts.numpy())
+            if n_marked == n_in:
+                in_cubes = marked
+                act = active.numpy()
+                cubes = wp.array(act[marked.numpy() != 0], dtype=wp.int32, device=dev)
+            else:  # a quad's cube without a sign change (not seen on closed grids)
+                self._mark.zero_()
+        if qc is not None and cubes is None:
             q = qc.numpy().reshape(-1)
-            mark = np.zeros(self.res**3, bool)
-            mark[q[q >= 0]] = True
-            cubes = wp.array(np.flatnonzero(mark).astype(np.int32), dtype=wp.int32,
-                             device=warp_util.device())
-            if active is not None and int(np.count_nonzero(mark[active.numpy()])) == int(
-                    np.count_nonzero(mark)):
-                in_cubes = wp.array(mark[active.numpy()].astype(np.int32), dtype=wp.int32,
-                                    device=warp_util.device())
+            cubes = wp.array(np.unique(q[q >= 0]).astype(np.int32), dtype=wp.int32, device=dev)
         return ExtractedMesh(m.vertices, m.triangles, m.reg, cubes, active, in_cubes)
 
 

@@ -67,7 +67,7 @@ class FlexiMesh:
         num_triangles: ``m``.
         num_dual: Number of dual vertices.
         quads: ``(q,)`` ``wp.vec4i`` dual-vertex indices of each quad (CCW from outside).
-        open_edges: Sign changes on grid edges of the outer faces (0 = closed mesh).
+        sdf: The ``((res + 1)^3,)`` SDF it was extracted from (for :attr:`open_edges`).
         extra: ``active_cubes`` (count), ``active`` (``(A,)`` int32 ids of the cubes with a
             sign change, ascending), ``pairs`` (count of (dual vertex, crossing edge) pairs),
             ``pair_cube`` / ``pair_vert`` (``(pairs,)`` int32: cube and dual vertex of each),
@@ -81,8 +81,22 @@ class FlexiMesh:
     num_triangles: int
     num_dual: int = 0
     quads: wp.array | None = None
-    open_edges: int = 0
+    sdf: wp.array | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    _open_edges: int | None = field(default=None, repr=False)
+
+    @property
+    def open_edges(self) -> int:
+        """Sign changes on grid edges of the outer faces (0 = closed mesh), counted on first
+        use (a pass over the grid that an optimisation step does not need).
+        """
+        if self._open_edges is None:
+            n = 0
+            if self.sdf is not None:
+                res = round(self.sdf.shape[0] ** (1.0 / 3.0)) - 1
+                n = open_edge_count(self.sdf.numpy(), res)
+            self._open_edges = n
+        return self._open_edges
 
     def to_numpy(self) -> tuple[np.ndarray, np.ndarray]:
         """Vertices ``(n, 3)`` float64 and faces ``(m, 3)`` int32 as NumPy arrays."""
@@ -171,9 +185,6 @@ class FlexiCubes:
             raise InputError(None, f"alpha must have shape ({n}, 8), got {alpha.shape}")
         if gamma is not None and tuple(gamma.shape) != (n,):
             raise InputError(None, f"gamma must have shape ({n},), got {gamma.shape}")
-        bad = int(np.count_nonzero(~np.isfinite(sdf.numpy())))
-        if bad:
-            raise InputError(None, f"sdf has {bad} NaN or infinite values")
 
     def extract(self, sdf: wp.array, beta: wp.array | None = None,
                 alpha: wp.array | None = None, gamma: wp.array | None = None,
@@ -202,8 +213,12 @@ class FlexiCubes:
         tm = _lap_timer(self.last_timings)
         words = (res + 1 + 31) // 32
         bits = wp.empty(((res + 1) ** 2, words), dtype=wp.uint32, device=d)
-        wp.launch(kf.sign_bits, dim=(res + 1) ** 2, inputs=[sdf, res, words], outputs=[bits],
-                  device=d, record_tape=False)
+        bad = wp.zeros(1, dtype=wp.int32, device=d)
+        wp.launch(kf.sign_bits, dim=(res + 1) ** 2, inputs=[sdf, res, words],
+                  outputs=[bits, bad], device=d, record_tape=False)
+        nbad = int(bad.numpy()[0])
+        if nbad:
+            raise InputError(None, f"sdf has {nbad} NaN or infinite values")
         counts = wp.empty(res * res, dtype=wp.vec3i, device=d)
         wp.launch(kf.count_columns, dim=res * res,
                   inputs=[bits, res, words, self._num_patches, self._crossing_count],
@@ -220,7 +235,7 @@ class FlexiCubes:
             empty_v = wp.zeros(0, dtype=wp.vec3, device=d, requires_grad=grad_v)
             return FlexiMesh(vertices=empty_v, triangles=wp.zeros(0, dtype=wp.int32, device=d),
                              reg=reg, num_vertices=0, num_triangles=0,
-                             open_edges=open_edge_count(sdf.numpy(), res))
+                             sdf=sdf)
         offs = np.zeros_like(cnt)
         np.cumsum(cnt[:-1], axis=0, out=offs[1:])
         offs[cnt[:, 0] == 0] = -1  # columns without active cubes are skipped
@@ -308,7 +323,7 @@ class FlexiCubes:
         tm("positions")
         return FlexiMesh(vertices=vertices, triangles=tris, reg=reg, num_vertices=n_verts,
                          num_triangles=n_tris, num_dual=num_dual, quads=quads,
-                         open_edges=open_edge_count(sdf.numpy(), res),
+                         sdf=sdf,
                          extra={"active_cubes": n_active, "active": active, "pairs": pairs,
                                 "pair_cube": pair_cube, "pair_vert": pair_vert,
                                 "pair_edge": pair_edge, "vert_edges": vert_edges,

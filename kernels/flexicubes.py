@@ -82,7 +82,7 @@ def map_gamma(raw: float) -> float:
 def sign_bits(sdf: wp.array(dtype=float), res: int, words: int,
               bits: wp.array2d(dtype=wp.uint32), bad: wp.array(dtype=wp.int32)):
     """Inside bits (s < 0) of each corner column: bit k of ``bits[col, k // 32]``; the
-    column's NaN or infinite values are counted into ``bad[0]``.
+    column's NaN or infinite values (``|s| <= FLT_MAX`` fails) are counted into ``bad[0]``.
     """
     col = wp.tid()
     base = col * (res + 1)
@@ -95,7 +95,7 @@ def sign_bits(sdf: wp.array(dtype=float), res: int, words: int,
                 s = sdf[base + k]
                 if s < 0.0:
                     m = m | (wp.uint32(1) << wp.uint32(b))
-                if not wp.isfinite(s):
+                if not (wp.abs(s) <= 3.4028235e38):
                     nbad += 1
         bits[col, w] = m
     if nbad > 0:

@@ -474,15 +474,16 @@ def quad_centres_backward(vertices: wp.array(dtype=wp.vec3), quads: wp.array(dty
         return
     vs = quads[q]
     cs = quad_cubes[q]
-    m0 = float(1.0)
-    m1 = float(1.0)
-    m2 = float(1.0)
-    m3 = float(1.0)
+    sg = wp.vec4()
+    mg = wp.vec4(1.0)
     if use_gamma != 0:
-        m0 = map_gamma(gamma[cs[0]])
-        m1 = map_gamma(gamma[cs[1]])
-        m2 = map_gamma(gamma[cs[2]])
-        m3 = map_gamma(gamma[cs[3]])
+        for i in range(4):
+            sg[i] = 1.0 / (1.0 + wp.exp(-gamma[cs[i]]))
+            mg[i] = (1.0 - WEIGHT_SCALE) * 0.5 + WEIGHT_SCALE * sg[i]
+    m0 = mg[0]
+    m1 = mg[1]
+    m2 = mg[2]
+    m3 = mg[3]
     g02 = m0 * m2
     g13 = m1 * m3
     inv = 1.0 / (g02 + g13)
@@ -499,9 +500,7 @@ def quad_centres_backward(vertices: wp.array(dtype=wp.vec3), quads: wp.array(dty
         b02 = wp.dot(gm, d02 - mv) * inv
         b13 = wp.dot(gm, d13 - mv) * inv
         for i in range(4):
-            x = gamma[cs[i]]
-            sg = 1.0 / (1.0 + wp.exp(-x))
-            dmg = WEIGHT_SCALE * sg * (1.0 - sg)
+            dmg = WEIGHT_SCALE * sg[i] * (1.0 - sg[i])
             g = float(0.0)
             if i == 0:
                 g = b02 * m2
@@ -568,8 +567,8 @@ def cube_positions(sdf: wp.array(dtype=float), res: int, active: wp.array(dtype=
                    active_voff: wp.array(dtype=wp.int32),
                    edge_patch: wp.array2d(dtype=wp.int32), beta: wp.array2d(dtype=float),
                    use_beta: int, alpha: wp.array2d(dtype=float), use_alpha: int,
-                   inv_pairs: float, vertices: wp.array(dtype=wp.vec3),
-                   reg: wp.array(dtype=float)):
+                   inv_pairs: float, tanh_w: wp.array2d(dtype=float),
+                   vertices: wp.array(dtype=wp.vec3), reg: wp.array(dtype=float)):
     """Dual vertices and the regulariser, one thread per active cube (no tape; the adjoint
     is :func:`cube_positions_backward`).
 
@@ -577,6 +576,9 @@ def cube_positions(sdf: wp.array(dtype=float), res: int, active: wp.array(dtype=
     ``pair_deviation`` in the same order, with the sums of a cube's patches kept in
     registers instead of atomics (all crossing edges of a dual vertex belong to its cube)
     and the alpha-weighted corner values computed once per corner instead of once per edge.
+    ``tanh_w[a]`` receives ``tanh`` of the cube's raw alpha (columns 0-7, with ``use_alpha``)
+    and of the raw beta of its crossing edges (columns 8-19, with ``use_beta``) for the
+    adjoint.
     """
     a = wp.tid()
     c = active[a]
@@ -591,7 +593,9 @@ def cube_positions(sdf: wp.array(dtype=float), res: int, active: wp.array(dtype=
         o = corner_of(l)
         sv = sdf[corner_flat(ci + o[0], cj + o[1], ck + o[2], res)]
         if use_alpha != 0:
-            sv = sv * map_beta_alpha(alpha[c, l])
+            t = fast_tanh(alpha[c, l])
+            tanh_w[a, l] = t
+            sv = sv * (1.0 + WEIGHT_SCALE * t)
         sc[l / 4, l % 4] = sv
     h = 2.0 / float(res)
     ux = mat34()
@@ -622,7 +626,9 @@ def cube_positions(sdf: wp.array(dtype=float), res: int, active: wp.array(dtype=
             uz[e / 4, e % 4] = u[2]
             b = float(1.0)
             if use_beta != 0:
-                b = map_beta_alpha(beta[c, e])
+                t = fast_tanh(beta[c, e])
+                tanh_w[a, 8 + e] = t
+                b = 1.0 + WEIGHT_SCALE * t
             bu = b * u
             nx[p] += bu[0]
             ny[p] += bu[1]
@@ -664,7 +670,7 @@ def cube_positions_backward(sdf: wp.array(dtype=float), res: int,
                             edge_patch: wp.array2d(dtype=wp.int32),
                             beta: wp.array2d(dtype=float), use_beta: int,
                             alpha: wp.array2d(dtype=float), use_alpha: int, inv_pairs: float,
-                            vertices: wp.array(dtype=wp.vec3),
+                            tanh_w: wp.array2d(dtype=float), vertices: wp.array(dtype=wp.vec3),
                             vertices_grad: wp.array(dtype=wp.vec3),
                             reg_grad: wp.array(dtype=float), sdf_grad: wp.array(dtype=float),
                             beta_grad: wp.array2d(dtype=float),
@@ -679,7 +685,8 @@ def cube_positions_backward(sdf: wp.array(dtype=float), res: int,
     Warp's ``abs`` adjoint), ``dd_e/du_e = -dd_e/dv = (u_e - v) / d_e``,
     ``dv/du_e = beta_e / sum beta``, ``dv/dbeta_e = (u_e - v) / sum beta``,
     ``du/ds1' = (x0 - u) / D``, ``du/ds0' = (u - x1) / D``. ``sdf_grad`` gets one atomic per
-    corner (a corner is shared by eight cubes); a cube's weight rows are its own.
+    corner (a corner is shared by eight cubes); a cube's weight rows are its own. The tanh of
+    the raw weights come from the forward pass (``tanh_w``).
     """
     a = wp.tid()
     c = active[a]
@@ -692,7 +699,7 @@ def cube_positions_backward(sdf: wp.array(dtype=float), res: int,
     g_reg = reg_grad[0] * inv_pairs
     sr = mat24()
     am = mat24()
-    # tanh of the raw weights, kept for their derivatives 1 - tanh^2
+    # tanh of the raw weights (from the forward pass), kept for their derivatives 1 - tanh^2
     ta = mat24()
     tb = mat34()
     for l in range(8):
@@ -700,7 +707,7 @@ def cube_positions_backward(sdf: wp.array(dtype=float), res: int,
         sr[l / 4, l % 4] = sdf[corner_flat(ci + o[0], cj + o[1], ck + o[2], res)]
         am[l / 4, l % 4] = 1.0
         if use_alpha != 0:
-            t = fast_tanh(alpha[c, l])
+            t = tanh_w[a, l]
             ta[l / 4, l % 4] = t
             am[l / 4, l % 4] = 1.0 + WEIGHT_SCALE * t
     h = 2.0 / float(res)
@@ -712,7 +719,7 @@ def cube_positions_backward(sdf: wp.array(dtype=float), res: int,
         if p >= 0:
             b = float(1.0)
             if use_beta != 0:
-                t = fast_tanh(beta[c, e])
+                t = tanh_w[a, 8 + e]
                 tb[e / 4, e % 4] = t
                 b = 1.0 + WEIGHT_SCALE * t
             den[p] += b

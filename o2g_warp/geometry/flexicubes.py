@@ -169,6 +169,7 @@ class FlexiCubes:
         self._vert_offset = wp.empty(n, dtype=wp.int32, device=d)
         self._dummy12 = wp.zeros((1, 12), dtype=float, device=d)
         self._dummy8 = wp.zeros((1, 8), dtype=float, device=d)
+        self._dummy20 = wp.zeros((1, 20), dtype=float, device=d)
         self._dummy1 = wp.zeros(1, dtype=float, device=d)
         self.last_timings: dict[str, float] = {}
 
@@ -271,8 +272,12 @@ class FlexiCubes:
         vertices = wp.zeros(n_verts, dtype=wp.vec3, device=d, requires_grad=grad_v)
         beta_a = beta if beta is not None else self._dummy12
         alpha_a = alpha if alpha is not None else self._dummy8
+        # tanh of the cubes' raw alpha and beta, written by the forward pass for the adjoint
+        tanh_w = (wp.empty((n_active, 20), dtype=float, device=d)
+                  if beta is not None or alpha is not None else self._dummy20)
         args = [sdf, res, active, active_config, active_voff, self._edge_patch, beta_a,
-                int(beta is not None), alpha_a, int(alpha is not None), 1.0 / max(pairs, 1)]
+                int(beta is not None), alpha_a, int(alpha is not None), 1.0 / max(pairs, 1),
+                tanh_w]
         wp.launch(kf.cube_positions, dim=n_active, inputs=args, outputs=[vertices, reg],
                   device=d, record_tape=False)
         rec = active_tape() if tape is None else tape

@@ -243,8 +243,10 @@ def image_metrics(ws: Workspace, cfg: EvalConfig
                                         f"{read_image(g).shape[:2]} divided by an integer"}
                 continue
             ref = matched
+            smap = metrics.ssim_map(img, ref)  # one map for the full-frame and AOI means
             row: dict[str, Any] = {"psnr_full": metrics.psnr(img, ref),
-                                   "ssim_full": metrics.ssim(img, ref), "gt_downsample": factor}
+                                   "ssim_full": metrics.masked_mean(smap),
+                                   "gt_downsample": factor}
             m = masks.get(Path(g.name).stem)
             if m is not None:
                 m = m.reshape(img.shape[0], factor, img.shape[1], factor).mean(axis=(1, 3)) > 0.5
@@ -255,7 +257,7 @@ def image_metrics(ws: Workspace, cfg: EvalConfig
                                        f"{100 * cfg.min_aoi_fraction:.0f} %)")
                     per[g.name] = row
                     continue
-                row["psnr"], row["ssim"] = metrics.psnr(img, ref, m), metrics.ssim(img, ref, m)
+                row["psnr"], row["ssim"] = metrics.psnr(img, ref, m), metrics.masked_mean(smap, m)
             else:
                 row["psnr"], row["ssim"] = row["psnr_full"], row["ssim_full"]
             per[g.name] = row

@@ -217,6 +217,38 @@ def psnr(img: np.ndarray, ref: np.ndarray, mask: np.ndarray | None = None,
     return math.inf if mse == 0 else 10.0 * math.log10(data_range**2 / mse)
 
 
+def ssim_map(img: np.ndarray, ref: np.ndarray, window: int = 11) -> np.ndarray:
+    """Per-pixel structural similarity (Gaussian window, kornia), averaged over channels.
+
+    Args:
+        img: (H, W, C) or (H, W) image in [0, 1].
+        ref: Reference of the same shape.
+        window: Gaussian window size (odd).
+
+    Returns:
+        (H, W) float32 SSIM map (1 where the images agree).
+    """
+    import kornia
+    import torch
+
+    a, b, _ = _images(img, ref, None)
+    ta = torch.from_numpy(a.transpose(2, 0, 1)[None].astype(np.float32))
+    tb = torch.from_numpy(b.transpose(2, 0, 1)[None].astype(np.float32))
+    with torch.no_grad():
+        smap = kornia.metrics.ssim(ta, tb, window, max_val=1.0, padding="same")
+    return smap[0].mean(0).numpy()
+
+
+def masked_mean(values: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Mean of an (H, W) map over the true pixels of ``mask`` (all when None; NaN if none)."""
+    if mask is None:
+        return float(values.mean())
+    m = np.asarray(mask, bool)
+    if m.shape != values.shape:
+        raise InputError(None, f"mask shape {m.shape} does not match the map {values.shape}")
+    return float(values[m].mean()) if m.any() else math.nan
+
+
 def ssim(img: np.ndarray, ref: np.ndarray, mask: np.ndarray | None = None,
          window: int = 11) -> float:
     """Structural similarity (Gaussian window, kornia), averaged over the masked pixels.
@@ -230,18 +262,10 @@ def ssim(img: np.ndarray, ref: np.ndarray, mask: np.ndarray | None = None,
     Returns:
         Mean SSIM (1 for identical images, NaN for an empty mask).
     """
-    import kornia
-    import torch
-
-    a, b, m = _images(img, ref, mask)
+    _, _, m = _images(img, ref, mask)
     if not m.any():
         return math.nan
-    ta = torch.from_numpy(a.transpose(2, 0, 1)[None].astype(np.float32))
-    tb = torch.from_numpy(b.transpose(2, 0, 1)[None].astype(np.float32))
-    with torch.no_grad():
-        smap = kornia.metrics.ssim(ta, tb, window, max_val=1.0, padding="same")
-    s = smap[0].mean(0).numpy()
-    return float(s[m].mean())
+    return masked_mean(ssim_map(img, ref, window), m)
 
 
 def depth_errors(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None

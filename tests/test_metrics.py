@@ -120,6 +120,13 @@ def test_ssim_identity_and_degradation():
     half = ref.copy()
     half[:, 30:] = noisy[:, 30:]
     assert metrics.ssim(half, ref, mask) > metrics.ssim(half, ref)
+    # one map serves both means (the eval stage's full-frame and AOI figures)
+    smap = metrics.ssim_map(half, ref)
+    assert smap.shape == (40, 48)
+    assert metrics.masked_mean(smap) == pytest.approx(metrics.ssim(half, ref), abs=1e-7)
+    assert metrics.masked_mean(smap, mask) == pytest.approx(metrics.ssim(half, ref, mask),
+                                                            abs=1e-7)
+    assert math.isnan(metrics.masked_mean(smap, np.zeros((40, 48), bool)))
 
 
 def test_depth_errors():

@@ -155,9 +155,10 @@ def render_test_views(ws: Workspace, atlas: paint.Atlas, textures: dict[str, np.
                                "coverage": float(r.mask.mean())}
         if gt is not None:
             for k, img in renders.items():
-                row[k] = {"psnr": metrics.psnr(img, gt), "ssim": metrics.ssim(img, gt),
+                smap = metrics.ssim_map(img, gt)
+                row[k] = {"psnr": metrics.psnr(img, gt), "ssim": metrics.masked_mean(smap),
                           "psnr_mesh": metrics.psnr(img, gt, r.mask),
-                          "ssim_mesh": metrics.ssim(img, gt, r.mask)}
+                          "ssim_mesh": metrics.masked_mean(smap, r.mask)}
         shown = ((cam.name, gt, renders.get("base"), renders.get("refined")) if i < 4
                  else None)
         return {"row": row, "s": seconds, "mpix": cam.width * cam.height / 1e6,

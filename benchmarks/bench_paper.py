@@ -71,18 +71,26 @@ def main() -> None:
                                            _fmt(by.get(alt, {}).get("mean_ssim")))]
 
     f1 = g["f1_d_tau"]
+    # F1 at metre thresholds, from the baselines' protocol for every row (ours included)
+    taus = sorted(k for k in base.get("ours", {}) if k.startswith("f1_") and k.endswith("m"))
+
+    def tau_cells(r: dict[str, Any]) -> list[str]:
+        return [_fmt(r.get(k)) for k in taus]
+
+    ours_t = tau_cells(base.get("ours", {}))
     rows = [("Ours", f1["f1"], f1["precision"], f1["recall"], g["chamfer_norm"], g["chamfer_m"],
-             img_cells("refined")),
+             ours_t + img_cells("refined")),
             ("Ours w/o image restoration", f1["f1"], f1["precision"], f1["recall"],
-             g["chamfer_norm"], g["chamfer_m"], img_cells("base"))]
+             g["chamfer_norm"], g["chamfer_m"], ours_t + img_cells("base"))]
     names = {"mc128": "naive 2.5D MC-128", "mc256": "naive 2.5D MC-256",
              "zsdf_mc": "Z-SDF + marching cubes (no FlexiCubes)"}
     for key, label in names.items():
         r = base.get(key)
         if r:
             rows.append((label, r["f1"], r["precision"], r["recall"], r["chamfer_norm"],
-                         r["chamfer_m"], img_cells(None)))
+                         r["chamfer_m"], tau_cells(r) + img_cells(None)))
     head = ["method", "F1", "precision", "recall", "CD (norm.)", "CD (m)"]
+    head += [f"F1 @{k[3:-1]} m" for k in taus]
     head += [f"{k} {alt}" for alt in alts for k in ("PSNR", "SSIM")]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, f, p, r, cdn, cdm, cells in rows:
@@ -114,7 +122,8 @@ def main() -> None:
           f"Command: `{cmdline}`  ", f"Machine: {machine}  ",
           f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}  ",
           f"d_tau = {f1['d_tau']} normalised = {f1['tau_m']:.2f} m "
-          f"({g['normalisation']['scale_m']:.1f} m per unit).", "", *lines, "",
+          f"({g['normalisation']['scale_m']:.1f} m per unit). The F1 @ m columns use the "
+          "baselines' sampling for every row (4 points per m^2 on the mesh).", "", *lines, "",
           f"Pipeline wall time {run_wall:.0f} s (the stages that ran in this invocation); "
           f"baselines {base_wall:.0f} s.", "",
           *stage_rows, "",

@@ -84,3 +84,18 @@ def test_eval_stage_cli_exact_mesh(ws: Workspace):
     page = ws.eval_report_html.read_text()
     assert "<table>" in page and "src='figures/dsm.png'" in page
     assert ws.manifest("eval").is_file()
+
+
+def test_baseline_point_metrics_thresholds(ws: Workspace):
+    """The ablation protocol (``baselines.point_metrics``): the GT mesh scores F1 near 1 at
+    every threshold; lifted by 1.5 m, its roofs and ground fail at 1 m (the walls still
+    match) and everything passes at 2 m."""
+    from o2g_warp.geometry.baselines import point_metrics
+
+    m = trimesh.load(ws.gt_mesh, process=False)
+    v, f = np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
+    exact = point_metrics(ws, v, f, points_per_m2=2.0)
+    assert min(exact["f1_1m"], exact["f1_2m"], exact["f1"]) > 0.97
+    lifted = point_metrics(ws, v + np.array([0.0, 0.0, 1.5]), f, points_per_m2=2.0)
+    assert lifted["f1_1m"] < exact["f1_1m"] - 0.4 and lifted["f1_2m"] > 0.97
+    assert exact["chamfer_m"] < 0.5 < 0.8 < lifted["chamfer_m"] < 1.5

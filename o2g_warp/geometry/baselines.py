@@ -83,7 +83,8 @@ def zsdf_mc(xyz: np.ndarray, frame: GeoFrame, cfg: GeometryConfig, tiles_dir: Pa
 
 def point_metrics(ws: Workspace, vertices: np.ndarray, faces: np.ndarray,
                   points_per_m2: float = 4.0, d_tau: float = 0.036, seed: int = 0,
-                  max_points: int = 2_000_000) -> dict[str, float]:
+                  max_points: int = 2_000_000,
+                  taus_m: tuple[float, ...] = (1.0, 2.0)) -> dict[str, float]:
     """Chamfer and F1 of a mesh against ``ws.gt_points`` (protocol of the eval stage).
 
     Args:
@@ -94,9 +95,11 @@ def point_metrics(ws: Workspace, vertices: np.ndarray, faces: np.ndarray,
         d_tau: F1 threshold in normalised units.
         seed: Sampling seed.
         max_points: Cap per cloud.
+        taus_m: Extra F1 thresholds in metres (d_tau is loose on a large scene).
 
     Returns:
-        ``chamfer_m``, ``chamfer_norm``, ``precision``, ``recall``, ``f1``, ``tau_m``.
+        ``chamfer_m``, ``chamfer_norm``, ``precision``, ``recall``, ``f1``, ``tau_m``, and
+        ``f1_{t}m`` per extra threshold.
     """
     from o2g_warp import metrics
     from o2g_warp.pointcloud import read_points
@@ -126,12 +129,17 @@ def point_metrics(ws: Workspace, vertices: np.ndarray, faces: np.ndarray,
     gt = read_points(ws.gt_points).xyz
     if len(gt) > max_points:
         gt = gt[rng.choice(len(gt), max_points, replace=False)]
-    ch = metrics.chamfer(pred, gt)
+    d_pred = metrics.nearest_distances(pred, gt)
+    d_gt = metrics.nearest_distances(gt, pred)
+    ch = metrics.chamfer_from_distances(d_pred, d_gt)
     tau = d_tau * scale
-    prf = metrics.precision_recall_f1(pred, gt, tau)
-    return {"chamfer_m": float(ch["chamfer"]), "chamfer_norm": float(ch["chamfer"]) / scale,
-            "precision": float(prf["precision"]), "recall": float(prf["recall"]),
-            "f1": float(prf["f1"]), "tau_m": tau, "faces": len(faces)}
+    prf = metrics.prf_from_distances(d_pred, d_gt, tau)
+    out = {"chamfer_m": float(ch["chamfer"]), "chamfer_norm": float(ch["chamfer"]) / scale,
+           "precision": float(prf["precision"]), "recall": float(prf["recall"]),
+           "f1": float(prf["f1"]), "tau_m": tau, "faces": len(faces)}
+    for t in taus_m:
+        out[f"f1_{t:g}m"] = metrics.prf_from_distances(d_pred, d_gt, t)["f1"]
+    return out
 
 
 def compare(ws: Workspace, cfg: GeometryConfig, ours: tuple[np.ndarray, np.ndarray],

@@ -184,9 +184,9 @@ def emit_columns(bits: wp.array2d(dtype=wp.uint32), res: int, words: int,
                  pair_cube: wp.array(dtype=wp.int32), pair_edge: wp.array(dtype=wp.int32),
                  pair_vert: wp.array(dtype=wp.int32), vert_edges: wp.array(dtype=float),
                  active_config: wp.array(dtype=wp.int32),
-                 active_voff: wp.array(dtype=wp.int32)):
-    """Second pass: list the active cubes, their configuration and first dual vertex, and one
-    (cube, edge, vertex) *pair* per crossing edge of each cube.
+                 active_voff: wp.array(dtype=wp.int32), want_pairs: int):
+    """Second pass: list the active cubes, their configuration and first dual vertex, and
+    (with ``want_pairs``) one (cube, edge, vertex) *pair* per crossing edge of each cube.
 
     ``config`` and ``vert_offset`` are dense per cube but only written (and only valid) at
     active cubes; ``active_config`` / ``active_voff`` hold the same per active cube (a
@@ -220,16 +220,17 @@ def emit_columns(bits: wp.array2d(dtype=wp.uint32), res: int, words: int,
                         vert_offset[c] = v
                         active_config[a] = cfg
                         active_voff[a] = v
-                        for p in range(n):
-                            vert_edges[v + p] = 0.0
-                        for e in range(12):
-                            pe = edge_patch[cfg, e]
-                            if pe >= 0:
-                                pair_cube[q] = c
-                                pair_edge[q] = e
-                                pair_vert[q] = v + pe
-                                vert_edges[v + pe] = vert_edges[v + pe] + 1.0
-                                q += 1
+                        if want_pairs != 0:
+                            for p in range(n):
+                                vert_edges[v + p] = 0.0
+                            for e in range(12):
+                                pe = edge_patch[cfg, e]
+                                if pe >= 0:
+                                    pair_cube[q] = c
+                                    pair_edge[q] = e
+                                    pair_vert[q] = v + pe
+                                    vert_edges[v + pe] = vert_edges[v + pe] + 1.0
+                                    q += 1
                         a += 1
                         v += n
 

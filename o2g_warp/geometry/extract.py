@@ -121,7 +121,8 @@ class FlexiCubesExtractor:
         Returns:
             The mesh with FlexiCubes' regulariser.
         """
-        m = self._fc.extract(sdf, beta=beta, alpha=alpha, gamma=gamma, training=training)
+        m = self._fc.extract(sdf, beta=beta, alpha=alpha, gamma=gamma, training=training,
+                             list_pairs=False)
         qc = m.extra.get("quad_cubes")
         cubes = in_cubes = None
         active = m.extra.get("active")

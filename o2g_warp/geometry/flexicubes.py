@@ -189,7 +189,8 @@ class FlexiCubes:
 
     def extract(self, sdf: wp.array, beta: wp.array | None = None,
                 alpha: wp.array | None = None, gamma: wp.array | None = None,
-                training: bool = True, tape: wp.Tape | None = None) -> FlexiMesh:
+                training: bool = True, tape: wp.Tape | None = None,
+                list_pairs: bool = True) -> FlexiMesh:
         """Extract the mesh of the zero level set.
 
         Args:
@@ -202,6 +203,8 @@ class FlexiCubes:
                 or two triangles along the gamma-chosen diagonal (False).
             tape: Record on this tape instead of the active one (for threads: Warp has one
                 active tape per process).
+            list_pairs: List the (cube, edge, dual vertex) pairs in ``extra`` (an
+                optimisation step does not need them).
 
         Returns:
             The mesh; its vertex positions and ``reg`` are recorded on the active tape, so
@@ -242,16 +245,19 @@ class FlexiCubes:
         offs[cnt[:, 0] == 0] = -1  # columns without active cubes are skipped
         offsets = wp.array(offs.astype(np.int32), dtype=wp.vec3i, device=d)
         active = wp.empty(n_active, dtype=wp.int32, device=d)
-        pair_cube = wp.empty(pairs, dtype=wp.int32, device=d)
-        pair_edge = wp.empty(pairs, dtype=wp.int32, device=d)
-        pair_vert = wp.empty(pairs, dtype=wp.int32, device=d)
-        vert_edges = wp.empty(num_dual, dtype=float, device=d)
+        want_pairs = bool(list_pairs)
+        n_pairs, n_dual = (pairs, num_dual) if want_pairs else (0, 0)
+        pair_cube = wp.empty(n_pairs, dtype=wp.int32, device=d)
+        pair_edge = wp.empty(n_pairs, dtype=wp.int32, device=d)
+        pair_vert = wp.empty(n_pairs, dtype=wp.int32, device=d)
+        vert_edges = wp.empty(n_dual, dtype=float, device=d)
         active_config = wp.empty(n_active, dtype=wp.int32, device=d)
         active_voff = wp.empty(n_active, dtype=wp.int32, device=d)
         wp.launch(kf.emit_columns, dim=res * res,
                   inputs=[bits, res, words, self._num_patches, self._edge_patch, offsets],
                   outputs=[active, self._config, self._vert_offset, pair_cube, pair_edge,
-                           pair_vert, vert_edges, active_config, active_voff], device=d,
+                           pair_vert, vert_edges, active_config, active_voff,
+                           int(want_pairs)], device=d,
                   record_tape=False)
         quad_count = wp.empty(n_active, dtype=wp.int32, device=d)
         wp.launch(kf.count_quads, dim=n_active, inputs=[active, self._config, res],
@@ -269,7 +275,8 @@ class FlexiCubes:
         tm("topology")
 
         n_verts = num_dual + (nq if training else 0)
-        vertices = wp.zeros(n_verts, dtype=wp.vec3, device=d, requires_grad=grad_v)
+        # every dual vertex belongs to one cube's patch and every split vertex to one quad
+        vertices = wp.empty(n_verts, dtype=wp.vec3, device=d, requires_grad=grad_v)
         beta_a = beta if beta is not None else self._dummy12
         alpha_a = alpha if alpha is not None else self._dummy8
         # tanh of the cubes' raw alpha and beta, written by the forward pass for the adjoint
@@ -329,10 +336,11 @@ class FlexiCubes:
         return FlexiMesh(vertices=vertices, triangles=tris, reg=reg, num_vertices=n_verts,
                          num_triangles=n_tris, num_dual=num_dual, quads=quads,
                          sdf=sdf,
-                         extra={"active_cubes": n_active, "active": active, "pairs": pairs,
-                                "pair_cube": pair_cube, "pair_vert": pair_vert,
-                                "pair_edge": pair_edge, "vert_edges": vert_edges,
-                                "quad_cubes": quad_cubes})
+                         extra={"active_cubes": n_active, "active": active,
+                                "pairs": pairs, "quad_cubes": quad_cubes,
+                                **({"pair_cube": pair_cube, "pair_vert": pair_vert,
+                                    "pair_edge": pair_edge, "vert_edges": vert_edges}
+                                   if want_pairs else {})})
 
 
 def _lap_timer(laps: dict[str, float]) -> Any:

@@ -190,7 +190,7 @@ def pixel_losses_mesh(verts: wp.array, tris: wp.array, top: wp.array, target: wp
     if nf == 0:
         return lh, ln
     tape = active_tape() if tape is None else tape
-    fn = wp.zeros(nf, dtype=wp.vec3, device=device)
+    fn = wp.empty(nf, dtype=wp.vec3, device=device)
     wp.launch(hk.face_normals, dim=nf, inputs=[verts, tris], outputs=[fn], device=device,
               record_tape=False)
     r = top.shape[0]

@@ -83,8 +83,6 @@ def top_triangles(verts: wp.array, tris: wp.array, res: int,
                          f"{int(hk.TRI_BITS) - 1}")
     if zbuf is None or zbuf.dtype != wp.int64:
         zbuf = wp.empty((res, res), dtype=wp.int64, device=device)
-    if tri_id is None and decode:
-        tri_id = wp.empty((res, res), dtype=wp.int32, device=device)
     zbuf.fill_(int(hk.EMPTY_KEY))
     if num_tris > 0:
         if z_bound is None:
@@ -96,6 +94,8 @@ def top_triangles(verts: wp.array, tris: wp.array, res: int,
                   device=device, record_tape=False)
     if not decode:
         return zbuf
+    if tri_id is None:
+        tri_id = wp.empty((res, res), dtype=wp.int32, device=device)
     wp.launch(hk.decode_top, dim=res, inputs=[zbuf], outputs=[tri_id], device=device,
               record_tape=False)
     return tri_id

@@ -4,6 +4,8 @@ Pipeline per reference view: warp each neighbour image onto the reference throug
 homography per height plane (:func:`warp_planes`); windowed NCC against the reference,
 box-filtered in two sliding passes whose cost does not grow with the window
 (:func:`warp_row_sums` = warp fused with :func:`ncc_row_sums`, then :func:`ncc_col_cost`;
+optionally the lowest cost of the shifted windows that hold the pixel,
+:func:`shifted_window_min`;
 :func:`ncc_cost` is the direct reference; :func:`warp_row_sums_surface` does the same for
 hypotheses that follow a per-pixel surface, used by the fine refinement);
 accumulation over neighbours (mean: :func:`accumulate_cost`, :func:`finalise_cost`; mean
@@ -292,6 +294,39 @@ def ncc_col_cost(rows: wp.array3d(dtype=wp.vec4), ref_mean: wp.array2d(dtype=flo
             if ir >= 0:
                 s -= wp.vec4d(rows[k, ir, j])
             acc[k, j] = s
+
+
+@wp.kernel
+def shifted_window_min(cost: wp.array3d(dtype=float), shift: int, corners: int,
+                       out: wp.array3d(dtype=float)):
+    """Symmetric multiple windows: the lowest cost of the windows that hold the pixel.
+
+    Launch dim (D, H, W). ``out[k, i, j]`` is the minimum of ``cost[k, i + di, j + dj]``
+    over the centred window (0, 0), the four windows shifted by ``shift`` pixels along a
+    row or column (the pixel at the middle of an edge), and with ``corners`` = 1 the four
+    diagonal shifts (the pixel at a corner). With ``shift`` equal to the NCC radius a
+    pixel next to a height jump finds a window that does not cross it. NO_COST entries and
+    windows outside the array are skipped; NO_COST when nothing is left.
+    """
+    k, i, j = wp.tid()
+    h = cost.shape[1]
+    w = cost.shape[2]
+    best = float(1.0e30)
+    for di in range(-1, 2):
+        for dj in range(-1, 2):
+            if corners == 0 and di != 0 and dj != 0:
+                continue
+            ii = i + di * shift
+            jj = j + dj * shift
+            if ii < 0 or ii >= h or jj < 0 or jj >= w:
+                continue
+            c = cost[k, ii, jj]
+            if c >= 0.0:
+                best = wp.min(best, c)
+    if best > 1.0e29:
+        out[k, i, j] = NO_COST
+    else:
+        out[k, i, j] = best
 
 
 @wp.kernel

@@ -133,6 +133,31 @@ def test_accumulate_and_finalise():
     np.testing.assert_array_equal(count.numpy(), n)
 
 
+@pytest.mark.parametrize("corners", [0, 1])
+def test_shifted_window_min_matches_numpy(corners):
+    rng = np.random.default_rng(11)
+    d, h, w, s = 3, 7, 9, 2
+    cost = rng.random((d, h, w)) * 2
+    cost[rng.random((d, h, w)) < 0.3] = -1.0
+    cost[1] = -1.0  # nothing observed at one hypothesis
+    out = wp.empty((d, h, w), dtype=float, device=DEV)
+    wp.launch(K.shifted_window_min, dim=out.shape, inputs=[arr(cost), s, corners, out],
+              device=DEV)
+    shifts = [(di, dj) for di in (-s, 0, s) for dj in (-s, 0, s)
+              if corners or di == 0 or dj == 0]
+    want = np.full((d, h, w), np.inf)
+    for di, dj in shifts:
+        moved = np.full((d, h, w), np.inf)
+        src = np.where(cost >= 0, cost, np.inf)
+        i0, i1 = max(0, -di), min(h, h - di)
+        j0, j1 = max(0, -dj), min(w, w - dj)
+        moved[:, i0:i1, j0:j1] = src[:, i0 + di:i1 + di, j0 + dj:j1 + dj]
+        want = np.minimum(want, moved)
+    want[~np.isfinite(want)] = -1.0
+    np.testing.assert_allclose(out.numpy(), want, atol=1e-6)
+    assert (want[1] == -1.0).all() and (want[0] >= 0).mean() > 0.9
+
+
 @pytest.mark.parametrize("k", [1, 2])
 def test_best_k_accumulation_matches_numpy(k):
     rng = np.random.default_rng(8)

@@ -17,6 +17,7 @@ from o2g_warp.mvs.planesweep import (
     plane_homographies,
     refine_depth,
     strip_layout,
+    strip_overlap_rows,
     surface_homographies,
     to_gray,
     volume_bytes_per_cell,
@@ -114,6 +115,94 @@ def test_strips_match_whole_image(scene, sgm_paths):
     err = np.abs(b.height - truth(cams[0])) / planes.dz
     assert np.nanmax(err[3:-3, 3:-3]) < 0.5
 
+
+
+def test_shifted_windows_in_strips_match_whole_image(scene):
+    """Shifted windows reach twice the radius: the strip overlap grows to cover them."""
+    cams, grays = scene
+    srcs = list(zip(cams[1:], grays[1:], strict=True))
+    kw = dict(sgm_paths=0, ncc_radius=3, min_confidence=0.5, shift_windows=9)
+    whole = MVSConfig(max_volume_mb=0, **kw)
+    assert strip_overlap_rows(MVSConfig(strip_overlap=0, **kw)) == 6
+    assert strip_overlap_rows(MVSConfig(strip_overlap=0, ncc_radius=3)) == 3
+    planes = auto_planes(cams[0], cams[1:], (-6.0, 18.0), whole)
+    per_row = planes.n * 80 * volume_bytes_per_cell(whole)
+    assert volume_bytes_per_cell(whole) == volume_bytes_per_cell(MVSConfig(sgm_paths=0)) + 4
+    strips = MVSConfig(max_volume_mb=22 * per_row / 2**20, strip_overlap=0, **kw)
+    a = PlaneSweep(cams[0], grays[0], whole).run(srcs, planes)
+    sweep = PlaneSweep(cams[0], grays[0], strips)
+    b = sweep.run(srcs, planes)
+    assert len(sweep.strips) == 8
+    np.testing.assert_allclose(b.height, a.height, atol=1e-4 * planes.dz)
+    np.testing.assert_allclose(b.confidence, a.confidence, atol=1e-4)
+    err = np.abs(a.height - truth(cams[0])) / planes.dz
+    assert np.isfinite(err).mean() > 0.95 and np.nanmax(err[6:-6, 6:-6]) < 0.5
+
+
+def test_shifted_windows_do_not_carry_a_step_into_the_low_side():
+    """Next to a wall the centred window straddles roof and ground and the stronger roof
+    texture wins; a shifted window that stays on the ground matches the ground."""
+    from mvs_scene_util import Texture, satellite_rig
+
+    from o2g_warp.cameras import PinholeCamera
+
+    cams = satellite_rig(n_side=2, size=64, gsd=0.5, altitude=500.0)
+    top = Texture(seed=5, cell_m=0.6)
+    ground = Texture(seed=6, cell_m=1.5)
+
+    def render(cam: PinholeCamera) -> tuple[np.ndarray, np.ndarray]:
+        """Image and hit height of a block (x > 0, 8 m high, wall at x = 0) on flat ground."""
+        uv = np.stack(np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5),
+                      -1)
+        o, d = cam.pixel_rays(uv)
+        roof = o + ((8.0 - o[..., 2]) / d[..., 2])[..., None] * d
+        low = o + ((0.0 - o[..., 2]) / d[..., 2])[..., None] * d
+        on_roof = roof[..., 0] > 0.0
+        on_wall = ~on_roof & (low[..., 0] > 0.0)
+        wall_z = o[..., 2] - o[..., 0] / d[..., 0] * d[..., 2]
+        img = np.where(on_roof, top(roof[..., 0], roof[..., 1]),
+                       0.2 + 0.4 * ground(low[..., 0], low[..., 1]))
+        img = np.where(on_wall, 0.5 + 0.1 * np.sin(wall_z), img)
+        z = np.where(on_roof, 8.0, np.where(on_wall, wall_z, 0.0))
+        return np.repeat(img[..., None], 3, -1).astype(np.float32), z
+
+    rendered = [render(c) for c in cams]
+    grays = [to_gray(img) for img, _ in rendered]
+    srcs = list(zip(cams[1:], grays[1:], strict=True))
+    z = rendered[0][1]
+    col = np.arange(cams[0].width)[None].repeat(cams[0].height, 0)
+    edge = int(np.argmax(z[0] > 4.0))
+    near = (z == 0.0) & (col >= edge - 4)  # ground within 4 px of the wall
+    assert near.sum() > 100
+    wrong = []
+    for n in (1, 9):
+        cfg = MVSConfig(sgm_paths=0, ncc_radius=3, min_confidence=-1.0, shift_windows=n,
+                        best_k=1)  # the wall hides part of this ground from one view
+        planes = auto_planes(cams[0], cams[1:], (-2.0, 10.0), cfg)
+        h = PlaneSweep(cams[0], grays[0], cfg).run(srcs, planes).height
+        wrong.append(np.mean(np.abs(h[near]) > 2.0))
+    assert wrong[0] > 0.2 and wrong[1] < 0.5 * wrong[0]
+
+
+def test_refinement_keeps_the_swept_height_where_it_cannot_match(scene):
+    cams, grays = scene
+    srcs = list(zip(cams[1:], grays[1:], strict=True))
+    cfg = MVSConfig(px_per_plane=1.0, sgm_paths=8, ncc_radius=3, min_confidence=0.5,
+                    refine_radius=3, refine_sgm_paths=0, refine_px_per_step=0.1)
+    planes = auto_planes(cams[0], cams[1:], (-6.0, 18.0), cfg)
+    coarse = PlaneSweep(cams[0], grays[0], cfg).run(srcs, planes)
+    ref = grays[0].copy()
+    ref[30:50, 30:50] = 0.5  # no texture left for the fine window
+    patch = np.zeros(ref.shape, bool)
+    patch[34:46, 34:46] = True
+    drop = refine_depth(coarse, planes.dz, cams[0], ref, srcs, cfg)
+    keep = refine_depth(coarse, planes.dz, cams[0], ref, srcs,
+                        MVSConfig(**{**cfg.__dict__, "refine_keep_coarse": True}))
+    assert np.isnan(drop.height[patch]).all()
+    assert np.isfinite(keep.height[patch]).all()
+    assert np.nanmax(np.abs(keep.height - truth(cams[0]))[patch]) < 0.5 * planes.dz
+    both = np.isfinite(drop.height)
+    np.testing.assert_array_equal(keep.height[both], drop.height[both])
 
 def test_refinement_beats_the_plane_step(scene):
     cams, grays = scene

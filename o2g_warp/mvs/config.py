@@ -26,6 +26,11 @@ class MVSConfig:
         ncc_radius: NCC window half size (window = 2 r + 1 pixels).
         prefilter_sigma_px: Gaussian blur of the grey images before matching (pixels; 0 =
             off). Suppresses aliased detail that differs between views.
+        shift_windows: Windows per pixel of the sweep's NCC (symmetric multiple windows):
+            1 (centred only), 5 (+ the four shifted by ``ncc_radius`` along a row or
+            column) or 9 (+ the four diagonal shifts); the lowest cost counts, so pixels
+            next to a height jump match with a window that does not cross it. The
+            refinement always uses centred windows.
         min_std: Windows with an intensity standard deviation below this are untextured.
         cost_trunc: Per-neighbour cost ``1 - NCC`` is truncated at this value (occlusions).
         best_k: Average only the k lowest neighbour costs per hypothesis (0 = all).
@@ -44,6 +49,10 @@ class MVSConfig:
         refine_sgm_paths: SGM paths of the refinement: 0, 4 or 8.
         refine_sgm_p1: Refinement penalty of a one-offset change between neighbours.
         refine_sgm_p2: Refinement penalty of a larger change.
+        refine_keep_coarse: Pixels whose fine match is not confident (NCC below
+            ``min_confidence``; weak texture for the smaller fine window) keep their swept
+            height instead of becoming holes. A fine minimum at the edge of the searched
+            range (the swept height is off) still makes a hole.
         segment_planes: Fit robust planes to weakly textured image segments of every depth
             map and fill them (:mod:`o2g_warp.mvs.segments`).
         segment_edge: Gradient magnitude (intensity per pixel) that separates segments.
@@ -89,6 +98,7 @@ class MVSConfig:
     z_margin_m: float = 2.0
     ncc_radius: int = 3
     prefilter_sigma_px: float = 0.0
+    shift_windows: int = 1
     min_std: float = 0.005
     cost_trunc: float = 1.0
     best_k: int = 0
@@ -106,6 +116,7 @@ class MVSConfig:
     refine_sgm_paths: int = 8
     refine_sgm_p1: float = 0.02
     refine_sgm_p2: float = 0.2
+    refine_keep_coarse: bool = False
     segment_planes: bool = False
     segment_edge: float = 0.01
     segment_min_px: int = 40
@@ -139,6 +150,8 @@ class MVSConfig:
             raise ValueError(f"sgm_paths must be 0, 4 or 8, got {self.sgm_paths}")
         if self.refine_sgm_paths not in (0, 4, 8):
             raise ValueError(f"refine_sgm_paths must be 0, 4 or 8, got {self.refine_sgm_paths}")
+        if self.shift_windows not in (1, 5, 9):
+            raise ValueError(f"shift_windows must be 1, 5 or 9, got {self.shift_windows}")
         if self.ncc_radius < 1 or self.refine_radius < 1:
             raise ValueError("ncc_radius and refine_radius must be >= 1")
         if not 0.0 < self.refine_scale <= 4.0:

@@ -260,10 +260,20 @@ def row_shift(row0: int) -> np.ndarray:
 
 def volume_bytes_per_cell(cfg: MVSConfig) -> int:
     """Bytes the sweep holds per (hypothesis, pixel): warped sample, row sums (vec4),
-    cost, count, the neighbour accumulator (k best or a sum) and the SGM sum.
+    cost, count, the neighbour accumulator (k best or a sum), the SGM sum and, with
+    shifted windows, their minimum.
     """
     k = cfg.best_k if cfg.best_k > 0 else 1
-    return 4 + 16 + 4 + 4 + 4 * k + (4 if cfg.sgm_paths else 0)
+    return (4 + 16 + 4 + 4 + 4 * k + (4 if cfg.sgm_paths else 0)
+            + (4 if cfg.shift_windows > 1 else 0))
+
+
+def strip_overlap_rows(cfg: MVSConfig) -> int:
+    """Rows a strip needs on each side: ``strip_overlap``, at least the NCC window (twice
+    the radius with shifted windows).
+    """
+    reach = cfg.ncc_radius * (2 if cfg.shift_windows > 1 else 1)
+    return max(cfg.strip_overlap, reach)
 
 
 def strip_layout(height: int, width: int, n_hyp: int, cfg: MVSConfig
@@ -282,7 +292,7 @@ def strip_layout(height: int, width: int, n_hyp: int, cfg: MVSConfig
     Raises:
         ValueError: ``max_volume_mb`` does not hold a strip of at least 8 kept rows.
     """
-    overlap = max(cfg.strip_overlap, cfg.ncc_radius)
+    overlap = strip_overlap_rows(cfg)
     if cfg.max_volume_mb <= 0:
         return height, overlap
     budget = int(cfg.max_volume_mb * 2**20 // (n_hyp * width * volume_bytes_per_cell(cfg)))
@@ -326,7 +336,9 @@ class PlaneSweep:
                     hyp: Hypotheses, rows: tuple[int, int] | None = None,
                     ) -> tuple[wp.array, wp.array]:
         """Truncated NCC cost over neighbours: the mean, or the mean of the ``cfg.best_k``
-        lowest per hypothesis (views occluded or shadowed there drop out).
+        lowest per hypothesis (views occluded or shadowed there drop out). With
+        ``cfg.shift_windows`` > 1 (plane hypotheses only) each neighbour's cost is first the
+        lowest of the shifted windows holding the pixel.
 
         Args:
             sources: (camera, (Hs, Ws) float32 gray image) per neighbour.
@@ -354,6 +366,9 @@ class PlaneSweep:
             best = wp.full((k_best, *shape), 1.0e9, dtype=float, device=dev)
         else:
             total = wp.zeros(shape, dtype=float, device=dev)
+        shifted = None
+        if cfg.shift_windows > 1 and not isinstance(hyp, Surface):
+            shifted = wp.empty(shape, dtype=float, device=dev)
         shift = row_shift(r0)
         if isinstance(hyp, Surface):
             h0 = float(np.median(hyp.base))
@@ -375,6 +390,11 @@ class PlaneSweep:
             wp.launch(K.ncc_col_cost, dim=shape[0],
                       inputs=[row_sums, ref_mean, ref_std, cfg.ncc_radius, cfg.min_std,
                               col_acc, cost], device=dev)
+            if shifted is not None:
+                wp.launch(K.shifted_window_min, dim=shape,
+                          inputs=[cost, cfg.ncc_radius, int(cfg.shift_windows == 9), shifted],
+                          device=dev)
+                cost, shifted = shifted, cost
             if k_best:
                 wp.launch(K.accumulate_best, dim=shape,
                           inputs=[cost, cfg.cost_trunc, best, count], device=dev)
@@ -592,6 +612,9 @@ def refine_depth(coarse: DepthMap, coarse_step_m: float, camera: PinholeCamera,
     pixels of parallax; the window is ``cfg.refine_radius`` and the aggregation uses
     ``cfg.refine_sgm_paths``, ``refine_sgm_p1``, ``refine_sgm_p2``. Validity as in
     :meth:`PlaneSweep.run`; coarse holes may become valid when the fine match is good.
+    With ``cfg.refine_keep_coarse``, pixels valid in the sweep (all four nearest coarse
+    pixels) whose fine NCC is below ``cfg.min_confidence`` take the smoothed swept
+    height.
 
     Args:
         coarse: Result of the sweep.
@@ -610,6 +633,8 @@ def refine_depth(coarse: DepthMap, coarse_step_m: float, camera: PinholeCamera,
         nan = np.full((h, w), np.nan, np.float32)
         return DepthMap(coarse.name, camera, np.zeros((h, w)), nan,
                         np.full((h, w), -1.0, np.float32), np.zeros((h, w), np.float32))
+    coarse_valid = upsample(np.isfinite(coarse.height).astype(np.float64), camera.height,
+                            camera.width) > 0.999
     base = upsample(base, camera.height, camera.width)
     lo, hi = float(base.min()), float(base.max())
     ppm = parallax_per_m(camera, [c for c, _ in sources], lo - 1.0, hi + 1.0)
@@ -619,4 +644,8 @@ def refine_depth(coarse: DepthMap, coarse_step_m: float, camera: PinholeCamera,
     hyp = Surface(base=base, z0=-half * dz, dz=dz, n=2 * half + 1)
     rcfg = replace(cfg, ncc_radius=cfg.refine_radius, sgm_paths=cfg.refine_sgm_paths,
                    sgm_p1=cfg.refine_sgm_p1, sgm_p2=cfg.refine_sgm_p2)
-    return PlaneSweep(camera, gray, rcfg).run(sources, hyp, coarse.name)
+    fine = PlaneSweep(camera, gray, rcfg).run(sources, hyp, coarse.name)
+    if not cfg.refine_keep_coarse:
+        return fine
+    keep = coarse_valid & ~np.isfinite(fine.height) & (fine.confidence < cfg.min_confidence)
+    return with_heights(fine, np.where(keep, base, fine.height))

@@ -229,21 +229,14 @@ def normal_tv_faces(face_n: wp.array(dtype=wp.vec3), tri_id: wp.array2d(dtype=wp
 
 
 @wp.func
-def _face_tv_pair(n_f: wp.vec3, face_n: wp.array(dtype=wp.vec3), f: int, g: int, eps: float,
-                  want_grad: int, scale: float, face_grad: wp.array(dtype=wp.vec3)) -> float:
-    """TV term of a neighbour pair showing triangles f (normal ``n_f``) and g (zero unless
-    both differ, >= 0); with ``want_grad`` its gradient times ``scale`` is added to
-    ``face_grad``.
+def _face_tv_pair(n_f: wp.vec3, n_g: wp.vec3, eps: float, scale: float) -> wp.vec4:
+    """TV term ``|n_f - n_g|_eps`` of a neighbour pair showing two different triangles, and
+    its gradient w.r.t. ``n_f`` times ``scale`` (``-`` that w.r.t. ``n_g``): (term, gx, gy, gz).
     """
-    out = wp.float32(0.0)
-    if g >= 0 and g != f:
-        d = n_f - face_n[g]
-        out = wp.sqrt(wp.dot(d, d) + eps)
-        if want_grad != 0:
-            gd = d * (scale / out)
-            wp.atomic_add(face_grad, f, gd)
-            wp.atomic_sub(face_grad, g, gd)
-    return out
+    d = n_f - n_g
+    out = wp.sqrt(wp.dot(d, d) + eps)
+    gd = d * (scale / out)
+    return wp.vec4(out, gd[0], gd[1], gd[2])
 
 
 @wp.func
@@ -319,8 +312,16 @@ def pixel_losses(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
     ga = wp.vec3()
     gb = wp.vec3()
     gc = wp.vec3()
+    # the TV's current triangle, its normal and its summed normal gradient
+    tf = int(-1)
+    n_tf = wp.vec3()
+    gtf = wp.vec3()
+    f_next = hk.key_tri(keys[u, 0])
     for v in range(r):
-        f = hk.key_tri(keys[u, v])
+        f = f_next
+        f_next = int(-1)
+        if v + 1 < r:
+            f_next = hk.key_tri(keys[u, v + 1])
         if valid[u, v] != wp.uint8(0):
             h = empty_height
             if f >= 0:
@@ -364,15 +365,33 @@ def pixel_losses(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
                                    - hh * (b[0] - a[0])) * k, s * (1.0 - w0 - w1))
             acc_h += wp.abs(h - target[u, v])
         if f >= 0:
-            n_f = face_n[f]
+            if f != tf:
+                if want_grad != 0 and tf >= 0:
+                    wp.atomic_add(face_unit, tf, gtf)
+                    gtf = wp.vec3()
+                tf = f
+                n_tf = face_n[f]
+            g = int(-1)
             if u + 1 < r:
-                acc_n += _face_tv_pair(n_f, face_n, f, hk.key_tri(keys[u + 1, v]), eps, want_grad,
-                                       inv_pairs, face_unit)
-            if v + 1 < r:
-                acc_n += _face_tv_pair(n_f, face_n, f, hk.key_tri(keys[u, v + 1]), eps, want_grad,
-                                       inv_pairs, face_unit)
+                g = hk.key_tri(keys[u + 1, v])
+            if g >= 0 and g != f:
+                t = _face_tv_pair(n_tf, face_n[g], eps, inv_pairs)
+                acc_n += t[0]
+                if want_grad != 0:
+                    gd = wp.vec3(t[1], t[2], t[3])
+                    gtf += gd
+                    wp.atomic_sub(face_unit, g, gd)
+            if f_next >= 0 and f_next != f:
+                t = _face_tv_pair(n_tf, face_n[f_next], eps, inv_pairs)
+                acc_n += t[0]
+                if want_grad != 0:
+                    gd = wp.vec3(t[1], t[2], t[3])
+                    gtf += gd
+                    wp.atomic_sub(face_unit, f_next, gd)
     if want_grad != 0 and cf >= 0:
         _flush_vertex_grads(verts_unit, ia, ib, ic, ga, gb, gc)
+    if want_grad != 0 and tf >= 0:
+        wp.atomic_add(face_unit, tf, gtf)
     wp.atomic_add(lh, 0, acc_h * inv_count)
     wp.atomic_add(tv, 0, acc_n * inv_pairs)
 

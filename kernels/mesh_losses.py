@@ -240,12 +240,39 @@ def _face_tv_pair(n_f: wp.vec3, n_g: wp.vec3, eps: float, scale: float) -> wp.ve
 
 
 @wp.func
-def _flush_vertex_grads(dst: wp.array(dtype=wp.vec3), ia: int, ib: int, ic: int, ga: wp.vec3,
-                        gb: wp.vec3, gc: wp.vec3):
-    """Add a triangle's summed vertex gradients to ``dst``."""
-    wp.atomic_add(dst, ia, ga)
-    wp.atomic_add(dst, ib, gb)
-    wp.atomic_add(dst, ic, gc)
+def _flush_run_grads(dst: wp.array(dtype=wp.vec3), ia: int, ib: int, ic: int, a: wp.vec2,
+                     b: wp.vec2, c: wp.vec2, za: float, zb: float, zc: float, inv_area: float,
+                     half: float, p0: float, s0: float, s1: float):
+    """Add ``d lh / d verts`` of a run of pixels of one triangle in one row to ``dst``.
+
+    Along the row (pixel x ``p0`` fixed) every per-pixel term of the gradient is
+    ``s (X + Y t)`` with ``t = p1 - c[1]`` (p1 the pixel's y) and ``s = +-1/|Omega|``, so the
+    run only needs ``s0 = sum s`` and ``s1 = sum s t``; X and Y follow from the per-pixel forms
+    in :func:`pixel_losses` with ``w0 = w0c + b0 t``, ``w1 = w1c + b1 t`` and
+    ``hh = g0 w0 + g1 w1 = H0 + H1 t``.
+    """
+    g0 = za - zc
+    g1 = zb - zc
+    b0 = (c[0] - b[0]) * inv_area
+    b1 = (a[0] - c[0]) * inv_area
+    w0c = (c[1] - b[1]) * (c[0] - p0) * inv_area
+    w1c = -(a[1] - c[1]) * (p0 - c[0]) * inv_area
+    h0 = g0 * w0c + g1 * w1c
+    h1 = g0 * b0 + g1 * b1
+    kk = half * inv_area
+    dax = -h0 * (b[1] - c[1]) * s0 + (g1 - h1 * (b[1] - c[1])) * s1
+    day = (g1 * (c[0] - p0) - h0 * (c[0] - b[0])) * s0 - h1 * (c[0] - b[0]) * s1
+    dbx = -h0 * (c[1] - a[1]) * s0 + (-g0 - h1 * (c[1] - a[1])) * s1
+    dby = (g0 * (p0 - c[0]) - h0 * (a[0] - c[0])) * s0 - h1 * (a[0] - c[0]) * s1
+    dcx = ((g0 * (c[1] - b[1]) + g1 * (a[1] - c[1]) - h0 * (a[1] - b[1])) * s0
+           + (g0 - g1 - h1 * (a[1] - b[1])) * s1)
+    dcy = ((g0 * (b[0] - p0) + g1 * (p0 - a[0]) - h0 * (b[0] - a[0])) * s0
+           - h1 * (b[0] - a[0]) * s1)
+    wa = w0c * s0 + b0 * s1
+    wb = w1c * s0 + b1 * s1
+    wp.atomic_add(dst, ia, wp.vec3(dax * kk, day * kk, wa))
+    wp.atomic_add(dst, ib, wp.vec3(dbx * kk, dby * kk, wb))
+    wp.atomic_add(dst, ic, wp.vec3(dcx * kk, dcy * kk, s0 - wa - wb))
 
 
 @wp.kernel(enable_backward=False)
@@ -308,10 +335,10 @@ def pixel_losses(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
     b = wp.vec2()
     c = wp.vec2()
     inv_area = float(1.0)
-    # the current triangle's vertex gradients, summed over its run of pixels in this row
-    ga = wp.vec3()
-    gb = wp.vec3()
-    gc = wp.vec3()
+    p0 = float(u) + 0.5
+    # sums over the current triangle's pixels in this row: s and s (p1 - c[1])
+    s0 = float(0.0)
+    s1 = float(0.0)
     # the TV's current triangle, its normal and its summed normal gradient
     tf = int(-1)
     n_tf = wp.vec3()
@@ -327,10 +354,10 @@ def pixel_losses(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
             if f >= 0:
                 if f != cf:
                     if want_grad != 0 and cf >= 0:
-                        _flush_vertex_grads(verts_unit, ia, ib, ic, ga, gb, gc)
-                        ga = wp.vec3()
-                        gb = wp.vec3()
-                        gc = wp.vec3()
+                        _flush_run_grads(verts_unit, ia, ib, ic, a, b, c, pa[2], pb[2], pc[2],
+                                         inv_area, half, p0, s0, s1)
+                        s0 = 0.0
+                        s1 = 0.0
                     cf = f
                     ia = tris[3 * f]
                     ib = tris[3 * f + 1]
@@ -342,27 +369,16 @@ def pixel_losses(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
                     b = hk.to_pixel(pb, rf)
                     c = hk.to_pixel(pc, rf)
                     inv_area = 1.0 / hk.edge_fn(a, b, c)
-                p = wp.vec2(float(u) + 0.5, float(v) + 0.5)
+                p = wp.vec2(p0, float(v) + 0.5)
                 w0 = hk.edge_fn(b, c, p) * inv_area
                 w1 = hk.edge_fn(c, a, p) * inv_area
                 h = w0 * pa[2] + w1 * pb[2] + (1.0 - w0 - w1) * pc[2]
                 if want_grad != 0:
-                    s = inv_count
+                    sg = inv_count
                     if h - target[u, v] < 0.0:
-                        s = -inv_count
-                    g0 = pa[2] - pc[2]
-                    g1 = pb[2] - pc[2]
-                    hh = g0 * w0 + g1 * w1
-                    k = s * half * inv_area
-                    # d/da: e1 = E(c, a, p) and A; d/db: e0 = E(b, c, p) and A; d/dc: both
-                    ga += wp.vec3((g1 * (p[1] - c[1]) - hh * (b[1] - c[1])) * k,
-                                  (g1 * (c[0] - p[0]) - hh * (c[0] - b[0])) * k, s * w0)
-                    gb += wp.vec3((g0 * (c[1] - p[1]) - hh * (c[1] - a[1])) * k,
-                                  (g0 * (p[0] - c[0]) - hh * (a[0] - c[0])) * k, s * w1)
-                    gc += wp.vec3((g0 * (p[1] - b[1]) + g1 * (a[1] - p[1])
-                                   - hh * (a[1] - b[1])) * k,
-                                  (g0 * (b[0] - p[0]) + g1 * (p[0] - a[0])
-                                   - hh * (b[0] - a[0])) * k, s * (1.0 - w0 - w1))
+                        sg = -inv_count
+                    s0 += sg
+                    s1 += sg * (p[1] - c[1])
             acc_h += wp.abs(h - target[u, v])
         if f >= 0:
             if f != tf:
@@ -389,7 +405,8 @@ def pixel_losses(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
                     gtf += gd
                     wp.atomic_sub(face_unit, f_next, gd)
     if want_grad != 0 and cf >= 0:
-        _flush_vertex_grads(verts_unit, ia, ib, ic, ga, gb, gc)
+        _flush_run_grads(verts_unit, ia, ib, ic, a, b, c, pa[2], pb[2], pc[2], inv_area, half,
+                         p0, s0, s1)
     if want_grad != 0 and tf >= 0:
         wp.atomic_add(face_unit, tf, gtf)
     wp.atomic_add(lh, 0, acc_h * inv_count)

@@ -103,10 +103,19 @@ def _adam_entry_and_clear(param: wp.array(dtype=float), grad: wp.array(dtype=flo
                           rsb2: float):
     """Adam on entry ``i`` when ``update != 0`` (the arithmetic of :func:`adam_step_rows`),
     then zero its gradient.
+
+    An entry whose gradient and moments are all zero (an edge weight whose edge has not yet
+    crossed the surface) is left alone: its update would be exactly zero, and skipping it
+    spares the stores.
     """
+    g = grad[i]
+    if g == 0.0:
+        if m[i] == 0.0 and v[i] == 0.0:
+            return
     if update != 0:
-        adam_entry(param, m, v, i, grad[i], step, beta1, beta2, eps, rsb2)
-    grad[i] = 0.0
+        adam_entry(param, m, v, i, g, step, beta1, beta2, eps, rsb2)
+    if g != 0.0:
+        grad[i] = 0.0
 
 
 @wp.kernel

@@ -121,6 +121,11 @@ def test_fused_sparse_adam_and_clear_matches_numpy_and_separate_launches():
     upd_rows = rows[update != 0]
     for t in (1, 2):
         grads = [rng.normal(size=s).astype(np.float32) for s in shapes]
+        # beta column 5 never gets a gradient (an edge that never crosses: the fused kernel
+        # skips it), column 6 only at t = 1 (its moments carry the update at t = 2)
+        grads[1][:, 5] = 0.0
+        if t == 2:
+            grads[1][:, 6] = 0.0
         gf = [wp.array(g, dtype=float) for g in grads]
         gs = [wp.array(g, dtype=float) for g in grads]
         opt_f.step_rows_and_clear(gf, wp.array(rows, dtype=wp.int32),
@@ -142,4 +147,7 @@ def test_fused_sparse_adam_and_clear_matches_numpy_and_separate_launches():
                 np.testing.assert_array_equal(g_after[keep], grads[k].reshape(n, -1)[keep])
     # rows without an update keep their parameters and moments
     assert np.array_equal(fused[1].numpy()[2], init[1][2])
+    beta = fused[1].numpy().reshape(n, 12)
+    assert np.array_equal(beta[upd_rows, 5], init[1][upd_rows, 5])
+    assert not np.array_equal(beta[upd_rows, 6], init[1][upd_rows, 6])
     assert not opt_f.m[1].numpy().reshape(n, 12)[2].any()

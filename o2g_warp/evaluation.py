@@ -185,30 +185,51 @@ def _class_recall(d_gt: np.ndarray, obj: np.ndarray, mat: np.ndarray, meta: dict
     return out
 
 
-def depth_metrics(ws: Workspace, caster: Any | None) -> dict[str, Any]:
-    """Depth errors per training view: reconstructed mesh depth and, when present, MVS depth."""
+def depth_metrics(ws: Workspace, caster: Any | None, threads: int = 1) -> dict[str, Any]:
+    """Depth errors per training view: reconstructed mesh depth and, when present, MVS depth.
+
+    Args:
+        ws: The workspace.
+        caster: Ray caster of the reconstructed mesh, or None (MVS depth only).
+        threads: Views scored at once (the ray casts run in Warp, outside the GIL).
+
+    Returns:
+        ``{"mesh": {view: errors}, "mvs": {view: errors}, "mesh_mean_mae_m", "mvs_mean_mae_m"}``.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
     from o2g_warp import colmap_io
 
     if not ws.gt_depth_dir.is_dir() or not ws.sparse_dir.is_dir():
         return {"skipped": "no GT depth or no COLMAP model"}
     cams, _, _ = colmap_io.read_model(ws.sparse_dir)
-    out: dict[str, Any] = {"mesh": {}, "mvs": {}}
-    for cam in cams:
+
+    def score(cam: Any) -> tuple[str, dict[str, Any] | None, dict[str, Any] | None]:
         stem = Path(cam.name).stem
         gp = ws.gt_depth_dir / f"{stem}.npy"
         if not gp.is_file():
-            continue
+            return cam.name, None, None
         gt = np.load(gp)
+        mesh_err = mvs_err = None
         if caster is not None:
             o, dirs = cam.pixel_rays()
             t, _, _ = caster.cast(o.reshape(-1, 3), dirs.reshape(-1, 3))
             z = (t * (dirs.reshape(-1, 3) @ cam.forward)).reshape(gt.shape)
-            out["mesh"][cam.name] = metrics.depth_errors(z, gt)
+            mesh_err = metrics.depth_errors(z, gt)
         mp = ws.mvs_depth_dir / f"{stem}.npz"
         if mp.is_file():
-            with np.load(mp) as z:
-                if "depth" in z and z["depth"].shape == gt.shape:
-                    out["mvs"][cam.name] = metrics.depth_errors(z["depth"], gt)
+            with np.load(mp) as d:
+                if "depth" in d and d["depth"].shape == gt.shape:
+                    mvs_err = metrics.depth_errors(d["depth"], gt)
+        return cam.name, mesh_err, mvs_err
+
+    out: dict[str, Any] = {"mesh": {}, "mvs": {}}
+    with ThreadPoolExecutor(max_workers=max(1, int(threads))) as pool:
+        for name, mesh_err, mvs_err in pool.map(score, cams):
+            if mesh_err is not None:
+                out["mesh"][name] = mesh_err
+            if mvs_err is not None:
+                out["mvs"][name] = mvs_err
     for key in ("mesh", "mvs"):
         vals = [m["mae"] for m in out[key].values() if math.isfinite(m["mae"])]
         out[f"{key}_mean_mae_m"] = float(np.mean(vals)) if vals else None
@@ -619,7 +640,8 @@ def evaluate(ws: Workspace, cfg: EvalConfig) -> dict[str, Any]:
             res["geometry"], geo_arrays = geometry_metrics(ws, cfg, meta)
         else:
             res["geometry"] = {"skipped": f"{ws.geometry_mesh} not found (run o2g geometry)"}
-        res["depth"] = depth_metrics(ws, geo_arrays["caster"] if geo_arrays else None)
+        res["depth"] = depth_metrics(ws, geo_arrays["caster"] if geo_arrays else None,
+                                     cfg.threads)
     elif ws.gt_test_cameras.is_file():
         # A real scene: held-out views only (no ground-truth geometry).
         res = {"scene": {"real": True},

@@ -99,3 +99,17 @@ def test_baseline_point_metrics_thresholds(ws: Workspace):
     lifted = point_metrics(ws, v + np.array([0.0, 0.0, 1.5]), f, points_per_m2=2.0)
     assert lifted["f1_1m"] < exact["f1_1m"] - 0.4 and lifted["f1_2m"] > 0.97
     assert exact["chamfer_m"] < 0.5 < 0.8 < lifted["chamfer_m"] < 1.5
+
+
+def test_depth_metrics_same_with_two_threads(ws: Workspace):
+    """Views scored two at a time give the same per-view depth errors as one at a time."""
+    from o2g_warp.evaluation import depth_metrics
+    from o2g_warp.synth.render import RayCaster
+
+    m = trimesh.load(ws.gt_mesh, process=False)
+    rc = RayCaster(np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64))
+    one, two = depth_metrics(ws, rc, threads=1), depth_metrics(ws, rc, threads=2)
+    assert one["mesh"] and list(one["mesh"]) == list(two["mesh"])
+    for name, e in one["mesh"].items():
+        assert e["mae"] == two["mesh"][name]["mae"]
+    assert one["mesh_mean_mae_m"] == two["mesh_mean_mae_m"] < 0.05

@@ -387,23 +387,20 @@ def pixel_losses(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
                     gtf = wp.vec3()
                 tf = f
                 n_tf = face_n[f]
-            g = int(-1)
+            g_down = int(-1)
             if u + 1 < r:
-                g = hk.key_tri(keys[u + 1, v])
-            if g >= 0 and g != f:
-                t = _face_tv_pair(n_tf, face_n[g], eps, inv_pairs)
-                acc_n += t[0]
-                if want_grad != 0:
-                    gd = wp.vec3(t[1], t[2], t[3])
-                    gtf += gd
-                    wp.atomic_sub(face_unit, g, gd)
-            if f_next >= 0 and f_next != f:
-                t = _face_tv_pair(n_tf, face_n[f_next], eps, inv_pairs)
-                acc_n += t[0]
-                if want_grad != 0:
-                    gd = wp.vec3(t[1], t[2], t[3])
-                    gtf += gd
-                    wp.atomic_sub(face_unit, f_next, gd)
+                g_down = hk.key_tri(keys[u + 1, v])
+            for q in range(2):  # the pixel's neighbours at u + 1 and v + 1
+                g = g_down
+                if q == 1:
+                    g = f_next
+                if g >= 0 and g != f:
+                    t = _face_tv_pair(n_tf, face_n[g], eps, inv_pairs)
+                    acc_n += t[0]
+                    if want_grad != 0:
+                        gd = wp.vec3(t[1], t[2], t[3])
+                        gtf += gd
+                        wp.atomic_sub(face_unit, g, gd)
     if want_grad != 0 and cf >= 0:
         _flush_run_grads(verts_unit, ia, ib, ic, a, b, c, pa[2], pb[2], pc[2], inv_area, half,
                          p0, s0, s1)

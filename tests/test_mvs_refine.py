@@ -184,13 +184,19 @@ def test_shifted_windows_do_not_carry_a_step_into_the_low_side():
     assert wrong[0] > 0.2 and wrong[1] < 0.5 * wrong[0]
 
 
-def test_refinement_keeps_the_swept_height_where_it_cannot_match(scene):
+def _swept(scene):
+    """The scene's reference view swept on whole-pixel planes, with the refinement settings
+    of the tests below."""
     cams, grays = scene
     srcs = list(zip(cams[1:], grays[1:], strict=True))
     cfg = MVSConfig(px_per_plane=1.0, sgm_paths=8, ncc_radius=3, min_confidence=0.5,
                     refine_radius=3, refine_sgm_paths=0, refine_px_per_step=0.1)
     planes = auto_planes(cams[0], cams[1:], (-6.0, 18.0), cfg)
-    coarse = PlaneSweep(cams[0], grays[0], cfg).run(srcs, planes)
+    return cams, grays, srcs, cfg, planes, PlaneSweep(cams[0], grays[0], cfg).run(srcs, planes)
+
+
+def test_refinement_keeps_the_swept_height_where_it_cannot_match(scene):
+    cams, grays, srcs, cfg, planes, coarse = _swept(scene)
     ref = grays[0].copy()
     ref[30:50, 30:50] = 0.5  # no texture left for the fine window
     patch = np.zeros(ref.shape, bool)
@@ -204,13 +210,9 @@ def test_refinement_keeps_the_swept_height_where_it_cannot_match(scene):
     both = np.isfinite(drop.height)
     np.testing.assert_array_equal(keep.height[both], drop.height[both])
 
+
 def test_refinement_beats_the_plane_step(scene):
-    cams, grays = scene
-    srcs = list(zip(cams[1:], grays[1:], strict=True))
-    cfg = MVSConfig(px_per_plane=1.0, sgm_paths=8, ncc_radius=3, min_confidence=0.5,
-                    refine_radius=3, refine_sgm_paths=0, refine_px_per_step=0.1)
-    planes = auto_planes(cams[0], cams[1:], (-6.0, 18.0), cfg)
-    coarse = PlaneSweep(cams[0], grays[0], cfg).run(srcs, planes)
+    cams, grays, srcs, cfg, planes, coarse = _swept(scene)
     fine = refine_depth(coarse, planes.dz, cams[0], grays[0], srcs, cfg)
     z = truth(cams[0])
     e0 = np.abs(coarse.height - z)[3:-3, 3:-3]

@@ -245,8 +245,7 @@ class FlexiCubes:
         offs[cnt[:, 0] == 0] = -1  # columns without active cubes are skipped
         offsets = wp.array(offs.astype(np.int32), dtype=wp.vec3i, device=d)
         active = wp.empty(n_active, dtype=wp.int32, device=d)
-        want_pairs = bool(list_pairs)
-        n_pairs, n_dual = (pairs, num_dual) if want_pairs else (0, 0)
+        n_pairs, n_dual = (pairs, num_dual) if list_pairs else (0, 0)
         pair_cube = wp.empty(n_pairs, dtype=wp.int32, device=d)
         pair_edge = wp.empty(n_pairs, dtype=wp.int32, device=d)
         pair_vert = wp.empty(n_pairs, dtype=wp.int32, device=d)
@@ -257,7 +256,7 @@ class FlexiCubes:
                   inputs=[bits, res, words, self._num_patches, self._edge_patch, offsets],
                   outputs=[active, self._config, self._vert_offset, pair_cube, pair_edge,
                            pair_vert, vert_edges, active_config, active_voff,
-                           int(want_pairs)], device=d,
+                           int(list_pairs)], device=d,
                   record_tape=False)
         quad_count = wp.empty(n_active, dtype=wp.int32, device=d)
         wp.launch(kf.count_quads, dim=n_active, inputs=[active, self._config, res],
@@ -340,7 +339,7 @@ class FlexiCubes:
                                 "pairs": pairs, "quad_cubes": quad_cubes,
                                 **({"pair_cube": pair_cube, "pair_vert": pair_vert,
                                     "pair_edge": pair_edge, "vert_edges": vert_edges}
-                                   if want_pairs else {})})
+                                   if list_pairs else {})})
 
 
 def _lap_timer(laps: dict[str, float]) -> Any:

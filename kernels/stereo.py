@@ -11,8 +11,9 @@ hypotheses that follow a per-pixel surface, used by the fine refinement);
 accumulation over neighbours (mean: :func:`accumulate_cost`, :func:`finalise_cost`; mean
 of the k best, robust to occlusion and moving shadows: :func:`accumulate_best`,
 :func:`finalise_best`); semi-global aggregation along scanlines (:func:`sgm_path`);
-winner-take-all with parabolic sub-hypothesis refinement (:func:`wta_refine`); and the
-multi-view geometric consistency check of depth maps (:func:`depth_consistency`).
+winner-take-all with parabolic sub-hypothesis refinement (:func:`wta_refine`); the
+multi-view geometric consistency check of depth maps (:func:`depth_consistency`); and the
+free-space (visibility) check of depth maps (:func:`depth_visibility`).
 
 Conventions: images are indexed ``[row, col]``; the continuous pixel coordinate of pixel
 centre ``(col, row)`` is ``(col + 0.5, row + 0.5)``. Cost volumes are ``(D, H, W)`` with
@@ -546,3 +547,57 @@ def depth_consistency(ref_depth: wp.array2d(dtype=wp.float64), ref_rays: wp.mat3
         return
     count[i, j] = count[i, j] + 1.0
     xyz_sum[i, j] = xyz_sum[i, j] + xs
+
+
+@wp.kernel
+def depth_visibility(ref_depth: wp.array2d(dtype=wp.float64), ref_rays: wp.mat33d,
+                     ref_center: wp.vec3d, src_depth: wp.array2d(dtype=wp.float64),
+                     src_proj: wp.mat33d, src_proj_t: wp.vec3d, free_space_m: wp.float64,
+                     conflicts: wp.array2d(dtype=float), seen: wp.array2d(dtype=float)):
+    """Free-space check of a reference depth map against one source depth map.
+
+    Launch dim (H, W) of the reference. Cameras and depths as in
+    :func:`depth_consistency`. The reference point X of pixel (i, j) is projected into the
+    source; the source pixel it lands on and its 8 neighbours (clipped at the border) are
+    looked up. When any of them holds a depth, the source checked the point (``seen`` += 1);
+    when X lies more than ``free_space_m`` in front of the nearest of those surfaces
+    (smallest depth), the source saw through the place where X would be (``conflicts``
+    += 1). Taking the nearest of 3 x 3 depths keeps points at a height jump (a roof edge
+    next to the ground) from conflicting with the lower side.
+    """
+    i, j = wp.tid()
+    zero = wp.float64(0.0)
+    half = wp.float64(0.5)
+    d = ref_depth[i, j]
+    if d <= zero:
+        return
+    x = ref_center + d * (ref_rays @ wp.vec3d(wp.float64(j) + half, wp.float64(i) + half,
+                                              wp.float64(1.0)))
+    ps = src_proj @ x + src_proj_t
+    if ps[2] <= zero:
+        return
+    us = ps[0] / ps[2]
+    vs = ps[1] / ps[2]
+    hs = src_depth.shape[0]
+    ws = src_depth.shape[1]
+    if us < zero or vs < zero or us >= wp.float64(ws) or vs >= wp.float64(hs):
+        return
+    cj = int(us)
+    ci = int(vs)
+    nearest = wp.float64(1.0e300)
+    for di in range(-1, 2):
+        ii = ci + di
+        if ii < 0 or ii >= hs:
+            continue
+        for dj in range(-1, 2):
+            jj = cj + dj
+            if jj < 0 or jj >= ws:
+                continue
+            ds = src_depth[ii, jj]
+            if ds > zero:
+                nearest = wp.min(nearest, ds)
+    if nearest > wp.float64(1.0e299):
+        return
+    seen[i, j] = seen[i, j] + 1.0
+    if ps[2] < nearest - free_space_m:
+        conflicts[i, j] = conflicts[i, j] + 1.0

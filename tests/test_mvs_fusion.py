@@ -10,6 +10,7 @@ from o2g_warp.mvs.fusion import (
     fuse,
     pca_normals,
     statistical_outliers,
+    visibility,
     voxel_merge,
 )
 from o2g_warp.mvs.pictures import rasterize_dsm
@@ -175,3 +176,95 @@ def test_voxel_merge_matches_rowwise_reference():
     assert np.array_equal(n, cnt)
     np.testing.assert_allclose(m, ref_xyz / cnt[:, None], rtol=0, atol=1e-9)
     np.testing.assert_allclose(c, ref_rgb / cnt[:, None], rtol=0, atol=1e-12)
+
+
+def visibility_reference(ref: DepthMap, others: list[DepthMap], free_space_m: float
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """NumPy twin of :func:`visibility`: project, nearest surface of 3 x 3, compare."""
+    h, w = ref.depth.shape
+    conflicts = np.zeros((h, w), np.int32)
+    seen = np.zeros((h, w), np.int32)
+    pts = ref.points()
+    for o in others:
+        z = (pts @ (o.camera.K @ o.camera.R).T + o.camera.K @ o.camera.t)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            us, vs, zc = z[..., 0] / z[..., 2], z[..., 1] / z[..., 2], z[..., 2]
+        hs, ws = o.depth.shape
+        for i in range(h):
+            for j in range(w):
+                if not ref.depth[i, j] > 0 or not zc[i, j] > 0:
+                    continue
+                if not (0 <= us[i, j] < ws and 0 <= vs[i, j] < hs):
+                    continue
+                ci, cj = int(vs[i, j]), int(us[i, j])
+                win = o.depth[max(ci - 1, 0):ci + 2, max(cj - 1, 0):cj + 2]
+                win = win[win > 0]
+                if win.size == 0:
+                    continue
+                seen[i, j] += 1
+                conflicts[i, j] += int(zc[i, j] < win.min() - free_space_m)
+    return conflicts, seen
+
+
+def test_visibility_matches_numpy():
+    cams = satellite_rig(2, 24, gsd=0.5, altitude=500.0, baseline=80.0)
+    maps = [plane_map(c) for c in cams]
+    rng = np.random.default_rng(3)
+    ref = maps[0]
+    # Random heights above and below the plane, holes in the reference and the others.
+    ref.depth[:] += rng.uniform(-4.0, 4.0, ref.depth.shape)
+    for m in maps:
+        m.depth[rng.random(m.depth.shape) < 0.3] = 0.0
+    maps[1].depth[:, :8] = 0.0  # a wide hole: nothing to check against there
+    conflicts, seen = visibility(ref, maps[1:], 1.0)
+    want_c, want_s = visibility_reference(ref, maps[1:], 1.0)
+    np.testing.assert_array_equal(conflicts, want_c)
+    np.testing.assert_array_equal(seen, want_s)
+    assert conflicts.max() >= 1 and (seen == 0).any() and (seen >= 2).any()
+
+
+def test_free_space_drops_a_pair_false_match():
+    cams = satellite_rig(3, 48, gsd=0.5, altitude=500.0, baseline=80.0)
+    maps = [plane_map(c) for c in cams]
+    # Views 0 and 1 agree on a false surface 6 m above the plane (one pair's wrong match:
+    # each supports the other); views 2 and 3 see the plane there.
+    high = [plane_map(c, (PLANE[0], PLANE[1], PLANE[2] + 6.0)) for c in cams[:2]]
+    X = maps[0].points()
+    block = (np.abs(X[..., 0] - X[24, 24, 0]) < 3.0) & (np.abs(X[..., 1] - X[24, 24, 1]) < 3.0)
+    for k in (0, 1):
+        Xk = maps[k].points()
+        bk = ((np.abs(Xk[..., 0] - X[24, 24, 0]) < 3.0)
+              & (np.abs(Xk[..., 1] - X[24, 24, 1]) < 3.0))
+        maps[k].depth[bk] = high[k].depth[bk]
+    n, _ = consistency(maps[0], maps[1:], 1.0, 1.0)
+    assert (n[block] >= 1).mean() > 0.5  # the false surface passes consistency
+    cols = [np.full((48, 48, 3), 0.5, np.float32) for _ in cams]
+    nb = {k: [j for j in range(4) if j != k] for k in range(4)}
+    args = dict(min_consistent=1, max_reproj_px=1.0, max_depth_m=1.0, voxel_m=0.0,
+                outlier_k=0, outlier_std=2.0, normal_k=10)
+    plain, _ = fuse(maps, cols, nb, **args)
+    checked, _ = fuse(maps, cols, nb, free_space_m=1.0, **args)
+
+    def floating(cloud):
+        z = PLANE[0] * cloud.xyz[:, 0] + PLANE[1] * cloud.xyz[:, 1] + PLANE[2]
+        return int((cloud.xyz[:, 2] - z > 3.0).sum())
+
+    assert floating(plain) > 20
+    assert floating(checked) == 0
+    # The plane itself is kept as before (away from the block).
+    assert len(checked) >= len(plain) - floating(plain) - 4 * block.sum()
+
+
+def test_keep_unchecked_keeps_what_no_view_can_check():
+    cams = satellite_rig(2, 32, gsd=0.5, altitude=500.0, baseline=80.0)
+    maps = [plane_map(c) for c in cams]
+    for m in maps[1:]:
+        m.depth[:] = 0.0  # the other views found nothing: view 0's depths cannot be checked
+    cols = [np.full((32, 32, 3), 0.5, np.float32) for _ in cams]
+    nb = {k: [j for j in range(len(maps)) if j != k] for k in range(len(maps))}
+    args = dict(min_consistent=1, max_reproj_px=1.0, max_depth_m=1.0, voxel_m=0.0,
+                outlier_k=0, outlier_std=2.0, normal_k=10, aoi=None)
+    _, strict = fuse(maps, cols, nb, **args)
+    _, loose = fuse(maps, cols, nb, keep_unchecked=True, **args)
+    assert strict["per_view"]["view_00.png"]["consistent"] == 0
+    assert loose["per_view"]["view_00.png"]["consistent"] == 32 * 32

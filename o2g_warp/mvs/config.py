@@ -71,6 +71,17 @@ class MVSConfig:
         min_consistent: Geometric consistency: other views' depth maps that must agree.
         fill_min_consistent: Agreeing depth maps a pixel needs whose height is a
             segment-plane fill of a hole (0 = ``min_consistent``).
+        consistency_all: Check each depth map against every other map in fusion, not only
+            against its matching neighbours and the views that matched against it (a view
+            at the same place with another heading is no stereo partner but an
+            independent check).
+        free_space_m: Free-space check in fusion: a point lying more than this in front of
+            the surface another view's depth map sees there conflicts with that view
+            (metres; 0 = off). See :mod:`o2g_warp.mvs.fusion`.
+        max_conflict_ratio: With the free-space check: conflicting views a kept point may
+            have per agreeing view.
+        keep_unchecked: Fusion keeps points that no other depth map can check (outside
+            them or on their holes) without support.
         max_reproj_px: Consistency: round-trip reprojection error bound (pixels).
         max_depth_m: Consistency: depth disagreement bound along the source ray (metres).
         voxel_m: Fusion voxel size (metres; 0 = half the median GSD).
@@ -130,6 +141,10 @@ class MVSConfig:
     min_views_seen: int = 1
     min_consistent: int = 1
     fill_min_consistent: int = 0
+    consistency_all: bool = False
+    free_space_m: float = 0.0
+    max_conflict_ratio: float = 0.5
+    keep_unchecked: bool = False
     max_reproj_px: float = 1.0
     max_depth_m: float = 1.5
     voxel_m: float = 0.0
@@ -163,6 +178,8 @@ class MVSConfig:
             raise ValueError("segment_min_px must be >= 1, segment_tol_m and segment_edge > 0")
         if self.segment_border_px < 0 or self.fill_min_consistent < 0:
             raise ValueError("segment_border_px and fill_min_consistent must be >= 0")
+        if self.free_space_m < 0 or self.max_conflict_ratio < 0:
+            raise ValueError("free_space_m and max_conflict_ratio must be >= 0")
         if self.max_volume_mb < 0 or self.strip_overlap < 0:
             raise ValueError("max_volume_mb and strip_overlap must be >= 0")
         if self.num_planes < 0 or self.num_planes == 1:

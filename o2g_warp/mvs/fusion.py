@@ -6,6 +6,14 @@
    height is a segment-plane hole fill (``DepthMap.planar``) can be held to a stricter
    ``fill_min_consistent``: a plane extrapolated into a textureless segment is only kept
    where other views' depth maps put the surface at the same place.
+   Optionally (``free_space_m`` > 0) a free-space check on top: a pixel whose point lies
+   in front of the surface another depth map sees there (that view saw through the place
+   where the point would be, :func:`o2g_warp.kernels.stereo.depth_visibility`) conflicts
+   with it; pixels with more than ``max_conflict_ratio`` conflicts per agreeing map are
+   dropped. Wrong matches of one pair (a moving shadow edge, a window fattened onto the
+   neighbouring roof) agree with that pair's other map but float above the ground the
+   remaining views see. With ``keep_unchecked``, pixels that no other map can check
+   (their point projects outside it or onto its holes) are kept without support.
 2. Voxel merge: points in one voxel are averaged (position, colour).
 3. Statistical outlier removal on the mean distance to the k nearest neighbours.
 4. PCA normals, oriented up (towards the sky, where satellites look from).
@@ -64,6 +72,41 @@ def consistency(ref: DepthMap, others: Sequence[DepthMap], max_reproj_px: float,
     own = ref.points()
     mean = (own + xyz_sum.numpy()) / (1.0 + n)[..., None]
     return n.astype(np.int32), mean
+
+
+def visibility(ref: DepthMap, others: Sequence[DepthMap], free_space_m: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Count the depth maps that see through each reference pixel's point.
+
+    Args:
+        ref: Reference depth map.
+        others: Depth maps to check against (any resolution).
+        free_space_m: Margin (metres, along the other view's axis) by which the point must
+            lie in front of the other map's nearest surface (3 x 3 pixels) to conflict.
+
+    Returns:
+        conflicts: (H, W) int32 maps the point conflicts with.
+        seen: (H, W) int32 maps holding a depth where the point projects (3 x 3 pixels).
+    """
+    warp_util.init()
+    dev = warp_util.device()
+    h, w = ref.depth.shape
+    conflicts = wp.zeros((h, w), dtype=float, device=dev)
+    seen = wp.zeros((h, w), dtype=float, device=dev)
+    ref_depth = wp.array(np.ascontiguousarray(ref.depth, np.float64), dtype=wp.float64,
+                         device=dev)
+    rays = wp.mat33d(*ray_matrix(ref.camera).ravel())
+    centre = wp.vec3d(*ref.camera.center)
+    for o in others:
+        c = o.camera
+        wp.launch(K.depth_visibility, dim=(h, w),
+                  inputs=[ref_depth, rays, centre,
+                          wp.array(np.ascontiguousarray(o.depth, np.float64), dtype=wp.float64,
+                                   device=dev),
+                          wp.mat33d(*(c.K @ c.R).ravel()), wp.vec3d(*(c.K @ c.t)),
+                          float(free_space_m), conflicts, seen],
+                  device=dev)
+    return conflicts.numpy().astype(np.int32), seen.numpy().astype(np.int32)
 
 
 def voxel_merge(xyz: np.ndarray, rgb: np.ndarray, voxel_m: float
@@ -150,7 +193,9 @@ def fuse(depth_maps: Sequence[DepthMap], colours: Sequence[np.ndarray],
          neighbours: dict[int, list[int]], *, min_consistent: int, max_reproj_px: float,
          max_depth_m: float, voxel_m: float, outlier_k: int, outlier_std: float,
          normal_k: int, aoi: tuple[float, float, float, float] | None = None,
-         fill_min_consistent: int = 0) -> tuple[PointCloud, dict[str, object]]:
+         fill_min_consistent: int = 0, free_space_m: float = 0.0,
+         max_conflict_ratio: float = 0.5, keep_unchecked: bool = False
+         ) -> tuple[PointCloud, dict[str, object]]:
     """Fuse depth maps into one cloud.
 
     Args:
@@ -168,6 +213,13 @@ def fuse(depth_maps: Sequence[DepthMap], colours: Sequence[np.ndarray],
         fill_min_consistent: Agreeing maps a plane-filled pixel (``DepthMap.planar``)
             needs; 0 = the same as ``min_consistent``. Ignored when ``min_consistent``
             is 0 (no consistency check at all).
+        free_space_m: Free-space margin of :func:`visibility` (metres; 0 = no free-space
+            check).
+        max_conflict_ratio: With the free-space check: a pixel is kept only with at most
+            this many conflicting maps per agreeing map.
+        keep_unchecked: Also keep pixels that no other map can check (no depth within
+            3 x 3 pixels of where their point projects, or outside every other map).
+        These three apply only with ``min_consistent`` > 0.
 
     Returns:
         The cloud (colours uint8, normals float32) and statistics per step.
@@ -184,6 +236,12 @@ def fuse(depth_maps: Sequence[DepthMap], colours: Sequence[np.ndarray],
             if fill_min_consistent > 0 and dm.planar is not None:
                 need[dm.planar] = fill_min_consistent
             keep = valid & (n >= need)
+            if free_space_m > 0 or keep_unchecked:
+                clash, seen = visibility(dm, others, free_space_m)
+                if free_space_m > 0:
+                    keep &= clash <= max_conflict_ratio * n
+                if keep_unchecked:
+                    keep |= valid & (seen == 0)
         else:
             mean, keep = dm.points(), valid
         keep &= np.all(np.isfinite(mean), axis=-1)

@@ -209,8 +209,14 @@ def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfi
     return maps, refs, planes_info
 
 
-def _consistency_neighbours(refs: list[int], neighbours: dict[int, list[int]]
-                            ) -> dict[int, list[int]]:
+def _consistency_neighbours(refs: list[int], neighbours: dict[int, list[int]],
+                            every_view: bool = False) -> dict[int, list[int]]:
+    """Depth maps (indices into ``refs``) each map is checked against in fusion: its
+    matching neighbours and the views that matched against it, or with ``every_view``
+    all other maps.
+    """
+    if every_view:
+        return {k: [j for j in range(len(refs)) if j != k] for k in range(len(refs))}
     pos = {s: k for k, s in enumerate(refs)}
     out: dict[int, list[int]] = {}
     for k, s in enumerate(refs):
@@ -307,12 +313,16 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
                   file=sys.stderr)
             min_consistent = 0
         with timer("fusion"):
-            cloud, fstats = fuse(maps, colours, _consistency_neighbours(refs, neighbours),
+            cloud, fstats = fuse(maps, colours, _consistency_neighbours(refs, neighbours,
+                                                                    cfg.consistency_all),
                                  min_consistent=min_consistent, max_reproj_px=cfg.max_reproj_px,
                                  max_depth_m=cfg.max_depth_m, voxel_m=_voxel(cfg, scene),
                                  outlier_k=cfg.outlier_k, outlier_std=cfg.outlier_std,
                                  normal_k=cfg.normal_k, aoi=scene.geo.aoi,
-                                 fill_min_consistent=cfg.fill_min_consistent)
+                                 fill_min_consistent=cfg.fill_min_consistent,
+                                 free_space_m=cfg.free_space_m,
+                                 max_conflict_ratio=cfg.max_conflict_ratio,
+                                 keep_unchecked=cfg.keep_unchecked)
         stats.update(fstats)
     if len(cloud) < cfg.min_points:
         raise InputError(ws.sparse_dir, f"the fused cloud has {len(cloud)} points (< "

@@ -16,9 +16,13 @@ from __future__ import annotations
 
 import warp as wp
 
+from o2g_warp.kernels.prefetch import prefetch, prefetch_i32, prefetch_row
 from o2g_warp.kernels.zsdf import fast_tanh
 
 WEIGHT_SCALE = wp.constant(0.99)
+
+AHEAD = wp.constant(8)
+"""How many threads ahead the sparse kernels prefetch (see ``kernels.prefetch``)."""
 
 mat24 = wp.types.matrix(shape=(2, 4), dtype=float)
 """Local store of 8 per-corner values of a cube (entry ``l`` at ``[l / 4, l % 4]``)."""
@@ -333,6 +337,13 @@ def write_quads(active: wp.array(dtype=wp.int32), config: wp.array(dtype=wp.int3
                 quads: wp.array(dtype=wp.vec4i), quad_cubes: wp.array(dtype=wp.vec4i)):
     """Emit each owned crossing edge's quad, oriented CCW seen from the +s (outside) side."""
     a = wp.tid()
+    if a + AHEAD < active.shape[0]:
+        # the ring cubes of a cube's owned edges lie in its column and the three next ones
+        cn = active[a + AHEAD]
+        for l in range(4):
+            q = cn + (l / 2) * res * res + (l % 2) * res
+            prefetch_i32(config, q)
+            prefetch_i32(vert_offset, q)
     c = active[a]
     ijk = cube_ijk(c, res)
     ci = ijk[0]
@@ -442,6 +453,10 @@ def quad_centres(vertices: wp.array(dtype=wp.vec3), quads: wp.array(dtype=wp.vec
     ``out[first + q] = (g02 (v0 + v2) / 2 + g13 (v1 + v3) / 2) / (g02 + g13)``.
     """
     q = wp.tid()
+    if use_gamma != 0 and q + AHEAD < quads.shape[0]:
+        cn = quad_cubes[q + AHEAD]
+        for i in range(4):
+            prefetch(gamma, cn[i])
     vs = quads[q]
     g02 = float(1.0)
     g13 = float(1.0)
@@ -470,6 +485,12 @@ def quad_centres_backward(vertices: wp.array(dtype=wp.vec3), quads: wp.array(dty
     ``mg'(x) = 0.99 sigmoid(x) (1 - sigmoid(x))``.
     """
     q = wp.tid()
+    if use_gamma != 0 and q + AHEAD < quads.shape[0]:
+        cn = quad_cubes[q + AHEAD]
+        for i in range(4):
+            prefetch(gamma, cn[i])
+            if want_gamma != 0:
+                prefetch(gamma_grad, cn[i])
     gm = vertices_grad[first + q]
     if gm[0] == 0.0 and gm[1] == 0.0 and gm[2] == 0.0:
         return
@@ -533,6 +554,10 @@ def split_quads_infer(quads: wp.array(dtype=wp.vec4i), quad_cubes: wp.array(dtyp
                       tris: wp.array(dtype=wp.int32)):
     """Two triangles per quad, cut along the diagonal with the larger gamma product."""
     q = wp.tid()
+    if use_gamma != 0 and q + AHEAD < quads.shape[0]:
+        cn = quad_cubes[q + AHEAD]
+        for i in range(4):
+            prefetch(gamma, cn[i])
     vs = quads[q]
     g02 = float(1.0)
     g13 = float(1.0)
@@ -562,6 +587,21 @@ def corner_of(l: int) -> wp.vec3i:
     return wp.vec3i(l / 4, (l / 2) % 2, l % 2)
 
 
+@wp.func
+def prefetch_cube(sdf: wp.array(dtype=float), res: int, w12: wp.array2d(dtype=float),
+                  use12: int, w8: wp.array2d(dtype=float), use8: int, c: int):
+    """Prefetch what cube ``c`` reads: its four corner columns of ``sdf`` and, where used,
+    its rows of the per-edge (12) and per-corner (8) weight arrays.
+    """
+    ijk = cube_ijk(c, res)
+    for l in range(4):
+        prefetch(sdf, corner_flat(ijk[0] + l / 2, ijk[1] + l % 2, ijk[2], res))
+    if use12 != 0:
+        prefetch_row(w12, c, 12)
+    if use8 != 0:
+        prefetch_row(w8, c, 8)
+
+
 @wp.kernel(enable_backward=False)
 def cube_positions(sdf: wp.array(dtype=float), res: int, active: wp.array(dtype=wp.int32),
                    active_config: wp.array(dtype=wp.int32),
@@ -573,15 +613,19 @@ def cube_positions(sdf: wp.array(dtype=float), res: int, active: wp.array(dtype=
     """Dual vertices and the regulariser, one thread per active cube (no tape; the adjoint
     is :func:`cube_positions_backward`).
 
-    The arithmetic of ``pair_crossings`` / ``vertex_divide`` / ``pair_distances`` /
+    The formulas of ``pair_crossings`` / ``vertex_divide`` / ``pair_distances`` /
     ``pair_deviation`` in the same order, with the sums of a cube's patches kept in
-    registers instead of atomics (all crossing edges of a dual vertex belong to its cube)
-    and the alpha-weighted corner values computed once per corner instead of once per edge.
+    registers instead of atomics (all crossing edges of a dual vertex belong to its cube),
+    the alpha-weighted corner values computed once per corner instead of once per edge, and
+    each divisor (an edge's ``s1 - s0``, a patch's weight sum and edge count) inverted once
+    and multiplied (equal to the per-pair kernels to rounding).
     ``tanh_w[a]`` receives ``tanh`` of the cube's raw alpha (columns 0-7, with ``use_alpha``)
     and of the raw beta of its crossing edges (columns 8-19, with ``use_beta``) for the
     adjoint.
     """
     a = wp.tid()
+    if a + AHEAD < active.shape[0]:
+        prefetch_cube(sdf, res, beta, use_beta, alpha, use_alpha, active[a + AHEAD])
     c = active[a]
     ijk = cube_ijk(c, res)
     ci = ijk[0]
@@ -621,7 +665,8 @@ def cube_positions(sdf: wp.array(dtype=float), res: int, active: wp.array(dtype=
                          -1.0 + h * float(ck + o0[2]))
             x1 = wp.vec3(-1.0 + h * float(ci + o1[0]), -1.0 + h * float(cj + o1[1]),
                          -1.0 + h * float(ck + o1[2]))
-            u = (x0 * s1 - x1 * s0) / (s1 - s0)
+            idd = 1.0 / (s1 - s0)
+            u = (x0 * s1 - x1 * s0) * idd
             ux[e / 4, e % 4] = u[0]
             uy[e / 4, e % 4] = u[1]
             uz[e / 4, e % 4] = u[2]
@@ -640,8 +685,10 @@ def cube_positions(sdf: wp.array(dtype=float), res: int, active: wp.array(dtype=
     vx = wp.vec4()
     vy = wp.vec4()
     vz = wp.vec4()
+    icnt = wp.vec4()
     for p in range(npatch):
-        vp = wp.vec3(nx[p], ny[p], nz[p]) / den[p]
+        vp = wp.vec3(nx[p], ny[p], nz[p]) * (1.0 / den[p])
+        icnt[p] = 1.0 / cnt[p]
         vertices[v0 + p] = vp
         vx[p] = vp[0]
         vy[p] = vp[1]
@@ -654,7 +701,7 @@ def cube_positions(sdf: wp.array(dtype=float), res: int, active: wp.array(dtype=
             d = wp.length(wp.vec3(ux[e / 4, e % 4], uy[e / 4, e % 4], uz[e / 4, e % 4])
                           - wp.vec3(vx[p], vy[p], vz[p]))
             dist[e / 4, e % 4] = d
-            dm[p] += d / cnt[p]
+            dm[p] += d * icnt[p]
     acc = float(0.0)
     for e in range(12):
         p = edge_patch[cfg, e]
@@ -728,8 +775,12 @@ def cube_positions_backward(sdf: wp.array(dtype=float), res: int,
     vx = wp.vec4()
     vy = wp.vec4()
     vz = wp.vec4()
+    icnt = wp.vec4()
+    iden = wp.vec4()
     for p in range(4):
         if cnt[p] > 0.0:
+            icnt[p] = 1.0 / cnt[p]
+            iden[p] = 1.0 / den[p]
             vp = vertices[v0 + p]
             vx[p] = vp[0]
             vy[p] = vp[1]
@@ -737,6 +788,7 @@ def cube_positions_backward(sdf: wp.array(dtype=float), res: int,
     ux = mat34()
     uy = mat34()
     uz = mat34()
+    ddi = mat34()
     dist = mat34()
     dm = wp.vec4()
     for e in range(12):
@@ -752,13 +804,15 @@ def cube_positions_backward(sdf: wp.array(dtype=float), res: int,
                          -1.0 + h * float(ck + o0[2]))
             x1 = wp.vec3(-1.0 + h * float(ci + o1[0]), -1.0 + h * float(cj + o1[1]),
                          -1.0 + h * float(ck + o1[2]))
-            u = (x0 * s1 - x1 * s0) / (s1 - s0)
+            idd = 1.0 / (s1 - s0)
+            u = (x0 * s1 - x1 * s0) * idd
             ux[e / 4, e % 4] = u[0]
             uy[e / 4, e % 4] = u[1]
             uz[e / 4, e % 4] = u[2]
+            ddi[e / 4, e % 4] = idd
             d = wp.length(u - wp.vec3(vx[p], vy[p], vz[p]))
             dist[e / 4, e % 4] = d
-            dm[p] += d / cnt[p]
+            dm[p] += d * icnt[p]
     ssum = wp.vec4()
     for e in range(12):
         p = edge_patch[cfg, e]
@@ -789,7 +843,7 @@ def cube_positions_backward(sdf: wp.array(dtype=float), res: int,
                     sg = float(1.0)
                     if d - dm[p] < 0.0:
                         sg = -1.0
-                    gd = g_reg * (sg - ssum[p] / cnt[p])
+                    gd = g_reg * (sg - ssum[p] * icnt[p])
                     u = wp.vec3(ux[e / 4, e % 4], uy[e / 4, e % 4], uz[e / 4, e % 4])
                     n = (u - wp.vec3(vx[p], vy[p], vz[p])) * (gd / d)
                     gux[e / 4, e % 4] = n[0]
@@ -809,10 +863,10 @@ def cube_positions_backward(sdf: wp.array(dtype=float), res: int,
                 t = tb[e / 4, e % 4]
                 b = 1.0 + WEIGHT_SCALE * t
                 if want_beta != 0:
-                    gb = wp.dot(u - wp.vec3(vx[p], vy[p], vz[p]), gv) / den[p]
+                    gb = wp.dot(u - wp.vec3(vx[p], vy[p], vz[p]), gv) * iden[p]
                     beta_grad[c, e] = beta_grad[c, e] + gb * WEIGHT_SCALE * (1.0 - t * t)
             gu = wp.vec3(gux[e / 4, e % 4], guy[e / 4, e % 4], guz[e / 4, e % 4])
-            gu = gu + gv * (b / den[p])
+            gu = gu + gv * (b * iden[p])
             o0 = local_corner(e, 0)
             o1 = local_corner(e, 1)
             l0 = local_index(o0)
@@ -823,9 +877,9 @@ def cube_positions_backward(sdf: wp.array(dtype=float), res: int,
                          -1.0 + h * float(ck + o0[2]))
             x1 = wp.vec3(-1.0 + h * float(ci + o1[0]), -1.0 + h * float(cj + o1[1]),
                          -1.0 + h * float(ck + o1[2]))
-            dd = s1 - s0
-            gs[l1 / 4, l1 % 4] += wp.dot(gu, x0 - u) / dd
-            gs[l0 / 4, l0 % 4] += wp.dot(gu, u - x1) / dd
+            idd = ddi[e / 4, e % 4]
+            gs[l1 / 4, l1 % 4] += wp.dot(gu, x0 - u) * idd
+            gs[l0 / 4, l0 % 4] += wp.dot(gu, u - x1) * idd
     for l in range(8):
         gl = gs[l / 4, l % 4]
         if gl != 0.0:

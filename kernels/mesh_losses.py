@@ -10,7 +10,10 @@
   inside the square root so that the gradient at zero difference is zero, not NaN.
 
 - ``pixel_losses``: L_H and the normal TV of face normals and their gradients in one
-  per-row pass over the pixels (the optimisation loop's form).
+  per-row pass over the pixels (the optimisation loop's form); ``face_normals_laplacian``,
+  ``mesh_backward_vertices`` and ``mesh_backward_triangles`` give that loop one pass over the
+  triangles forward (face normals, Laplacian sums) and one per vertex and per triangle
+  backward for all three mesh terms.
 
 Every kernel adds its term into a one-element ``loss`` array with ``atomic_add``.
 """
@@ -138,6 +141,130 @@ def laplacian_backward_triangles(tris: wp.array(dtype=wp.int32), q: wp.array(dty
         verts_grad: (V,) vertex gradients (added to).
     """
     _add_other_two(tris, wp.tid(), q, verts_grad)
+
+
+@wp.kernel(enable_backward=False)
+def face_normals_laplacian(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
+                           normals: wp.array(dtype=wp.vec3), nsum: wp.array(dtype=wp.vec3),
+                           count: wp.array(dtype=float)):
+    """:func:`heightmap.face_normals` and :func:`laplacian_accumulate` in one pass over the
+    triangles (the same values: each triangle's vertices are read once for both).
+
+    Args:
+        verts: (V,) vertices.
+        tris: (3F,) vertex indices.
+        normals: (F,) output unit normals, oriented up (+z).
+        nsum: (V,) neighbour sums (added to; zero-initialised by the caller).
+        count: (V,) neighbour counts (added to; zero-initialised by the caller).
+    """
+    f = wp.tid()
+    ia = tris[3 * f]
+    ib = tris[3 * f + 1]
+    ic = tris[3 * f + 2]
+    pa = verts[ia]
+    pb = verts[ib]
+    pc = verts[ic]
+    n = wp.cross(pb - pa, pc - pa)
+    if n[2] < 0.0:
+        n = -n
+    ln = wp.length(n)
+    if ln > 0.0:
+        normals[f] = n / ln
+    else:
+        normals[f] = wp.vec3(0.0, 0.0, 1.0)
+    wp.atomic_add(nsum, ia, pb + pc)
+    wp.atomic_add(nsum, ib, pa + pc)
+    wp.atomic_add(nsum, ic, pa + pb)
+    wp.atomic_add(count, ia, 2.0)
+    wp.atomic_add(count, ib, 2.0)
+    wp.atomic_add(count, ic, 2.0)
+
+
+@wp.kernel(enable_backward=False)
+def mesh_backward_vertices(verts: wp.array(dtype=wp.vec3), nsum: wp.array(dtype=wp.vec3),
+                           count: wp.array(dtype=float), inv_num: float,
+                           adj_lap: wp.array(dtype=float), height_unit: wp.array(dtype=wp.vec3),
+                           adj_height: wp.array(dtype=float),
+                           verts_grad: wp.array(dtype=wp.vec3), q: wp.array(dtype=wp.vec3)):
+    """Per-vertex part of the adjoint of the mesh losses: :func:`laplacian_backward_vertices`
+    and :func:`add_scaled_vec3` of L_H's unit gradient in one pass.
+
+    ``dL/dv_i += 2 adj_lap inv_num r_i + adj_height height_unit_i`` with
+    ``r_i = v_i - nsum_i / n_i``; ``q_i = -2 adj_lap inv_num r_i / n_i`` (0 for vertices in no
+    triangle).
+
+    Args:
+        verts: (V,) vertices.
+        nsum: (V,) neighbour sums.
+        count: (V,) neighbour counts.
+        inv_num: 1 / |V|.
+        adj_lap: (1,) gradient of the objective w.r.t. the Laplacian term.
+        height_unit: (V,) d L_H / d verts (from :func:`pixel_losses`).
+        adj_height: (1,) gradient of the objective w.r.t. L_H.
+        verts_grad: (V,) vertex gradients (added to).
+        q: (V,) output: gradient w.r.t. the neighbour sums.
+    """
+    i = wp.tid()
+    gi = height_unit[i] * adj_height[0]
+    n = count[i]
+    if n > 0.0:
+        g = (verts[i] - nsum[i] / n) * (2.0 * adj_lap[0] * inv_num)
+        gi = gi + g
+        q[i] = -g / n
+    else:
+        q[i] = wp.vec3()
+    verts_grad[i] = verts_grad[i] + gi
+
+
+@wp.kernel(enable_backward=False)
+def mesh_backward_triangles(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
+                            normals_grad: wp.array(dtype=wp.vec3), scale: wp.array(dtype=float),
+                            q: wp.array(dtype=wp.vec3), verts_grad: wp.array(dtype=wp.vec3)):
+    """Per-triangle part of the adjoint of the mesh losses:
+    :func:`heightmap.face_normals_backward` (normal gradient ``scale[0] normals_grad``) and
+    :func:`laplacian_backward_triangles` (``q`` of the other two vertices) in one pass, three
+    atomic adds per triangle.
+
+    Args:
+        verts: (V,) vertices.
+        tris: (3F,) vertex indices.
+        normals_grad: (F,) gradient w.r.t. the face normals, up to ``scale``.
+        scale: (1,) factor of ``normals_grad``.
+        q: (V,) gradient w.r.t. the Laplacian's neighbour sums.
+        verts_grad: (V,) vertex gradients (added to).
+    """
+    f = wp.tid()
+    ia = tris[3 * f]
+    ib = tris[3 * f + 1]
+    ic = tris[3 * f + 2]
+    qa = q[ia]
+    qb = q[ib]
+    qc = q[ic]
+    ga = qb + qc
+    gb = qa + qc
+    gc = qa + qb
+    g = normals_grad[f]
+    if g[0] != 0.0 or g[1] != 0.0 or g[2] != 0.0:
+        g = g * scale[0]
+        pa = verts[ia]
+        e1 = verts[ib] - pa
+        e2 = verts[ic] - pa
+        n = wp.cross(e1, e2)
+        sg = 1.0
+        if n[2] < 0.0:
+            sg = -1.0
+        ln = wp.length(n)
+        if ln > 0.0:
+            nu = n / ln
+            gn = (g - nu * wp.dot(nu, g)) * (sg / ln)
+            g1 = wp.cross(e2, gn)
+            g2 = wp.cross(gn, e1)
+            ga = ga - (g1 + g2)
+            gb = gb + g1
+            gc = gc + g2
+    wp.atomic_add(verts_grad, ia, ga)
+    wp.atomic_add(verts_grad, ib, gb)
+    wp.atomic_add(verts_grad, ic, gc)
 
 
 @wp.func

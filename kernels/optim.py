@@ -12,6 +12,11 @@ from __future__ import annotations
 
 import warp as wp
 
+from o2g_warp.kernels.prefetch import prefetch
+
+AHEAD = wp.constant(8)
+"""How many rows ahead :func:`adam_rows_clear3` prefetches (see ``kernels.prefetch``)."""
+
 
 @wp.func
 def adam_entry(param: wp.array(dtype=float), m: wp.array(dtype=float),
@@ -157,6 +162,21 @@ def adam_rows_clear3(p0: wp.array(dtype=float), g0: wp.array(dtype=float),
         rsb2: ``1 / sqrt(1 - beta2^t)``.
     """
     t = wp.tid()
+    if t + AHEAD < rows.shape[0]:
+        q = rows[t + AHEAD]
+        for j in range(2):
+            prefetch(p0, q * 12 + 11 * j)
+            prefetch(g0, q * 12 + 11 * j)
+            prefetch(m0, q * 12 + 11 * j)
+            prefetch(v0, q * 12 + 11 * j)
+        prefetch(p1, q * 8)
+        prefetch(g1, q * 8)
+        prefetch(m1, q * 8)
+        prefetch(v1, q * 8)
+        prefetch(p2, q)
+        prefetch(g2, q)
+        prefetch(m2, q)
+        prefetch(v2, q)
     r = rows[t]
     u = update[t]
     for j in range(12):

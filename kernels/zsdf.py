@@ -178,7 +178,9 @@ def zsdf_grid_forward(heights: wp.array2d(dtype=float), res: int, g: int, k: flo
     ``w_j tanh(k (z - h_j))`` on it, the tanh from ``e = exp(2 k (z - h_j))`` advanced by
     one constant factor per corner (``tanh = 1 - 2 / (e + 1)``). With ``close`` set, the outer
     layer of corners (side columns, bottom and top rows) is +1 (air). ``bands`` records each
-    column's evaluated [lo, hi] for the backward pass (empty: lo > hi).
+    column's evaluated [lo, hi] for the backward pass (empty: lo > hi). A band corner's nine
+    terms are summed in a register in neighbour order, the nine running exponentials side
+    by side (independent chains the core overlaps).
     """
     col = wp.tid()
     r1 = res + 1
@@ -197,35 +199,46 @@ def zsdf_grid_forward(heights: wp.array2d(dtype=float), res: int, g: int, k: flo
     if close != 0:
         lo = wp.max(lo, 1)
         hi = wp.min(hi, res - 1)
-    for kz in range(r1):
-        val = float(0.0)
-        if kz < lo:
-            val = -1.0
-        elif kz > hi:
-            val = 1.0
-        sdf[base + kz] = val
+    bands[col] = wp.vec2i(lo, hi)
+    first = wp.min(lo, r1)
+    for kz in range(first):
+        sdf[base + kz] = -1.0
+    for kz in range(wp.max(hi + 1, first), r1):
+        sdf[base + kz] = 1.0
     if close != 0:
         sdf[base] = 1.0
         sdf[base + res] = 1.0
-    bands[col] = wp.vec2i(lo, hi)
     if lo > hi:
         return
     dz = 2.0 / float(res)
     ratio = wp.exp(2.0 * k * dz)
+    span0 = wp.mat33()
+    span1 = wp.mat33()
+    es = wp.mat33()
+    wm = wp.mat33()
     for u in range(3):
         for v in range(3):
-            w = stencil_weight(u - 1, v - 1, wts)
             hj = h[u, v]
             sp = neighbour_span(hj, band, k, lo, hi, res)
-            for kz in range(lo, sp[0]):
-                sdf[base + kz] = sdf[base + kz] - w
-            if sp[0] <= sp[1]:
-                e = wp.exp(2.0 * k * (-1.0 + dz * float(sp[0]) - hj))
-                for kz in range(sp[0], sp[1] + 1):
-                    sdf[base + kz] = sdf[base + kz] + w * (1.0 - 2.0 / (e + 1.0))
-                    e = e * ratio
-            for kz in range(wp.max(sp[1] + 1, lo), hi + 1):
-                sdf[base + kz] = sdf[base + kz] + w
+            span0[u, v] = float(sp[0])
+            span1[u, v] = float(sp[1])
+            wm[u, v] = stencil_weight(u - 1, v - 1, wts)
+            es[u, v] = wp.exp(2.0 * k * (-1.0 + dz * float(sp[0]) - hj))
+    for kz in range(lo, hi + 1):
+        fz = float(kz)
+        val = float(0.0)
+        for u in range(3):
+            for v in range(3):
+                w = wm[u, v]
+                if fz < span0[u, v]:
+                    val = val - w
+                elif fz <= span1[u, v]:
+                    e = es[u, v]
+                    val = val + w * (1.0 - 2.0 / (e + 1.0))
+                    es[u, v] = e * ratio
+                else:
+                    val = val + w
+        sdf[base + kz] = val
 
 
 @wp.kernel
@@ -235,8 +248,9 @@ def zsdf_grid_backward(heights: wp.array2d(dtype=float), res: int, g: int, k: fl
     """Adjoint of ``zsdf_grid_forward``: per column and neighbour, sum over its span, scatter.
 
     ``ds/dh_j = -w_j k (1 - tanh^2(k (z - h_j)))`` on neighbour j's unsaturated span (zero
-    elsewhere, as in the forward pass); the nine sums go to the 4 x 4 node block through the
-    bilinear weights (16 atomic adds per column).
+    elsewhere, as in the forward pass), summed corner by corner with the nine sums side by
+    side; they go to the 4 x 4 node block through the bilinear weights (16 atomic adds per
+    column).
     """
     col = wp.tid()
     lim = bands[col]
@@ -255,19 +269,31 @@ def zsdf_grid_backward(heights: wp.array2d(dtype=float), res: int, g: int, k: fl
     h = stencil_heights(block, t, s)
     dz = 2.0 / float(res)
     ratio = wp.exp(2.0 * k * dz)
-    gb = wp.mat44()
+    span0 = wp.mat33()
+    span1 = wp.mat33()
+    es = wp.mat33()
+    acc = wp.mat33()
     for u in range(3):
         for v in range(3):
             hj = h[u, v]
             sp = neighbour_span(hj, band, k, lo, hi, res)
-            acc = float(0.0)
-            if sp[0] <= sp[1]:
-                e = wp.exp(2.0 * k * (-1.0 + dz * float(sp[0]) - hj))
-                for kz in range(sp[0], sp[1] + 1):
+            span0[u, v] = float(sp[0])
+            span1[u, v] = float(sp[1])
+            es[u, v] = wp.exp(2.0 * k * (-1.0 + dz * float(sp[0]) - hj))
+    for kz in range(lo, hi + 1):
+        fz = float(kz)
+        gz = sdf_grad[base + kz]
+        for u in range(3):
+            for v in range(3):
+                if fz >= span0[u, v] and fz <= span1[u, v]:
+                    e = es[u, v]
                     th = 1.0 - 2.0 / (e + 1.0)
-                    acc += sdf_grad[base + kz] * (1.0 - th * th)
-                    e = e * ratio
-            gj = -acc * stencil_weight(u - 1, v - 1, wts) * k
+                    acc[u, v] = acc[u, v] + gz * (1.0 - th * th)
+                    es[u, v] = e * ratio
+    gb = wp.mat44()
+    for u in range(3):
+        for v in range(3):
+            gj = -acc[u, v] * stencil_weight(u - 1, v - 1, wts) * k
             gb[u, v] = gb[u, v] + gj * (1.0 - t) * (1.0 - s)
             gb[u, v + 1] = gb[u, v + 1] + gj * (1.0 - t) * s
             gb[u + 1, v] = gb[u + 1, v] + gj * t * (1.0 - s)

@@ -253,6 +253,48 @@ def test_fused_pixel_losses_match_separate_kernels_and_fd():
         assert abs(g_a[i, c] - num) <= 3e-2 * flat.max(), (i, c, g_a[i, c], num)
 
 
+def test_mesh_losses_match_separate_terms():
+    """``mesh_losses`` (one triangle pass forward, one vertex and one triangle pass backward
+    for L_H, the Laplacian and the TV) against ``pixel_losses_mesh`` + ``laplacian_loss``:
+    the same three values and the same vertex gradient of a weighted sum."""
+    from o2g_warp.geometry.raster import top_triangles
+
+    warp_util.init()
+    v, f = _mesh(6, seed=3)
+    r = 30
+    rng = np.random.default_rng(4)
+    target = rng.uniform(-1.0, 1.0, (r, r)).astype(np.float32)
+    valid = (rng.random((r, r)) > 0.2).astype(np.uint8)
+    n = int(valid.sum())
+    fw = wp.array(f.reshape(-1), dtype=wp.int32)
+    tw, vw_ = wp.array(target, dtype=float), wp.array(valid)
+    keys = top_triangles(wp.array(v.astype(np.float32), dtype=wp.vec3), fw, r, decode=False)
+    weights = (0.5, 0.01)
+
+    def run(fused: bool) -> tuple[list[float], np.ndarray]:
+        vw = wp.array(v.astype(np.float32), dtype=wp.vec3, requires_grad=True)
+        total = wp.zeros(1, dtype=float, requires_grad=True)
+        zero = wp.zeros(1, dtype=float, requires_grad=True)
+        tape = wp.Tape()
+        with tape:
+            if fused:
+                lh, ll, ln = losses.mesh_losses(vw, fw, keys, tw, vw_, n)
+            else:
+                lh, ln = losses.pixel_losses_mesh(vw, fw, keys, tw, vw_, n)
+                ll = losses.laplacian_loss(vw, fw)
+            wp.launch(mk.weighted_total, dim=1,
+                      inputs=[lh, ll, ln, zero, weights[0], weights[1], 0.0], outputs=[total])
+        tape.backward(total)
+        return [_scalar(x) for x in (lh, ll, ln)], vw.grad.numpy().astype(np.float64)
+
+    vals_a, g_a = run(True)
+    vals_b, g_b = run(False)
+    assert min(vals_b) > 1e-4
+    assert vals_a == pytest.approx(vals_b, rel=1e-6)
+    assert np.abs(g_b).max() > 0
+    np.testing.assert_allclose(g_a, g_b, atol=1e-6 * np.abs(g_b).max())
+
+
 def test_face_normals_backward_matches_generated_adjoint():
     """The hand-written face-normal adjoint against Warp's generated one, with some faces
     flipped (downward normals) and some without a gradient."""

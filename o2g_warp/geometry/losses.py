@@ -219,3 +219,73 @@ def pixel_losses_mesh(verts: wp.array, tris: wp.array, top: wp.array, target: wp
 
         tape.record_func(backward, [verts])
     return lh, ln
+
+
+def mesh_losses(verts: wp.array, tris: wp.array, top: wp.array, target: wp.array,
+                valid: wp.array, num_valid: int, empty_height: float = -1.0,
+                eps: float = TV_EPS, tape: wp.Tape | None = None,
+                ) -> tuple[wp.array, wp.array, wp.array]:
+    """L_H, the uniform Laplacian and the normal TV of a mesh, with one adjoint for the three.
+
+    The values and gradients of :func:`pixel_losses_mesh` and :func:`laplacian_loss` (equal
+    up to float summation order) with fewer passes: one over the triangles forward (face
+    normals and Laplacian sums, ``mesh_losses.face_normals_laplacian``), the pixel pass, and
+    backward one pass over the vertices and one over the triangles for all three terms.
+
+    Args:
+        verts: (V,) wp.vec3 vertices.
+        tris: (3F,) wp.int32 indices.
+        top: (R, R) int64 z-buffer keys of the top triangle per pixel
+            (:func:`raster.top_triangles` with ``decode=False``) or int32 triangle ids.
+        target: (R, R) float target heights.
+        valid: (R, R) uint8 validity mask.
+        num_valid: |Omega|.
+        empty_height: Height of uncovered pixels.
+        eps: Added under the square root of the TV.
+        tape: Record on this tape instead of the active one.
+
+    Returns:
+        ``(L_H, L_Lap, L_Nrm)``, (1,) float arrays; recorded on the tape when ``verts``
+        requires grad.
+    """
+    from o2g_warp.geometry.zsdf import active_tape
+
+    device = warp_util.device()
+    grad = bool(verts.requires_grad)
+    lh, ll, ln = _scalar(grad), _scalar(grad), _scalar(grad)
+    nv = verts.shape[0]
+    nf = tris.shape[0] // 3
+    if nf == 0 or nv == 0:
+        return lh, ll, ln
+    tape = active_tape() if tape is None else tape
+    record = grad and tape is not None
+    fn = wp.empty(nf, dtype=wp.vec3, device=device)
+    count = wp.zeros(nv, dtype=float, device=device)
+    nsum = wp.zeros(nv, dtype=wp.vec3, device=device)
+    wp.launch(mk.face_normals_laplacian, dim=nf, inputs=[verts, tris],
+              outputs=[fn, nsum, count], device=device, record_tape=False)
+    wp.launch(mk.laplacian_loss, dim=nv, inputs=[verts, nsum, count, 1.0 / nv],
+              outputs=[ll], device=device, record_tape=False)
+    keys = top
+    if top.dtype != wp.int64:
+        keys = wp.empty(top.shape, dtype=wp.int64, device=device)
+        wp.launch(hk.encode_ids, dim=top.shape, inputs=[top], outputs=[keys], device=device,
+                  record_tape=False)
+    r = top.shape[0]
+    vu = wp.zeros(nv if record else 0, dtype=wp.vec3, device=device)
+    fu = wp.zeros(nf if record else 0, dtype=wp.vec3, device=device)
+    wp.launch(mk.pixel_losses, dim=r,
+              inputs=[verts, tris, keys, fn, target, valid, float(empty_height),
+                      1.0 / max(int(num_valid), 1), 1.0 / (r * max(r - 1, 1)), float(eps),
+                      int(record)], outputs=[lh, ln, vu, fu], device=device, record_tape=False)
+    if record and tape is not None:
+        def backward() -> None:
+            q = wp.empty(nv, dtype=wp.vec3, device=device)
+            wp.launch(mk.mesh_backward_vertices, dim=nv,
+                      inputs=[verts, nsum, count, 1.0 / nv, ll.grad, vu, lh.grad],
+                      outputs=[verts.grad, q], device=device, record_tape=False)
+            wp.launch(mk.mesh_backward_triangles, dim=nf, inputs=[verts, tris, fu, ln.grad, q],
+                      outputs=[verts.grad], device=device, record_tape=False)
+
+        tape.record_func(backward, [verts])
+    return lh, ll, ln

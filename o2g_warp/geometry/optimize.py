@@ -6,8 +6,9 @@ or marching cubes for the ablation) -> top triangle per pixel of the R x R grid 
 weights) -> Adam. Everything is in the tile's normalised frame [-1, 1]^3. L_H and L_Nrm are
 evaluated straight from the mesh and the per-pixel triangle ids (the rendered height and
 normal maps are barycentric heights and face normals of those triangles), in one pass over
-the pixels that also yields their gradients (``losses.pixel_losses_mesh``), which keeps two
-per-pixel maps off the tape; ``tests/test_geometry_losses.py`` checks the forms agree.
+the pixels that also yields their gradients (``losses.mesh_losses``, which also holds the
+Laplacian), which keeps two per-pixel maps off the tape; ``tests/test_geometry_losses.py``
+checks the forms agree.
 
 The paper does not say how H starts; ``init="target"`` starts from the target's cell maxima
 (holes filled with the nearest valid cell), ``"flat"`` from the median target height.
@@ -258,10 +259,8 @@ class TileOptimizer:
                 decode=False))
 
             def _losses() -> tuple[wp.array, ...]:
-                lh, ln = losses.pixel_losses_mesh(m.vertices, m.triangles, keys,
-                                                  self.target, self.valid, self.num_valid,
-                                                  EMPTY_HEIGHT)
-                ll = losses.laplacian_loss(m.vertices, m.triangles)
+                lh, ll, ln = losses.mesh_losses(m.vertices, m.triangles, keys, self.target,
+                                                self.valid, self.num_valid, EMPTY_HEIGHT)
                 total = wp.zeros(1, dtype=float, device=self.device, requires_grad=True)
                 wp.launch(mk.weighted_total, dim=1,
                           inputs=[lh, ll, ln, m.reg, cfg.w_lap, cfg.w_nrm, cfg.w_reg],

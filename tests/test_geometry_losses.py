@@ -271,8 +271,8 @@ def test_mesh_losses_match_separate_terms():
     keys = top_triangles(wp.array(v.astype(np.float32), dtype=wp.vec3), fw, r, decode=False)
     weights = (0.5, 0.01)
 
-    def run(fused: bool) -> tuple[list[float], np.ndarray]:
-        vw = wp.array(v.astype(np.float32), dtype=wp.vec3, requires_grad=True)
+    def run(fused: bool, vn: np.ndarray = v) -> tuple[list[float], np.ndarray]:
+        vw = wp.array(vn.astype(np.float32), dtype=wp.vec3, requires_grad=True)
         total = wp.zeros(1, dtype=float, requires_grad=True)
         zero = wp.zeros(1, dtype=float, requires_grad=True)
         tape = wp.Tape()
@@ -293,6 +293,20 @@ def test_mesh_losses_match_separate_terms():
     assert vals_a == pytest.approx(vals_b, rel=1e-6)
     assert np.abs(g_b).max() > 0
     np.testing.assert_allclose(g_a, g_b, atol=1e-6 * np.abs(g_b).max())
+
+    def objective(vals: list[float]) -> float:
+        return vals[0] + weights[0] * vals[1] + weights[1] * vals[2]
+
+    # central differences of the weighted sum on the largest entries and a few random ones
+    flat = np.abs(g_a).reshape(-1)
+    eps = 1e-3
+    for j in np.r_[np.argsort(flat)[-8:], rng.choice(flat.size, 4, replace=False)]:
+        i, c = divmod(int(j), 3)
+        vp, vm = v.copy(), v.copy()
+        vp[i, c] += eps
+        vm[i, c] -= eps
+        num = (objective(run(True, vp)[0]) - objective(run(True, vm)[0])) / (2 * eps)
+        assert abs(g_a[i, c] - num) <= 3e-2 * flat.max(), (i, c, g_a[i, c], num)
 
 
 def test_face_normals_backward_matches_generated_adjoint():

@@ -16,13 +16,10 @@ from __future__ import annotations
 
 import warp as wp
 
-from o2g_warp.kernels.prefetch import prefetch, prefetch_i32, prefetch_row
+from o2g_warp.kernels.prefetch import AHEAD, prefetch, prefetch_i32, prefetch_row
 from o2g_warp.kernels.zsdf import fast_tanh
 
 WEIGHT_SCALE = wp.constant(0.99)
-
-AHEAD = wp.constant(8)
-"""How many threads ahead the sparse kernels prefetch (see ``kernels.prefetch``)."""
 
 mat24 = wp.types.matrix(shape=(2, 4), dtype=float)
 """Local store of 8 per-corner values of a cube (entry ``l`` at ``[l / 4, l % 4]``)."""
@@ -444,6 +441,18 @@ def pair_deviation(dist: wp.array(dtype=float), pair_vert: wp.array(dtype=wp.int
     wp.atomic_add(reg, 0, wp.abs(dist[i] - dmean[pair_vert[i]]) * inv_pairs)
 
 
+@wp.func
+def prefetch_quad_cubes(quad_cubes: wp.array(dtype=wp.vec4i), q: int,
+                        per_cube: wp.array(dtype=float)):
+    """Prefetch the per-cube values (gamma or its gradient) of quad ``q + AHEAD``'s four
+    cubes.
+    """
+    if q + AHEAD < quad_cubes.shape[0]:
+        cn = quad_cubes[q + AHEAD]
+        for i in range(4):
+            prefetch(per_cube, cn[i])
+
+
 @wp.kernel
 def quad_centres(vertices: wp.array(dtype=wp.vec3), quads: wp.array(dtype=wp.vec4i),
                  quad_cubes: wp.array(dtype=wp.vec4i), gamma: wp.array(dtype=float),
@@ -453,10 +462,8 @@ def quad_centres(vertices: wp.array(dtype=wp.vec3), quads: wp.array(dtype=wp.vec
     ``out[first + q] = (g02 (v0 + v2) / 2 + g13 (v1 + v3) / 2) / (g02 + g13)``.
     """
     q = wp.tid()
-    if use_gamma != 0 and q + AHEAD < quads.shape[0]:
-        cn = quad_cubes[q + AHEAD]
-        for i in range(4):
-            prefetch(gamma, cn[i])
+    if use_gamma != 0:
+        prefetch_quad_cubes(quad_cubes, q, gamma)
     vs = quads[q]
     g02 = float(1.0)
     g13 = float(1.0)
@@ -485,12 +492,10 @@ def quad_centres_backward(vertices: wp.array(dtype=wp.vec3), quads: wp.array(dty
     ``mg'(x) = 0.99 sigmoid(x) (1 - sigmoid(x))``.
     """
     q = wp.tid()
-    if use_gamma != 0 and q + AHEAD < quads.shape[0]:
-        cn = quad_cubes[q + AHEAD]
-        for i in range(4):
-            prefetch(gamma, cn[i])
-            if want_gamma != 0:
-                prefetch(gamma_grad, cn[i])
+    if use_gamma != 0:
+        prefetch_quad_cubes(quad_cubes, q, gamma)
+        if want_gamma != 0:
+            prefetch_quad_cubes(quad_cubes, q, gamma_grad)
     gm = vertices_grad[first + q]
     if gm[0] == 0.0 and gm[1] == 0.0 and gm[2] == 0.0:
         return
@@ -554,10 +559,8 @@ def split_quads_infer(quads: wp.array(dtype=wp.vec4i), quad_cubes: wp.array(dtyp
                       tris: wp.array(dtype=wp.int32)):
     """Two triangles per quad, cut along the diagonal with the larger gamma product."""
     q = wp.tid()
-    if use_gamma != 0 and q + AHEAD < quads.shape[0]:
-        cn = quad_cubes[q + AHEAD]
-        for i in range(4):
-            prefetch(gamma, cn[i])
+    if use_gamma != 0:
+        prefetch_quad_cubes(quad_cubes, q, gamma)
     vs = quads[q]
     g02 = float(1.0)
     g13 = float(1.0)

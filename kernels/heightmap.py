@@ -192,6 +192,45 @@ def raster_interpolate(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.i
     normal[u, v] = wp.normalize(n)
 
 
+@wp.func
+def up_unit_normal(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3) -> wp.vec3:
+    """Unit normal of triangle (pa, pb, pc) oriented up (+z); +z for a degenerate one."""
+    n = wp.cross(pb - pa, pc - pa)
+    if n[2] < 0.0:
+        n = -n
+    ln = wp.length(n)
+    out = wp.vec3(0.0, 0.0, 1.0)
+    if ln > 0.0:
+        out = n / ln
+    return out
+
+
+@wp.func
+def up_unit_normal_adjoint(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, g: wp.vec3):
+    """Hand-written adjoint of :func:`up_unit_normal` for the normal gradient ``g``:
+    ``(dL/db, dL/dc)``, with ``dL/da = -(dL/db + dL/dc)``; zero for a degenerate triangle.
+
+    With ``c = (b - a) x (c - a)``, ``s`` its orientation sign and ``n = s c / |c|``:
+    ``dL/dc = s (g - n (n . g)) / |c|``, then ``dL/db = (c - a) x dL/dc`` and
+    ``dL/dc_v = dL/dc x (b - a)``.
+    """
+    e1 = pb - pa
+    e2 = pc - pa
+    n = wp.cross(e1, e2)
+    sg = 1.0
+    if n[2] < 0.0:
+        sg = -1.0
+    ln = wp.length(n)
+    g1 = wp.vec3()
+    g2 = wp.vec3()
+    if ln > 0.0:
+        nu = n / ln
+        gc = (g - nu * wp.dot(nu, g)) * (sg / ln)
+        g1 = wp.cross(e2, gc)
+        g2 = wp.cross(gc, e1)
+    return g1, g2
+
+
 @wp.kernel
 def face_normals(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
                  normals: wp.array(dtype=wp.vec3)):
@@ -203,15 +242,8 @@ def face_normals(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp.int32),
         normals: (F,) output.
     """
     f = wp.tid()
-    pa = verts[tris[3 * f]]
-    n = wp.cross(verts[tris[3 * f + 1]] - pa, verts[tris[3 * f + 2]] - pa)
-    if n[2] < 0.0:
-        n = -n
-    ln = wp.length(n)
-    if ln > 0.0:
-        normals[f] = n / ln
-    else:
-        normals[f] = wp.vec3(0.0, 0.0, 1.0)
+    normals[f] = up_unit_normal(verts[tris[3 * f]], verts[tris[3 * f + 1]],
+                                verts[tris[3 * f + 2]])
 
 
 @wp.kernel(enable_backward=False)
@@ -219,11 +251,8 @@ def face_normals_backward(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=w
                           normals_grad: wp.array(dtype=wp.vec3), scale: wp.array(dtype=float),
                           verts_grad: wp.array(dtype=wp.vec3)):
     """Hand-written adjoint of :func:`face_normals` for the normal gradient
-    ``g = scale[0] normals_grad``; faces without a gradient are skipped.
-
-    With ``c = (b - a) x (c - a)``, ``s`` its orientation sign and ``n = s c / |c|``:
-    ``dL/dc = s (g - n (n . g)) / |c|``, then ``dL/db = (c - a) x dL/dc``,
-    ``dL/dc_v = dL/dc x (b - a)`` and ``dL/da = -(dL/db + dL/dc_v)``.
+    ``g = scale[0] normals_grad`` (:func:`up_unit_normal_adjoint`); faces without a gradient
+    are skipped.
 
     Args:
         verts: (V,) vertices.
@@ -236,26 +265,13 @@ def face_normals_backward(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=w
     g = normals_grad[f]
     if g[0] == 0.0 and g[1] == 0.0 and g[2] == 0.0:
         return
-    g = g * scale[0]
     ia = tris[3 * f]
     ib = tris[3 * f + 1]
     ic = tris[3 * f + 2]
-    pa = verts[ia]
-    e1 = verts[ib] - pa
-    e2 = verts[ic] - pa
-    n = wp.cross(e1, e2)
-    sg = 1.0
-    if n[2] < 0.0:
-        sg = -1.0
-    ln = wp.length(n)
-    if ln > 0.0:
-        nu = n / ln
-        gc = (g - nu * wp.dot(nu, g)) * (sg / ln)
-        g1 = wp.cross(e2, gc)
-        g2 = wp.cross(gc, e1)
-        wp.atomic_add(verts_grad, ib, g1)
-        wp.atomic_add(verts_grad, ic, g2)
-        wp.atomic_sub(verts_grad, ia, g1 + g2)
+    g1, g2 = up_unit_normal_adjoint(verts[ia], verts[ib], verts[ic], g * scale[0])
+    wp.atomic_add(verts_grad, ib, g1)
+    wp.atomic_add(verts_grad, ic, g2)
+    wp.atomic_sub(verts_grad, ia, g1 + g2)
 
 
 @wp.kernel

@@ -164,14 +164,7 @@ def face_normals_laplacian(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=
     pa = verts[ia]
     pb = verts[ib]
     pc = verts[ic]
-    n = wp.cross(pb - pa, pc - pa)
-    if n[2] < 0.0:
-        n = -n
-    ln = wp.length(n)
-    if ln > 0.0:
-        normals[f] = n / ln
-    else:
-        normals[f] = wp.vec3(0.0, 0.0, 1.0)
+    normals[f] = hk.up_unit_normal(pa, pb, pc)
     wp.atomic_add(nsum, ia, pb + pc)
     wp.atomic_add(nsum, ib, pa + pc)
     wp.atomic_add(nsum, ic, pa + pb)
@@ -245,23 +238,10 @@ def mesh_backward_triangles(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype
     gc = qa + qb
     g = normals_grad[f]
     if g[0] != 0.0 or g[1] != 0.0 or g[2] != 0.0:
-        g = g * scale[0]
-        pa = verts[ia]
-        e1 = verts[ib] - pa
-        e2 = verts[ic] - pa
-        n = wp.cross(e1, e2)
-        sg = 1.0
-        if n[2] < 0.0:
-            sg = -1.0
-        ln = wp.length(n)
-        if ln > 0.0:
-            nu = n / ln
-            gn = (g - nu * wp.dot(nu, g)) * (sg / ln)
-            g1 = wp.cross(e2, gn)
-            g2 = wp.cross(gn, e1)
-            ga = ga - (g1 + g2)
-            gb = gb + g1
-            gc = gc + g2
+        g1, g2 = hk.up_unit_normal_adjoint(verts[ia], verts[ib], verts[ic], g * scale[0])
+        ga = ga - (g1 + g2)
+        gb = gb + g1
+        gc = gc + g2
     wp.atomic_add(verts_grad, ia, ga)
     wp.atomic_add(verts_grad, ib, gb)
     wp.atomic_add(verts_grad, ic, gc)

@@ -12,10 +12,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from o2g_warp.kernels.prefetch import prefetch
-
-AHEAD = wp.constant(8)
-"""How many rows ahead :func:`adam_rows_clear3` prefetches (see ``kernels.prefetch``)."""
+from o2g_warp.kernels.prefetch import AHEAD, prefetch
 
 
 @wp.func

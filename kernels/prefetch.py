@@ -12,6 +12,9 @@ from __future__ import annotations
 
 import warp as wp
 
+AHEAD = wp.constant(8)
+"""How many threads ahead the sparse kernels prefetch."""
+
 _PREFETCH_1D = """
 #if !defined(__CUDA_ARCH__)
 __builtin_prefetch(((const char*)a.data) + (size_t)i * sizeof(float), 1, 3);

@@ -492,6 +492,28 @@ def wta_refine(agg: wp.array3d(dtype=float), raw: wp.array3d(dtype=float),
     out_views[i, j] = count[kb, i, j]
 
 
+@wp.func
+def project_into(d: wp.float64, i: int, j: int, ref_rays: wp.mat33d, ref_center: wp.vec3d,
+                 src_proj: wp.mat33d, src_proj_t: wp.vec3d, h: int, w: int) -> wp.vec3d:
+    """Point of reference pixel (i, j) at depth ``d`` projected into a source image of h x w
+    pixels: (column, row, source depth), continuous pixel coordinates; all zero when the
+    point is behind the source camera or projects outside its image. Cameras as in
+    :func:`depth_consistency`.
+    """
+    zero = wp.float64(0.0)
+    half = wp.float64(0.5)
+    x = ref_center + d * (ref_rays @ wp.vec3d(wp.float64(j) + half, wp.float64(i) + half,
+                                              wp.float64(1.0)))
+    ps = src_proj @ x + src_proj_t
+    out = wp.vec3d(zero, zero, zero)
+    if ps[2] > zero:
+        us = ps[0] / ps[2]
+        vs = ps[1] / ps[2]
+        if us >= zero and vs >= zero and us < wp.float64(w) and vs < wp.float64(h):
+            out = wp.vec3d(us, vs, ps[2])
+    return out
+
+
 @wp.kernel
 def depth_consistency(ref_depth: wp.array2d(dtype=wp.float64), ref_rays: wp.mat33d,
                       ref_center: wp.vec3d, ref_proj: wp.mat33d, ref_proj_t: wp.vec3d,
@@ -519,18 +541,12 @@ def depth_consistency(ref_depth: wp.array2d(dtype=wp.float64), ref_rays: wp.mat3
         return
     u = wp.float64(j) + half
     v = wp.float64(i) + half
-    x = ref_center + d * (ref_rays @ wp.vec3d(u, v, one))
-    ps = src_proj @ x + src_proj_t
+    ps = project_into(d, i, j, ref_rays, ref_center, src_proj, src_proj_t,
+                      src_depth.shape[0], src_depth.shape[1])
     if ps[2] <= zero:
         return
-    us = ps[0] / ps[2]
-    vs = ps[1] / ps[2]
-    hs = src_depth.shape[0]
-    ws = src_depth.shape[1]
-    if us < zero or vs < zero or us >= wp.float64(ws) or vs >= wp.float64(hs):
-        return
-    cj = int(us)
-    ci = int(vs)
+    cj = int(ps[0])
+    ci = int(ps[1])
     ds = src_depth[ci, cj]
     if ds <= zero:
         return
@@ -567,23 +583,16 @@ def depth_visibility(ref_depth: wp.array2d(dtype=wp.float64), ref_rays: wp.mat33
     """
     i, j = wp.tid()
     zero = wp.float64(0.0)
-    half = wp.float64(0.5)
     d = ref_depth[i, j]
     if d <= zero:
         return
-    x = ref_center + d * (ref_rays @ wp.vec3d(wp.float64(j) + half, wp.float64(i) + half,
-                                              wp.float64(1.0)))
-    ps = src_proj @ x + src_proj_t
-    if ps[2] <= zero:
-        return
-    us = ps[0] / ps[2]
-    vs = ps[1] / ps[2]
     hs = src_depth.shape[0]
     ws = src_depth.shape[1]
-    if us < zero or vs < zero or us >= wp.float64(ws) or vs >= wp.float64(hs):
+    ps = project_into(d, i, j, ref_rays, ref_center, src_proj, src_proj_t, hs, ws)
+    if ps[2] <= zero:
         return
-    cj = int(us)
-    ci = int(vs)
+    cj = int(ps[0])
+    ci = int(ps[1])
     nearest = wp.float64(1.0e300)
     for di in range(-1, 2):
         ii = ci + di

@@ -155,6 +155,34 @@ def normal_tv_loss_mesh(verts: wp.array, tris: wp.array, tri_id: wp.array,
     return loss
 
 
+def _pixel_pass(verts: wp.array, tris: wp.array, face_n: wp.array, top: wp.array,
+                target: wp.array, valid: wp.array, num_valid: int, empty_height: float,
+                eps: float, want_grad: bool, lh: wp.array, ln: wp.array
+                ) -> tuple[wp.array, wp.array]:
+    """Launch ``mesh_losses.pixel_losses`` (not recorded on a tape), adding L_H to ``lh`` and
+    the normal TV to ``ln``.
+
+    ``top`` holds int64 z-buffer keys or int32 triangle ids (encoded to keys here). With
+    ``want_grad`` the pass also yields ``d L_H / d verts`` (V,) and ``d L_Nrm / d face_n``
+    (F,), returned as wp.vec3 arrays (empty otherwise).
+    """
+    device = warp_util.device()
+    keys = top
+    if top.dtype != wp.int64:
+        keys = wp.empty(top.shape, dtype=wp.int64, device=device)
+        wp.launch(hk.encode_ids, dim=top.shape, inputs=[top], outputs=[keys], device=device,
+                  record_tape=False)
+    r = top.shape[0]
+    vu = wp.zeros(verts.shape[0] if want_grad else 0, dtype=wp.vec3, device=device)
+    fu = wp.zeros(face_n.shape[0] if want_grad else 0, dtype=wp.vec3, device=device)
+    wp.launch(mk.pixel_losses, dim=r,
+              inputs=[verts, tris, keys, face_n, target, valid, float(empty_height),
+                      1.0 / max(int(num_valid), 1), 1.0 / (r * max(r - 1, 1)), float(eps),
+                      int(want_grad)], outputs=[lh, ln, vu, fu], device=device,
+              record_tape=False)
+    return vu, fu
+
+
 def pixel_losses_mesh(verts: wp.array, tris: wp.array, top: wp.array, target: wp.array,
                       valid: wp.array, num_valid: int, empty_height: float = -1.0,
                       eps: float = TV_EPS, tape: wp.Tape | None = None,
@@ -193,23 +221,10 @@ def pixel_losses_mesh(verts: wp.array, tris: wp.array, top: wp.array, target: wp
     fn = wp.empty(nf, dtype=wp.vec3, device=device)
     wp.launch(hk.face_normals, dim=nf, inputs=[verts, tris], outputs=[fn], device=device,
               record_tape=False)
-    r = top.shape[0]
-    keys = top
-    if top.dtype != wp.int64:
-        keys = wp.empty(top.shape, dtype=wp.int64, device=device)
-        wp.launch(hk.encode_ids, dim=top.shape, inputs=[top], outputs=[keys], device=device,
-                  record_tape=False)
-    inv_count = 1.0 / max(int(num_valid), 1)
-    inv_pairs = 1.0 / (r * max(r - 1, 1))
     record = grad and tape is not None
-    # d lh / d verts and d tv / d face_n come out of the forward pass (see the kernel); the
-    # face normals' adjoint is hand-written too, and skips the faces no pixel pair saw
-    vu = wp.zeros(verts.shape[0] if record else 0, dtype=wp.vec3, device=device)
-    fu = wp.zeros(nf if record else 0, dtype=wp.vec3, device=device)
-    wp.launch(mk.pixel_losses, dim=r,
-              inputs=[verts, tris, keys, fn, target, valid, float(empty_height), inv_count,
-                      inv_pairs, float(eps), int(record)], outputs=[lh, ln, vu, fu],
-              device=device, record_tape=False)
+    # the face normals' adjoint is hand-written too, and skips the faces no pixel pair saw
+    vu, fu = _pixel_pass(verts, tris, fn, top, target, valid, num_valid, empty_height, eps,
+                         record, lh, ln)
     if record and tape is not None:
         def backward() -> None:
             wp.launch(mk.add_scaled_vec3, dim=vu.shape[0], inputs=[vu, lh.grad],
@@ -266,18 +281,8 @@ def mesh_losses(verts: wp.array, tris: wp.array, top: wp.array, target: wp.array
               outputs=[fn, nsum, count], device=device, record_tape=False)
     wp.launch(mk.laplacian_loss, dim=nv, inputs=[verts, nsum, count, 1.0 / nv],
               outputs=[ll], device=device, record_tape=False)
-    keys = top
-    if top.dtype != wp.int64:
-        keys = wp.empty(top.shape, dtype=wp.int64, device=device)
-        wp.launch(hk.encode_ids, dim=top.shape, inputs=[top], outputs=[keys], device=device,
-                  record_tape=False)
-    r = top.shape[0]
-    vu = wp.zeros(nv if record else 0, dtype=wp.vec3, device=device)
-    fu = wp.zeros(nf if record else 0, dtype=wp.vec3, device=device)
-    wp.launch(mk.pixel_losses, dim=r,
-              inputs=[verts, tris, keys, fn, target, valid, float(empty_height),
-                      1.0 / max(int(num_valid), 1), 1.0 / (r * max(r - 1, 1)), float(eps),
-                      int(record)], outputs=[lh, ln, vu, fu], device=device, record_tape=False)
+    vu, fu = _pixel_pass(verts, tris, fn, top, target, valid, num_valid, empty_height, eps,
+                         record, lh, ln)
     if record and tape is not None:
         def backward() -> None:
             q = wp.empty(nv, dtype=wp.vec3, device=device)

@@ -1,5 +1,6 @@
 """MVS targets on a synthetic workspace: run ``o2g mvs`` (unless --no-run), then report
-height error on roof/ground cells and completeness against ``gt/`` as JSON.
+height error on roof/ground cells and completeness against ``gt/`` as JSON (over all GT
+roof/ground points and over the observed ones, see :mod:`o2g_warp.mvs.evaluate`).
 
     o2g synth --preset demo --out /tmp/ws_demo
     python benchmarks/mvs_targets.py /tmp/ws_demo --preset demo
@@ -96,6 +97,9 @@ def main() -> int:
     m["mvs_wall_s"] = round(wall, 1)
     m["targets_met"] = {"median_height_err_le_1_gsd": m["median_abs_height_err_gsd"] <= 1.0,
                         "completeness_1m_ge_80pct": m["completeness_1m"] >= 0.8}
+    if "completeness_observed_1m" in m:
+        m["targets_met"]["completeness_observed_1m_ge_80pct"] = (
+            m["completeness_observed_1m"] >= 0.8)
     if a.losses:
         m["losses"] = losses(Workspace(a.workspace), a.preset, a.overrides)
     print(json.dumps(m, indent=1))

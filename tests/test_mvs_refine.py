@@ -139,9 +139,9 @@ def test_shifted_windows_in_strips_match_whole_image(scene):
     assert np.isfinite(err).mean() > 0.95 and np.nanmax(err[6:-6, 6:-6]) < 0.5
 
 
-def test_shifted_windows_do_not_carry_a_step_into_the_low_side():
-    """Next to a wall the centred window straddles roof and ground and the stronger roof
-    texture wins; a shifted window that stays on the ground matches the ground."""
+def _block_scene():
+    """Three views of a block (x > 0, 8 m high, wall at x = 0) on flat ground, the roof
+    more strongly textured than the ground: cameras, grey images, hit heights."""
     from mvs_scene_util import Texture, satellite_rig
 
     from o2g_warp.cameras import PinholeCamera
@@ -151,7 +151,6 @@ def test_shifted_windows_do_not_carry_a_step_into_the_low_side():
     ground = Texture(seed=6, cell_m=1.5)
 
     def render(cam: PinholeCamera) -> tuple[np.ndarray, np.ndarray]:
-        """Image and hit height of a block (x > 0, 8 m high, wall at x = 0) on flat ground."""
         uv = np.stack(np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5),
                       -1)
         o, d = cam.pixel_rays(uv)
@@ -167,9 +166,14 @@ def test_shifted_windows_do_not_carry_a_step_into_the_low_side():
         return np.repeat(img[..., None], 3, -1).astype(np.float32), z
 
     rendered = [render(c) for c in cams]
-    grays = [to_gray(img) for img, _ in rendered]
+    return cams, [to_gray(img) for img, _ in rendered], rendered[0][1]
+
+
+def test_shifted_windows_do_not_carry_a_step_into_the_low_side():
+    """Next to a wall the centred window straddles roof and ground and the stronger roof
+    texture wins; a shifted window that stays on the ground matches the ground."""
+    cams, grays, z = _block_scene()
     srcs = list(zip(cams[1:], grays[1:], strict=True))
-    z = rendered[0][1]
     col = np.arange(cams[0].width)[None].repeat(cams[0].height, 0)
     edge = int(np.argmax(z[0] > 4.0))
     near = (z == 0.0) & (col >= edge - 4)  # ground within 4 px of the wall
@@ -182,6 +186,42 @@ def test_shifted_windows_do_not_carry_a_step_into_the_low_side():
         h = PlaneSweep(cams[0], grays[0], cfg).run(srcs, planes).height
         wrong.append(np.mean(np.abs(h[near]) > 2.0))
     assert wrong[0] > 0.2 and wrong[1] < 0.5 * wrong[0]
+
+
+def test_edge_candidates_undo_a_fattened_band():
+    """A swept map that carries the roof height 6 px onto the ground: the refinement
+    searches one plane step around it and keeps the band wrong; with edge candidates the
+    band beyond the fine window's reach of the wall is matched on the ground surface next
+    to it, and the roof stays a roof."""
+    from o2g_warp.mvs.planesweep import DepthMap, depth_from_height
+
+    cams, grays, z = _block_scene()
+    srcs = list(zip(cams[1:], grays[1:], strict=True))
+    col = np.arange(cams[0].width)[None].repeat(cams[0].height, 0)
+    edge = int(np.argmax(z[0] > 4.0))
+    band = (col >= edge - 6) & (col < edge) & (z == 0.0)
+    swept = np.where(band | (z > 4.0), 8.0, 0.0).astype(np.float32)
+    coarse = DepthMap("ref", cams[0], depth_from_height(cams[0], swept.astype(np.float64)),
+                      swept, np.ones(swept.shape, np.float32), np.ones(swept.shape, np.float32))
+    cfg = MVSConfig(ncc_radius=3, best_k=1, refine_radius=2, refine_sgm_paths=0,
+                    refine_range=1.0, refine_smooth=1, min_confidence=0.3)
+    dz = auto_planes(cams[0], cams[1:], (-2.0, 10.0), cfg).dz
+    plain = refine_depth(coarse, dz, cams[0], grays[0], srcs, cfg)
+    edges = refine_depth(coarse, dz, cams[0], grays[0], srcs,
+                         MVSConfig(**{**cfg.__dict__, "refine_edge_px": 8}))
+    inner = band & (col < edge - 2)  # the fine window's own reach stays fattened
+    inner[:4], inner[-4:] = False, False
+
+    def on_ground(dm: DepthMap) -> float:
+        return float(np.mean(np.abs(np.nan_to_num(dm.height[inner], nan=99.0)) < 0.5))
+
+    assert on_ground(plain) < 0.1
+    assert on_ground(edges) > 0.8
+    roof = (z > 7.9) & (col >= edge + 4) & (col < cams[0].width - 4)
+    roof[:4], roof[-4:] = False, False
+    assert np.mean(np.abs(edges.height[roof] - 8.0) < 0.5) > 0.95
+    far = (col < edge - 16) & (z == 0.0)  # no jump nearby: the edge pass leaves it alone
+    np.testing.assert_array_equal(edges.height[far], plain.height[far])
 
 
 def _swept(scene):

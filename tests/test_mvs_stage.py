@@ -204,6 +204,53 @@ def test_evaluate_synthetic_on_crafted_truth(ws):
     assert m["median_abs_height_err_gsd"] == pytest.approx(m["median_abs_height_err_m"] / 0.5)
 
 
+def test_observed_completeness_leaves_out_what_one_position_sees(ws, rig):
+    """GT points that only the nadir view sees (an occluder in front of them in every
+    other view) are not observed; a cloud without them is complete on the observed ones."""
+    from o2g_warp.atomic import save_npy, save_npz
+    from o2g_warp.errors import InputError
+    from o2g_warp.mvs.evaluate import evaluate_synthetic, observed_mask
+
+    cams, _ = rig
+    for k, cam in enumerate(cams):
+        uv = np.stack(np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5), -1)
+        X = intersect_plane(cam, uv, *PLANE)
+        depth = cam.world_to_camera(X)[..., 2]
+        if k > 0:
+            depth = np.where(X[..., 0] > 5.0, depth - 5.0, depth)  # something in front
+        save_npy(ws.gt_depth_dir / f"{cam.name.rsplit('.', 1)[0]}.npy",
+                 depth.astype(np.float32))
+    rng = np.random.default_rng(2)
+    xy = rng.uniform(-12.0, 12.0, (3000, 2))
+    pts = np.c_[xy, PLANE[0] * xy[:, 0] + PLANE[1] * xy[:, 1] + PLANE[2]]
+    obs = observed_mask(ws, pts)
+    assert not obs[xy[:, 0] > 5.5].any()
+    assert obs[xy[:, 0] < 4.5].mean() > 0.98
+
+    cell, half = 0.5, 12.0
+    n = int(2 * half / cell)
+    save_npz(ws.gt_dsm, dsm=np.zeros((n, n), np.float32), origin=np.array([-half, half]),
+             gsd=np.float64(cell), valid=np.ones((n, n), bool), water=np.zeros((n, n), bool))
+    nrm = np.tile([0.0, 0.0, 1.0], (len(pts), 1)).astype(np.float32)
+    write_ply(ws.gt_points, PointCloud(pts, None, nrm))
+    dense = rng.uniform([-half, -half], [5.0, half], (40000, 2))  # none where one view looks
+    cloud = PointCloud(np.c_[dense, PLANE[0] * dense[:, 0] + PLANE[1] * dense[:, 1]
+                             + PLANE[2]])
+    m = evaluate_synthetic(ws, cloud, gsd_m=0.5)
+    seen = np.mean(xy[:, 0] <= 6.0)
+    assert m["completeness_1m"] == pytest.approx(seen, abs=0.03)
+    assert m["completeness_observed_1m"] > 0.99
+    assert m["observed_share"] == pytest.approx(obs.mean())
+    vis = m["visibility"]
+    assert vis["not_triangulable"]["share"] == pytest.approx(1.0 - obs.mean())
+    assert vis["facing_down"]["share"] == vis["seen_by_no_view"]["share"] == 0.0
+    assert m["completeness_1m_ceiling"] == pytest.approx(m["completeness_1m"], abs=0.01)
+
+    (ws.gt_depth_dir / f"{cams[2].name.rsplit('.', 1)[0]}.npy").unlink()
+    with pytest.raises(InputError, match="no GT depth map"):
+        observed_mask(ws, pts)
+
+
 def test_sweep_resumes_view_by_view(ws, monkeypatch):
     import dataclasses
 

@@ -46,6 +46,12 @@ class MVSConfig:
         refine_max_steps: Upper bound of the refinement offsets.
         refine_radius: NCC window half size of the refinement.
         refine_smooth: Median window (pixels of the sweep) applied to the base heights.
+        refine_edge_px: Next to a height jump of the swept heights within this many
+            pixels (of the refinement), also re-match around the lowest and the highest
+            height nearby and keep the better NCC (against window fattening; 0 = off).
+        refine_edge_m: Smallest height jump for ``refine_edge_px`` (metres).
+        refine_edge_up_ncc: The highest nearby height is only tried for pixels whose
+            fine NCC is below this (the lowest is tried for all).
         refine_sgm_paths: SGM paths of the refinement: 0, 4 or 8.
         refine_sgm_p1: Refinement penalty of a one-offset change between neighbours.
         refine_sgm_p2: Refinement penalty of a larger change.
@@ -124,6 +130,9 @@ class MVSConfig:
     refine_max_steps: int = 64
     refine_radius: int = 3
     refine_smooth: int = 5
+    refine_edge_px: int = 0
+    refine_edge_m: float = 1.0
+    refine_edge_up_ncc: float = 0.5
     refine_sgm_paths: int = 8
     refine_sgm_p1: float = 0.02
     refine_sgm_p2: float = 0.2
@@ -174,6 +183,8 @@ class MVSConfig:
         if self.refine_px_per_step <= 0 or self.refine_range <= 0 or self.refine_max_steps < 3:
             raise ValueError("refine_px_per_step and refine_range must be > 0, "
                              "refine_max_steps >= 3")
+        if self.refine_edge_px < 0 or self.refine_edge_m <= 0:
+            raise ValueError("refine_edge_px must be >= 0 and refine_edge_m > 0")
         if self.segment_min_px < 1 or self.segment_tol_m <= 0 or self.segment_edge <= 0:
             raise ValueError("segment_min_px must be >= 1, segment_tol_m and segment_edge > 0")
         if self.segment_border_px < 0 or self.fill_min_consistent < 0:

@@ -7,7 +7,15 @@ Two figures, on roof and ground only (facades are barely seen from orbit):
   (roofs and ground away from building edges), not water. Reported: median absolute
   error over flat cells that hold a point, in metres and in GSD, and the filled fraction.
 - Completeness: GT surface points with a near-vertical normal (|n_z| >= 0.9) inside the
-  evaluation region; fraction within ``tau_m`` (3D) of the cloud.
+  evaluation region; fraction within ``tau_m`` (3D) of the cloud. Reported over all of them
+  and, as in the DTU benchmark's observation mask, over the *observed* ones: points that
+  at least two training views with a triangulation angle of ``min_angle_deg`` or more see
+  (the GT depth of the pixel a point projects to is within ``vis_tol_m`` of the point's
+  depth). Ground under trees and bridges, undersides and ground seen from a single
+  satellite position cannot be triangulated by any stereo method; the share of observed
+  points is reported with it, the classes of the others (facing down, seen by no view,
+  seen from one position only) and the all-points completeness a cloud complete on every
+  observed point would reach (``completeness_1m_ceiling``).
 """
 
 from __future__ import annotations
@@ -25,8 +33,91 @@ from o2g_warp.pointcloud import PointCloud, read_points
 from o2g_warp.workspace import Workspace
 
 
+def view_visibility(ws: Workspace, xyz: np.ndarray, vis_tol_m: float = 0.5
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Which training views see each point, and the unit rays from the points to them.
+
+    A view sees a point when the point projects inside the image and the GT depth
+    (``gt/depth/<stem>.npy``, camera z of the first hit) of that pixel is within
+    ``vis_tol_m`` of the point's own depth.
+
+    Args:
+        ws: Workspace with a COLMAP model, ``views.json`` and GT depth maps.
+        xyz: (N, 3) world points (metres).
+        vis_tol_m: Depth tolerance of the visibility test (metres).
+
+    Returns:
+        seen: (V, N) bool, one row per training view.
+        rays: (V, N, 3) float64 unit vectors from the points to the view's centre.
+
+    Raises:
+        InputError: A training view has no GT depth map, or one of another size.
+    """
+    from o2g_warp.colmap_io import read_model
+    from o2g_warp.views import load_views
+
+    meta = load_views(ws.views_json) if ws.views_json.is_file() else {}
+    cams, _, _ = read_model(ws.sparse_dir)
+    cams = [c for c in cams if meta.get(c.name) is None or meta[c.name].split != "test"]
+    seen = np.zeros((len(cams), len(xyz)), bool)
+    rays = np.zeros((len(cams), len(xyz), 3))
+    for k, cam in enumerate(cams):
+        path = ws.gt_depth_dir / f"{cam.name.rsplit('.', 1)[0]}.npy"
+        if not path.is_file():
+            raise InputError(path, f"no GT depth map for training view {cam.name}")
+        gd = np.load(path)
+        if gd.shape != (cam.height, cam.width):
+            raise InputError(path, f"GT depth is {gd.shape[1]}x{gd.shape[0]}, the camera "
+                                   f"{cam.width}x{cam.height}")
+        uv, d = cam.project(xyz)
+        inside = ((d > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0)
+                  & (uv[:, 1] < cam.height))
+        u = np.where(inside, uv[:, 0], 0).astype(np.int64)
+        v = np.where(inside, uv[:, 1], 0).astype(np.int64)
+        seen[k] = inside & (np.abs(gd[v, u] - d) <= vis_tol_m)
+        ray = cam.center[None, :] - xyz
+        rays[k] = ray / np.linalg.norm(ray, axis=1, keepdims=True)
+    return seen, rays
+
+
+def observed_mask(ws: Workspace, xyz: np.ndarray, min_angle_deg: float = 2.0,
+                  vis_tol_m: float = 0.5) -> np.ndarray:
+    """Which points two training views with a usable stereo angle see (synthetic workspaces).
+
+    Visibility as in :func:`view_visibility`. Views of the same position (another
+    heading) have no baseline, so the angle condition is what makes a point triangulable.
+
+    Args:
+        ws: Workspace with a COLMAP model, ``views.json`` and GT depth maps.
+        xyz: (N, 3) world points (metres).
+        min_angle_deg: Smallest angle between the two viewing rays at the point (degrees).
+        vis_tol_m: Depth tolerance of the visibility test (metres).
+
+    Returns:
+        (N,) bool.
+
+    Raises:
+        InputError: A training view has no GT depth map, or one of another size.
+    """
+    return _triangulable(*view_visibility(ws, xyz, vis_tol_m), min_angle_deg)
+
+
+def _triangulable(seen: np.ndarray, rays: np.ndarray, min_angle_deg: float) -> np.ndarray:
+    """(N,) bool: two views of ``seen`` (V, N) whose ``rays`` (V, N, 3) meet at the point at
+    ``min_angle_deg`` or more see it.
+    """
+    cos_max = np.cos(np.radians(min_angle_deg))
+    out = np.zeros(seen.shape[1], bool)
+    for i in range(len(seen)):
+        for j in range(i + 1, len(seen)):
+            pair = seen[i] & seen[j]
+            out |= pair & (np.einsum("ij,ij->i", rays[i], rays[j]) <= cos_max)
+    return out
+
+
 def evaluate_synthetic(ws: Workspace, cloud: PointCloud | None = None, gsd_m: float | None = None,
-                       tau_m: float = 1.0, flat_m: float = 0.5) -> dict[str, Any]:
+                       tau_m: float = 1.0, flat_m: float = 0.5,
+                       min_angle_deg: float = 2.0) -> dict[str, Any]:
     """Height error and completeness of the MVS cloud against the synthetic ground truth.
 
     Args:
@@ -35,6 +126,8 @@ def evaluate_synthetic(ws: Workspace, cloud: PointCloud | None = None, gsd_m: fl
         gsd_m: GSD for the error in GSD units (default: median of ``views.json``).
         tau_m: Completeness distance (metres).
         flat_m: Largest 3x3 height span of a "flat" GT DSM cell (metres).
+        min_angle_deg: Observed points: smallest triangulation angle (degrees); needs
+            ``gt/depth/`` (without it the observed figures are left out).
 
     Returns:
         Metrics (metres unless named otherwise).
@@ -77,6 +170,23 @@ def evaluate_synthetic(ws: Workspace, cloud: PointCloud | None = None, gsd_m: fl
     d, _ = cKDTree(pc.xyz).query(gtp.xyz[keep], k=1, workers=2)
     out["gt_roof_ground_points"] = int(keep.sum())
     out[f"completeness_{tau_m:g}m"] = float(np.mean(d <= tau_m)) if d.size else 0.0
+    if ws.gt_depth_dir.is_dir() and d.size:
+        seen, rays = view_visibility(ws, gtp.xyz[keep])
+        obs = _triangulable(seen, rays, min_angle_deg)
+        out["observed_share"] = float(obs.mean())
+        out[f"completeness_observed_{tau_m:g}m"] = (float(np.mean(d[obs] <= tau_m))
+                                                    if obs.any() else 0.0)
+        down = (gtp.normals[keep, 2] < 0) if gtp.normals is not None else np.zeros_like(obs)
+        none = ~down & ~seen.any(axis=0)
+        classes = {"observed": obs, "facing_down": down & ~obs, "seen_by_no_view": none & ~obs,
+                   "not_triangulable": ~down & ~none & ~obs}
+        out["visibility"] = {k: {"share": float(m.mean()),
+                                 f"completeness_{tau_m:g}m": (float(np.mean(d[m] <= tau_m))
+                                                              if m.any() else float("nan"))}
+                             for k, m in classes.items()}
+        # All-points completeness of a cloud complete on every observed point, the rest
+        # as found by this cloud.
+        out[f"completeness_{tau_m:g}m_ceiling"] = float(np.mean(obs | (d <= tau_m)))
     dp, _ = cKDTree(gtp.xyz).query(pc.xyz, k=1, workers=2)
     out[f"accuracy_{tau_m:g}m"] = float(np.mean(dp <= tau_m))
     out["points"] = len(pc)

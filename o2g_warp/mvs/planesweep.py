@@ -10,7 +10,8 @@ parabola fit (sub-hypothesis height). Kernels are in :mod:`o2g_warp.kernels.ster
 Two kinds of hypotheses: :class:`Planes` (one height per hypothesis, the sweep) and
 :class:`Surface` (a per-pixel base height plus one offset per hypothesis), which
 :func:`refine_depth` uses to re-match a coarse result at full resolution in fine steps
-around its own smoothed height, so the final height is not locked to the coarse planes.
+around its own smoothed height, so the final height is not locked to the coarse planes
+(and, next to height jumps, around the heights on both sides of the jump).
 
 Memory: the reference image is processed in row strips sized so that the cost volume and
 its buffers of one strip stay below ``MVSConfig.max_volume_mb``; strips overlap by
@@ -612,6 +613,8 @@ def refine_depth(coarse: DepthMap, coarse_step_m: float, camera: PinholeCamera,
     pixels of parallax; the window is ``cfg.refine_radius`` and the aggregation uses
     ``cfg.refine_sgm_paths``, ``refine_sgm_p1``, ``refine_sgm_p2``. Validity as in
     :meth:`PlaneSweep.run`; coarse holes may become valid when the fine match is good.
+    With ``cfg.refine_edge_px``, pixels near a jump of the base heights are also matched
+    around the lowest and the highest base height nearby (:func:`_edge_candidates`).
     With ``cfg.refine_keep_coarse``, pixels valid in the sweep (all four nearest coarse
     pixels) whose fine NCC is below ``cfg.min_confidence`` take the smoothed swept
     height.
@@ -645,7 +648,57 @@ def refine_depth(coarse: DepthMap, coarse_step_m: float, camera: PinholeCamera,
     rcfg = replace(cfg, ncc_radius=cfg.refine_radius, sgm_paths=cfg.refine_sgm_paths,
                    sgm_p1=cfg.refine_sgm_p1, sgm_p2=cfg.refine_sgm_p2)
     fine = PlaneSweep(camera, gray, rcfg).run(sources, hyp, coarse.name)
+    if cfg.refine_edge_px > 0:
+        fine = _edge_candidates(fine, hyp, camera, gray, sources, rcfg, cfg)
     if not cfg.refine_keep_coarse:
         return fine
     keep = coarse_valid & ~np.isfinite(fine.height) & (fine.confidence < cfg.min_confidence)
     return with_heights(fine, np.where(keep, base, fine.height))
+
+
+def _edge_candidates(fine: DepthMap, hyp: Surface, camera: PinholeCamera, gray: np.ndarray,
+                     sources: Sequence[tuple[PinholeCamera, np.ndarray]], rcfg: MVSConfig,
+                     cfg: MVSConfig) -> DepthMap:
+    """Re-match pixels next to a height jump on the surfaces at both sides of it.
+
+    A window-based sweep spreads the height of the better textured side of a jump over
+    the other side by up to a window: a roof's or a tree's height over the ground next to
+    it, less often the ground's height over a plain roof. Near a jump of more than
+    ``cfg.refine_edge_m`` within ``cfg.refine_edge_px`` pixels, the fine match is also run
+    around the lowest base height of that neighbourhood, and a pixel takes it where its
+    NCC is higher; the highest base height nearby is tried the same way, but only for
+    pixels whose fine NCC is below ``cfg.refine_edge_up_ncc`` (a roof that did not match
+    its own height), so that a well matched ground pixel is not pulled up onto the roof
+    next to it.
+
+    Args:
+        fine: The fine match around ``hyp.base`` (H, W).
+        hyp: Its hypotheses; ``hyp.base`` (H, W) float64 heights (metres).
+        camera: Reference camera at the refinement resolution.
+        gray: (H, W) float32 reference intensities.
+        sources: (camera, gray image) per neighbour, at that resolution.
+        rcfg: Config of the fine match (window, SGM of the refinement).
+        cfg: Stage config (``refine_edge_px`` in pixels, ``refine_edge_m`` in metres,
+            ``refine_edge_up_ncc``).
+
+    Returns:
+        ``fine`` with the pixels where a candidate matched better replaced.
+    """
+    from scipy.ndimage import maximum_filter, minimum_filter
+
+    size = 2 * cfg.refine_edge_px + 1
+    for upper, cand in ((False, minimum_filter(hyp.base, size)),
+                        (True, maximum_filter(hyp.base, size))):
+        jump = np.abs(cand - hyp.base) > cfg.refine_edge_m
+        if upper:
+            jump &= ~(fine.confidence >= cfg.refine_edge_up_ncc)
+        if not jump.any():
+            continue
+        alt = PlaneSweep(camera, gray, rcfg).run(sources, replace(hyp, base=cand), fine.name)
+        take = jump & np.isfinite(alt.height) & (~np.isfinite(fine.height)
+                                                 | (alt.confidence > fine.confidence))
+        fine = DepthMap(fine.name, fine.camera, np.where(take, alt.depth, fine.depth),
+                        np.where(take, alt.height, fine.height),
+                        np.where(take, alt.confidence, fine.confidence),
+                        np.where(take, alt.views, fine.views))
+    return fine

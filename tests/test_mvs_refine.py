@@ -224,6 +224,33 @@ def test_edge_candidates_undo_a_fattened_band():
     np.testing.assert_array_equal(edges.height[far], plain.height[far])
 
 
+def test_a_second_edge_pass_reaches_further_into_a_wide_band():
+    """A fattened band twice as wide as ``refine_edge_px``: one pass wins back the part
+    next to the ground, the second pass (around what the first matched) the rest."""
+    from o2g_warp.mvs.planesweep import DepthMap, depth_from_height
+
+    cams, grays, z = _block_scene()
+    srcs = list(zip(cams[1:], grays[1:], strict=True))
+    col = np.arange(cams[0].width)[None].repeat(cams[0].height, 0)
+    edge = int(np.argmax(z[0] > 4.0))
+    band = (col >= edge - 12) & (col < edge) & (z == 0.0)
+    swept = np.where(band | (z > 4.0), 8.0, 0.0).astype(np.float32)
+    coarse = DepthMap("ref", cams[0], depth_from_height(cams[0], swept.astype(np.float64)),
+                      swept, np.ones(swept.shape, np.float32), np.ones(swept.shape, np.float32))
+    cfg = MVSConfig(ncc_radius=3, best_k=1, refine_radius=2, refine_sgm_paths=0,
+                    refine_range=1.0, refine_smooth=1, min_confidence=0.3, refine_edge_px=5)
+    dz = auto_planes(cams[0], cams[1:], (-2.0, 10.0), cfg).dz
+    inner = band & (col < edge - 2)
+    inner[:4], inner[-4:] = False, False
+    share = []
+    for passes in (1, 2):
+        dm = refine_depth(coarse, dz, cams[0], grays[0], srcs,
+                          MVSConfig(**{**cfg.__dict__, "refine_edge_passes": passes}))
+        share.append(float(np.mean(np.abs(np.nan_to_num(dm.height[inner], nan=99.0)) < 0.5)))
+    assert share[0] < 0.5  # 0.37 when written
+    assert share[1] > 0.7  # 0.76
+
+
 def _swept(scene):
     """The scene's reference view swept on whole-pixel planes, with the refinement settings
     of the tests below."""

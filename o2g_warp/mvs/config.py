@@ -51,7 +51,12 @@ class MVSConfig:
             height nearby and keep the better NCC (against window fattening; 0 = off).
         refine_edge_m: Smallest height jump for ``refine_edge_px`` (metres).
         refine_edge_up_ncc: The highest nearby height is only tried for pixels whose
-            fine NCC is below this (the lowest is tried for all).
+            fine NCC is below this, and taken only where its own NCC reaches it (the
+            lowest is tried for all pixels and taken where it matches better).
+        refine_edge_passes: Passes of the height-jump candidates; each later pass finds
+            the jumps in the heights the previous one matched (3 x 3 median), so ground
+            won back next to a roof or tree offers its height a further
+            ``refine_edge_px`` into a fattened area.
         refine_sgm_paths: SGM paths of the refinement: 0, 4 or 8.
         refine_sgm_p1: Refinement penalty of a one-offset change between neighbours.
         refine_sgm_p2: Refinement penalty of a larger change.
@@ -133,6 +138,7 @@ class MVSConfig:
     refine_edge_px: int = 0
     refine_edge_m: float = 1.0
     refine_edge_up_ncc: float = 0.5
+    refine_edge_passes: int = 1
     refine_sgm_paths: int = 8
     refine_sgm_p1: float = 0.02
     refine_sgm_p2: float = 0.2
@@ -183,8 +189,9 @@ class MVSConfig:
         if self.refine_px_per_step <= 0 or self.refine_range <= 0 or self.refine_max_steps < 3:
             raise ValueError("refine_px_per_step and refine_range must be > 0, "
                              "refine_max_steps >= 3")
-        if self.refine_edge_px < 0 or self.refine_edge_m <= 0:
-            raise ValueError("refine_edge_px must be >= 0 and refine_edge_m > 0")
+        if self.refine_edge_px < 0 or self.refine_edge_m <= 0 or self.refine_edge_passes < 1:
+            raise ValueError("refine_edge_px must be >= 0, refine_edge_m > 0 and "
+                             "refine_edge_passes >= 1")
         if self.segment_min_px < 1 or self.segment_tol_m <= 0 or self.segment_edge <= 0:
             raise ValueError("segment_min_px must be >= 1, segment_tol_m and segment_edge > 0")
         if self.segment_border_px < 0 or self.fill_min_consistent < 0:

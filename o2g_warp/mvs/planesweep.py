@@ -614,7 +614,8 @@ def refine_depth(coarse: DepthMap, coarse_step_m: float, camera: PinholeCamera,
     ``cfg.refine_sgm_paths``, ``refine_sgm_p1``, ``refine_sgm_p2``. Validity as in
     :meth:`PlaneSweep.run`; coarse holes may become valid when the fine match is good.
     With ``cfg.refine_edge_px``, pixels near a jump of the base heights are also matched
-    around the lowest and the highest base height nearby (:func:`_edge_candidates`).
+    around the lowest and the highest base height nearby (:func:`_edge_candidates`), in
+    ``cfg.refine_edge_passes`` passes (later ones around the previous pass's heights).
     With ``cfg.refine_keep_coarse``, pixels valid in the sweep (all four nearest coarse
     pixels) whose fine NCC is below ``cfg.min_confidence`` take the smoothed swept
     height.
@@ -650,6 +651,14 @@ def refine_depth(coarse: DepthMap, coarse_step_m: float, camera: PinholeCamera,
     fine = PlaneSweep(camera, gray, rcfg).run(sources, hyp, coarse.name)
     if cfg.refine_edge_px > 0:
         fine = _edge_candidates(fine, hyp, camera, gray, sources, rcfg, cfg)
+        for _ in range(cfg.refine_edge_passes - 1):
+            # Later passes look for jumps in what the previous pass matched (3x3 median):
+            # ground won back next to a jump is the lower candidate of the pixels behind it.
+            again = smooth_base(fine.height, 3)
+            if again is None:
+                break
+            fine = _edge_candidates(fine, replace(hyp, base=again), camera, gray, sources,
+                                    rcfg, cfg)
     if not cfg.refine_keep_coarse:
         return fine
     keep = coarse_valid & ~np.isfinite(fine.height) & (fine.confidence < cfg.min_confidence)
@@ -668,8 +677,9 @@ def _edge_candidates(fine: DepthMap, hyp: Surface, camera: PinholeCamera, gray: 
     around the lowest base height of that neighbourhood, and a pixel takes it where its
     NCC is higher; the highest base height nearby is tried the same way, but only for
     pixels whose fine NCC is below ``cfg.refine_edge_up_ncc`` (a roof that did not match
-    its own height), so that a well matched ground pixel is not pulled up onto the roof
-    next to it.
+    its own height), and taken only where it reaches that NCC itself, so that neither a
+    well matched ground pixel nor a weak match next to a tower is pulled up to the top of
+    the jump.
 
     Args:
         fine: The fine match around ``hyp.base`` (H, W).
@@ -697,6 +707,8 @@ def _edge_candidates(fine: DepthMap, hyp: Surface, camera: PinholeCamera, gray: 
         alt = PlaneSweep(camera, gray, rcfg).run(sources, replace(hyp, base=cand), fine.name)
         take = jump & np.isfinite(alt.height) & (~np.isfinite(fine.height)
                                                  | (alt.confidence > fine.confidence))
+        if upper:
+            take &= alt.confidence >= cfg.refine_edge_up_ncc
         fine = DepthMap(fine.name, fine.camera, np.where(take, alt.depth, fine.depth),
                         np.where(take, alt.height, fine.height),
                         np.where(take, alt.confidence, fine.confidence),

@@ -251,6 +251,44 @@ def test_a_second_edge_pass_reaches_further_into_a_wide_band():
     assert share[1] > 0.7  # 0.76
 
 
+def test_edge_upper_candidate_needs_a_weak_match_and_a_good_one_of_its_own(monkeypatch):
+    """The selection rule of the upper candidate, with the fine matches stubbed: it is
+    tried only where the pixel's own NCC is below ``refine_edge_up_ncc`` and taken only
+    where it reaches that NCC itself (a weak match beside a tower keeps its height)."""
+    from mvs_scene_util import satellite_rig
+
+    from o2g_warp.mvs import planesweep as ps
+
+    cam = satellite_rig(n_side=1, size=32, gsd=0.5, altitude=500.0)[0]
+    h = w = 32
+    base = np.zeros((h, w))
+    base[:, 24:] = 40.0  # a tower on the right
+    own = np.full((h, w), 0.9, np.float32)
+    own[:, 12:24] = 0.3  # weak matches beside it
+    up_ncc = np.where(np.arange(h)[:, None] < 16, 0.6, 0.4).repeat(w, 1).astype(np.float32)
+
+    def dm(height, conf):
+        height = np.asarray(height, np.float32)
+        return ps.DepthMap("v", cam, ps.depth_from_height(cam, height.astype(np.float64)),
+                           height, np.asarray(conf, np.float32), np.ones((h, w), np.float32))
+
+    def fake_run(self, sources, hyp, name=""):
+        lower = hyp.base.max() < 1.0  # the minimum-filtered base: the ground everywhere
+        if lower:
+            return dm(np.full((h, w), np.nan), np.full((h, w), -1.0))
+        return dm(hyp.base, up_ncc)
+
+    monkeypatch.setattr(ps.PlaneSweep, "run", fake_run)
+    cfg = MVSConfig(refine_edge_px=16, refine_edge_m=1.0, refine_edge_up_ncc=0.5)
+    hyp = ps.Surface(base=base, z0=-1.0, dz=0.25, n=9)
+    out = ps._edge_candidates(dm(base, own), hyp, cam, np.zeros((h, w), np.float32), [],
+                              cfg, cfg)
+    weak = own < 0.5
+    np.testing.assert_array_equal(out.height[weak & (up_ncc >= 0.5)], 40.0)  # taken
+    np.testing.assert_array_equal(out.height[weak & (up_ncc < 0.5)], 0.0)  # too weak itself
+    np.testing.assert_array_equal(out.height[~weak], base[~weak])  # well matched: not tried
+
+
 def _swept(scene):
     """The scene's reference view swept on whole-pixel planes, with the refinement settings
     of the tests below."""

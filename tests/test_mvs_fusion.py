@@ -28,6 +28,16 @@ def plane_map(cam, plane=PLANE) -> DepthMap:
                     np.ones((h, cam.width), np.float32), np.ones((h, cam.width), np.float32))
 
 
+def _fuse_each_against_all(maps, **options):
+    """:func:`fuse` with every map checked against all others (grey colours, one point per
+    pixel: no voxel merge, no outlier removal); ``options`` add fusion settings."""
+    h, w = maps[0].depth.shape
+    cols = [np.full((h, w, 3), 0.5, np.float32) for _ in maps]
+    nb = {k: [j for j in range(len(maps)) if j != k] for k in range(len(maps))}
+    return fuse(maps, cols, nb, min_consistent=1, max_reproj_px=1.0, max_depth_m=1.0,
+                voxel_m=0.0, outlier_k=0, outlier_std=2.0, normal_k=10, **options)
+
+
 def test_fusion_keeps_consistent_and_drops_inconsistent():
     cams = satellite_rig(2, 48, gsd=0.5, altitude=500.0, baseline=80.0)
     maps = [plane_map(c) for c in cams]
@@ -143,12 +153,8 @@ def test_plane_fill_needs_its_own_consistency():
     maps[0].planar = wrong | right
     n, _ = consistency(maps[0], maps[1:], 1.0, 1.0)
     assert (n[wrong] == 1).all() and (n[right] == 2).all()
-    cols = [np.full((48, 48, 3), 0.5, np.float32) for _ in cams]
-    nb = {k: [j for j in range(4) if j != k] for k in range(4)}
-    args = dict(min_consistent=1, max_reproj_px=1.0, max_depth_m=1.0, voxel_m=0.0,
-                outlier_k=0, outlier_std=2.0, normal_k=10)
-    _, loose = fuse(maps, cols, nb, **args)
-    strict_cloud, strict = fuse(maps, cols, nb, fill_min_consistent=2, **args)
+    _, loose = _fuse_each_against_all(maps)
+    strict_cloud, strict = _fuse_each_against_all(maps, fill_min_consistent=2)
     v0, s0 = loose["per_view"]["view_00.png"], strict["per_view"]["view_00.png"]
     assert v0["planar_kept"] == wrong.sum() + right.sum()
     assert s0["planar_kept"] == right.sum()  # the inconsistent fill is dropped
@@ -156,7 +162,7 @@ def test_plane_fill_needs_its_own_consistency():
     # Without any plane mask the stricter setting changes nothing.
     for m in maps:
         m.planar = None
-    _, none = fuse(maps, cols, nb, fill_min_consistent=2, **args)
+    _, none = _fuse_each_against_all(maps, fill_min_consistent=2)
     assert none["per_view"]["view_00.png"]["consistent"] == v0["consistent"]
     assert len(strict_cloud) > 0
 
@@ -238,12 +244,8 @@ def test_free_space_drops_a_pair_false_match():
         maps[k].depth[bk] = high[k].depth[bk]
     n, _ = consistency(maps[0], maps[1:], 1.0, 1.0)
     assert (n[block] >= 1).mean() > 0.5  # the false surface passes consistency
-    cols = [np.full((48, 48, 3), 0.5, np.float32) for _ in cams]
-    nb = {k: [j for j in range(4) if j != k] for k in range(4)}
-    args = dict(min_consistent=1, max_reproj_px=1.0, max_depth_m=1.0, voxel_m=0.0,
-                outlier_k=0, outlier_std=2.0, normal_k=10)
-    plain, _ = fuse(maps, cols, nb, **args)
-    checked, _ = fuse(maps, cols, nb, free_space_m=1.0, **args)
+    plain, _ = _fuse_each_against_all(maps)
+    checked, _ = _fuse_each_against_all(maps, free_space_m=1.0)
 
     def floating(cloud):
         z = PLANE[0] * cloud.xyz[:, 0] + PLANE[1] * cloud.xyz[:, 1] + PLANE[2]
@@ -260,11 +262,7 @@ def test_keep_unchecked_keeps_what_no_view_can_check():
     maps = [plane_map(c) for c in cams]
     for m in maps[1:]:
         m.depth[:] = 0.0  # the other views found nothing: view 0's depths cannot be checked
-    cols = [np.full((32, 32, 3), 0.5, np.float32) for _ in cams]
-    nb = {k: [j for j in range(len(maps)) if j != k] for k in range(len(maps))}
-    args = dict(min_consistent=1, max_reproj_px=1.0, max_depth_m=1.0, voxel_m=0.0,
-                outlier_k=0, outlier_std=2.0, normal_k=10, aoi=None)
-    _, strict = fuse(maps, cols, nb, **args)
-    _, loose = fuse(maps, cols, nb, keep_unchecked=True, **args)
+    _, strict = _fuse_each_against_all(maps)
+    _, loose = _fuse_each_against_all(maps, keep_unchecked=True)
     assert strict["per_view"]["view_00.png"]["consistent"] == 0
     assert loose["per_view"]["view_00.png"]["consistent"] == 32 * 32

@@ -188,35 +188,48 @@ def test_shifted_windows_do_not_carry_a_step_into_the_low_side():
     assert wrong[0] > 0.2 and wrong[1] < 0.5 * wrong[0]
 
 
-def test_edge_candidates_undo_a_fattened_band():
-    """A swept map that carries the roof height 6 px onto the ground: the refinement
-    searches one plane step around it and keeps the band wrong; with edge candidates the
-    band beyond the fine window's reach of the wall is matched on the ground surface next
-    to it, and the roof stays a roof."""
+def _fattened_band(width_px: int):
+    """The block scene's reference view swept perfectly except for a band of ``width_px``
+    ground pixels next to the wall that carries the roof height.
+
+    Returns:
+        cams, grays, sources, hit heights, column index per pixel, wall column, the band,
+        the swept depth map and its plane step (metres).
+    """
     from o2g_warp.mvs.planesweep import DepthMap, depth_from_height
 
     cams, grays, z = _block_scene()
     srcs = list(zip(cams[1:], grays[1:], strict=True))
     col = np.arange(cams[0].width)[None].repeat(cams[0].height, 0)
     edge = int(np.argmax(z[0] > 4.0))
-    band = (col >= edge - 6) & (col < edge) & (z == 0.0)
+    band = (col >= edge - width_px) & (col < edge) & (z == 0.0)
     swept = np.where(band | (z > 4.0), 8.0, 0.0).astype(np.float32)
     coarse = DepthMap("ref", cams[0], depth_from_height(cams[0], swept.astype(np.float64)),
                       swept, np.ones(swept.shape, np.float32), np.ones(swept.shape, np.float32))
+    dz = auto_planes(cams[0], cams[1:], (-2.0, 10.0), MVSConfig(ncc_radius=3)).dz
+    return cams, grays, srcs, z, col, edge, band, coarse, dz
+
+
+def _on_ground(height: np.ndarray, mask: np.ndarray) -> float:
+    """Share of ``mask`` pixels matched within 0.5 m of the ground (holes count as wrong)."""
+    return float(np.mean(np.abs(np.nan_to_num(height[mask], nan=99.0)) < 0.5))
+
+
+def test_edge_candidates_undo_a_fattened_band():
+    """A swept map that carries the roof height 6 px onto the ground: the refinement
+    searches one plane step around it and keeps the band wrong; with edge candidates the
+    band beyond the fine window's reach of the wall is matched on the ground surface next
+    to it, and the roof stays a roof."""
+    cams, grays, srcs, z, col, edge, band, coarse, dz = _fattened_band(6)
     cfg = MVSConfig(ncc_radius=3, best_k=1, refine_radius=2, refine_sgm_paths=0,
                     refine_range=1.0, refine_smooth=1, min_confidence=0.3)
-    dz = auto_planes(cams[0], cams[1:], (-2.0, 10.0), cfg).dz
     plain = refine_depth(coarse, dz, cams[0], grays[0], srcs, cfg)
     edges = refine_depth(coarse, dz, cams[0], grays[0], srcs,
                          MVSConfig(**{**cfg.__dict__, "refine_edge_px": 8}))
     inner = band & (col < edge - 2)  # the fine window's own reach stays fattened
     inner[:4], inner[-4:] = False, False
-
-    def on_ground(dm: DepthMap) -> float:
-        return float(np.mean(np.abs(np.nan_to_num(dm.height[inner], nan=99.0)) < 0.5))
-
-    assert on_ground(plain) < 0.1
-    assert on_ground(edges) > 0.8
+    assert _on_ground(plain.height, inner) < 0.1
+    assert _on_ground(edges.height, inner) > 0.8
     roof = (z > 7.9) & (col >= edge + 4) & (col < cams[0].width - 4)
     roof[:4], roof[-4:] = False, False
     assert np.mean(np.abs(edges.height[roof] - 8.0) < 0.5) > 0.95
@@ -227,26 +240,16 @@ def test_edge_candidates_undo_a_fattened_band():
 def test_a_second_edge_pass_reaches_further_into_a_wide_band():
     """A fattened band twice as wide as ``refine_edge_px``: one pass wins back the part
     next to the ground, the second pass (around what the first matched) the rest."""
-    from o2g_warp.mvs.planesweep import DepthMap, depth_from_height
-
-    cams, grays, z = _block_scene()
-    srcs = list(zip(cams[1:], grays[1:], strict=True))
-    col = np.arange(cams[0].width)[None].repeat(cams[0].height, 0)
-    edge = int(np.argmax(z[0] > 4.0))
-    band = (col >= edge - 12) & (col < edge) & (z == 0.0)
-    swept = np.where(band | (z > 4.0), 8.0, 0.0).astype(np.float32)
-    coarse = DepthMap("ref", cams[0], depth_from_height(cams[0], swept.astype(np.float64)),
-                      swept, np.ones(swept.shape, np.float32), np.ones(swept.shape, np.float32))
+    cams, grays, srcs, _, col, edge, band, coarse, dz = _fattened_band(12)
     cfg = MVSConfig(ncc_radius=3, best_k=1, refine_radius=2, refine_sgm_paths=0,
                     refine_range=1.0, refine_smooth=1, min_confidence=0.3, refine_edge_px=5)
-    dz = auto_planes(cams[0], cams[1:], (-2.0, 10.0), cfg).dz
     inner = band & (col < edge - 2)
     inner[:4], inner[-4:] = False, False
     share = []
     for passes in (1, 2):
         dm = refine_depth(coarse, dz, cams[0], grays[0], srcs,
                           MVSConfig(**{**cfg.__dict__, "refine_edge_passes": passes}))
-        share.append(float(np.mean(np.abs(np.nan_to_num(dm.height[inner], nan=99.0)) < 0.5)))
+        share.append(_on_ground(dm.height, inner))
     assert share[0] < 0.5  # 0.37 when written
     assert share[1] > 0.7  # 0.76
 
@@ -281,8 +284,8 @@ def test_edge_upper_candidate_needs_a_weak_match_and_a_good_one_of_its_own(monke
     monkeypatch.setattr(ps.PlaneSweep, "run", fake_run)
     cfg = MVSConfig(refine_edge_px=16, refine_edge_m=1.0, refine_edge_up_ncc=0.5)
     hyp = ps.Surface(base=base, z0=-1.0, dz=0.25, n=9)
-    out = ps._edge_candidates(dm(base, own), hyp, cam, np.zeros((h, w), np.float32), [],
-                              cfg, cfg)
+    matcher = ps.PlaneSweep(cam, np.zeros((h, w), np.float32), cfg)
+    out = ps._edge_candidates(dm(base, own), hyp, matcher, [], cfg)
     weak = own < 0.5
     np.testing.assert_array_equal(out.height[weak & (up_ncc >= 0.5)], 40.0)  # taken
     np.testing.assert_array_equal(out.height[weak & (up_ncc < 0.5)], 0.0)  # too weak itself

@@ -178,7 +178,7 @@ def evaluate_synthetic(ws: Workspace, cloud: PointCloud | None = None, gsd_m: fl
                                                     if obs.any() else 0.0)
         down = (gtp.normals[keep, 2] < 0) if gtp.normals is not None else np.zeros_like(obs)
         none = ~down & ~seen.any(axis=0)
-        classes = {"observed": obs, "facing_down": down & ~obs, "seen_by_no_view": none & ~obs,
+        classes = {"observed": obs, "facing_down": down & ~obs, "seen_by_no_view": none,
                    "not_triangulable": ~down & ~none & ~obs}
         out["visibility"] = {k: {"share": float(m.mean()),
                                  f"completeness_{tau_m:g}m": (float(np.mean(d[m] <= tau_m))

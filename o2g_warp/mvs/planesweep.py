@@ -648,25 +648,25 @@ def refine_depth(coarse: DepthMap, coarse_step_m: float, camera: PinholeCamera,
     hyp = Surface(base=base, z0=-half * dz, dz=dz, n=2 * half + 1)
     rcfg = replace(cfg, ncc_radius=cfg.refine_radius, sgm_paths=cfg.refine_sgm_paths,
                    sgm_p1=cfg.refine_sgm_p1, sgm_p2=cfg.refine_sgm_p2)
-    fine = PlaneSweep(camera, gray, rcfg).run(sources, hyp, coarse.name)
+    matcher = PlaneSweep(camera, gray, rcfg)
+    fine = matcher.run(sources, hyp, coarse.name)
     if cfg.refine_edge_px > 0:
-        fine = _edge_candidates(fine, hyp, camera, gray, sources, rcfg, cfg)
+        fine = _edge_candidates(fine, hyp, matcher, sources, cfg)
         for _ in range(cfg.refine_edge_passes - 1):
             # Later passes look for jumps in what the previous pass matched (3x3 median):
             # ground won back next to a jump is the lower candidate of the pixels behind it.
             again = smooth_base(fine.height, 3)
             if again is None:
                 break
-            fine = _edge_candidates(fine, replace(hyp, base=again), camera, gray, sources,
-                                    rcfg, cfg)
+            fine = _edge_candidates(fine, replace(hyp, base=again), matcher, sources, cfg)
     if not cfg.refine_keep_coarse:
         return fine
     keep = coarse_valid & ~np.isfinite(fine.height) & (fine.confidence < cfg.min_confidence)
     return with_heights(fine, np.where(keep, base, fine.height))
 
 
-def _edge_candidates(fine: DepthMap, hyp: Surface, camera: PinholeCamera, gray: np.ndarray,
-                     sources: Sequence[tuple[PinholeCamera, np.ndarray]], rcfg: MVSConfig,
+def _edge_candidates(fine: DepthMap, hyp: Surface, matcher: PlaneSweep,
+                     sources: Sequence[tuple[PinholeCamera, np.ndarray]],
                      cfg: MVSConfig) -> DepthMap:
     """Re-match pixels next to a height jump on the surfaces at both sides of it.
 
@@ -684,10 +684,9 @@ def _edge_candidates(fine: DepthMap, hyp: Surface, camera: PinholeCamera, gray: 
     Args:
         fine: The fine match around ``hyp.base`` (H, W).
         hyp: Its hypotheses; ``hyp.base`` (H, W) float64 heights (metres).
-        camera: Reference camera at the refinement resolution.
-        gray: (H, W) float32 reference intensities.
+        matcher: The sweep that made ``fine`` (reference view at the refinement
+            resolution, window and SGM of the refinement).
         sources: (camera, gray image) per neighbour, at that resolution.
-        rcfg: Config of the fine match (window, SGM of the refinement).
         cfg: Stage config (``refine_edge_px`` in pixels, ``refine_edge_m`` in metres,
             ``refine_edge_up_ncc``).
 
@@ -704,7 +703,7 @@ def _edge_candidates(fine: DepthMap, hyp: Surface, camera: PinholeCamera, gray: 
             jump &= ~(fine.confidence >= cfg.refine_edge_up_ncc)
         if not jump.any():
             continue
-        alt = PlaneSweep(camera, gray, rcfg).run(sources, replace(hyp, base=cand), fine.name)
+        alt = matcher.run(sources, replace(hyp, base=cand), fine.name)
         take = jump & np.isfinite(alt.height) & (~np.isfinite(fine.height)
                                                  | (alt.confidence > fine.confidence))
         if upper:

@@ -251,6 +251,14 @@ def test_observed_completeness_leaves_out_what_one_position_sees(ws, rig):
         observed_mask(ws, pts)
 
 
+@pytest.mark.parametrize("setting", ["refine_edge_px=-1", "refine_edge_m=0",
+                                     "refine_edge_passes=0"])
+def test_bad_edge_pass_settings_are_refused_before_anything_is_written(ws, capsys, setting):
+    assert cli(["mvs", "-w", str(ws.root), "--preset", "test", "-q", "--set", setting]) == 2
+    assert "refine_edge_passes >= 1" in capsys.readouterr().err
+    assert not ws.mvs_points.exists() and not ws.mvs_depth_dir.exists()
+
+
 def test_sweep_resumes_view_by_view(ws, monkeypatch):
     import dataclasses
 

@@ -82,39 +82,58 @@ def laplacian_accumulate(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=wp
         wp.atomic_add(count, tris[3 * f + c], 2.0)
 
 
+@wp.func
+def lap_rho(s: float, sigma2: float) -> wp.vec2:
+    """Penalty of a squared Laplacian residual ``s`` and its derivative d rho / d s.
+
+    ``sigma2 = 0``: the paper's quadratic, ``rho = s``. Otherwise the Cauchy penalty
+    ``rho = sigma2 ln(1 + s / sigma2)``, ``rho' = 1 / (1 + s / sigma2)``: equal to the
+    quadratic for residuals well below ``sqrt(sigma2)``, growing only logarithmically for
+    larger ones, so a roof edge (a large residual) is smoothed far less than noise.
+    """
+    if sigma2 <= 0.0:
+        return wp.vec2(s, 1.0)
+    return wp.vec2(sigma2 * wp.log(1.0 + s / sigma2), 1.0 / (1.0 + s / sigma2))
+
+
 @wp.kernel(enable_backward=False)
 def laplacian_loss(verts: wp.array(dtype=wp.vec3), nsum: wp.array(dtype=wp.vec3),
-                   count: wp.array(dtype=float), inv_num: float, loss: wp.array(dtype=float)):
-    """Eq. A5: ``loss += inv_num * |v_i - mean of neighbours|^2`` (vertices in no triangle skip).
+                   count: wp.array(dtype=float), inv_num: float, sigma2: float,
+                   loss: wp.array(dtype=float)):
+    """Eq. A5: ``loss += inv_num * rho(|v_i - mean of neighbours|^2)`` (vertices in no
+    triangle skip); ``rho`` is :func:`lap_rho` (the identity for ``sigma2 = 0``).
 
     Args:
         verts: (V,) vertices.
         nsum: (V,) neighbour sums from :func:`laplacian_accumulate`.
         count: (V,) neighbour counts from :func:`laplacian_accumulate`.
         inv_num: 1 / |V|.
+        sigma2: Squared scale of the robust penalty (0 = quadratic).
         loss: (1,) accumulator.
     """
     i = wp.tid()
     n = count[i]
     if n > 0.0:
         r = verts[i] - nsum[i] / n
-        wp.atomic_add(loss, 0, wp.dot(r, r) * inv_num)
+        wp.atomic_add(loss, 0, lap_rho(wp.dot(r, r), sigma2)[0] * inv_num)
 
 
 @wp.kernel(enable_backward=False)
 def laplacian_backward_vertices(verts: wp.array(dtype=wp.vec3), nsum: wp.array(dtype=wp.vec3),
-                                count: wp.array(dtype=float), inv_num: float,
+                                count: wp.array(dtype=float), inv_num: float, sigma2: float,
                                 adj_loss: wp.array(dtype=float),
                                 verts_grad: wp.array(dtype=wp.vec3),
                                 q: wp.array(dtype=wp.vec3)):
     """Adjoint of :func:`laplacian_loss`, per vertex: with ``r_i = v_i - nsum_i / n_i`` and
-    ``g_i = 2 adj inv_num r_i``, ``dL/dv_i += g_i`` and ``q_i = dL/dnsum_i = -g_i / n_i``.
+    ``g_i = 2 adj inv_num rho'(|r_i|^2) r_i``, ``dL/dv_i += g_i`` and
+    ``q_i = dL/dnsum_i = -g_i / n_i``.
 
     Args:
         verts: (V,) vertices.
         nsum: (V,) neighbour sums.
         count: (V,) neighbour counts.
         inv_num: 1 / |V|.
+        sigma2: Squared scale of the robust penalty (0 = quadratic).
         adj_loss: (1,) gradient of the objective w.r.t. the loss.
         verts_grad: (V,) vertex gradients (added to).
         q: (V,) output: gradient w.r.t. the neighbour sums (0 for vertices in no triangle).
@@ -122,7 +141,8 @@ def laplacian_backward_vertices(verts: wp.array(dtype=wp.vec3), nsum: wp.array(d
     i = wp.tid()
     n = count[i]
     if n > 0.0:
-        g = (verts[i] - nsum[i] / n) * (2.0 * adj_loss[0] * inv_num)
+        r = verts[i] - nsum[i] / n
+        g = r * (2.0 * adj_loss[0] * inv_num * lap_rho(wp.dot(r, r), sigma2)[1])
         verts_grad[i] = verts_grad[i] + g
         q[i] = -g / n
     else:
@@ -175,22 +195,23 @@ def face_normals_laplacian(verts: wp.array(dtype=wp.vec3), tris: wp.array(dtype=
 
 @wp.kernel(enable_backward=False)
 def mesh_backward_vertices(verts: wp.array(dtype=wp.vec3), nsum: wp.array(dtype=wp.vec3),
-                           count: wp.array(dtype=float), inv_num: float,
+                           count: wp.array(dtype=float), inv_num: float, sigma2: float,
                            adj_lap: wp.array(dtype=float), height_unit: wp.array(dtype=wp.vec3),
                            adj_height: wp.array(dtype=float),
                            verts_grad: wp.array(dtype=wp.vec3), q: wp.array(dtype=wp.vec3)):
     """Per-vertex part of the adjoint of the mesh losses: :func:`laplacian_backward_vertices`
     and :func:`add_scaled_vec3` of L_H's unit gradient in one pass.
 
-    ``dL/dv_i += 2 adj_lap inv_num r_i + adj_height height_unit_i`` with
-    ``r_i = v_i - nsum_i / n_i``; ``q_i = -2 adj_lap inv_num r_i / n_i`` (0 for vertices in no
-    triangle).
+    ``dL/dv_i += 2 adj_lap inv_num rho'_i r_i + adj_height height_unit_i`` with
+    ``r_i = v_i - nsum_i / n_i`` and ``rho'_i`` of :func:`lap_rho`;
+    ``q_i = -2 adj_lap inv_num rho'_i r_i / n_i`` (0 for vertices in no triangle).
 
     Args:
         verts: (V,) vertices.
         nsum: (V,) neighbour sums.
         count: (V,) neighbour counts.
         inv_num: 1 / |V|.
+        sigma2: Squared scale of the robust Laplacian penalty (0 = quadratic).
         adj_lap: (1,) gradient of the objective w.r.t. the Laplacian term.
         height_unit: (V,) d L_H / d verts (from :func:`pixel_losses`).
         adj_height: (1,) gradient of the objective w.r.t. L_H.
@@ -201,7 +222,8 @@ def mesh_backward_vertices(verts: wp.array(dtype=wp.vec3), nsum: wp.array(dtype=
     gi = height_unit[i] * adj_height[0]
     n = count[i]
     if n > 0.0:
-        g = (verts[i] - nsum[i] / n) * (2.0 * adj_lap[0] * inv_num)
+        r = verts[i] - nsum[i] / n
+        g = r * (2.0 * adj_lap[0] * inv_num * lap_rho(wp.dot(r, r), sigma2)[1])
         gi = gi + g
         q[i] = -g / n
     else:

@@ -156,6 +156,8 @@ def geometry_metrics(ws: Workspace, cfg: EvalConfig, meta: dict[str, Any]
                             water=d["water"])
     err = de.pop("error")
     out["dsm"] = de
+    if "material" in d.files and "object" in d.files and meta.get("object_kinds"):
+        out["dsm_breakdown"] = dsm_breakdown(ws, meta, d, err)
     return out, {"dsm_gt": d["dsm"], "dsm_pred": pred_dsm, "dsm_err": err, "caster": rc,
                  "pred": pred, "gt": gt, "d_pred": d_pred, "d_gt": d_gt, "tau_m": tau_m}
 
@@ -166,6 +168,73 @@ _CLASSES = {
     "roof": ("roof_flat", "roof_tiles", "parapet", "metal"),
     "vegetation": ("tree", "trunk"),
 }
+
+
+def dsm_breakdown(ws: Workspace, meta: dict[str, Any], gt: Any, err: np.ndarray,
+                  band_m: float = 2.0, iou_ok: float = 0.7) -> dict[str, Any]:
+    """DSM errors per surface class and building footprints (synthetic workspaces).
+
+    Classes (disjoint): ``edge_band`` (cells within ``band_m`` of a building footprint's
+    outline, either side), and away from it ``roof``, ``ground``, ``trees`` and ``other``
+    by the GT material of the first hit from above. Buildings are scored by
+    :func:`metrics.footprint_ious`; those whose roof cells are at least half seen by two
+    training views at a usable stereo angle (``mvs.evaluate.observed_mask``) are the
+    eligible ones, and ``found`` counts those with an IoU of ``iou_ok`` or more.
+
+    Args:
+        ws: The workspace (GT depth maps for the roof visibility).
+        meta: ``gt/scene.json``.
+        gt: The GT DSM arrays (``dsm``, ``material``, ``object``, ``origin``, ``gsd``).
+        err: (H, W) registered signed error of the reconstructed DSM (metres).
+        band_m: Width of the edge band on each side of a footprint outline (metres).
+        iou_ok: Footprint IoU a building needs to count as found.
+
+    Returns:
+        ``classes`` (see :func:`metrics.dsm_class_errors`) and ``buildings``.
+    """
+    from scipy import ndimage
+
+    from o2g_warp.mvs.evaluate import observed_mask
+
+    names = meta.get("materials", {})
+    kinds = meta["object_kinds"]
+    mat, obj, G = gt["material"], gt["object"], np.asarray(gt["dsm"], np.float64)
+    gsd = float(gt["gsd"])
+
+    def of(cls: str) -> np.ndarray:
+        return np.isin(mat, [names[m] for m in _CLASSES[cls] if m in names])
+
+    bids = [i for i, k in enumerate(kinds) if k == "building"]
+    # everything that stands on the ground: buildings, rooftop units, trees, bridges
+    elevated_ids = [i for i, k in enumerate(kinds) if k not in ("ground", "road")]
+    is_b = np.isin(obj, bids)
+    dist = np.where(is_b, ndimage.distance_transform_edt(is_b),
+                    ndimage.distance_transform_edt(~is_b)) * gsd
+    band = dist <= band_m
+    ground_m, roof, trees = of("ground"), of("roof"), of("vegetation")
+    classes = {"edge_band": band, "roof": roof & ~band, "ground": ground_m & ~band,
+               "trees": trees & ~band, "other": ~(band | roof | ground_m | trees)}
+    ground = metrics.ground_height(G, ground_m & ~np.isin(obj, elevated_ids))
+    pred = G + np.asarray(err, np.float64)
+    ious = metrics.footprint_ious(pred, G, obj, ground, bids, np.isin(obj, elevated_ids), gsd)
+    rr, cc = np.nonzero(is_b)
+    x0, y0 = (float(v) for v in gt["origin"])
+    xyz = np.stack([x0 + (cc + 0.5) * gsd, y0 - (rr + 0.5) * gsd, G[rr, cc]], 1)
+    seen = observed_mask(ws, xyz) if ws.gt_depth_dir.is_dir() else np.ones(len(xyz), bool)
+    ids_here = obj[rr, cc]
+    rows = []
+    for b, m in ious.items():
+        share = float(seen[ids_here == b].mean())
+        rows.append({"id": b, **m, "roof_observed": share, "eligible": share >= 0.5})
+    elig = [r for r in rows if r["eligible"]]
+    worst = min(elig, key=lambda r: r["iou"]) if elig else None
+    return {"classes": metrics.dsm_class_errors(err, classes), "band_m": band_m,
+            "buildings": {"n": len(rows), "n_eligible": len(elig), "iou_ok": iou_ok,
+                          "n_found": sum(r["iou"] >= iou_ok for r in elig),
+                          "mean_iou": float(np.mean([r["iou"] for r in elig])) if elig
+                          else None,
+                          "worst_iou": worst["iou"] if worst else None,
+                          "worst_id": worst["id"] if worst else None, "per_building": rows}}
 
 
 def _class_recall(d_gt: np.ndarray, obj: np.ndarray, mat: np.ndarray, meta: dict[str, Any],
@@ -513,6 +582,19 @@ def _report(res: dict[str, Any], figs: list[tuple[str, str]]) -> str:
                   f"{_fmt(d['within_1m'])}, completeness {_fmt(d['completeness'])}, shift "
                   f"{d['shift_m']} m (east, north), vertical offset {_fmt(d['z_offset'])} m.",
                   ""]
+        bd = g.get("dsm_breakdown")
+        if bd:
+            b = bd["buildings"]
+            lines += [f"DSM error by class (edge band: within {bd['band_m']:g} m of a building "
+                      "outline):", "", "| class | cells | MAE (m) | RMSE (m) | within 1 m | "
+                      "share of abs. error |", "|---|---|---|---|---|---|"]
+            for cls, m in bd["classes"].items():
+                lines.append(f"| {cls} | {m['n']} | {_fmt(m['mae'])} | {_fmt(m['rmse'])} | "
+                             f"{_fmt(m['within_1m'])} | {_fmt(m['share_abs'])} |")
+            lines += ["", f"Buildings whose roof two training views see: {b['n_eligible']} of "
+                      f"{b['n']}; footprint IoU >= {b['iou_ok']}: {b['n_found']}; mean IoU "
+                      f"{_fmt(b['mean_iou'])}, worst {_fmt(b['worst_iou'])} (building "
+                      f"{b['worst_id']}).", ""]
     dep = res.get("depth", {})
     if dep.get("mesh_mean_mae_m") is not None or dep.get("mvs_mean_mae_m") is not None:
         lines += ["## Depth per training view", "",

@@ -298,3 +298,115 @@ def depth_errors(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = Non
             "abs_rel": float(np.mean(np.abs(e) / g[m])),
             "within_1m": float(np.mean(np.abs(e) < 1.0)),
             "completeness": float(m.sum() / max(gv.sum(), 1)), "n": int(m.sum())}
+
+
+def ground_height(gt: np.ndarray, is_ground: np.ndarray) -> np.ndarray:
+    """Bare-ground height under every DSM cell: the nearest ground cell's height.
+
+    Args:
+        gt: (H, W) GT DSM (metres).
+        is_ground: (H, W) bool, cells whose first hit from above is ground (roads, grass,
+            plazas, water).
+
+    Returns:
+        (H, W) float64 metres.
+
+    Raises:
+        InputError: No finite ground cell.
+    """
+    from scipy import ndimage
+
+    ok = np.asarray(is_ground, bool) & np.isfinite(gt)
+    if not ok.any():
+        raise InputError(None, "the GT DSM has no ground cell")
+    _, (ii, jj) = ndimage.distance_transform_edt(~ok, return_indices=True)
+    return np.asarray(gt, np.float64)[ii, jj]
+
+
+def dsm_class_errors(err: np.ndarray, classes: dict[str, np.ndarray]) -> dict[str, Any]:
+    """DSM error split by surface class.
+
+    Args:
+        err: (H, W) signed registered error (metres), NaN where not compared (the ``error``
+            of :func:`dsm_errors`).
+        classes: Name -> (H, W) bool mask; the masks should not overlap for the shares to
+            add up to one.
+
+    Returns:
+        Per class ``n`` (cells compared), ``mae``, ``rmse``, ``within_1m`` and
+        ``share_abs`` (its part of the summed absolute error of all compared cells).
+    """
+    e = np.asarray(err, np.float64)
+    ok = np.isfinite(e)
+    total = float(np.abs(e[ok]).sum()) or 1.0
+    out: dict[str, Any] = {}
+    for name, mask in classes.items():
+        m = ok & np.asarray(mask, bool)
+        v = e[m]
+        out[name] = {"n": int(m.sum()),
+                     "mae": float(np.abs(v).mean()) if v.size else None,
+                     "rmse": float(np.sqrt(np.mean(v**2))) if v.size else None,
+                     "within_1m": float(np.mean(np.abs(v) < 1.0)) if v.size else None,
+                     "share_abs": float(np.abs(v).sum() / total)}
+    return out
+
+
+def footprint_ious(pred: np.ndarray, gt: np.ndarray, obj: np.ndarray, ground: np.ndarray,
+                   buildings: list[int], others: np.ndarray, gsd: float,
+                   halo_m: float = 5.0, rel_height: float = 0.5,
+                   min_height_m: float = 1.0) -> dict[int, dict[str, float]]:
+    """Footprint IoU of each GT building with the reconstruction.
+
+    A building's footprint F is the set of GT DSM cells whose first hit is that building
+    and that rise more than ``t = max(rel_height * h, min_height_m)`` above the ground,
+    with h the median of ``gt - ground`` over the building's cells. The reconstruction's
+    footprint of it is the set of cells within ``halo_m`` of the building, not covered by
+    another elevated GT object (``others``: other buildings, rooftop units, trees, bridges),
+    where the registered reconstruction rises more than t above the ground.
+    Neighbouring buildings merged into one blob, filled courtyards and walls pushed
+    outwards lower the IoU; a missing building scores 0.
+
+    Args:
+        pred: (H, W) registered reconstructed DSM (metres), NaN = no data.
+        gt: (H, W) GT DSM.
+        obj: (H, W) int GT object id per cell (-1 = nothing).
+        ground: (H, W) bare-ground height (:func:`ground_height`).
+        buildings: Object ids of the buildings to score.
+        others: (H, W) bool, cells of elevated GT objects (buildings, rooftop units, trees,
+            bridges).
+        gsd: Cell size (metres).
+        halo_m: How far around the footprint reconstructed cells are attributed to it.
+        rel_height: Share of the building's height a cell must reach to count.
+        min_height_m: Lowest threshold (metres).
+
+    Returns:
+        Building id -> ``iou``, ``height_m``, ``area_m2``.
+    """
+    from scipy import ndimage
+
+    P = np.asarray(pred, np.float64)
+    G = np.asarray(gt, np.float64)
+    above = np.where(np.isfinite(P), P - ground, -np.inf)
+    r = max(1, round(halo_m / gsd))
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    disk = xx**2 + yy**2 <= r * r
+    labels = np.asarray(obj)
+    out: dict[int, dict[str, float]] = {}
+    boxes = ndimage.find_objects(np.where(np.isin(labels, buildings), labels + 1, 0))
+    for b in buildings:
+        sl = boxes[b] if b < len(boxes) else None
+        if sl is None:
+            continue
+        rs = slice(max(sl[0].start - r, 0), min(sl[0].stop + r, G.shape[0]))
+        cs = slice(max(sl[1].start - r, 0), min(sl[1].stop + r, G.shape[1]))
+        F = labels[rs, cs] == b
+        gz = G[rs, cs] - ground[rs, cs]
+        h = float(np.median(gz[F]))
+        thr = max(rel_height * h, min_height_m)
+        halo = ndimage.binary_dilation(F, structure=disk) & ~(others[rs, cs] & ~F)
+        rec = halo & (above[rs, cs] > thr)
+        F = F & (gz > thr)  # a low wing of the building is not asked to rise above thr
+        union = int((F | rec).sum())
+        out[int(b)] = {"iou": float((F & rec).sum() / union) if union else 0.0,
+                       "height_m": h, "area_m2": float(F.sum() * gsd * gsd)}
+    return out

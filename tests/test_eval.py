@@ -57,6 +57,8 @@ def test_gt_mesh_as_reconstruction(ws: Workspace):
     assert d["shift_px"] == [0, 0]
     g = res["geometry"]
     assert g["accuracy_m"] > 1.0  # every predicted point is 1.5 m off
+    # registration removes the offset: footprints are still exact
+    assert g["dsm_breakdown"]["buildings"]["worst_iou"] > 0.99
     r = res["images"]
     assert r["refined"]["mean_psnr"] > r["base"]["mean_psnr"] > 20.0
     assert r["refined"]["mean_ssim"] > r["base"]["mean_ssim"]
@@ -79,6 +81,14 @@ def test_eval_stage_cli_exact_mesh(ws: Workspace):
     rc = g["recall_by_class"]
     assert rc["facade"]["n"] > 0 and rc["facade"]["recall"] > 0.99
     assert rc["non_25d"]["n"] > 0 and rc["non_25d"]["recall"] > 0.99
+    # the exact mesh: every building found with IoU 1, no class with an error
+    bd = g["dsm_breakdown"]
+    b = bd["buildings"]
+    assert b["n"] == 4 and 0 < b["n_eligible"] <= b["n"] and b["n_found"] == b["n_eligible"]
+    assert b["worst_iou"] > 0.99
+    assert bd["classes"]["roof"]["n"] > 0 and bd["classes"]["edge_band"]["n"] > 0
+    assert all(c["mae"] is None or c["mae"] < 1e-3 for c in bd["classes"].values())
+    assert "footprint IoU" in ws.eval_report_md.read_text()
     assert (ws.eval_figures_dir / "points.png").is_file()
     assert "non_25d" in ws.eval_report_md.read_text()
     page = ws.eval_report_html.read_text()

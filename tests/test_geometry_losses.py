@@ -35,7 +35,7 @@ def test_height_l1_value_and_gradient():
     np.testing.assert_allclose(p.grad.numpy(), expect, atol=1e-7)
 
 
-def _lap_reference(v: np.ndarray, faces: np.ndarray) -> float:
+def _lap_reference(v: np.ndarray, faces: np.ndarray, sigma: float = 0.0) -> float:
     edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), 1)
     edges = np.unique(edges, axis=0)
     nsum = np.zeros_like(v)
@@ -45,27 +45,31 @@ def _lap_reference(v: np.ndarray, faces: np.ndarray) -> float:
         nsum[b] += v[a]
         cnt[a] += 1
         cnt[b] += 1
-    r = v - nsum / cnt[:, None]
-    return float((r**2).sum(1).mean())
+    s = (v - nsum / cnt[:, None]) ** 2
+    s = s.sum(1)
+    rho = s if sigma == 0.0 else sigma**2 * np.log1p(s / sigma**2)
+    return float(rho.mean())
 
 
-def _lap(v: np.ndarray, f: wp.array) -> float:
-    return _scalar(losses.laplacian_loss(wp.array(v.astype(np.float32), dtype=wp.vec3), f))
+def _lap(v: np.ndarray, f: wp.array, sigma: float = 0.0) -> float:
+    return _scalar(losses.laplacian_loss(wp.array(v.astype(np.float32), dtype=wp.vec3), f,
+                                         sigma=sigma))
 
 
-def test_laplacian_matches_uniform_reference_on_closed_mesh():
+@pytest.mark.parametrize("sigma", [0.0, 0.05])
+def test_laplacian_matches_uniform_reference_on_closed_mesh(sigma):
     warp_util.init()
     mesh = trimesh.creation.icosphere(subdivisions=1)
     rng = np.random.default_rng(2)
     v = np.asarray(mesh.vertices) + rng.normal(scale=0.05, size=mesh.vertices.shape)
     faces = np.asarray(mesh.faces)
     f = wp.array(faces.reshape(-1).astype(np.int32), dtype=wp.int32)
-    val = _lap(v, f)
-    assert abs(val - _lap_reference(v, faces)) < 1e-5 * max(1.0, val)
+    val = _lap(v, f, sigma)
+    assert abs(val - _lap_reference(v, faces, sigma)) < 1e-5 * max(1.0, val)
     vw = wp.array(v.astype(np.float32), dtype=wp.vec3, requires_grad=True)
     tape = wp.Tape()
     with tape:
-        loss = losses.laplacian_loss(vw, f)
+        loss = losses.laplacian_loss(vw, f, sigma=sigma)
     tape.backward(loss)
     grad = vw.grad.numpy().astype(np.float64)
     eps = 1e-3
@@ -75,8 +79,36 @@ def test_laplacian_matches_uniform_reference_on_closed_mesh():
             vp, vm = v.copy(), v.copy()
             vp[i, c] += eps
             vm[i, c] -= eps
-            num[i, c] = (_lap(vp, f) - _lap(vm, f)) / (2 * eps)
+            num[i, c] = (_lap(vp, f, sigma) - _lap(vm, f, sigma)) / (2 * eps)
     np.testing.assert_allclose(grad, num, atol=2e-3 * np.abs(num).max() + 1e-5)
+
+
+def test_robust_laplacian_keeps_a_step_that_the_quadratic_smooths():
+    """On a height step (a wall) the Cauchy penalty's gradient at the edge is far smaller,
+    relative to the noise's, than the quadratic's: edges are smoothed less."""
+    warp_util.init()
+    n = 12
+    xs, ys = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n), indexing="ij")
+    z = np.where(xs > 0.5, 0.3, 0.0) + np.random.default_rng(0).normal(scale=0.002, size=xs.shape)
+    v = np.stack([xs, ys, z], -1).reshape(-1, 3)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
+                            np.stack([a, c, d], -1).reshape(-1, 3)])
+    f = wp.array(faces.reshape(-1).astype(np.int32), dtype=wp.int32)
+    edge = (np.abs(xs - 0.5) < 0.06).reshape(-1)
+    inner = ((xs > 0.2) & (xs < 0.3) & (ys > 0.2) & (ys < 0.8)).reshape(-1)
+
+    def grad_ratio(sigma: float) -> float:
+        vw = wp.array(v.astype(np.float32), dtype=wp.vec3, requires_grad=True)
+        tape = wp.Tape()
+        with tape:
+            loss = losses.laplacian_loss(vw, f, sigma=sigma)
+        tape.backward(loss)
+        g = np.linalg.norm(vw.grad.numpy(), axis=1)
+        return float(g[edge].mean() / g[inner].mean())
+
+    assert grad_ratio(0.01) < 0.05 * grad_ratio(0.0)
 
 
 def _tv_reference(n: np.ndarray, cov: np.ndarray, eps: float) -> float:
@@ -253,7 +285,8 @@ def test_fused_pixel_losses_match_separate_kernels_and_fd():
         assert abs(g_a[i, c] - num) <= 3e-2 * flat.max(), (i, c, g_a[i, c], num)
 
 
-def test_mesh_losses_match_separate_terms():
+@pytest.mark.parametrize("lap_sigma", [0.0, 0.02])
+def test_mesh_losses_match_separate_terms(lap_sigma):
     """``mesh_losses`` (one triangle pass forward, one vertex and one triangle pass backward
     for L_H, the Laplacian and the TV) against ``pixel_losses_mesh`` + ``laplacian_loss``:
     the same three values and the same vertex gradient of a weighted sum."""
@@ -278,10 +311,10 @@ def test_mesh_losses_match_separate_terms():
         tape = wp.Tape()
         with tape:
             if fused:
-                lh, ll, ln = losses.mesh_losses(vw, fw, keys, tw, vw_, n)
+                lh, ll, ln = losses.mesh_losses(vw, fw, keys, tw, vw_, n, lap_sigma=lap_sigma)
             else:
                 lh, ln = losses.pixel_losses_mesh(vw, fw, keys, tw, vw_, n)
-                ll = losses.laplacian_loss(vw, fw)
+                ll = losses.laplacian_loss(vw, fw, sigma=lap_sigma)
             wp.launch(mk.weighted_total, dim=1,
                       inputs=[lh, ll, ln, zero, weights[0], weights[1], 0.0], outputs=[total])
         tape.backward(total)

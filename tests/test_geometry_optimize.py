@@ -151,3 +151,38 @@ def test_fused_sparse_adam_and_clear_matches_numpy_and_separate_launches():
     assert np.array_equal(beta[upd_rows, 5], init[1][upd_rows, 5])
     assert not np.array_equal(beta[upd_rows, 6], init[1][upd_rows, 6])
     assert not opt_f.m[1].numpy().reshape(n, 12)[2].any()
+
+
+def test_lower_fill_takes_the_ground_beside_a_roof_and_the_nearest_far_away():
+    from o2g_warp.geometry.targets import fill_lower, fill_nearest
+
+    # a 3-cell hole between a roof (0.5) and the ground (-0.5), a large hole inside the roof
+    vals = np.full((12, 30), -0.5)
+    vals[:, 10:] = 0.5
+    ok = np.ones_like(vals, bool)
+    ok[:, 10:13] = False
+    ok[4:8, 20:28] = False
+    low = fill_lower(vals, ok, radius=4.0)
+    near = fill_nearest(vals, ok)
+    assert np.all(low[:, 10:13] == -0.5)  # the ground, where the nearest fill splits it
+    assert np.any(near[:, 11:13] == 0.5)
+    # the roof hole is 2+ cells from the roof edge hole and > 4 cells from the ground
+    np.testing.assert_array_equal(low[4:8, 20:28], 0.5)
+    assert np.all(low[ok] == vals[ok])
+    np.testing.assert_array_equal(fill_lower(vals, ok, radius=0.5), near)
+    # a brute-force reference: min over valid cells within the disk, else the nearest
+    r = 4.0
+    ii, jj = np.nonzero(ok)
+    for a, b in zip(*np.nonzero(~ok), strict=True):
+        d2 = (ii - a) ** 2 + (jj - b) ** 2
+        ref = vals[ii[d2 <= r * r], jj[d2 <= r * r]].min() if (d2 <= r * r).any() else near[a, b]
+        assert low[a, b] == ref
+
+
+def test_tile_optimizer_fill_radius_needs_the_cell_size():
+    t, v = _target(32)
+    cfg = GeometryConfig(grid_res=16, extract_res=8, raster_res=32, steps=1, fill_radius_m=2.0)
+    with pytest.raises(ValueError, match="cell_m"):
+        TileOptimizer(cfg, t, v)
+    opt = TileOptimizer(cfg, t, v, cell_m=1.0)
+    assert opt.heights.numpy().shape == (16, 16)

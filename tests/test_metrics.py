@@ -148,3 +148,59 @@ def test_bad_shapes_raise():
         metrics.dsm_errors(np.zeros((3, 3)), np.zeros((4, 3)))
     with pytest.raises(ValueError):
         metrics.precision_recall_f1(np.zeros((3, 3)), np.zeros((3, 3)), 0.0)
+
+
+def _two_buildings(gsd: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """A 40 m square of ground at 10 m with two 10 x 10 m buildings 4 m apart."""
+    n = round(40 / gsd)
+    gt = np.full((n, n), 10.0)
+    obj = np.zeros((n, n), np.int32)
+    a = slice(round(10 / gsd), round(20 / gsd))
+    b = slice(round(24 / gsd), round(34 / gsd))
+    gt[a, a] = 30.0
+    obj[a, a] = 1
+    gt[a, b] = 20.0
+    obj[a, b] = 2
+    return gt, obj
+
+
+def test_footprint_iou_exact_merged_and_missing():
+    gt, obj = _two_buildings()
+    ground = metrics.ground_height(gt, obj == 0)
+    np.testing.assert_allclose(ground, 10.0)
+    others = obj > 0
+    exact = metrics.footprint_ious(gt, gt, obj, ground, [1, 2], others, 0.5)
+    assert exact[1]["iou"] == 1.0 and exact[2]["iou"] == 1.0
+    assert exact[1]["height_m"] == 20.0 and exact[2]["area_m2"] == 100.0
+    # the 4 m gap filled at 25 m: one blob; each building's halo takes the 20 x 8 gap cells
+    blob = gt.copy()
+    blob[20:40, 40:48] = 25.0
+    merged = metrics.footprint_ious(blob, gt, obj, ground, [1, 2], others, 0.5)
+    assert merged[1]["iou"] == pytest.approx(400 / 560)
+    assert merged[2]["iou"] == pytest.approx(400 / 560)
+    # a gap only 8 m above the ground reaches half the low building's height, not the tall one's
+    low = gt.copy()
+    low[20:40, 40:48] = 18.0
+    part = metrics.footprint_ious(low, gt, obj, ground, [1, 2], others, 0.5)
+    assert part[1]["iou"] == 1.0 and part[2]["iou"] == pytest.approx(400 / 560)
+    # building 2 missing (flattened): 0; half its height is the threshold, not 1 m
+    flat = gt.copy()
+    flat[20:40, 48:68] = 14.0
+    gone = metrics.footprint_ious(flat, gt, obj, ground, [2], others, 0.5)
+    assert gone[2]["iou"] == 0.0
+    # NaN (no reconstruction) never counts as elevated
+    nan = gt.copy()
+    nan[20:30, 20:40] = np.nan
+    half = metrics.footprint_ious(nan, gt, obj, ground, [1], others, 0.5)
+    assert half[1]["iou"] == pytest.approx(0.5)
+
+
+def test_dsm_class_errors_shares_add_up():
+    err = np.array([[1.0, -1.0], [2.0, np.nan]])
+    cls = {"a": np.array([[True, True], [False, False]]),
+           "b": np.array([[False, False], [True, True]])}
+    out = metrics.dsm_class_errors(err, cls)
+    assert out["a"]["n"] == 2 and out["a"]["mae"] == 1.0 and out["a"]["within_1m"] == 0.0
+    assert out["b"]["n"] == 1 and out["b"]["rmse"] == 2.0
+    assert out["a"]["share_abs"] + out["b"]["share_abs"] == pytest.approx(1.0)
+    assert out["a"]["share_abs"] == pytest.approx(0.5)

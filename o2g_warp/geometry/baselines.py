@@ -23,6 +23,7 @@ import numpy as np
 
 from o2g_warp.errors import InputError
 from o2g_warp.geo import GeoFrame
+from o2g_warp.geometry.carve import DepthViews, views_for
 from o2g_warp.geometry.config import GeometryConfig
 from o2g_warp.geometry.merge import extract_closed
 from o2g_warp.geometry.targets import Box, fill_nearest, height_target
@@ -60,7 +61,8 @@ def naive_mc(xyz: np.ndarray, frame: GeoFrame, res: int,
 
 
 def zsdf_mc(xyz: np.ndarray, frame: GeoFrame, cfg: GeometryConfig, tiles_dir: Path,
-            progress: bool = True) -> tuple[np.ndarray, np.ndarray]:
+            progress: bool = True, views: DepthViews | None = None
+            ) -> tuple[np.ndarray, np.ndarray]:
     """Our tile optimisation with marching cubes in place of FlexiCubes, merged.
 
     Args:
@@ -69,6 +71,7 @@ def zsdf_mc(xyz: np.ndarray, frame: GeoFrame, cfg: GeometryConfig, tiles_dir: Pa
         cfg: Settings (``extractor`` is forced to "mc").
         tiles_dir: Folder for this variant's tile work units.
         progress: Progress bars.
+        views: MVS depth maps for ``cfg.carve``.
 
     Returns:
         ``(vertices, faces)`` of the merged mesh.
@@ -77,7 +80,8 @@ def zsdf_mc(xyz: np.ndarray, frame: GeoFrame, cfg: GeometryConfig, tiles_dir: Pa
 
     tiles_dir.mkdir(parents=True, exist_ok=True)
     mc_cfg = dataclasses.replace(cfg, extractor="mc", learn_weights=False)
-    merged, _, _ = optimise_and_merge(xyz, frame, mc_cfg, tiles_dir, progress=progress)
+    merged, _, _ = optimise_and_merge(xyz, frame, mc_cfg, tiles_dir, progress=progress,
+                                      views=views)
     return merged.vertices, merged.faces
 
 
@@ -174,7 +178,8 @@ def compare(ws: Workspace, cfg: GeometryConfig, ours: tuple[np.ndarray, np.ndarr
             v, f = naive_mc(xyz, frame, int(name[2:]), cfg.z_pad)
         elif name == "zsdf_mc":
             v, f = zsdf_mc(xyz, frame, cfg, ws.geometry_baselines_dir / "zsdf_mc_tiles",
-                           progress)
+                           progress, views_for(ws.mvs_depth_dir, cfg.carve,
+                                               cfg.carve_min_confidence))
         else:
             raise ValueError(f"unknown baseline {name!r}")
         secs = time.perf_counter() - t0

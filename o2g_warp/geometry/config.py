@@ -18,6 +18,10 @@ class GeometryConfig:
         steps: Adam steps per tile (paper: 2000).
         lr: Adam learning rate (paper: 0.01).
         w_lap: Weight of the uniform Laplacian (paper: 0.5).
+        lap_sigma: Scale (normalised tile units) of an edge-preserving Laplacian: each
+            vertex's squared 1-ring residual s enters as ``sigma^2 ln(1 + s / sigma^2)``
+            (Cauchy) instead of s, so roof edges and walls are smoothed far less than noise
+            well below sigma. 0 = the paper's uniform Laplacian.
         w_nrm: Weight of the normal-map TV (paper: 0.01).
         w_reg: Weight of the FlexiCubes regulariser (paper: 0.1).
         extractor: "flexicubes" (the method) or "mc" (the ablation: Warp's marching cubes,
@@ -25,6 +29,19 @@ class GeometryConfig:
         learn_weights: Optimise the FlexiCubes weights (beta, alpha, gamma) with the heights.
         init: Initial heights: "target" (the cell maximum of the height target, holes filled
             from the nearest valid cell) or "flat" (the median target height everywhere).
+        fill_radius_m: Holes of the height target (cells without points) within this many
+            metres of a point start at the lowest height found in that radius (the ground
+            beside a wall rather than the roof); farther ones at the nearest point's height.
+            0 = the nearest point's height everywhere.
+        carve: Start holes of the height target no higher than their free-space ceiling
+            from the MVS depth maps (``geometry.carve``): a column that a view sees past is
+            air down to where no view sees past it. Needs ``mvs/depth/``; without it (a
+            cloud given by ``o2g mvs --points``) the stage says so and fills holes without.
+        carve_tol_m: A view must see past a point by this many metres to carve it.
+        carve_min_views: Views that must see past a point to carve it.
+        carve_step_m: Height step of the carving scan (metres).
+        carve_min_confidence: Depth-map pixels matched with a lower confidence carve
+            nothing.
         tiles: Divisions per axis; the scene is split into tiles x tiles work units (paper: 4
             divisions, i.e. 2 x 2).
         overlap: Extra margin around each tile, as a fraction of the tile's core size per side.
@@ -55,11 +72,18 @@ class GeometryConfig:
     steps: int = 2000
     lr: float = 0.01
     w_lap: float = 0.5
+    lap_sigma: float = 0.0
     w_nrm: float = 0.01
     w_reg: float = 0.1
     extractor: Literal["flexicubes", "mc"] = "flexicubes"
     learn_weights: bool = True
     init: Literal["target", "flat"] = "target"
+    fill_radius_m: float = 0.0
+    carve: bool = False
+    carve_tol_m: float = 1.0
+    carve_min_views: int = 1
+    carve_step_m: float = 0.5
+    carve_min_confidence: float = 0.3
     tiles: int = 2
     overlap: float = 0.125
     z_pad: float = 0.05
@@ -88,5 +112,13 @@ class GeometryConfig:
             raise ValueError("lr, k and dsm_gsd_m must be positive")
         if self.flat_tol_m < 0:
             raise ValueError(f"flat_tol_m must be >= 0, got {self.flat_tol_m}")
+        if not (self.carve_tol_m >= 0 and self.carve_step_m > 0 and self.carve_min_views >= 1):
+            raise ValueError("carve_tol_m must be >= 0, carve_step_m > 0 and "
+                             f"carve_min_views >= 1, got {self.carve_tol_m}, "
+                             f"{self.carve_step_m}, {self.carve_min_views}")
+        if not self.lap_sigma >= 0:
+            raise ValueError(f"lap_sigma must be >= 0, got {self.lap_sigma}")
+        if not self.fill_radius_m >= 0:
+            raise ValueError(f"fill_radius_m must be >= 0, got {self.fill_radius_m}")
         if self.merge_res < 0:
             raise ValueError(f"merge_res must be >= 0, got {self.merge_res}")

@@ -40,13 +40,16 @@ def height_loss(pred: wp.array, target: wp.array, valid: wp.array, num_valid: in
     return loss
 
 
-def laplacian_loss(verts: wp.array, tris: wp.array, tape: wp.Tape | None = None) -> wp.array:
+def laplacian_loss(verts: wp.array, tris: wp.array, tape: wp.Tape | None = None,
+                   sigma: float = 0.0) -> wp.array:
     """Uniform Laplacian (eq. A5): mean squared distance of a vertex to its 1-ring mean.
 
     Args:
         verts: (V,) wp.vec3 vertices.
         tris: (3F,) wp.int32 indices.
         tape: Record on this tape instead of the active one.
+        sigma: Scale of the edge-preserving (Cauchy) penalty of the distance, same units as
+            the vertices (``kernels.mesh_losses.lap_rho``); 0 = the paper's squares.
 
     Returns:
         (1,) float array; recorded on the tape (with a hand-written adjoint) when ``verts``
@@ -64,14 +67,15 @@ def laplacian_loss(verts: wp.array, tris: wp.array, tape: wp.Tape | None = None)
     nsum = wp.zeros(n, dtype=wp.vec3, device=device)
     wp.launch(mk.laplacian_accumulate, dim=nf, inputs=[verts, tris], outputs=[nsum, count],
               device=device, record_tape=False)
-    wp.launch(mk.laplacian_loss, dim=n, inputs=[verts, nsum, count, 1.0 / n],
+    s2 = float(sigma) ** 2
+    wp.launch(mk.laplacian_loss, dim=n, inputs=[verts, nsum, count, 1.0 / n, s2],
               outputs=[loss], device=device, record_tape=False)
     tape = active_tape() if tape is None else tape
     if verts.requires_grad and tape is not None:
         def backward() -> None:
             q = wp.empty(n, dtype=wp.vec3, device=device)
             wp.launch(mk.laplacian_backward_vertices, dim=n,
-                      inputs=[verts, nsum, count, 1.0 / n, loss.grad],
+                      inputs=[verts, nsum, count, 1.0 / n, s2, loss.grad],
                       outputs=[verts.grad, q], device=device, record_tape=False)
             wp.launch(mk.laplacian_backward_triangles, dim=nf, inputs=[tris, q],
                       outputs=[verts.grad], device=device, record_tape=False)
@@ -238,7 +242,7 @@ def pixel_losses_mesh(verts: wp.array, tris: wp.array, top: wp.array, target: wp
 
 def mesh_losses(verts: wp.array, tris: wp.array, top: wp.array, target: wp.array,
                 valid: wp.array, num_valid: int, empty_height: float = -1.0,
-                eps: float = TV_EPS, tape: wp.Tape | None = None,
+                eps: float = TV_EPS, tape: wp.Tape | None = None, lap_sigma: float = 0.0,
                 ) -> tuple[wp.array, wp.array, wp.array]:
     """L_H, the uniform Laplacian and the normal TV of a mesh, with one adjoint for the three.
 
@@ -258,6 +262,7 @@ def mesh_losses(verts: wp.array, tris: wp.array, top: wp.array, target: wp.array
         empty_height: Height of uncovered pixels.
         eps: Added under the square root of the TV.
         tape: Record on this tape instead of the active one.
+        lap_sigma: Scale of the Laplacian's edge-preserving penalty (:func:`laplacian_loss`).
 
     Returns:
         ``(L_H, L_Lap, L_Nrm)``, (1,) float arrays; recorded on the tape when ``verts``
@@ -279,7 +284,8 @@ def mesh_losses(verts: wp.array, tris: wp.array, top: wp.array, target: wp.array
     nsum = wp.zeros(nv, dtype=wp.vec3, device=device)
     wp.launch(mk.face_normals_laplacian, dim=nf, inputs=[verts, tris],
               outputs=[fn, nsum, count], device=device, record_tape=False)
-    wp.launch(mk.laplacian_loss, dim=nv, inputs=[verts, nsum, count, 1.0 / nv],
+    s2 = float(lap_sigma) ** 2
+    wp.launch(mk.laplacian_loss, dim=nv, inputs=[verts, nsum, count, 1.0 / nv, s2],
               outputs=[ll], device=device, record_tape=False)
     vu, fu = _pixel_pass(verts, tris, fn, top, target, valid, num_valid, empty_height, eps,
                          record, lh, ln)
@@ -287,7 +293,7 @@ def mesh_losses(verts: wp.array, tris: wp.array, top: wp.array, target: wp.array
         def backward() -> None:
             q = wp.empty(nv, dtype=wp.vec3, device=device)
             wp.launch(mk.mesh_backward_vertices, dim=nv,
-                      inputs=[verts, nsum, count, 1.0 / nv, ll.grad, vu, lh.grad],
+                      inputs=[verts, nsum, count, 1.0 / nv, s2, ll.grad, vu, lh.grad],
                       outputs=[verts.grad, q], device=device, record_tape=False)
             wp.launch(mk.mesh_backward_triangles, dim=nf, inputs=[verts, tris, fu, ln.grad, q],
                       outputs=[verts.grad], device=device, record_tape=False)

@@ -29,7 +29,7 @@ from o2g_warp.geometry import losses
 from o2g_warp.geometry.config import GeometryConfig
 from o2g_warp.geometry.extract import ExtractedMesh, make_extractor
 from o2g_warp.geometry.raster import EMPTY_HEIGHT, top_triangles
-from o2g_warp.geometry.targets import fill_nearest, pool_max
+from o2g_warp.geometry.targets import fill_lower, fill_nearest, pool_max
 from o2g_warp.kernels import mesh_losses as mk
 from o2g_warp.kernels import optim as ko
 
@@ -119,14 +119,17 @@ class Adam:
 
 
 def initial_heights(target: np.ndarray, valid: np.ndarray, grid_res: int,
-                    mode: str = "target") -> np.ndarray:
+                    mode: str = "target", fill_radius: float = 0.0) -> np.ndarray:
     """Starting heights of the learnable grid.
 
     Args:
         target: (R, R) normalised target heights.
         valid: (R, R) validity mask.
         grid_res: G.
-        mode: "target" (cell maxima, nearest fill) or "flat" (median valid height).
+        mode: "target" (cell maxima, holes filled) or "flat" (median valid height).
+        fill_radius: With "target", holes within this many grid cells of a valid cell take
+            the lowest valid value in that radius (:func:`targets.fill_lower`), the others
+            the nearest one; 0 = the nearest valid value everywhere.
 
     Returns:
         (G, G) float32 heights in [-1, 1].
@@ -139,7 +142,30 @@ def initial_heights(target: np.ndarray, valid: np.ndarray, grid_res: int,
     if mode != "target":
         raise ValueError(f"unknown init {mode!r}; known: target, flat")
     pooled, pok = pool_max(target, ok, grid_res)
-    return np.clip(fill_nearest(pooled, pok), -1.0, 1.0).astype(np.float32)
+    filled = (fill_lower(pooled, pok, fill_radius) if fill_radius > 0.0
+              else fill_nearest(pooled, pok))
+    return np.clip(filled, -1.0, 1.0).astype(np.float32)
+
+
+def below_ceiling(h0: np.ndarray, ceiling: np.ndarray, target: np.ndarray,
+                  valid: np.ndarray) -> np.ndarray:
+    """Lower the starting heights of grid cells without a point to the free-space ceiling.
+
+    Args:
+        h0: (G, G) starting heights (normalised).
+        ceiling: (G, G) free-space ceiling (normalised, ``geometry.carve``).
+        target: (R, R) target heights.
+        valid: (R, R) validity mask.
+
+    Returns:
+        (G, G) float32 heights: ``min(h0, ceiling)`` where no target cell of the grid cell
+        holds a point, ``h0`` elsewhere.
+    """
+    g = h0.shape[0]
+    if ceiling.shape != h0.shape or not np.all(np.isfinite(ceiling)):
+        raise ValueError(f"ceiling must be finite {h0.shape}, got {ceiling.shape}")
+    _, has = pool_max(target, np.asarray(valid).astype(bool), g)
+    return np.where(has, h0, np.minimum(h0, ceiling)).astype(np.float32)
 
 
 @dataclass
@@ -172,10 +198,14 @@ class TileOptimizer:
         target: (R, R) float32 normalised target heights (R = ``cfg.raster_res``).
         valid: (R, R) uint8 validity mask.
         init: Optional (G, G) starting heights (overrides ``cfg.init``).
+        cell_m: Size of a height-grid cell in metres (needed by ``cfg.fill_radius_m``).
+        ceiling: Optional (G, G) normalised free-space ceiling (``geometry.carve``): grid
+            cells without a point start no higher than it.
     """
 
     def __init__(self, cfg: GeometryConfig, target: np.ndarray, valid: np.ndarray,
-                 init: np.ndarray | None = None) -> None:
+                 init: np.ndarray | None = None, cell_m: float | None = None,
+                 ceiling: np.ndarray | None = None) -> None:
         from o2g_warp.geometry.zsdf import ZSDF
 
         warp_util.init()
@@ -189,8 +219,13 @@ class TileOptimizer:
         self.num_valid = int(np.count_nonzero(valid))
         if self.num_valid == 0:
             raise ValueError("height target has no valid cell")
+        if init is None and cfg.fill_radius_m > 0.0 and cell_m is None:
+            raise ValueError("fill_radius_m is set: the tile's cell size (cell_m) is needed")
+        fill_cells = cfg.fill_radius_m / cell_m if cell_m else 0.0
         h0 = init if init is not None else initial_heights(target, valid, cfg.grid_res,
-                                                             cfg.init)
+                                                             cfg.init, fill_cells)
+        if init is None and ceiling is not None:
+            h0 = below_ceiling(h0, ceiling, target, valid)
         if h0.shape != (cfg.grid_res, cfg.grid_res) or not np.all(np.isfinite(h0)):
             raise ValueError(f"initial heights must be finite ({cfg.grid_res}, {cfg.grid_res})")
         self.zsdf = ZSDF(grid_res=cfg.grid_res, k=cfg.k)
@@ -260,7 +295,8 @@ class TileOptimizer:
 
             def _losses() -> tuple[wp.array, ...]:
                 lh, ll, ln = losses.mesh_losses(m.vertices, m.triangles, keys, self.target,
-                                                self.valid, self.num_valid, EMPTY_HEIGHT)
+                                                self.valid, self.num_valid, EMPTY_HEIGHT,
+                                                lap_sigma=cfg.lap_sigma)
                 total = wp.zeros(1, dtype=float, device=self.device, requires_grad=True)
                 wp.launch(mk.weighted_total, dim=1,
                           inputs=[lh, ll, ln, m.reg, cfg.w_lap, cfg.w_nrm, cfg.w_reg],

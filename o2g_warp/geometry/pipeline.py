@@ -25,6 +25,7 @@ from o2g_warp.geo import GeoFrame
 from o2g_warp.geometry import dsm as dsm_mod
 from o2g_warp.geometry import pictures
 from o2g_warp.geometry.atlas import ChartRunner, build_atlas
+from o2g_warp.geometry.carve import DepthViews, views_for
 from o2g_warp.geometry.config import GeometryConfig
 from o2g_warp.geometry.merge import MergedMesh, merge_tiles, merged_from_arrays
 from o2g_warp.geometry.targets import check_points
@@ -92,7 +93,8 @@ def point_height_grid(xyz: np.ndarray, bounds: tuple[float, float, float, float]
 
 def optimise_and_merge(xyz: np.ndarray, frame: GeoFrame, cfg: GeometryConfig, tiles_dir: Path,
                        source: Path | None = None, progress: bool = True,
-                       timer: StepTimer = _no_timer) -> tuple[MergedMesh, list[dict], list[Path]]:
+                       timer: StepTimer = _no_timer, views: DepthViews | None = None,
+                       ) -> tuple[MergedMesh, list[dict], list[Path]]:
     """Tile work units -> optimised tiles (``cfg.workers`` at a time) -> one merged mesh.
 
     Args:
@@ -103,6 +105,7 @@ def optimise_and_merge(xyz: np.ndarray, frame: GeoFrame, cfg: GeometryConfig, ti
         source: The point-cloud file (for messages).
         progress: Progress bars.
         timer: Step timer.
+        views: MVS depth maps for ``cfg.carve`` (``geometry.carve.views_for``).
 
     Returns:
         ``(merged mesh, tile summaries, tile folders)``.
@@ -114,7 +117,7 @@ def optimise_and_merge(xyz: np.ndarray, frame: GeoFrame, cfg: GeometryConfig, ti
         for s in tiles:
             d = tiles_dir / s.tid
             try:
-                write_tile_input(d, s, xyz, cfg, source)
+                write_tile_input(d, s, xyz, cfg, source, views)
             except InputError as e:
                 if len(tiles) == 1:
                     raise
@@ -201,13 +204,15 @@ def run_geometry(ws: Workspace, cfg: GeometryConfig, progress: bool = True,
 
     with timer("load"):
         xyz, frame = load_inputs(ws)
+        views = views_for(ws.mvs_depth_dir, cfg.carve, cfg.carve_min_confidence)
     merged, summaries, dirs = optimise_and_merge(xyz, frame, cfg, ws.geometry_tiles_dir,
-                                                 ws.mvs_points, progress, timer)
+                                                 ws.mvs_points, progress, timer, views)
     with timer("write_mesh"):
         mesh_to_world_ply(ws.geometry_mesh, merged.vertices, merged.faces)
         tm = trimesh.Trimesh(merged.vertices, merged.faces, process=False)
         watertight = bool(tm.is_watertight)
-    out: dict[str, Any] = {"tiles": summaries, "vertices": len(merged.vertices),
+    out: dict[str, Any] = {"tiles": summaries, "carved": views is not None,
+                           "vertices": len(merged.vertices),
                            "faces": len(merged.faces), "watertight": watertight,
                            "grid": list(merged.grid_shape)}
     if cfg.atlas:

@@ -144,6 +144,40 @@ def fill_nearest(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return values[ii, jj]
 
 
+def fill_lower(values: np.ndarray, valid: np.ndarray, radius: float) -> np.ndarray:
+    """Fill invalid cells with the lowest valid value within ``radius`` cells, else the nearest.
+
+    Where the cloud has a hole beside a height jump (the ground a wall hides from some
+    views, a shadow), the images have not decided between the roof and the ground; the
+    lower neighbour (the ground) keeps the wall where the roof's points end instead of
+    pushing the roof out over the hole. Holes farther than ``radius`` from any valid cell
+    (inside a large roof, say) take the nearest valid value as :func:`fill_nearest` does.
+
+    Args:
+        values: (A, B) grid.
+        valid: (A, B) bool or 0/1 mask with at least one valid cell.
+        radius: Search radius (cells, > 0).
+
+    Returns:
+        (A, B) filled copy.
+    """
+    from scipy import ndimage
+
+    mask = np.asarray(valid).astype(bool)
+    out = fill_nearest(values, mask)
+    if mask.all():
+        return out
+    r = int(np.floor(radius))
+    if r < 1:
+        return out
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    disk = xx**2 + yy**2 <= radius * radius
+    low = ndimage.grey_erosion(np.where(mask, values, np.inf), footprint=disk, mode="nearest")
+    near = ~mask & np.isfinite(low)
+    out[near] = low[near]
+    return out
+
+
 def pool_max(values: np.ndarray, valid: np.ndarray, out_res: int) -> tuple[np.ndarray,
                                                                             np.ndarray]:
     """Max-pool an R x R target onto an out_res x out_res grid (R a multiple of out_res or not).

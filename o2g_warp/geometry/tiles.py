@@ -6,7 +6,9 @@ o2g_warp.geometry.tiles <tile folder>`` on any machine that has the folder:
 
 - ``input.npz``: ``target`` (R, R) float32 and ``valid`` (R, R) uint8 (eqs. A1-A2 in the
   tile frame), ``box`` (6,) float64 world box ``[xmin, ymin, zmin, xmax, ymax, zmax]`` that
-  maps to [-1, 1]^3 per axis, ``core`` (4,) the tile's own xy area without overlap;
+  maps to [-1, 1]^3 per axis, ``core`` (4,) the tile's own xy area without overlap and,
+  with ``carve``, ``ceiling`` (G, G) float32 the normalised free-space ceiling at the
+  height-grid cell centres (``geometry.carve``);
 - ``tile.json``: tile id, grid position and the geometry config the tile runs with;
 - ``output.npz`` (written last, atomically): ``heights`` (G, G) float32 normalised, the loss
   ``history`` arrays, ``part_seconds``; ``done.json``: digest of the input it was made from.
@@ -32,6 +34,7 @@ import numpy as np
 from o2g_warp.atomic import save_npz, write_json
 from o2g_warp.config import from_mapping, to_dict
 from o2g_warp.errors import InputError
+from o2g_warp.geometry.carve import DepthViews, column_ceiling
 from o2g_warp.geometry.config import GeometryConfig
 from o2g_warp.geometry.targets import Box, check_points, height_target
 
@@ -91,7 +94,8 @@ def plan_tiles(aoi: Sequence[float], z_range: Sequence[float], n: int, overlap: 
 
 
 def write_tile_input(tile_dir: Path, spec: TileSpec, points_world: np.ndarray,
-                     cfg: GeometryConfig, source: str | os.PathLike[str] | None = None) -> None:
+                     cfg: GeometryConfig, source: str | os.PathLike[str] | None = None,
+                     views: DepthViews | None = None) -> None:
     """Write a tile's ``input.npz`` and ``tile.json``.
 
     Args:
@@ -100,6 +104,7 @@ def write_tile_input(tile_dir: Path, spec: TileSpec, points_world: np.ndarray,
         points_world: (N, 3) scene points, world metres (those outside the tile are ignored).
         cfg: Geometry settings stored with the tile.
         source: The point-cloud file (for error messages).
+        views: MVS depth maps; with ``cfg.carve`` the tile gets their free-space ceiling.
 
     Raises:
         InputError: No point inside the tile, or bad points.
@@ -111,10 +116,26 @@ def write_tile_input(tile_dir: Path, spec: TileSpec, points_world: np.ndarray,
         raise InputError(source, f"no point of the cloud lies inside tile {spec.tid} "
                                  f"(x {lo[0]:.1f}..{hi[0]:.1f}, y {lo[1]:.1f}..{hi[1]:.1f} m)")
     target, valid = height_target(pts[sel], cfg.raster_res, source)
+    extra: dict[str, np.ndarray] = {}
+    if cfg.carve and views is not None:
+        extra["ceiling"] = tile_ceiling(spec, cfg, views)
     save_npz(tile_dir / INPUT_NPZ, target=target, valid=valid,
-             box=np.asarray(spec.box.to_list()), core=np.asarray(spec.core, np.float64))
+             box=np.asarray(spec.box.to_list()), core=np.asarray(spec.core, np.float64),
+             **extra)
     write_json(tile_dir / TILE_JSON, {"tid": spec.tid, "ix": spec.ix, "iy": spec.iy,
                                       "config": tile_config_dict(cfg)})
+
+
+def tile_ceiling(spec: TileSpec, cfg: GeometryConfig, views: DepthViews) -> np.ndarray:
+    """(G, G) float32 normalised free-space ceiling at the tile's height-grid cell centres."""
+    g = cfg.grid_res
+    c = -1.0 + (2.0 * np.arange(g) + 1.0) / g
+    gx, gy = np.meshgrid(c, c, indexing="ij")
+    world = spec.box.denormalise(np.stack([gx.ravel(), gy.ravel(), np.zeros(g * g)], 1))
+    z = column_ceiling(views, world[:, :2], spec.box.lo[2], spec.box.hi[2], cfg.carve_step_m,
+                       cfg.carve_tol_m, cfg.carve_min_views)
+    zn = (z - spec.box.center[2]) / spec.box.half[2]
+    return np.clip(zn, -1.0, 1.0).reshape(g, g).astype(np.float32)
 
 
 ENGINE_KEYS = ("workers", "engine", "scheduler")
@@ -171,10 +192,12 @@ def run_tile(tile_dir: str | os.PathLike[str], progress: bool = False) -> dict:
         done = json.loads((d / DONE_JSON).read_text())
         return {**done["summary"], "skipped": True}
     with np.load(d / INPUT_NPZ) as z:
-        target, valid = z["target"], z["valid"]
+        target, valid, box = z["target"], z["valid"], z["box"]
+        ceiling = z["ceiling"] if "ceiling" in z.files else None
     if not np.all(np.isfinite(target)):
         raise InputError(d / INPUT_NPZ, "height target contains NaN heights")
-    opt = TileOptimizer(cfg, target, valid)
+    opt = TileOptimizer(cfg, target, valid, cell_m=float(box[3] - box[0]) / cfg.grid_res,
+                        ceiling=ceiling)
     res = opt.run(progress=progress, desc=meta["tid"])
     hist = {f"history_{k}": np.asarray(v, np.float64) for k, v in res.history.items()}
     save_npz(d / OUTPUT_NPZ, heights=res.heights, **hist,

@@ -1,6 +1,8 @@
 """Atomic file writes: write to a temporary file beside the target, then rename.
 
 A stage interrupted half-way leaves either the old file or no file, never a partial one.
+Deleting and replacing go through :func:`remove`, which never follows a symbolic link: a
+link in the way is removed as a link and what it points to is left alone.
 """
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ import contextlib
 import json
 import os
 import shutil
+import stat
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -21,6 +24,33 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def remove(path: str | os.PathLike[str]) -> None:
+    """Delete a file, a folder tree or a symbolic link, never following a link.
+
+    A link (to a file or a folder) is unlinked; its target is not touched. Links inside a
+    deleted folder are unlinked the same way. A missing path is not an error.
+
+    Args:
+        path: What to delete.
+    """
+    try:
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        return
+    if stat.S_ISDIR(mode):
+        shutil.rmtree(path)
+    else:
+        os.unlink(path)
+
+
+def _commit(tmp: Path, target: Path) -> None:
+    """Give ``tmp`` the usual permissions and rename it onto ``target`` (a link at
+    ``target`` is replaced, not followed).
+    """
+    os.chmod(tmp, (0o777 if tmp.is_dir() else 0o666) & ~_umask())
+    os.replace(tmp, target)
 
 
 @contextlib.contextmanager
@@ -44,8 +74,7 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
-        os.chmod(tmp_path, 0o666 & ~_umask())
-        os.replace(tmp_path, target)
+        _commit(tmp_path, target)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
@@ -55,6 +84,9 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
 @contextlib.contextmanager
 def atomic_dir(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary folder; on success it replaces ``path`` as a whole.
+
+    A symbolic link at ``path`` is replaced by the folder; the link's target is not
+    touched.
 
     Args:
         path: Final folder path.
@@ -67,16 +99,14 @@ def atomic_dir(path: str | os.PathLike[str]) -> Iterator[Path]:
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
     try:
         yield tmp
-        os.chmod(tmp, 0o777 & ~_umask())
-        if target.exists():
-            old = target.with_name(f".{target.name}.old")
-            if old.exists():
-                shutil.rmtree(old)
+        old = target.with_name(f".{target.name}.old")
+        remove(old)
+        if os.path.lexists(target):
             os.replace(target, old)
-            os.replace(tmp, target)
-            shutil.rmtree(old)
+            _commit(tmp, target)
+            remove(old)
         else:
-            os.replace(tmp, target)
+            _commit(tmp, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -1,15 +1,24 @@
 """The ``o2g`` command: one subcommand per stage, each a thin script in ``stages/``.
 
-Errors derived from :class:`o2g_warp.errors.O2GError` are printed as one line and the
-process exits with status 2; ``--traceback`` shows the full stack instead.
+Errors derived from :class:`o2g_warp.errors.O2GError` and operating-system errors (a
+read-only or full disk, a file where a folder belongs) are printed as one line naming the
+path, and the process exits with status 2; ``--traceback`` (before or after the subcommand)
+shows the full stack instead. SIGTERM is handled as SIGINT: the stage stops where it is,
+its atomic writes leave no partial file, and a re-run continues.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import errno
 import importlib
+import os
+import signal
 import sys
 from collections.abc import Sequence
+from types import FrameType
+from typing import Any
 
 from o2g_warp import __version__
 from o2g_warp.errors import O2GError
@@ -41,6 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help_text, description=mod.__doc__,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
         mod.add_arguments(p)
+        p.add_argument("--traceback", action="store_true", default=argparse.SUPPRESS,
+                       help="show the full traceback on errors")
         p.set_defaults(_module=mod)
     return parser
 
@@ -56,16 +67,96 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     parser = build_parser()
     args = parser.parse_args(argv)
+    previous = _install_sigterm()
     try:
-        return int(args._module.main(args) or 0)
+        with _guard(args):
+            return int(args._module.main(args) or 0)
     except O2GError as e:
         if args.traceback:
             raise
         print(f"o2g {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:
+        if args.traceback:
+            raise
+        print(f"o2g {args.command}: error: {describe_os_error(e)}", file=sys.stderr)
+        return 2
+    except Terminated:
+        print(f"o2g {args.command}: terminated; re-run to continue", file=sys.stderr)
+        return 128 + signal.SIGTERM
     except KeyboardInterrupt:
         print(f"o2g {args.command}: interrupted; re-run to continue", file=sys.stderr)
         return 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread like SIGINT's KeyboardInterrupt."""
+
+
+def _on_sigterm(signum: int, frame: FrameType | None) -> None:
+    raise Terminated
+
+
+def _install_sigterm() -> Any:
+    """Handle SIGTERM as an interrupt; returns the previous handler (None off the main
+    thread, where signals cannot be handled).
+    """
+    try:
+        return signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:
+        return None
+
+
+def _guard(args: argparse.Namespace) -> Any:
+    """The workspace lock and upstream check of a stage subcommand (nothing for others)."""
+    from o2g_warp import stage_common
+    from o2g_warp.workspace import STAGES, Workspace
+
+    if args.command not in STAGES or getattr(args, "workspace", None) is None:
+        return contextlib.nullcontext()
+    return stage_common.guarded(Workspace(args.workspace), args.command)
+
+
+def _file_in_the_way(path: str) -> str | None:
+    """``path`` or the nearest of its parents that exists and is not a folder."""
+    cur = os.path.abspath(path)
+    while True:
+        if os.path.lexists(cur):
+            return None if os.path.isdir(cur) else cur
+        parent = os.path.dirname(cur)
+        if parent == cur:
+            return None
+        cur = parent
+
+
+def describe_os_error(e: OSError) -> str:
+    """One line for an operating-system error: the path, then what is wrong with it.
+
+    Args:
+        e: The error.
+
+    Returns:
+        ``"<path>: <problem>"`` (or the error's own text when it names no path).
+    """
+    path = e.filename if e.filename is not None else e.filename2
+    problem = e.strerror or str(e)
+    hints = {errno.EROFS: "the workspace is on a read-only filesystem",
+             errno.ENOSPC: "free some space and re-run",
+             errno.EDQUOT: "free some space and re-run",
+             errno.EACCES: "check the folder's permissions",
+             errno.EPERM: "check the folder's permissions"}
+    if e.errno in (errno.ENOTDIR, errno.EEXIST) and path is not None:
+        blocker = _file_in_the_way(os.fsdecode(path))
+        if blocker is not None:
+            return f"{blocker}: is a file where a folder is expected; move it away"
+    elif e.errno in hints:
+        problem += f" ({hints[e.errno]})"
+    if path is None:
+        return problem
+    return f"{os.fsdecode(path)}: {problem}"
 
 
 if __name__ == "__main__":

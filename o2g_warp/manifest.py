@@ -22,7 +22,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from o2g_warp.atomic import write_json
+from o2g_warp.atomic import remove, write_json
 
 _VERSIONED = ("o2g-warp", "warp-lang", "numpy", "torch", "onnxruntime", "trimesh", "xatlas",
               "usd-core", "pycolmap", "kornia")
@@ -83,6 +83,8 @@ class StageRecord:
         inputs: Input digests.
         steps: Wall time (s) per named step.
         extra: Results worth keeping (counts, metrics).
+        marker: File that says the stage has not finished; deleted once the manifest
+            is written.
     """
 
     stage: str
@@ -92,6 +94,7 @@ class StageRecord:
     steps: dict[str, float] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
     started: float = field(default_factory=time.time)
+    marker: Path | None = None
 
     @contextlib.contextmanager
     def step(self, name: str) -> Iterator[None]:
@@ -116,6 +119,8 @@ class StageRecord:
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "extra": self.extra,
         })
+        if self.marker is not None:
+            remove(self.marker)
         return path
 
 

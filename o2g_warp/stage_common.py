@@ -1,16 +1,32 @@
-"""What every stage script shares: common options, config resolution, skip logic."""
+"""What every stage script shares: common options, config resolution, skip logic, the
+workspace lock and the start of a stage's work.
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
 from o2g_warp import config as cfgmod
-from o2g_warp import manifest
+from o2g_warp import lock, manifest
+from o2g_warp.atomic import remove
 from o2g_warp.workspace import Workspace
+
+UPSTREAM: dict[str, tuple[str, ...]] = {
+    "mvs": ("synth", "cameras"),
+    "geometry": ("mvs",),
+    "texture": ("geometry",),
+    "export": ("geometry", "texture"),
+    "eval": ("mvs", "geometry", "texture"),
+}
+"""Stages whose outputs each stage reads (an unfinished one is refused)."""
+
+CREATES_WORKSPACE = ("synth", "cameras")
+"""Stages that may start in a folder that does not exist yet."""
 
 
 def add_common(parser: argparse.ArgumentParser, workspace_flag: str = "--workspace") -> None:
@@ -52,3 +68,54 @@ def should_skip(ws: Workspace, stage: str, cfg: Any, inputs: Iterable[Path],
               file=sys.stderr)
         return True
     return False
+
+
+@contextlib.contextmanager
+def guarded(ws: Workspace, stage: str) -> Iterator[None]:
+    """Hold ``stage``'s workspace lock and check its upstream stages finished.
+
+    A stage that needs an existing workspace and does not find its folder runs unguarded,
+    so that it reports the missing inputs itself (nothing is created).
+
+    Args:
+        ws: The workspace.
+        stage: The stage about to run.
+
+    Raises:
+        o2g_warp.lock.StageBusyError: The stage runs elsewhere on this workspace.
+        O2GError: An upstream stage has not finished.
+    """
+    if not ws.root.is_dir() and stage not in CREATES_WORKSPACE:
+        yield
+        return
+    with lock.stage_lock(ws, stage):
+        lock.check_finished(ws, stage, UPSTREAM.get(stage, ()))
+        yield
+
+
+def begin(ws: Workspace, stage: str, cfg: Any, inputs: Iterable[Path]) -> manifest.StageRecord:
+    """Start the work of a stage that is not up to date.
+
+    Refuses folders that lead out of the workspace, then deletes the stage's old manifest
+    (it no longer describes the outputs about to change) and marks the stage unfinished
+    until :meth:`o2g_warp.manifest.StageRecord.write` writes the new manifest.
+
+    Args:
+        ws: The workspace.
+        stage: Stage name.
+        cfg: The stage's resolved config (dataclass).
+        inputs: Input files and folders (digested now).
+
+    Returns:
+        The record to time steps with and write at the end.
+
+    Raises:
+        InputError: A folder the stage writes into is a link out of the workspace or a file.
+    """
+    ws.check_inside(*ws.stage_write_dirs(stage))
+    ws.stage_dir(stage).mkdir(parents=True, exist_ok=True)
+    lock.mark_unfinished(ws, stage)
+    remove(ws.manifest(stage))
+    rec = manifest.begin(stage, ws.stage_dir(stage), cfgmod.to_dict(cfg), inputs, ws.root)
+    rec.marker = ws.unfinished_marker(stage)
+    return rec

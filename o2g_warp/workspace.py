@@ -9,6 +9,7 @@ A workspace is one folder per scene::
       views.json            per-image metadata (sun angles, date, split, GSD)
       gt/                   ground truth, kept apart (synthetic scenes and evaluation only)
       mvs/ geometry/ texture/ export/ eval/   one folder per stage, each with manifest.json
+      .o2g/                 stage locks and markers of stage runs that have not finished
 
 Every other module asks a :class:`Workspace` for paths; nothing else spells a file name.
 """
@@ -18,6 +19,8 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
+
+from o2g_warp.errors import InputError
 
 STAGES: tuple[str, ...] = ("synth", "cameras", "mvs", "geometry", "texture", "export", "eval")
 """Stage names in pipeline order (``synth`` and ``cameras`` both create a workspace)."""
@@ -148,6 +151,65 @@ class Workspace:
     def manifest(self, stage: str) -> Path:
         """``manifest.json`` of a stage."""
         return self.stage_dir(stage) / "manifest.json"
+
+    @property
+    def state_dir(self) -> Path:
+        """Stage locks and unfinished-run markers (kept out of the stage folders, which a
+        stage may replace as a whole).
+        """
+        return self.root / ".o2g"
+
+    def lock_file(self, stage: str) -> Path:
+        """Lock of one stage (held with ``flock`` while the stage runs; JSON of the holder)."""
+        return self.state_dir / f"{stage}.lock"
+
+    def unfinished_marker(self, stage: str) -> Path:
+        """Present from the start of a stage's work until its manifest is written (JSON of
+        the run: pid, host, start time).
+        """
+        return self.state_dir / f"{stage}.unfinished"
+
+    def stage_write_dirs(self, stage: str) -> list[Path]:
+        """Folders a stage writes into (its own folder first)."""
+        if stage == "synth":
+            return [self.stage_dir("synth"), self.images_dir, self.sparse_dir, self.gt_dir,
+                    self.gt_depth_dir, self.gt_test_dir, self.gt_test_images_dir,
+                    self.gt_test_depth_dir]
+        if stage == "cameras":
+            return [self.stage_dir("cameras"), self.images_dir, self.sparse_dir,
+                    self.cameras_rpc_dir]
+        sub = {"mvs": [self.mvs_depth_dir, self.mvs_partial_dir],
+               "geometry": [self.geometry_tiles_dir, self.geometry_pictures_dir,
+                            self.geometry_baselines_dir],
+               "texture": [self.texture_views_dir, self.texture_test_views_dir,
+                           self.texture_partial_dir, self.texture_pictures_dir],
+               "eval": [self.eval_figures_dir]}.get(stage, [])
+        return [self.stage_dir(stage), *sub]
+
+    def check_inside(self, *paths: Path) -> None:
+        """Refuse paths that would lead out of the workspace or are files where folders
+        belong.
+
+        Args:
+            paths: Folders under :attr:`root` that a stage is about to write into.
+
+        Raises:
+            InputError: A path, or a folder between the root and it, is a symbolic link
+                whose target lies outside the workspace, or is not a folder.
+        """
+        for path in paths:
+            cur = self.root
+            for part in path.relative_to(self.root).parts:
+                cur = cur / part
+                if cur.is_symlink():
+                    target = cur.resolve()
+                    if not target.is_relative_to(self.root):
+                        raise InputError(cur, f"is a symbolic link to {target}, outside the "
+                                              "workspace; o2g does not write or delete "
+                                              "through it (replace the link by a folder)")
+                if os.path.lexists(cur) and not cur.is_dir():
+                    raise InputError(cur, "is a file where a folder is expected; move it "
+                                          "away")
 
     # cameras ------------------------------------------------------------------------------
     @property

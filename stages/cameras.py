@@ -17,8 +17,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from o2g_warp import config as cfgmod
-from o2g_warp import manifest, stage_common
+from o2g_warp import stage_common
 from o2g_warp.workspace import Workspace
 
 
@@ -47,8 +46,7 @@ def main(args: argparse.Namespace) -> int:
     outputs = [ws.images_dir, ws.sparse_dir, ws.geo_json, ws.views_json, ws.cameras_report]
     if stage_common.should_skip(ws, "cameras", cfg, inputs, outputs, args.force):
         return 0
-    rec = manifest.begin("cameras", ws.stage_dir("cameras"), cfgmod.to_dict(cfg), inputs,
-                         ws.root)
+    rec = stage_common.begin(ws, "cameras", cfg, inputs)
     with rec.step("build"):
         res = build_workspace(args.images, args.rpc, ws, cfg, progress=not args.quiet)
     fits = res.fits

@@ -10,8 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from o2g_warp import config as cfgmod
-from o2g_warp import manifest, stage_common
+from o2g_warp import stage_common
 from o2g_warp.workspace import Workspace
 
 
@@ -33,7 +32,7 @@ def main(args: argparse.Namespace) -> int:
     if stage_common.should_skip(ws, "eval", cfg, inputs, outputs, args.force):
         return 0
     ws.stage_dir("eval").mkdir(parents=True, exist_ok=True)
-    rec = manifest.begin("eval", ws.stage_dir("eval"), cfgmod.to_dict(cfg), inputs, ws.root)
+    rec = stage_common.begin(ws, "eval", cfg, inputs)
     with rec.step("evaluate"):
         res = evaluate(ws, cfg)
     g = res["geometry"]

@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from o2g_warp import manifest, stage_common
+from o2g_warp import stage_common
 from o2g_warp.exporting import export_workspace
 from o2g_warp.workspace import Workspace
 
@@ -37,9 +37,7 @@ def main(args: argparse.Namespace) -> int:
     expected = [ws.export_glb if f == "glb" else ws.export_usd(f) for f in cfg.formats]
     if stage_common.should_skip(ws, "export", cfg, inputs, expected, args.force):
         return 0
-    from o2g_warp import config as cfgmod
-
-    rec = manifest.begin("export", ws.export_dir, cfgmod.to_dict(cfg), inputs, ws.root)
+    rec = stage_common.begin(ws, "export", cfg, inputs)
     result = export_workspace(ws, cfg, step=rec.step)
     rec.extra.update(counts=result.counts, outputs={k: str(v.relative_to(ws.root))
                                                     for k, v in result.outputs.items()},

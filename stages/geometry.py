@@ -11,8 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from o2g_warp import config as cfgmod
-from o2g_warp import manifest, stage_common
+from o2g_warp import stage_common
 from o2g_warp.workspace import Workspace
 
 
@@ -35,6 +34,10 @@ def main(args: argparse.Namespace) -> int:
     if args.scheduler:
         args.overrides = [*args.overrides, "engine=dask", f"scheduler={args.scheduler}"]
     cfg = stage_common.resolve_config(args, "geometry")
+    if cfg.engine == "dask" and cfg.scheduler:
+        from o2g_warp.engine.dask_engine import check_scheduler
+
+        check_scheduler(cfg.scheduler)
     inputs = [ws.mvs_points, ws.geo_json]
     outputs = [ws.geometry_mesh]
     if cfg.atlas:
@@ -44,8 +47,7 @@ def main(args: argparse.Namespace) -> int:
     if stage_common.should_skip(ws, "geometry", cfg, [p for p in inputs if p.exists()],
                                 outputs, args.force):
         return 0
-    rec = manifest.begin("geometry", ws.stage_dir("geometry"), cfgmod.to_dict(cfg),
-                         [p for p in inputs if p.exists()], ws.root)
+    rec = stage_common.begin(ws, "geometry", cfg, [p for p in inputs if p.exists()])
     result = run_geometry(ws, cfg, progress=not args.quiet, timer=rec.step)
     rec.extra.update(result)
     if args.baselines:

@@ -12,8 +12,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from o2g_warp import config as cfgmod
-from o2g_warp import manifest, stage_common
+from o2g_warp import stage_common
 from o2g_warp.workspace import Workspace
 
 
@@ -42,7 +41,7 @@ def main(args: argparse.Namespace) -> int:
     outputs = [ws.mvs_points, ws.mvs_dsm_png]
     if stage_common.should_skip(ws, "mvs", cfg, inputs, outputs, args.force):
         return 0
-    rec = manifest.begin("mvs", ws.stage_dir("mvs"), cfgmod.to_dict(cfg), inputs, ws.root)
+    rec = stage_common.begin(ws, "mvs", cfg, inputs)
     result = run_mvs(ws, cfg, points=args.points, depths=args.depths, step=rec.step)
     rec.extra.update({k: v for k, v in result.stats.items() if k != "per_view"})
     rec.extra["per_view"] = result.stats.get("per_view", {})

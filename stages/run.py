@@ -60,6 +60,24 @@ def _stage_argv(stage: str, args: argparse.Namespace) -> list[str]:
     return argv
 
 
+def _call(cmd: list[str]) -> int:
+    """Run one stage process; an interrupt of this process stops the stage the same way
+    (SIGTERM, which the stage handles as SIGINT) before it propagates.
+    """
+    proc = subprocess.Popen(cmd)
+    try:
+        return proc.wait()
+    except BaseException:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        raise
+
+
 def _summary(ws: Workspace, chain: tuple[str, ...], started: float) -> str:
     rows = [("stage", "wall s", "peak MiB", "status")]
     for st in chain:
@@ -136,7 +154,7 @@ def main(args: argparse.Namespace) -> int:
     for i, stage in enumerate(chain, 1):
         print(f"\n== [{i}/{len(chain)}] o2g {stage}", file=sys.stderr, flush=True)
         cmd = [sys.executable, "-m", "o2g_warp.cli", *_stage_argv(stage, args)]
-        rc = subprocess.call(cmd)
+        rc = _call(cmd)
         if rc != 0:
             raise O2GError(f"stage {stage} failed (exit {rc}); fix the cause and re-run: "
                            "finished stages are skipped")

@@ -10,8 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from o2g_warp import config as cfgmod
-from o2g_warp import manifest, stage_common
+from o2g_warp import stage_common
 from o2g_warp.workspace import Workspace
 
 
@@ -31,7 +30,7 @@ def main(args: argparse.Namespace) -> int:
     if stage_common.should_skip(ws, "synth", cfg, [], outputs, args.force):
         return 0
     ws.stage_dir("synth").mkdir(parents=True, exist_ok=True)
-    rec = manifest.begin("synth", ws.stage_dir("synth"), cfgmod.to_dict(cfg), [], ws.root)
+    rec = stage_common.begin(ws, "synth", cfg, [])
     write_workspace(cfg, ws.root, record=rec, progress=True, preset_name=args.preset)
     import json
 

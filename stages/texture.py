@@ -15,8 +15,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from o2g_warp import config as cfgmod
-from o2g_warp import manifest, stage_common
+from o2g_warp import stage_common
 from o2g_warp.workspace import Workspace
 
 
@@ -40,8 +39,7 @@ def main(args: argparse.Namespace) -> int:
     outputs = [ws.texture_image, ws.texture_base_image, ws.texture_mesh, ws.texture_metrics]
     if stage_common.should_skip(ws, "texture", cfg, inputs, outputs, args.force):
         return 0
-    rec = manifest.begin("texture", ws.stage_dir("texture"), cfgmod.to_dict(cfg), inputs,
-                         ws.root)
+    rec = stage_common.begin(ws, "texture", cfg, inputs)
     summary = run_texture(ws, cfg, progress=not args.quiet, timer=rec.step)
     rec.extra.update(summary)
     rec.write()

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from o2g_warp import urls
 from o2g_warp.engine.dask_engine import EngineConfig, run_tiles
 from o2g_warp.engine.tasks import TileTask, put_input
 
@@ -60,7 +61,7 @@ def map_arrays(func: str, calls: Sequence[dict[str, Any]], ids: Sequence[str],
         Each call's result arrays.
     """
     work_dir.mkdir(parents=True, exist_ok=True)
-    store = (work_dir / "inputs").resolve().as_uri()
+    store = urls.path_to_url((work_dir / "inputs").resolve())
     tasks = []
     with tempfile.TemporaryDirectory(dir=work_dir) as tmp:
         for tid, arrays in zip(ids, calls, strict=True):
@@ -70,7 +71,7 @@ def map_arrays(func: str, calls: Sequence[dict[str, Any]], ids: Sequence[str],
             url = put_input(p, store)
             tasks.append(TileTask(tid, "o2g_warp.engine.arrays:array_task", {"arrays": url},
                                   {"func": func, "kwargs": kwargs or {}},
-                                  (work_dir / tid).resolve().as_uri()))
+                                  urls.path_to_url((work_dir / tid).resolve())))
     run_tiles(tasks, cfg, desc=desc)
     out = []
     for tid in ids:

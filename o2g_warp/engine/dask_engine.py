@@ -2,7 +2,8 @@
 per core) or an existing scheduler (``--scheduler tcp://host:8786``).
 
 A worker lost mid-tile has its task rescheduled by Dask on another worker; tiles that fail
-for a reason in their input are reported by id while the rest finish and are kept.
+for a reason in their input are reported by id while the rest finish and are kept. The
+local cluster's scheduler, dashboard and workers listen on 127.0.0.1 only.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import contextlib
 import importlib
 import importlib.util
 import os
+import socket
 import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -61,6 +63,40 @@ def _warm(name: str) -> None:
     getattr(importlib.import_module(mod), fn)()
 
 
+LOOPBACK = "127.0.0.1"
+CONNECT_TIMEOUT_S = 5.0
+"""How long a ``tcp://`` scheduler address may take to accept a connection."""
+
+
+def check_scheduler(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
+    """Fail fast when nothing listens at a ``tcp://host:port`` scheduler address.
+
+    Other protocols (``tls://``, ``ucx://``) are left to Dask's own connection timeout.
+
+    Args:
+        address: The ``--scheduler`` address.
+        timeout_s: Seconds to wait for the TCP connection.
+
+    Raises:
+        O2GError: The address is malformed or no server accepts a connection.
+    """
+    rest = address[len("tcp://"):] if address.startswith("tcp://") else address
+    if "://" in rest:
+        return
+    host, sep, port = rest.rpartition(":")
+    host = host.strip("[]")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise O2GError(f"--scheduler {address!r}: expected tcp://HOST:PORT")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout_s):
+            pass
+    except OSError as e:
+        reason = "timed out" if isinstance(e, TimeoutError) else (e.strerror or str(e))
+        raise O2GError(f"--scheduler {address}: no Dask scheduler answers there ({reason}); "
+                       "start one (dask scheduler) or leave --scheduler out for a local "
+                       "cluster") from None
+
+
 @contextlib.contextmanager
 def client_for(cfg: EngineConfig) -> Iterator[object]:
     """A connected ``distributed.Client`` (and its local cluster, if one was started)."""
@@ -76,12 +112,12 @@ def client_for(cfg: EngineConfig) -> Iterator[object]:
 
     cluster = None
     if cfg.scheduler:
+        check_scheduler(cfg.scheduler)
         client = Client(cfg.scheduler, timeout="30s")
     else:
         cluster = LocalCluster(n_workers=max(1, cfg.workers), threads_per_worker=1,
-                               processes=True,
-                               dashboard_address=":0",
-                               host="127.0.0.1", silence_logs=40)
+                               processes=True, host=LOOPBACK,
+                               dashboard_address=f"{LOOPBACK}:0", silence_logs=40)
         client = Client(cluster)
     try:
         link = getattr(client, "dashboard_link", None)

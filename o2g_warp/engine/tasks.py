@@ -4,8 +4,8 @@ A :class:`TileTask` names a function by import path, its input files by URL (fil
 their content digest, see :func:`put_input`), plain parameters, and an output folder URL.
 Its key is a digest of all of that, so a finished tile is recognised by the ``task.json``
 marker in its output folder carrying the same key, and skipped. Paths go through fsspec:
-``file://`` and plain paths work here; any fsspec filesystem that all workers can reach
-(NFS, S3, GCS) works the same way on a cluster.
+``file://`` URLs (built by :mod:`o2g_warp.urls`) and plain paths work here; any fsspec
+filesystem that all workers can reach (NFS, S3, GCS) works the same way on a cluster.
 """
 
 from __future__ import annotations
@@ -28,14 +28,15 @@ from typing import Any
 
 import fsspec
 
+from o2g_warp import urls
+from o2g_warp.atomic import remove
 from o2g_warp.errors import InputError
 
 DONE = "task.json"
 
 
 def _fs(url: str) -> tuple[fsspec.AbstractFileSystem, str]:
-    fs, path = fsspec.core.url_to_fs(url)
-    return fs, path
+    return urls.url_to_fs(url)
 
 
 def put_input(src: str | os.PathLike[str], store_url: str) -> str:
@@ -57,7 +58,7 @@ def put_input(src: str | os.PathLike[str], store_url: str) -> str:
         tmp = f"{dst}.tmp-{os.getpid()}"
         fs.put_file(str(src), tmp)
         fs.mv(tmp, dst)
-    return f"{store_url.rstrip('/')}/{h}{suffix}"
+    return urls.join_url(store_url, f"{h}{suffix}")
 
 
 @dataclass(frozen=True)
@@ -137,8 +138,7 @@ def _local_inputs(task: TileTask):  # type: ignore[no-untyped-def]
     try:
         for name, url in task.inputs.items():
             fs, path = _fs(url)
-            if getattr(fs, "protocol", None) in ("file", ("file", "local")) or isinstance(
-                    fs, fsspec.implementations.local.LocalFileSystem):
+            if urls.is_local(fs):
                 out[name] = Path(path)
             else:
                 tmp = tmp or Path(tempfile.mkdtemp(prefix="o2g-in-"))
@@ -183,16 +183,14 @@ def run_tile(task: TileTask) -> TileResult:
                                   error=f"tile {task.tile_id}: {e}")
         seconds = time.perf_counter() - t0
         staging = f"{root}.partial-{os.getpid()}"
-        if fs.exists(staging):
-            fs.rm(staging, recursive=True)
+        _remove(fs, staging)
         fs.makedirs(staging, exist_ok=True)
         for p in sorted(tmp.rglob("*")):
             if p.is_file():
                 dst = f"{staging}/{p.relative_to(tmp).as_posix()}"
                 fs.makedirs(dst.rsplit("/", 1)[0], exist_ok=True)
                 fs.put_file(str(p), dst)
-        if fs.exists(root):
-            fs.rm(root, recursive=True)
+        _remove(fs, root)
         fs.mv(staging, root, recursive=True)
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         record = {"key": task.key(), "tile_id": task.tile_id, "func": task.func,
@@ -204,6 +202,14 @@ def run_tile(task: TileTask) -> TileResult:
         return TileResult(task.tile_id, "done", seconds, worker, rss, summary)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _remove(fs: fsspec.AbstractFileSystem, path: str) -> None:
+    """Delete ``path`` on ``fs``; locally without following a symbolic link."""
+    if urls.is_local(fs):
+        remove(path)
+    elif fs.exists(path):
+        fs.rm(path, recursive=True)
 
 
 def format_failure(exc: BaseException, task: TileTask) -> str:

@@ -9,7 +9,6 @@ interrupted run picks up with the tiles it had finished.
 
 from __future__ import annotations
 
-import shutil
 from collections.abc import Callable
 from contextlib import AbstractContextManager, nullcontext
 from pathlib import Path
@@ -17,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from o2g_warp.atomic import atomic_path
+from o2g_warp.atomic import atomic_path, remove
 from o2g_warp.engine.arrays import map_arrays
 from o2g_warp.engine.dask_engine import EngineConfig
 from o2g_warp.errors import InputError
@@ -113,6 +112,8 @@ def optimise_and_merge(xyz: np.ndarray, frame: GeoFrame, cfg: GeometryConfig, ti
         bad: list[str] = []
         for s in tiles:
             d = tiles_dir / s.tid
+            if d.is_symlink():
+                remove(d)
             try:
                 write_tile_input(d, s, xyz, cfg, source)
             except InputError as e:
@@ -122,8 +123,8 @@ def optimise_and_merge(xyz: np.ndarray, frame: GeoFrame, cfg: GeometryConfig, ti
                 continue
             dirs.append(d)
         for old in tiles_dir.iterdir():
-            if old.is_dir() and old not in dirs:
-                shutil.rmtree(old)
+            if old not in dirs and (old.is_dir() or old.is_symlink()):
+                remove(old)
     with timer("optimise"):
         if cfg.engine == "process":
             summaries = run_tiles(dirs, workers=cfg.workers, progress=progress)

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from o2g_warp import urls
 from o2g_warp.atomic import save_npz, write_json
 from o2g_warp.config import from_mapping, to_dict
 from o2g_warp.errors import InputError
@@ -274,11 +275,11 @@ def run_tiles_engine(tile_dirs: Sequence[Path], workers: int = 2, scheduler: str
 
     tasks = []
     for d in map(Path, tile_dirs):
-        store = (d.parent.parent / "tile_inputs").resolve().as_uri()
+        store = urls.path_to_url((d.parent.parent / "tile_inputs").resolve())
         inputs = {"input": put_input(d / INPUT_NPZ, store), "tile": put_input(d / TILE_JSON,
                                                                             store)}
         tasks.append(TileTask(d.name, "o2g_warp.geometry.tiles:engine_tile", inputs, {},
-                              d.resolve().as_uri()))
+                              urls.path_to_url(d.resolve())))
     cfg = EngineConfig(engine="inline" if inline else "dask", scheduler=scheduler,
                        workers=workers, warmup="o2g_warp.geometry.tiles:warm_worker")
     out = []

@@ -114,11 +114,16 @@ def _preview(ws: Workspace, dsm: dict[str, np.ndarray], sat: list[tuple[str, np.
 
 
 def _remove_stale(folder: Path, keep: set[str]) -> None:
-    """Delete files of an earlier run (another preset) that this run did not write."""
+    """Delete files of an earlier run (another preset) that this run did not write.
+
+    ``folder`` must not lead out of the workspace (:meth:`Workspace.check_inside`); a
+    stale entry that is a link is removed as a link.
+    """
     if folder.is_dir():
         for p in folder.iterdir():
-            if p.is_file() and p.name not in keep and not p.name.startswith("."):
-                p.unlink()
+            if (p.is_file() or p.is_symlink()) and p.name not in keep \
+                    and not p.name.startswith("."):
+                atomic.remove(p)
 
 
 def write_workspace(preset: str | SynthConfig, out: str | os.PathLike[str],
@@ -140,6 +145,7 @@ def write_workspace(preset: str | SynthConfig, out: str | os.PathLike[str],
     preset_name = preset_name or resolved_name
     ws = Workspace(out)
     ws.root.mkdir(parents=True, exist_ok=True)
+    ws.check_inside(*ws.stage_write_dirs("synth"))
     rec: Any = record if record is not None else _NullRecord()
     t0 = time.perf_counter()
     with rec.step("city"):

@@ -390,3 +390,14 @@ def test_the_local_cluster_listens_on_loopback_only() -> None:
         dashboard = client.cluster.scheduler.http_server  # type: ignore[attr-defined]
         hosts = {s.getsockname()[0] for s in dashboard._sockets.values()}
         assert hosts == {"127.0.0.1"}, hosts
+
+
+def test_traceback_is_accepted_before_and_after_the_subcommand(tmp_path: Path) -> None:
+    from o2g_warp.errors import O2GError
+
+    argv = ["geometry", "-w", str(tmp_path), "--preset", "test", "-q",
+            "--scheduler", "tcp://127.0.0.1:1"]
+    assert cli.main(argv) == 2
+    for full in (["--traceback", *argv], [*argv, "--traceback"]):
+        with pytest.raises(O2GError, match="no Dask scheduler answers"):
+            cli.main(full)

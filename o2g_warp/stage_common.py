@@ -113,7 +113,6 @@ def begin(ws: Workspace, stage: str, cfg: Any, inputs: Iterable[Path]) -> manife
         InputError: A folder the stage writes into is a link out of the workspace or a file.
     """
     ws.check_inside(*ws.stage_write_dirs(stage))
-    ws.stage_dir(stage).mkdir(parents=True, exist_ok=True)
     lock.mark_unfinished(ws, stage)
     remove(ws.manifest(stage))
     rec = manifest.begin(stage, ws.stage_dir(stage), cfgmod.to_dict(cfg), inputs, ws.root)

@@ -46,7 +46,8 @@ def test_stage_writes_validated_outputs(tmp_path: Path, capsys) -> None:
     assert _run(root, "--force") == 0
     assert "up to date" not in capsys.readouterr().err
     leftovers = [p.name for p in ws.root.iterdir() if p.name.startswith(".")]
-    assert leftovers == []
+    assert leftovers == [".o2g"]  # stage locks only
+    assert not any(ws.state_dir.glob("*.unfinished"))
     mask = os.umask(0)
     os.umask(mask)
     assert ws.export_dir.stat().st_mode & 0o777 == 0o777 & ~mask
@@ -171,7 +172,8 @@ def test_interrupted_export_leaves_nothing_and_reruns(tmp_path: Path, monkeypatc
     monkeypatch.setattr(gltf, "write_glb", interrupted)
     assert _run(root) == 130
     assert not ws.export_dir.exists()
-    assert [p.name for p in ws.root.iterdir() if p.name.startswith(".")] == []
+    assert [p.name for p in ws.root.iterdir() if p.name.startswith(".")] == [".o2g"]
+    assert ws.unfinished_marker("export").is_file()  # the interrupted run is on record
     monkeypatch.setattr(gltf, "write_glb", real)
     assert _run(root, "--set", "export.payloads=true") == 0  # dotted form, as o2g run passes
     assert ws.export_glb.is_file() and ws.export_tiles_dir.is_dir()

@@ -14,6 +14,7 @@ import importlib.util
 import os
 import socket
 import sys
+import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
@@ -69,7 +70,8 @@ CONNECT_TIMEOUT_S = 5.0
 
 
 def check_scheduler(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
-    """Fail fast when nothing listens at a ``tcp://host:port`` scheduler address.
+    """Fail fast when nothing listens at a ``tcp://host:port`` scheduler address (a refused
+    connection is retried for ``timeout_s``, for a scheduler that is still starting).
 
     Other protocols (``tls://``, ``ucx://``) are left to Dask's own connection timeout.
 
@@ -87,11 +89,18 @@ def check_scheduler(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
     host = host.strip("[]")
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise O2GError(f"--scheduler {address!r}: expected tcp://HOST:PORT")
-    try:
-        with socket.create_connection((host, int(port)), timeout=timeout_s):
-            pass
-    except OSError as e:
-        reason = "timed out" if isinstance(e, TimeoutError) else (e.strerror or str(e))
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with socket.create_connection((host, int(port)), timeout=timeout_s):
+                return
+        except ConnectionRefusedError:
+            if time.monotonic() < deadline:  # a scheduler that is still starting
+                time.sleep(0.2)
+                continue
+            reason = "connection refused"
+        except OSError as e:
+            reason = "timed out" if isinstance(e, TimeoutError) else (e.strerror or str(e))
         raise O2GError(f"--scheduler {address}: no Dask scheduler answers there ({reason}); "
                        "start one (dask scheduler) or leave --scheduler out for a local "
                        "cluster") from None

@@ -4,18 +4,25 @@ Each stage owns one dataclass (registered in :data:`SECTIONS`); a preset file
 (``o2g_warp/presets/<name>.toml``) holds one table per stage. Resolution order: dataclass
 defaults, then the preset's table, then an optional user TOML file, then command-line
 overrides. Unknown presets, keys and ill-typed values raise :class:`ConfigError`.
+
+Every value is checked when a config is resolved, before a stage does any work: numbers
+must be finite (no ``nan`` or ``inf``) and integers fit in 64 bits. A config class may
+also say what its settings make the stage hold in memory at once (a ``footprint()``
+method, see :class:`Footprinted`); a config whose largest term exceeds the machine's
+physical memory is refused.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import importlib
+import math
 import os
 import tomllib
 import types
 import typing
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Protocol, TypeVar, runtime_checkable
 
 from o2g_warp.errors import ConfigError
 
@@ -34,6 +41,61 @@ SECTIONS: dict[str, str] = {
 """Stage name -> ``module:Class`` of its config dataclass (imported lazily)."""
 
 T = TypeVar("T")
+
+_INT64_MAX = 2**63 - 1
+
+
+@runtime_checkable
+class Footprinted(Protocol):
+    """A config that can estimate the memory its settings need."""
+
+    def footprint(self) -> dict[str, float]:
+        """Lower bounds of the bytes the stage must hold at one time, by what holds them.
+
+        Each term alone must fit in memory; terms are not summed (they need not be alive
+        at the same time).
+        """
+
+
+def machine_memory_bytes() -> int:
+    """Physical memory of this machine (bytes; ``os.sysconf``, 2**40 where unknown)."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return 2**40
+
+
+def _human_bytes(n: float) -> str:
+    for unit, size in (("TiB", 2**40), ("GiB", 2**30), ("MiB", 2**20)):
+        if n >= size:
+            return f"{n / size:.3g} {unit}"
+    return f"{n:.0f} B"
+
+
+def check_footprint(cfg: Any, where: str) -> None:
+    """Refuse a config whose estimated memory exceeds the machine's.
+
+    Args:
+        cfg: A config dataclass instance; those without ``footprint()`` always pass.
+        where: Section name for the message.
+
+    Raises:
+        ConfigError: Naming the largest term, its size and the machine's memory.
+    """
+    if not isinstance(cfg, Footprinted):
+        return
+    try:
+        terms = cfg.footprint()
+    except OverflowError:
+        raise ConfigError(f"{where}: a size setting is too large to estimate its memory; "
+                          "lower it") from None
+    if not terms:
+        return
+    what, need = max(terms.items(), key=lambda kv: kv[1])
+    have = machine_memory_bytes()
+    if not need <= have:
+        raise ConfigError(f"{where}: {what} would need {_human_bytes(need)}, more than this "
+                          f"machine's {_human_bytes(have)} of memory; lower the setting")
 
 
 def presets() -> list[str]:
@@ -125,11 +187,19 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
         raise ConfigError(f"{where}: expected true or false, got {value!r}")
     if tp is int:
         if isinstance(value, int) and not isinstance(value, bool):
+            if abs(value) > _INT64_MAX:
+                raise ConfigError(f"{where}: {value} does not fit in 64 bits")
             return value
         raise ConfigError(f"{where}: expected an integer, got {value!r}")
     if tp is float:
         if isinstance(value, int | float) and not isinstance(value, bool):
-            return float(value)
+            try:
+                number = float(value)
+            except OverflowError:
+                number = math.inf
+            if not math.isfinite(number):
+                raise ConfigError(f"{where}: expected a finite number, got {value!r}")
+            return number
         raise ConfigError(f"{where}: expected a number, got {value!r}")
     if tp is str:
         if isinstance(value, str):
@@ -150,7 +220,8 @@ def from_mapping(cls: type[T], data: dict[str, Any], where: str) -> T:
         The instance.
 
     Raises:
-        ConfigError: Unknown key or ill-typed value.
+        ConfigError: Unknown key, ill-typed or non-finite value, or settings needing more
+            memory than the machine has.
     """
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
@@ -161,18 +232,23 @@ def from_mapping(cls: type[T], data: dict[str, Any], where: str) -> T:
                               f"{', '.join(sorted(fields))}")
         kwargs[key] = _coerce(value, hints[key], f"{where}.{key}")
     try:
-        return cls(**kwargs)
-    except (TypeError, ValueError) as e:
+        cfg = cls(**kwargs)
+    except (TypeError, ValueError, OverflowError) as e:
         raise ConfigError(f"{where}: {e}") from e
+    check_footprint(cfg, where)
+    return cfg
 
 
-def apply_override(tables: dict[str, Any], section: str, assignment: str) -> None:
+def apply_override(tables: dict[str, Any], section: str, assignment: str) -> str:
     """Apply one ``key=value`` (or ``section.key=value``) override in place.
 
     Args:
         tables: Raw tables by section (modified).
         section: Default section for keys without a dot.
         assignment: ``key=value``; dotted keys address nested tables or other sections.
+
+    Returns:
+        The section the override went to.
     """
     if "=" not in assignment:
         raise ConfigError(f"override {assignment!r} is not of the form key=value")
@@ -182,13 +258,38 @@ def apply_override(tables: dict[str, Any], section: str, assignment: str) -> Non
         section, parts = parts[0], parts[1:]
     node = tables.setdefault(section, {})
     for p in parts[:-1]:
-        node = node.setdefault(p, {})
+        child = node.setdefault(p, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"override {assignment!r}: {section}.{p} is not a table")
+        node = child
     node[parts[-1]] = parse_value(text.strip())
+    return section
+
+
+def _tables(section: str, preset: str, config_file: str | None,
+            overrides: typing.Sequence[str]) -> tuple[dict[str, Any], set[str]]:
+    """Raw tables after preset, file and overrides, and the sections the user touched."""
+    tables = load_preset(preset)
+    touched: set[str] = set()
+    if config_file:
+        for sec, tab in load_toml(config_file).items():
+            if sec not in SECTIONS:
+                raise ConfigError(f"{config_file}: unknown section [{sec}]")
+            if not isinstance(tab, dict):
+                raise ConfigError(f"{config_file}: [{sec}] is not a table")
+            tables.setdefault(sec, {}).update(tab)
+            touched.add(sec)
+    for o in overrides:
+        touched.add(apply_override(tables, section, o))
+    return tables, touched
 
 
 def resolve(section: str, preset: str = "demo", config_file: str | None = None,
             overrides: typing.Sequence[str] = ()) -> Any:
     """Resolved config of one stage.
+
+    The tables of other stages that the config file or an override sets are checked too,
+    so that a mistake there is reported by the first stage that sees it.
 
     Args:
         section: Stage name (key of :data:`SECTIONS`).
@@ -199,15 +300,32 @@ def resolve(section: str, preset: str = "demo", config_file: str | None = None,
     Returns:
         The stage's config dataclass instance.
     """
-    tables = load_preset(preset)
-    if config_file:
-        for sec, tab in load_toml(config_file).items():
-            if sec not in SECTIONS:
-                raise ConfigError(f"{config_file}: unknown section [{sec}]")
-            tables.setdefault(sec, {}).update(tab)
-    for o in overrides:
-        apply_override(tables, section, o)
+    tables, touched = _tables(section, preset, config_file, overrides)
+    for other in sorted(touched - {section}):
+        from_mapping(section_class(other), tables.get(other, {}), other)
     return from_mapping(section_class(section), tables.get(section, {}), section)
+
+
+def resolve_all(sections: typing.Sequence[str], preset: str = "demo",
+                config_file: str | None = None,
+                overrides: typing.Sequence[str] = ()) -> dict[str, Any]:
+    """Resolved configs of several stages at once (``o2g run`` checks all before starting).
+
+    Args:
+        sections: Stage names; sections the file or overrides set are checked as well.
+        preset: Preset name.
+        config_file: Optional user TOML file.
+        overrides: ``section.key=value`` strings (a key without a section goes to the
+            first of ``sections``).
+
+    Returns:
+        Config instance by section name, for ``sections`` and every touched section.
+    """
+    if not sections:
+        raise ConfigError("no stage to resolve")
+    tables, touched = _tables(sections[0], preset, config_file, overrides)
+    return {sec: from_mapping(section_class(sec), tables.get(sec, {}), sec)
+            for sec in [*sections, *sorted(touched - set(sections))]}
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:

@@ -54,3 +54,8 @@ class ExportConfig:
             raise ValueError(f"crease_deg must be in [0, 180], got {self.crease_deg}")
         if min(self.preview_size) < 8 or self.preview_samples < 1:
             raise ValueError("preview_size needs >= 8 pixels a side and preview_samples >= 1")
+
+    def footprint(self) -> dict[str, float]:
+        """Lower bounds of the bytes the stage holds, by setting."""
+        w, h = self.preview_size
+        return {"preview_size (one float32 RGBA preview)": 16.0 * float(w) * float(h)}

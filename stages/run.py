@@ -123,7 +123,6 @@ def main(args: argparse.Namespace) -> int:
         head = o.split("=", 1)[0]
         if "." not in head or head.split(".")[0] not in cfgmod.SECTIONS:
             raise ConfigError(f"override {o!r}: o2g run needs STAGE.KEY=VALUE")
-    cfgmod.load_preset(args.preset)
     chain: tuple[str, ...] = REAL_CHAIN if args.real is not None else SYNTH_CHAIN
     if args.only:
         wanted = [s.strip() for s in args.only.split(",") if s.strip()]
@@ -131,6 +130,9 @@ def main(args: argparse.Namespace) -> int:
         if unknown:
             raise ConfigError(f"--only: unknown stages {unknown}; chain is {', '.join(chain)}")
         chain = tuple(s for s in chain if s in wanted)
+    # Every key of every stage (and of any other stage an override names) is checked now,
+    # not when its stage comes up after the earlier ones have run.
+    cfgmod.resolve_all(chain, args.preset, args.config, args.overrides)
     ws = Workspace(args.workspace)
     started = time.time()
     for i, stage in enumerate(chain, 1):

@@ -90,3 +90,16 @@ class GeometryConfig:
             raise ValueError(f"flat_tol_m must be >= 0, got {self.flat_tol_m}")
         if self.merge_res < 0:
             raise ValueError(f"merge_res must be >= 0, got {self.merge_res}")
+
+    def footprint(self) -> dict[str, float]:
+        """Lower bounds of the bytes one tile (and the merge) holds, by setting."""
+        merge = float(self.tiles) * (self.merge_res or self.extract_res) + 1.0
+        return {
+            "grid_res (float32 heights, gradient and two Adam moments)":
+                16.0 * float(self.grid_res) ** 2,
+            "extract_res (one sign bit per SDF corner)":
+                float(self.extract_res + 1) ** 3 / 8.0,
+            "raster_res (float32 height and normal maps)": 16.0 * float(self.raster_res) ** 2,
+            "tiles (the plan of tiles x tiles work units)": 512.0 * float(self.tiles) ** 2,
+            "tiles x merge_res (one float32 per column of the merged grid)": 4.0 * merge * merge,
+        }

@@ -208,3 +208,8 @@ class MVSConfig:
             raise ValueError("threads must be >= 1")
         if not self.min_angle_deg < self.max_angle_deg:
             raise ValueError("min_angle_deg must be below max_angle_deg")
+
+    def footprint(self) -> dict[str, float]:
+        """Lower bounds of the bytes the stage holds, by setting (the rest follows the
+        images)."""
+        return {"max_volume_mb (the cost volume budget)": self.max_volume_mb * 2.0**20}

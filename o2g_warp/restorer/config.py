@@ -111,3 +111,12 @@ class RestorerConfig:
             lo, hi = getattr(self, name)
             if lo > hi:
                 raise ValueError(f"{name} range {lo}..{hi} is reversed")
+
+    def footprint(self) -> dict[str, float]:
+        """Lower bounds of the bytes the stage holds, by setting."""
+        return {
+            "views_per_city x width x height (one city's uint8 RGB source and target pairs)":
+                6.0 * float(self.views_per_city) * float(self.width) * float(self.height),
+            "batch_size x width_ch x crop (one float32 feature map of a batch)":
+                4.0 * float(self.batch_size) * float(self.width_ch) * float(self.crop) ** 2,
+        }

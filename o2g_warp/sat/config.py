@@ -49,3 +49,12 @@ class CamerasConfig:
     alt_from_tie_points: bool = True
     threads: int = 2
     split: Literal["files", "all_train"] = "files"
+
+    def footprint(self) -> dict[str, float]:
+        """Lower bounds of the bytes the stage holds, by setting."""
+        return {
+            "fit_grid x fit_levels (float64 fit points)":
+                24.0 * float(self.fit_grid) * float(self.fit_grid) * float(self.fit_levels),
+            "sift_max_size (one float32 grey image for SIFT)":
+                4.0 * float(self.sift_max_size) * float(self.sift_max_size),
+        }

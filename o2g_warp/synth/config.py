@@ -114,6 +114,21 @@ class SynthConfig:
         if self.sat_stride_m <= 0 or self.test_grid_step_m <= 0 or self.dsm_gsd_m <= 0:
             raise ValueError("strides and dsm_gsd_m must be positive")
 
+    def footprint(self) -> dict[str, float]:
+        """Lower bounds of the bytes the stage holds, by setting."""
+        rgb32 = 12.0
+        return {
+            "sat_width x sat_height (one float32 RGB view)":
+                rgb32 * float(self.sat_width) * float(self.sat_height),
+            "test_width x test_height (one float32 RGB view)":
+                rgb32 * float(self.test_width) * float(self.test_height),
+            "extent_m / dsm_gsd_m (float32 ground-truth DSM)":
+                4.0 * (self.extent_m / self.dsm_gsd_m) ** 2,
+            "gt_points_per_m2 x gt_half_m (float64 ground-truth points)":
+                24.0 * self.gt_points_per_m2 * (2.0 * self.gt_half_m) ** 2,
+            "sparse_points (float64 points)": 24.0 * float(self.sparse_points),
+        }
+
 
 HEADINGS: dict[str, tuple[float, float]] = {
     "north": (0.0, 1.0), "east": (1.0, 0.0), "south": (0.0, -1.0), "west": (-1.0, 0.0)}

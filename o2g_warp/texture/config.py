@@ -127,3 +127,16 @@ class TextureConfig:
             raise ValueError(f"checkpoint_s must be >= 0, got {self.checkpoint_s}")
         if self.test_view_scale <= 0:
             raise ValueError(f"test_view_scale must be > 0, got {self.test_view_scale}")
+
+    def footprint(self) -> dict[str, float]:
+        """Lower bounds of the bytes the stage holds, by setting."""
+        rgb32 = 12.0
+        return {
+            "texture_size (float32 RGB texels, gradient and two Adam moments)":
+                4.0 * rgb32 * float(self.texture_size) ** 2,
+            "pseudo_width x pseudo_height (one float32 RGB pseudo view)":
+                rgb32 * float(self.pseudo_width) * float(self.pseudo_height),
+            "restorer_tile (one float32 RGB tile in and out)":
+                2.0 * rgb32 * float(self.restorer_tile) ** 2,
+            "sat_max_side (one float32 RGB satellite view)": rgb32 * float(self.sat_max_side) ** 2,
+        }

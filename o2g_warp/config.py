@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Protocol, TypeVar, runtime_checkable
 
 from o2g_warp.errors import ConfigError
+from o2g_warp import limits
 
 PRESET_DIR = Path(__file__).with_name("presets")
 
@@ -57,21 +58,6 @@ class Footprinted(Protocol):
         """
 
 
-def machine_memory_bytes() -> int:
-    """Physical memory of this machine (bytes; ``os.sysconf``, 2**40 where unknown)."""
-    try:
-        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
-    except (ValueError, OSError, AttributeError):
-        return 2**40
-
-
-def _human_bytes(n: float) -> str:
-    for unit, size in (("TiB", 2**40), ("GiB", 2**30), ("MiB", 2**20)):
-        if n >= size:
-            return f"{n / size:.3g} {unit}"
-    return f"{n:.0f} B"
-
-
 def check_footprint(cfg: Any, where: str) -> None:
     """Refuse a config whose estimated memory exceeds the machine's.
 
@@ -92,10 +78,10 @@ def check_footprint(cfg: Any, where: str) -> None:
     if not terms:
         return
     what, need = max(terms.items(), key=lambda kv: kv[1])
-    have = machine_memory_bytes()
+    have = limits.machine_memory_bytes()
     if not need <= have:
-        raise ConfigError(f"{where}: {what} would need {_human_bytes(need)}, more than this "
-                          f"machine's {_human_bytes(have)} of memory; lower the setting")
+        raise ConfigError(f"{where}: {what} would need {limits.human_bytes(need)}, more than this "
+                          f"machine's {limits.human_bytes(have)} of memory; lower the setting")
 
 
 def presets() -> list[str]:

@@ -22,7 +22,7 @@ from o2g_warp.atomic import atomic_path, write_json
 from o2g_warp.cameras import PinholeCamera, save_cameras
 from o2g_warp.errors import InputError
 from o2g_warp.geo import GeoFrame
-from o2g_warp.images import image_size
+from o2g_warp.images import check_image
 from o2g_warp.views import ViewMeta, save_views
 from o2g_warp.workspace import Workspace
 
@@ -30,7 +30,7 @@ _IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
 
 
 def check_image_sizes(cameras: Sequence[PinholeCamera], images_dir: Path) -> dict[str, Path]:
-    """Find each camera's image and check its size.
+    """Find each camera's image, decode it in full and check its size.
 
     Returns:
         Image path per camera name.
@@ -43,7 +43,7 @@ def check_image_sizes(cameras: Sequence[PinholeCamera], images_dir: Path) -> dic
         p = images_dir / cam.name
         if not p.is_file():
             raise InputError(p, f"image of camera {cam.name!r} not found")
-        w, h = image_size(p)
+        w, h = check_image(p)
         if (w, h) != (cam.width, cam.height):
             raise InputError(p, f"image is {w}x{h} but its camera says "
                                 f"{cam.width}x{cam.height}")
@@ -145,7 +145,7 @@ def read_transforms(path: str | os.PathLike[str], scene_dir: str | os.PathLike[s
         merged = dict(defaults)
         merged.update(fr)
         if img is not None:
-            w, h = image_size(img)
+            w, h = check_image(img)
             if ("w" in merged and int(merged["w"]) != w) or ("h" in merged and
                                                            int(merged["h"]) != h):
                 raise InputError(img, f"image is {w}x{h} but {p.name} says "

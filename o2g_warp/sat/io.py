@@ -97,24 +97,15 @@ def _opt_float(d: dict[str, Any], key: str, source: Path) -> float | None:
 
 
 def image_size(path: Path) -> tuple[int, int]:
-    """(width, height) of an image file (rasterio for TIFF, PIL otherwise).
+    """(width, height) of an image file from its header (GDAL for TIFF, PIL otherwise).
 
     Raises:
-        InputError: Missing or unreadable file.
+        InputError: Missing or unreadable file, or a header claiming more pixels than the
+            machine decodes.
     """
-    if not path.is_file():
-        raise InputError(path, "image not found")
-    if path.suffix.lower() in (".tif", ".tiff", ".ntf"):
-        import rasterio
+    from o2g_warp.images import open_image
 
-        try:
-            with rasterio.open(path) as ds:
-                return int(ds.width), int(ds.height)
-        except rasterio.errors.RasterioIOError as e:
-            raise InputError(path, f"cannot read image ({e})") from e
-    from o2g_warp.images import image_size as pil_size
-
-    return pil_size(path)
+    return open_image(Path(path), False, "rasterio")[1]
 
 
 def read_satnerf_json(path: str | os.PathLike[str], images_dir: str | os.PathLike[str]
@@ -225,27 +216,14 @@ def read_geotiff_rpc(path: str | os.PathLike[str], alt_range: tuple[float, float
 
 
 def read_pixels(path: Path) -> np.ndarray:
-    """Raw pixels as (H, W, C) in their stored dtype (rasterio for TIFF, PIL otherwise).
+    """Raw pixels as (H, W, C) in their stored dtype (GDAL for TIFF, PIL otherwise).
 
     Raises:
-        InputError: Unreadable file.
+        InputError: Missing, truncated, corrupt or oversized file.
     """
-    if path.suffix.lower() in (".tif", ".tiff", ".ntf"):
-        import rasterio
+    from o2g_warp.images import read_raw
 
-        try:
-            with rasterio.open(path) as ds:
-                return np.moveaxis(ds.read(), 0, -1)
-        except rasterio.errors.RasterioIOError as e:
-            raise InputError(path, f"cannot read image ({e})") from e
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as im:
-            arr = np.asarray(im)
-    except (UnidentifiedImageError, OSError) as e:
-        raise InputError(path, f"cannot read image ({e})") from e
-    return arr[..., None] if arr.ndim == 2 else arr
+    return read_raw(path, prefer="rasterio")
 
 
 def to_display_rgb(raw: np.ndarray, percentiles: tuple[float, float] = (0.5, 99.5),

@@ -24,8 +24,8 @@ import typing
 from pathlib import Path
 from typing import Any, Protocol, TypeVar, runtime_checkable
 
-from o2g_warp.errors import ConfigError
 from o2g_warp import limits
+from o2g_warp.errors import ConfigError
 
 PRESET_DIR = Path(__file__).with_name("presets")
 

@@ -324,11 +324,15 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
                                  max_conflict_ratio=cfg.max_conflict_ratio,
                                  keep_unchecked=cfg.keep_unchecked)
         stats.update(fstats)
+    if len(cloud) < cfg.min_points and points is not None:
+        raise InputError(points, f"{len(cloud)} points are left after dropping those outside "
+                                 f"every image and the outliers (< min_points "
+                                 f"{cfg.min_points}); is the cloud in the scene's frame?")
     if len(cloud) < cfg.min_points:
-        raise InputError(ws.sparse_dir, f"the fused cloud has {len(cloud)} points (< "
-                                        f"min_points {cfg.min_points}); the views may not "
-                                        "overlap, the z_range of geo.json may miss the scene, "
-                                        "or the images may be untextured")
+        raise InputError(depths if depths is not None else ws.sparse_dir,
+                         f"the fused cloud has {len(cloud)} points (< min_points "
+                         f"{cfg.min_points}); the views may not overlap, the z_range of "
+                         "geo.json may miss the scene, or the images may be untextured")
     stats["points"] = len(cloud)
     stats["warnings"] = scene.warnings
     result = MVSResult(cloud, maps, stats)

@@ -84,16 +84,37 @@ def parse_date(text: str | None) -> str | None:
     return s
 
 
+def _date(value: Any, source: Path) -> str | None:
+    if value is not None and not isinstance(value, str | int):
+        raise InputError(source, f"'acquisition_date' is not a date: {str(value)[:40]!r}")
+    try:
+        return parse_date(None if value is None else str(value))
+    except ValueError:
+        raise InputError(source, f"'acquisition_date' {str(value)[:40]!r} is not a date "
+                                 "(YYYYmmddHHMMSS)") from None
+
+
 def _opt_float(d: dict[str, Any], key: str, source: Path) -> float | None:
     if d.get(key) is None:
         return None
     try:
         v = float(d[key])
-    except (TypeError, ValueError):
-        raise InputError(source, f"{key!r} is not a number: {d[key]!r}") from None
+    except (TypeError, ValueError, OverflowError):
+        raise InputError(source, f"{key!r} is not a number: {str(d[key])[:40]!r}") from None
     if not math.isfinite(v):
         raise InputError(source, f"{key!r} is NaN or infinite")
     return v
+
+
+def _opt_int(d: dict[str, Any], key: str, source: Path) -> int | None:
+    """An optional whole-number entry (``640`` or ``640.0``); other values are refused."""
+    v = d.get(key)
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
+            or v != int(v):
+        raise InputError(source, f"{key!r} is not a whole number: {str(v)[:40]!r}")
+    return int(v)
 
 
 def image_size(path: Path) -> tuple[int, int]:
@@ -127,17 +148,21 @@ def read_satnerf_json(path: str | os.PathLike[str], images_dir: str | os.PathLik
         d = json.loads(p.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise InputError(p, "RPC file not found") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise InputError(p, f"not valid JSON ({e})") from e
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
+        raise InputError(p, f"not valid JSON ({str(e)[:200]})") from e
     if not isinstance(d, dict) or "rpc" not in d:
         raise InputError(p, "expected an object with an 'rpc' entry (Sat-NeRF format)")
     rpc = RPCModel.from_dict(d["rpc"], str(p))
-    img_name = str(d.get("img") or p.with_suffix(".tif").name)
+    sizes = {key: _opt_int(d, key, p) for key in ("width", "height")}
+    img = d.get("img")
+    if img is not None and (not isinstance(img, str) or Path(img).name != img or not img):
+        raise InputError(p, f"'img' must be a file name, got {str(img)[:60]!r}")
+    img_name = img or p.with_suffix(".tif").name
     img_path = Path(images_dir) / img_name
     w, h = image_size(img_path)
     for key, actual in (("width", w), ("height", h)):
-        if key in d and int(d[key]) != actual:
-            raise InputError(p, f"{key} {d[key]} disagrees with the image {img_path.name} "
+        if sizes[key] is not None and sizes[key] != actual:
+            raise InputError(p, f"{key} {sizes[key]} disagrees with the image {img_path.name} "
                                 f"({w}x{h})")
     lo = _opt_float(d, "min_alt", p)
     hi = _opt_float(d, "max_alt", p)
@@ -152,8 +177,8 @@ def read_satnerf_json(path: str | os.PathLike[str], images_dir: str | os.PathLik
         try:
             kp = np.asarray(d["keypoints"]["2d_coordinates"], np.float64).reshape(-1, 2)
             ids = np.asarray(d["keypoints"]["pts3d_indices"], np.int64).reshape(-1)
-        except (KeyError, TypeError, ValueError) as e:
-            raise InputError(p, f"malformed keypoints ({e})") from e
+        except (KeyError, TypeError, ValueError, OverflowError) as e:
+            raise InputError(p, f"malformed keypoints ({str(e)[:200]})") from e
         if len(kp) != len(ids) or not np.all(np.isfinite(kp)):
             raise InputError(p, "keypoints: coordinates and indices differ in length or "
                                 "contain NaN")
@@ -162,7 +187,7 @@ def read_satnerf_json(path: str | os.PathLike[str], images_dir: str | os.PathLik
         width=w, height=h, min_alt=lo, max_alt=hi,
         sun_elevation_deg=_opt_float(d, "sun_elevation", p),
         sun_azimuth_deg=_opt_float(d, "sun_azimuth", p),
-        date=parse_date(d.get("acquisition_date")), rpc_path=p, keypoints=kp,
+        date=_date(d.get("acquisition_date"), p), rpc_path=p, keypoints=kp,
         keypoint_ids=ids, extra={"rpc_source": "satnerf_json", "alt_range_source": alt_source})
 
 

@@ -89,8 +89,8 @@ def _as_float(d: Mapping[str, Any], key: str, source: str | None) -> float:
         v = float(d[key])
     except KeyError:
         raise InputError(source, f"RPC lacks {key!r}") from None
-    except (TypeError, ValueError):
-        raise InputError(source, f"RPC {key!r} is not a number: {d[key]!r}") from None
+    except (TypeError, ValueError, OverflowError):
+        raise InputError(source, f"RPC {key!r} is not a number: {str(d[key])[:40]!r}") from None
     if not math.isfinite(v):
         raise InputError(source, f"RPC {key!r} is NaN or infinite")
     return v
@@ -101,7 +101,7 @@ def _as_poly(d: Mapping[str, Any], key: str, source: str | None) -> np.ndarray:
         raise InputError(source, f"RPC lacks the {key!r} coefficients")
     try:
         a = np.asarray(d[key], dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise InputError(source, f"RPC {key!r} coefficients are not numbers") from None
     if a.shape != (N_TERMS,):
         raise InputError(source, f"RPC {key!r} has {a.size} coefficients, expected {N_TERMS}")

@@ -7,16 +7,21 @@ pose, pixel (0, 0) at the top-left corner of the image.
 from __future__ import annotations
 
 import os
+import struct
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from o2g_warp import limits
 from o2g_warp.atomic import atomic_dir
 from o2g_warp.cameras import PinholeCamera
 from o2g_warp.errors import InputError
 
 _MODEL_FILES = ("cameras", "images", "points3D")
+
+_CAMERA_PARAMS = {0: 3, 1: 4, 2: 4, 3: 5, 4: 8, 5: 8, 6: 12, 7: 5, 8: 4, 9: 5, 10: 12, 11: 16}
+"""COLMAP camera model id -> number of parameters (SIMPLE_PINHOLE, PINHOLE, ...)."""
 
 
 def write_model(sparse_dir: str | os.PathLike[str], cameras: Sequence[PinholeCamera],
@@ -70,6 +75,57 @@ def _find_model_format(d: Path) -> str:
                         ".bin or .txt)")
 
 
+def _check_binary_model(d: Path) -> None:
+    """Walk the records of ``cameras.bin``, ``images.bin`` and ``points3D.bin``.
+
+    Every count and length must fit the file, which must end with the last record, so
+    that a corrupt or crafted file is refused before pycolmap allocates for it.
+
+    Raises:
+        InputError: Naming the file and the first record that does not fit.
+    """
+    def fail(path: Path, what: str) -> InputError:
+        return InputError(path, f"corrupt COLMAP binary file: {what}")
+
+    for name in _MODEL_FILES:
+        path = d / f"{name}.bin"
+        data = path.read_bytes()
+        if len(data) < 8:
+            raise fail(path, "shorter than its record count")
+        (count,), pos = struct.unpack_from("<Q", data, 0), 8
+        if count > len(data):
+            raise fail(path, f"claims {count} records in {len(data)} bytes")
+        for i in range(count):
+            if name == "cameras":
+                if pos + 24 > len(data):
+                    raise fail(path, f"camera record {i} is cut off")
+                model_id = struct.unpack_from("<i", data, pos + 4)[0]
+                if model_id not in _CAMERA_PARAMS:
+                    raise fail(path, f"camera record {i} has unknown model id {model_id}")
+                pos += 24 + 8 * _CAMERA_PARAMS[model_id]
+            elif name == "images":
+                end = data.find(b"\0", pos + 64)
+                if pos + 64 > len(data) or end < 0 or end + 9 > len(data):
+                    raise fail(path, f"image record {i} is cut off")
+                n2d = struct.unpack_from("<Q", data, end + 1)[0]
+                pos = end + 9
+                if n2d > (len(data) - pos) // 24:
+                    raise fail(path, f"image record {i} claims {n2d} 2D points")
+                pos += 24 * n2d
+            else:
+                if pos + 51 > len(data):
+                    raise fail(path, f"point record {i} is cut off")
+                track = struct.unpack_from("<Q", data, pos + 43)[0]
+                pos += 51
+                if track > (len(data) - pos) // 8:
+                    raise fail(path, f"point record {i} claims a track of {track}")
+                pos += 8 * track
+            if pos > len(data):
+                raise fail(path, f"record {i} runs past the end of the file")
+        if pos != len(data):
+            raise fail(path, f"{len(data) - pos} bytes follow the last of {count} records")
+
+
 def read_model(sparse_dir: str | os.PathLike[str]
                ) -> tuple[list[PinholeCamera], np.ndarray, np.ndarray]:
     """Read a COLMAP model (binary or text) into pinhole cameras and points.
@@ -97,6 +153,8 @@ def read_model(sparse_dir: str | os.PathLike[str]
     if (d / "0").is_dir() and not (d / "cameras.bin").exists() and not (
             d / "cameras.txt").exists():
         d = d / "0"
+    if _find_model_format(d) == "bin":
+        _check_binary_model(d)
     try:
         rec = pycolmap.Reconstruction(str(d))
     except Exception as e:  # pycolmap raises plain RuntimeError/ValueError subclasses
@@ -122,12 +180,22 @@ def read_model(sparse_dir: str | os.PathLike[str]
         cam.K, cam.R, cam.t = K, m[:, :3].copy(), m[:, 3].copy()
         cam.width, cam.height, cam.name, cam.meta = int(c.width), int(c.height), im.name, {}
         cam.validate(str(d))
+        if cam.width * cam.height > limits.max_decoded_pixels():
+            raise InputError(d, f"image {im.name!r}: camera size {cam.width}x{cam.height} is "
+                                "more than this machine can hold")
+        name = Path(im.name)
+        if not im.name or name.is_absolute() or ".." in name.parts:
+            raise InputError(d, f"image name {im.name!r} must be a relative path inside the "
+                                "images folder")
         cams.append(cam)
     if not cams:
         raise InputError(d, "COLMAP model holds no images")
     ids = sorted(rec.points3D)
     pts = np.array([rec.points3D[i].xyz for i in ids], np.float64).reshape(-1, 3)
     cols = np.array([rec.points3D[i].color for i in ids], np.uint8).reshape(-1, 3)
+    if not np.all(np.isfinite(pts)):
+        raise InputError(d, f"{int((~np.isfinite(pts)).any(1).sum())} 3D points have NaN or "
+                            "Inf coordinates")
     return cams, pts, cols
 
 

@@ -196,13 +196,12 @@ def test_fixed_batch_one_model_runs_batched_views(tmp_path: Path) -> None:
         Restorer(fixed3)
 
 
-def test_shape_changing_model_is_caught_at_run(tmp_path: Path) -> None:
+def test_shape_changing_model_is_caught_by_the_probe(tmp_path: Path) -> None:
     pool = helper.make_node("AveragePool", ["x"], ["y"], kernel_shape=[2, 2], strides=[2, 2])
     path = _graph_model(tmp_path / "half.onnx", [_vi("x", TensorProto.FLOAT, ["N", 3, "H", "W"])],
                         [_vi("y", TensorProto.FLOAT, ["N", 3, "h", "w"])], [pool])
-    r = Restorer(path, tile=0)
-    with pytest.raises(InputError, match="output shape"):
-        r.restore(smooth_image(0, 32, 32))
+    with pytest.raises(InputError, match=r"probe run .* returned float32 \(2, 3, 32, 32\)"):
+        Restorer(path, tile=0)
 
 
 def test_bad_images_are_rejected(onnx_legacy: Path) -> None:

@@ -210,6 +210,5 @@ class MVSConfig:
             raise ValueError("min_angle_deg must be below max_angle_deg")
 
     def footprint(self) -> dict[str, float]:
-        """Lower bounds of the bytes the stage holds, by setting (the rest follows the
-        images)."""
+        """Lower bounds of the bytes the stage holds, by setting (the rest follows images)."""
         return {"max_volume_mb (the cost volume budget)": self.max_volume_mb * 2.0**20}

@@ -1,7 +1,10 @@
 """Run an ONNX restorer with onnxruntime on the CPU: contract checks, tiling, batching.
 
 Any ONNX model with the restorer contract can be used (a larger restorer trained
-elsewhere): one input and one output, both float32 (N, 3, H, W) RGB in [0, 1], same shape.
+elsewhere): one input and one output, both float32 (N, 3, H, W) RGB in [0, 1], same shape. The
+contract is checked when a model is opened: the declared types and shapes, then a probe
+run on a small colour ramp whose output must keep the shape and stay in [0, 1] (within
+:data:`PROBE_RANGE`), so that a model that breaks it fails before any work is done.
 Large images are cut into overlapping tiles whose outputs are blended with weights that
 vanish near tile edges (where zero padding inside the network differs from the whole-image
 result) and ramp up linearly across the middle of each overlap, so no seam appears.
@@ -24,6 +27,12 @@ DEFAULT_MODEL: Path = Path(__file__).resolve().parents[1] / "models" / "restorer
 """The shipped restorer (see ``o2g_warp/models/MODEL_CARD.md``)."""
 
 _DEFAULT_ALIGN = 16
+
+PROBE_RANGE = (-0.1, 1.1)
+"""Output range the probe run must stay in (RGB in [0, 1] plus a small overshoot)."""
+
+RUN_RANGE = (-0.5, 1.5)
+"""Output range every later call must stay in; smaller overshoots are clipped to [0, 1]."""
 
 
 @dataclass(frozen=True)
@@ -142,6 +151,31 @@ class Restorer:
         except ValueError:
             self.align = _DEFAULT_ALIGN
         self.metadata: dict[str, str] = dict(meta)
+        self._probe()
+
+    def _probe(self) -> None:
+        """Run the model once on a colour ramp; refuse a failure, another shape or range."""
+        side = self.align * max(1, -(-64 // self.align))
+        n = min(self.batch, 2)
+        ramp = np.linspace(0.0, 1.0, n * 3 * side * side, dtype=np.float32)
+        x = ramp.reshape(n, 3, side, side)
+        try:
+            y = self.session.run(None, {self.input_name: x})[0]
+        except Exception as e:  # onnxruntime raises its own pybind exception types
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise InputError(self.model_path, f"restorer contract: a probe run on float32 "
+                                              f"{x.shape} failed ({first[:300]})") from e
+        y = np.asarray(y)
+        if y.shape != x.shape or y.dtype != np.float32:
+            raise InputError(self.model_path, f"restorer contract: the probe run on float32 "
+                                              f"{x.shape} returned {y.dtype} {y.shape}")
+        lo, hi = PROBE_RANGE
+        if not np.all(np.isfinite(y)) or y.min() < lo or y.max() > hi:
+            raise InputError(self.model_path, f"restorer contract: the probe run returned "
+                                              f"values in [{np.nanmin(y):.3g}, "
+                                              f"{np.nanmax(y):.3g}], expected RGB in [0, 1] "
+                                              "(an output in 0-255 must be divided by 255 in "
+                                              "the graph)")
 
     def _check_contract(self) -> None:
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
@@ -183,7 +217,8 @@ class Restorer:
             (N, 3, H, W) float32.
 
         Raises:
-            InputError: When the model returns another shape or non-finite values.
+            InputError: When the model returns another shape, non-finite values or values
+                outside :data:`RUN_RANGE`.
         """
         out = np.empty_like(x)
         for i in range(0, x.shape[0], self.batch):
@@ -195,6 +230,11 @@ class Restorer:
             out[i:i + self.batch] = y
         if not np.all(np.isfinite(out)):
             raise InputError(self.model_path, "restorer returned NaN or Inf")
+        lo, hi = RUN_RANGE
+        if out.size and (out.min() < lo or out.max() > hi):
+            raise InputError(self.model_path, f"restorer returned values in "
+                                              f"[{out.min():.3g}, {out.max():.3g}], far "
+                                              "outside RGB in [0, 1]")
         return out
 
     def restore(self, images: np.ndarray) -> np.ndarray:

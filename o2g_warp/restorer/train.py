@@ -150,20 +150,31 @@ def save_checkpoint(path: Path, model: torch.nn.Module, opt: torch.optim.Optimiz
 
 def load_checkpoint(path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer,
                     gen: torch.Generator, cfg: RestorerConfig) -> History | None:
-    """Restore a checkpoint of the same config; ``None`` when absent or from another config."""
+    """Restore a checkpoint of the same config; ``None`` when absent or from another config.
+
+    The file is read with ``torch.load(weights_only=True)``: tensors and plain containers
+    only, so a crafted pickle in a workspace cannot run code. A file that is corrupt, holds
+    anything else or does not fit the model is discarded (with a warning) and training
+    restarts.
+    """
     if not path.is_file():
         return None
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception:  # a corrupt checkpoint is discarded: training restarts
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        if not isinstance(state, dict) or state.get("cfg") != _cfg_key(cfg):
+            return None
+        h = state["hist"]
+        hist = History(int(h["step"]), [tuple(x) for x in h["loss"]], list(h["evals"]),
+                       float(h["train_s"]))
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["opt"])
+        gen.set_state(state["gen"])
+    except Exception as e:  # torch and pickle raise many kinds of errors on bad files
+        why = str(e).strip().splitlines()[0][:200] if str(e).strip() else ""
+        print(f"o2g train-restorer: warning: {path}: checkpoint discarded, training restarts "
+              f"({type(e).__name__}: {why})", file=sys.stderr)
         return None
-    if state.get("cfg") != _cfg_key(cfg):
-        return None
-    model.load_state_dict(state["model"])
-    opt.load_state_dict(state["opt"])
-    gen.set_state(state["gen"])
-    h = state["hist"]
-    return History(h["step"], [tuple(x) for x in h["loss"]], list(h["evals"]), h["train_s"])
+    return hist
 
 
 # Loop --------------------------------------------------------------------------------------

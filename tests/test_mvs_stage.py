@@ -87,6 +87,32 @@ def test_external_points(ws, tmp_path):
     assert not ws.mvs_points.exists()
 
 
+def test_external_ascii_ply_points(ws, tmp_path, capsys):
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(-12, 12, (800, 2))
+    z = PLANE[0] * xy[:, 0] + PLANE[1] * xy[:, 1] + PLANE[2]
+    f = tmp_path / "ascii.ply"
+    body = "".join(f"{x:.6f} {y:.6f} {h:.6f} 200 100 50\n" for x, y, h in zip(*xy.T, z,
+                                                                            strict=True))
+    f.write_text("ply\nformat ascii 1.0\ncomment made by hand\nelement vertex 800\n"
+                 "property float x\nproperty float y\nproperty float z\nproperty uchar red\n"
+                 "property uchar green\nproperty uchar blue\nelement face 0\n"
+                 "property list uchar int vertex_indices\nend_header\n" + body)
+    assert cli(["mvs", "-w", str(ws.root), "--preset", "test", "-q", "--points", str(f)]) == 0
+    pc = read_points(ws.mvs_points)
+    assert len(pc) > 750 and plane_err(pc.xyz).max() < 1e-5
+    assert np.all(pc.rgb == np.array([200, 100, 50], np.uint8))
+    # Too few points: the error names the points file, not sparse/.
+    ws.mvs_points.unlink()
+    few = tmp_path / "few.ply"
+    write_ply(few, PointCloud(np.c_[xy[:20], z[:20]]))
+    capsys.readouterr()
+    assert cli(["mvs", "-w", str(ws.root), "--preset", "test", "-q", "--points", str(few)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "few.ply" in err and "min_points 50" in err
+    assert "sparse" not in err and not ws.mvs_points.exists()
+
+
 def test_external_depths(ws, tmp_path, rig):
     cams, _ = rig
     d = tmp_path / "learned"

@@ -111,9 +111,10 @@ def _opt_int(d: dict[str, Any], key: str, source: Path) -> int | None:
     v = d.get(key)
     if v is None:
         return None
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
-            or v != int(v):
-        raise InputError(source, f"{key!r} is not a whole number: {str(v)[:40]!r}")
+    whole = (isinstance(v, int) and not isinstance(v, bool)) or (
+        isinstance(v, float) and math.isfinite(v) and v == int(v))
+    if not whole or not 0 <= v < 2**31:
+        raise InputError(source, f"{key!r} is not a whole number of pixels: {str(v)[:40]!r}")
     return int(v)
 
 

@@ -107,6 +107,10 @@ def _check_binary_model(d: Path) -> None:
                 end = data.find(b"\0", pos + 64)
                 if pos + 64 > len(data) or end < 0 or end + 9 > len(data):
                     raise fail(path, f"image record {i} is cut off")
+                try:
+                    data[pos + 64:end].decode("utf-8")
+                except UnicodeDecodeError:
+                    raise fail(path, f"image record {i} has a name that is not UTF-8") from None
                 n2d = struct.unpack_from("<Q", data, end + 1)[0]
                 pos = end + 9
                 if n2d > (len(data) - pos) // 24:

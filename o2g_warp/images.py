@@ -35,14 +35,18 @@ def _check_size(p: Path, width: int, height: int, channels: int = 1) -> None:
 
 def _read_pil(p: Path, decode: bool) -> tuple[np.ndarray | None, tuple[int, int]]:
     """PIL: raises UnidentifiedImageError for formats PIL does not know."""
-    from PIL import Image
+    from PIL import Image, UnidentifiedImageError
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", Image.DecompressionBombWarning)
         try:
             im = Image.open(p)
+        except UnidentifiedImageError:
+            raise
         except Image.DecompressionBombError as e:
             raise InputError(p, f"image header claims too many pixels to decode ({e})") from e
+        except (OSError, SyntaxError, ValueError, EOFError, MemoryError) as e:
+            raise InputError(p, f"corrupt image header ({e})") from e
         with im:
             size = int(im.width), int(im.height)
             _check_size(p, *size)

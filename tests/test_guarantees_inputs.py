@@ -432,3 +432,13 @@ def test_run_checks_every_stage_before_the_first(tmp_path: Path, capsys) -> None
     assert cli(["run", "--out", str(ws), "--preset", "test", "--only", "synth",
                 "--set", "texture.lr=nan"]) == 2
     assert "texture.lr" in capsys.readouterr().err and not ws.exists()
+
+
+def test_colmap_camera_size_and_image_names_are_checked(tmp_path: Path) -> None:
+    K = np.array([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]])
+    for name, w, h, match in (("../v.png", 64, 48, "relative path inside"),
+                              ("v.png", 2_000_000, 2_000_000, "more than this machine")):
+        colmap_io.write_model(tmp_path / name.strip("./"), [PinholeCamera(
+            K, np.eye(3), np.array([0.0, 0.0, 50.0]), w, h, name)])
+        with pytest.raises(InputError, match=match):
+            colmap_io.read_model(tmp_path / name.strip("./"))

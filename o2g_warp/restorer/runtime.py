@@ -144,8 +144,12 @@ class Restorer:
         except Exception as e:  # onnxruntime raises its own pybind exception types
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise InputError(self.model_path, f"not a loadable ONNX model ({first[:300]})") from e
-        self._check_contract()
-        meta = self.session.get_modelmeta().custom_metadata_map
+        try:
+            self._check_contract()
+            meta = self.session.get_modelmeta().custom_metadata_map
+        except UnicodeDecodeError:
+            raise InputError(self.model_path, "not a loadable ONNX model (names or metadata "
+                                              "that are not UTF-8)") from None
         try:
             self.align = max(1, int(meta.get("o2g.align", _DEFAULT_ALIGN)))
         except ValueError:

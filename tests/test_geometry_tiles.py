@@ -89,3 +89,24 @@ def test_bad_input_gets_clear_errors(tmp_path):
     with pytest.raises(InputError, match="tile description missing"):
         tl.load_tile_config(tmp_path / "nothing")
     assert json.loads((d / tl.TILE_JSON).read_text())["tid"] == "t0_0"
+
+
+def test_cell_size_in_metres_sets_the_tile_count():
+    import dataclasses
+
+    cfg = dataclasses.replace(CFG, extract_res=64, overlap=0.125, tiles=2)
+    assert tl.tiles_for_cell((-110, -110, 110, 110), cfg) == 2  # cell_m = 0: tiles as given
+    for cell in (1.0, 2.0, 2.2, 4.0):
+        c = dataclasses.replace(cfg, cell_m=cell)
+        n = tl.tiles_for_cell((-110, -110, 110, 110), c)
+        spec = tl.plan_tiles((-110, -110, 110, 110), (0, 30), n, c.overlap, c.z_pad)[0]
+        size = (spec.box.hi[0] - spec.box.lo[0]) / c.extract_res
+        assert size <= cell + 1e-9  # cells no larger than asked
+        if n > 1:  # and the fewest tiles that do it
+            fewer = tl.plan_tiles((-110, -110, 110, 110), (0, 30), n - 1, c.overlap, c.z_pad)[0]
+            assert (fewer.box.hi[0] - fewer.box.lo[0]) / c.extract_res > cell
+    # a scene twice as wide keeps the cell size with about twice the tiles per axis
+    c = dataclasses.replace(cfg, cell_m=1.0)
+    n1 = tl.tiles_for_cell((-110, -110, 110, 110), c)
+    n2 = tl.tiles_for_cell((-220, -220, 220, 220), c)
+    assert (n1, n2) == (5, 9)  # ceil(220 / 51.2), ceil(440 / 51.2)

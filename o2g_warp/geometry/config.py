@@ -44,6 +44,9 @@ class GeometryConfig:
             nothing.
         tiles: Divisions per axis; the scene is split into tiles x tiles work units (paper: 4
             divisions, i.e. 2 x 2).
+        cell_m: Resolution in metres: when > 0, the scene is split into the fewest tiles
+            per axis whose extraction cells (tile box / ``extract_res``) are at most this
+            size, so that a larger scene keeps the same detail (``tiles`` is then ignored).
         overlap: Extra margin around each tile, as a fraction of the tile's core size per side.
         z_pad: Padding of the scene's z range on both sides, as a fraction of its extent.
         workers: Tiles optimised at the same time (worker processes, one core each).
@@ -85,6 +88,7 @@ class GeometryConfig:
     carve_step_m: float = 0.5
     carve_min_confidence: float = 0.3
     tiles: int = 2
+    cell_m: float = 0.0
     overlap: float = 0.125
     z_pad: float = 0.05
     workers: int = 2
@@ -116,6 +120,8 @@ class GeometryConfig:
             raise ValueError("carve_tol_m must be >= 0, carve_step_m > 0 and "
                              f"carve_min_views >= 1, got {self.carve_tol_m}, "
                              f"{self.carve_step_m}, {self.carve_min_views}")
+        if not self.cell_m >= 0:
+            raise ValueError(f"cell_m must be >= 0, got {self.cell_m}")
         if not self.lap_sigma >= 0:
             raise ValueError(f"lap_sigma must be >= 0, got {self.lap_sigma}")
         if not self.fill_radius_m >= 0:

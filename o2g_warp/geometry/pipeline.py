@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from contextlib import AbstractContextManager, nullcontext
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +36,7 @@ from o2g_warp.geometry.tiles import (
     plan_tiles,
     run_tiles,
     run_tiles_engine,
+    tiles_for_cell,
     write_tile_input,
 )
 from o2g_warp.pointcloud import read_points
@@ -109,6 +111,7 @@ def optimise_and_merge(xyz: np.ndarray, frame: GeoFrame, cfg: GeometryConfig, ti
     Returns:
         ``(merged mesh, tile summaries, tile folders)``.
     """
+    cfg = replace(cfg, tiles=tiles_for_cell(frame.aoi, cfg), cell_m=0.0)
     with timer("tile_inputs"):
         tiles = plan_tiles(frame.aoi, frame.z_range, cfg.tiles, cfg.overlap, cfg.z_pad)
         dirs = []

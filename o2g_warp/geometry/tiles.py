@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import os
 import sys
 from collections.abc import Sequence
@@ -62,6 +63,24 @@ class TileSpec:
     iy: int
     core: tuple[float, float, float, float]
     box: Box
+
+
+def tiles_for_cell(aoi: Sequence[float], cfg: GeometryConfig) -> int:
+    """Divisions per axis: ``cfg.tiles``, or with ``cfg.cell_m`` the fewest whose extraction
+    cells (tile box / ``extract_res``) are no larger than ``cell_m``.
+
+    Args:
+        aoi: (xmin, ymin, xmax, ymax) world metres.
+        cfg: Settings (``tiles``, ``cell_m``, ``extract_res``, ``overlap``).
+
+    Returns:
+        n >= 1.
+    """
+    if cfg.cell_m <= 0.0:
+        return cfg.tiles
+    side = max(float(aoi[2]) - float(aoi[0]), float(aoi[3]) - float(aoi[1]))
+    core = cfg.cell_m * cfg.extract_res / (1.0 + 2.0 * cfg.overlap)
+    return max(1, math.ceil(side / core - 1e-9))
 
 
 def plan_tiles(aoi: Sequence[float], z_range: Sequence[float], n: int, overlap: float,

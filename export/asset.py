@@ -40,6 +40,9 @@ class CityAsset:
         geo: Geo-reference of the ENU frame, or ``None``.
         name: Root prim / glTF scene name (a valid USD identifier).
         source: File the mesh came from, for error messages.
+        texture_variants: Variant name -> texture file (e.g. ``refined`` and ``base``);
+            the USD writer offers them as a variant set, :attr:`texture` is the default.
+            Empty: no variants.
     """
 
     vertices: np.ndarray
@@ -52,6 +55,7 @@ class CityAsset:
     geo: GeoFrame | None = None
     name: str = "City"
     source: str | os.PathLike[str] | None = None
+    texture_variants: dict[str, Path] = field(default_factory=dict)
 
     def validate(self) -> None:
         """Check shapes, index ranges, finiteness and the texture file.
@@ -95,6 +99,16 @@ class CityAsset:
                 raise InputError(tex, "texture must be PNG or JPEG (USD and glTF core formats)")
             if self.uvs is None:
                 raise InputError(src, "a texture was given but the mesh has no UVs")
+        if self.texture_variants:
+            if self.texture is None or Path(self.texture) not in map(
+                    Path, self.texture_variants.values()):
+                raise InputError(self.texture, "the texture must be one of the texture "
+                                               "variants")
+            for nm, tex in self.texture_variants.items():
+                if not nm.isidentifier():
+                    raise InputError(tex, f"texture variant name {nm!r} is not an identifier")
+                if not Path(tex).is_file():
+                    raise InputError(tex, f"texture of variant {nm!r} not found")
         if not self.name.isidentifier():
             raise InputError(None, f"asset name {self.name!r} is not a valid identifier")
 
@@ -242,30 +256,40 @@ def bounds(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return v.min(axis=0), v.max(axis=0)
 
 
-def geo_metadata(geo: GeoFrame | None) -> dict[str, Any]:
+def geo_metadata(geo: GeoFrame | None, up_axis: str = "Z") -> dict[str, Any]:
     """Geo-reference as plain values for USD custom layer data and glTF extras.
 
     Args:
         geo: The scene's frame, or ``None``.
+        up_axis: The up axis of the file the entry goes into (``Z`` or ``Y``).
 
     Returns:
-        ``{"frame": "ENU", "origin_lat_deg", "origin_lon_deg", "origin_alt_m", "crs",
-        "epsg", "aoi_m", "z_range_m", "units": "metres", "up_axis": "Z"}``; without a
-        frame only the axis and unit entries.
+        Always ``frame`` ("ENU"), ``units``, ``up_axis``, ``crs`` and ``crs_wkt`` (the
+        local engineering CRS for synthetic scenes); for real scenes also
+        ``origin_lat_deg``, ``origin_lon_deg``, ``origin_alt_m`` (WGS84 ellipsoid),
+        ``epsg`` and ``enu_to_ecef`` (16 values, row-major 4x4); with a frame ``aoi_m`` and
+        ``z_range_m``.
     """
-    out: dict[str, Any] = {"frame": "ENU", "units": "metres", "up_axis": "Z",
-                           "datum": "WGS84"}
+    from o2g_warp.geo import LOCAL_CRS_NAME, enu_to_ecef_matrix, horizontal_crs_wkt, \
+        is_georeferenced
+
+    out: dict[str, Any] = {"frame": "ENU", "units": "metres", "up_axis": up_axis,
+                           "crs": "local", "crs_wkt": horizontal_crs_wkt(geo),
+                           "crs_name": LOCAL_CRS_NAME}
     if geo is None:
         return out
-    out.update({
-        "origin_lat_deg": float(geo.lat_deg),
-        "origin_lon_deg": float(geo.lon_deg),
-        "origin_alt_m": float(geo.alt_m),
-        "crs": "none" if geo.epsg is None else f"EPSG:{int(geo.epsg)}",
-        "epsg": 0 if geo.epsg is None else int(geo.epsg),
-        "aoi_m": [float(x) for x in geo.aoi],
-        "z_range_m": [float(x) for x in geo.z_range],
-    })
+    if is_georeferenced(geo):
+        assert geo.epsg is not None
+        out.update({
+            "crs": f"EPSG:{int(geo.epsg)}", "crs_name": f"EPSG:{int(geo.epsg)}",
+            "epsg": int(geo.epsg), "datum": "WGS84",
+            "origin_lat_deg": float(geo.lat_deg),
+            "origin_lon_deg": float(geo.lon_deg),
+            "origin_alt_m": float(geo.alt_m),
+            "enu_to_ecef": [float(x) for x in enu_to_ecef_matrix(geo).ravel()],
+        })
+    out.update({"aoi_m": [float(x) for x in geo.aoi],
+                "z_range_m": [float(x) for x in geo.z_range]})
     return out
 
 

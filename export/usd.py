@@ -2,26 +2,32 @@
 
 Layout of the stage (``defaultPrim`` = the asset name, ``City`` by default)::
 
-    /City                      Xform, kind assembly
+    /City                      Xform, kind assembly, geo attributes, variant set "texture"
       Geometry/                Xform, kind group
-        tile_0000 ...          Mesh, kind component (or a payload to a tile layer)
+        tile_0000/             Xform, kind component, extentsHint (or a payload to a tile layer)
+          Mesh                 Mesh
       Looks/CityMaterial       UsdPreviewSurface <- UsdUVTexture <- UsdPrimvarReader_float2
       Cameras/Satellite/<img>  UsdGeom.Camera per satellite view
       Cameras/Test/<img>       UsdGeom.Camera per held-out test view
 
-Meshes: ``points`` (float32 world ENU metres), triangle ``faceVertexCounts`` /
+Meshes: ``points`` (float32 world ENU metres, one point per distinct position of the tile,
+so the surface is welded across UV seams), triangle ``faceVertexCounts`` /
 ``faceVertexIndices``, faceVarying ``normals`` (crease-angle smoothing), ``primvars:st``
-(vertex interpolation; (0, 0) = bottom-left of the texture), ``extent``,
-``subdivisionScheme = none``. The texture is referenced by a path relative to the layer.
+as an indexed faceVarying primvar (one value per atlas vertex, ``primvars:st:indices`` per
+face corner; (0, 0) = bottom-left of the texture), ``extent``, ``subdivisionScheme = none``.
+The texture is referenced by a path relative to the layer; with a refined and a base
+texture, the variant set ``texture`` on the root prim switches between them.
 
 Cameras: USD cameras look down their local -Z with +Y up, so the local-to-world matrix is
-the OpenCV camera-to-world rotation times ``diag(1, -1, -1)``. ``focalLength`` and the
-apertures only matter as ratios for projection; we use a 36-unit-wide aperture (the
-"35 mm film" habit of DCC tools, which read them as millimetres) and set
-``focalLength = fx * 36 / width``, ``verticalAperture = focalLength * height / fy`` and
-the aperture offsets from the principal point (derivation in :func:`camera_parameters`).
-Geo metadata (ENU origin, CRS, AOI) goes into the root layer's ``customLayerData`` under
-``o2g:geo``.
+the OpenCV camera-to-world rotation times ``diag(1, -1, -1)``. USD reads ``focalLength``
+and the apertures in tenths of a scene unit; the stage is in metres, so a 36 mm wide
+aperture is written as 0.36. ``focalLength = fx * aperture / width``,
+``verticalAperture = focalLength * height / fy`` and the aperture offsets follow from the
+principal point (derivation in :func:`camera_parameters`).
+
+Geo frame: as typed attributes on the root prim (:data:`GEO_ATTRIBUTES`, each with its
+documentation string), readable by any USD tool, and as a dictionary in the root layer's
+``customLayerData`` under ``o2g:geo``.
 """
 
 from __future__ import annotations
@@ -51,14 +57,20 @@ if TYPE_CHECKING:
 
     from o2g_warp.cameras import PinholeCamera
 
-APERTURE_WIDTH = 36.0
-"""Horizontal aperture written on every camera (tenths of a scene unit; read as mm by DCCs)."""
+APERTURE_MM = 36.0
+"""Horizontal aperture of every camera in millimetres (the "35 mm film" habit of DCC tools)."""
+
+TEXTURE_VARIANT_SET = "texture"
+"""Name of the root prim's variant set switching between texture files."""
 
 GEO_KEY = "o2g:geo"
 """Key of the geo metadata dictionary in ``customLayerData``."""
 
 USD_FORMATS = ("usdc", "usda")
 """Layer formats :func:`write_usd` writes (``usdz`` is a package: :func:`write_usdz`)."""
+
+TILE_MESH_NAME = "Mesh"
+"""Name of the Mesh prim under each tile's Xform."""
 
 _CV_TO_GL = np.diag([1.0, -1.0, -1.0])
 
@@ -87,8 +99,8 @@ class UsdWriteResult:
 
 
 # Cameras ---------------------------------------------------------------------------------
-def camera_parameters(cam: PinholeCamera, aperture_width: float = APERTURE_WIDTH
-                      ) -> dict[str, float]:
+def camera_parameters(cam: PinholeCamera, aperture_mm: float = APERTURE_MM,
+                      meters_per_unit: float = 1.0) -> dict[str, float]:
     """USD camera lens parameters equivalent to a pinhole camera.
 
     With the aperture window ``[ox - ha/2, ox + ha/2]`` on the image plane at distance
@@ -99,11 +111,13 @@ def camera_parameters(cam: PinholeCamera, aperture_width: float = APERTURE_WIDTH
 
     Args:
         cam: The pinhole camera (pixels).
-        aperture_width: Horizontal aperture to use (USD units: tenths of a scene unit).
+        aperture_mm: Horizontal aperture in millimetres.
+        meters_per_unit: The stage's ``metersPerUnit``.
 
     Returns:
         ``focalLength``, ``horizontalAperture``, ``verticalAperture``,
-        ``horizontalApertureOffset``, ``verticalApertureOffset``.
+        ``horizontalApertureOffset``, ``verticalApertureOffset``, all in tenths of a scene
+        unit (``value * 0.1 * meters_per_unit`` metres).
 
     Raises:
         InputError: A camera with skew, which USD cameras cannot express.
@@ -112,7 +126,7 @@ def camera_parameters(cam: PinholeCamera, aperture_width: float = APERTURE_WIDTH
         raise InputError(None, f"camera {cam.name!r} has skew {cam.K[0, 1]:.3g}; "
                                "USD cameras cannot express it")
     w, h = float(cam.width), float(cam.height)
-    ha = float(aperture_width)
+    ha = float(aperture_mm) * 1e-3 / (0.1 * float(meters_per_unit))
     f = cam.fx * ha / w
     va = f * h / cam.fy
     return {"focalLength": f, "horizontalAperture": ha, "verticalAperture": va,
@@ -163,17 +177,34 @@ def _unique_names(names: list[str]) -> list[str]:
     return out
 
 
+def weld_tile(tile: TileMesh) -> tuple[np.ndarray, np.ndarray]:
+    """Merge the tile's vertices that share a position (atlas copies made at UV seams).
+
+    Args:
+        tile: The tile mesh.
+
+    Returns:
+        points: (P, 3) float32 distinct positions, P <= V_t.
+        point_of_vertex: (V_t,) int32 index of each tile vertex in ``points``.
+    """
+    pts = np.ascontiguousarray(tile.vertices.astype(np.float32))
+    uniq, inv = np.unique(pts, axis=0, return_inverse=True)
+    return uniq, inv.reshape(-1).astype(np.int32)
+
+
 def _define_mesh(stage: Usd.Stage, path: str, tile: TileMesh, normals: np.ndarray,
                  display_color: tuple[float, float, float] | None) -> None:
+    """Define the tile's component Xform at ``path`` and its welded Mesh below it."""
     from pxr import Gf, Kind, Sdf, Usd, UsdGeom, Vt
 
-    mesh = UsdGeom.Mesh.Define(stage, path)
-    pts = tile.vertices.astype(np.float32)
-    mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(pts)))
+    xform = UsdGeom.Xform.Define(stage, path)
+    mesh = UsdGeom.Mesh.Define(stage, f"{path}/{TILE_MESH_NAME}")
+    pts, point_of = weld_tile(tile)
+    mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(pts))
     mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(
         np.full(len(tile.faces), 3, np.int32)))
     mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(
-        np.ascontiguousarray(tile.faces.ravel().astype(np.int32))))
+        np.ascontiguousarray(point_of[tile.faces.ravel()])))
     mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(
         np.ascontiguousarray(normals.reshape(-1, 3).astype(np.float32))))
     mesh.SetNormalsInterpolation(UsdGeom.Tokens.faceVarying)
@@ -181,21 +212,27 @@ def _define_mesh(stage: Usd.Stage, path: str, tile: TileMesh, normals: np.ndarra
     mesh.CreateOrientationAttr(UsdGeom.Tokens.rightHanded)
     mesh.CreateDoubleSidedAttr(False)
     lo, hi = pts.min(axis=0), pts.max(axis=0)
-    mesh.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))]))
+    extent = [Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))]
+    mesh.CreateExtentAttr(Vt.Vec3fArray(extent))
     if tile.uvs is not None:
         st = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar(
-            "st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.vertex)
+            "st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying)
         st.Set(Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(tile.uvs.astype(np.float32))))
+        st.SetIndices(Vt.IntArray.FromNumpy(
+            np.ascontiguousarray(tile.faces.ravel().astype(np.int32))))
     if display_color is not None:
         mesh.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set(
             Vt.Vec3fArray([Gf.Vec3f(*display_color)]))
-    prim = mesh.GetPrim()
+    prim = xform.GetPrim()
     Usd.ModelAPI(prim).SetKind(Kind.Tokens.component)
+    UsdGeom.ModelAPI(prim).SetExtentsHint(Vt.Vec3fArray(extent))
     prim.SetCustomDataByKey("o2g:tile_id", int(tile.tile_id))
 
 
 def _define_material(stage: Usd.Stage, path: str, texture_rel: str | None,
-                     base_color: tuple[float, float, float]) -> Any:
+                     base_color: tuple[float, float, float], set_file: bool = True) -> Any:
+    """UsdPreviewSurface material; ``set_file=False`` declares the texture's
+    ``inputs:file`` without a value (variants set it)."""
     from pxr import Gf, Sdf, UsdShade
 
     material = UsdShade.Material.Define(stage, path)
@@ -214,7 +251,9 @@ def _define_material(stage: Usd.Stage, path: str, texture_rel: str | None,
         st_out = reader.CreateOutput("result", Sdf.ValueTypeNames.Float2)
         tex = UsdShade.Shader.Define(stage, f"{path}/Texture")
         tex.CreateIdAttr("UsdUVTexture")
-        tex.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath(texture_rel))
+        file_input = tex.CreateInput("file", Sdf.ValueTypeNames.Asset)
+        if set_file:
+            file_input.Set(Sdf.AssetPath(texture_rel))
         tex.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(st_out)
         tex.CreateInput("wrapS", Sdf.ValueTypeNames.Token).Set("clamp")
         tex.CreateInput("wrapT", Sdf.ValueTypeNames.Token).Set("clamp")
@@ -260,6 +299,41 @@ def _copy_texture(src: Path, dst: Path) -> None:
         shutil.copyfile(src, tmp)
 
 
+GEO_ATTRIBUTES: dict[str, tuple[str, str]] = {
+    "o2g:geo:crs": ("String", "CRS of the ENU frame's map projection: 'EPSG:<code>' for real "
+                              "scenes, 'local' for synthetic scenes (not on the Earth)."),
+    "o2g:geo:crsWkt": ("String", "OGC WKT of that CRS (a LOCAL_CS for synthetic scenes)."),
+    "o2g:geo:originLonLatHeight": ("Double3", "WGS84 longitude, latitude (degrees) and "
+                                              "ellipsoidal height (metres) of the stage "
+                                              "origin; real scenes only."),
+    "o2g:geo:enuToEcef": ("Matrix4d", "Stage (ENU metres, x east, y north, z up) to ECEF "
+                                      "(EPSG:4978) metres, USD row-vector convention: "
+                                      "ecef = p * M; real scenes only."),
+    "o2g:geo:aoi": ("Double4", "Reconstruction area xmin, ymin, xmax, ymax in stage metres."),
+    "o2g:geo:zRange": ("Double2", "Scene height range zmin, zmax in stage metres."),
+}
+"""Geo attributes on the root prim: name -> (Sdf value type name, documentation)."""
+
+
+def _set_geo_attributes(prim: Any, geo: dict[str, Any]) -> None:
+    from pxr import Gf, Sdf
+
+    values: dict[str, Any] = {"o2g:geo:crs": geo["crs"], "o2g:geo:crsWkt": geo["crs_wkt"]}
+    if "origin_lat_deg" in geo:
+        values["o2g:geo:originLonLatHeight"] = Gf.Vec3d(
+            geo["origin_lon_deg"], geo["origin_lat_deg"], geo["origin_alt_m"])
+        m = np.asarray(geo["enu_to_ecef"], np.float64).reshape(4, 4)
+        values["o2g:geo:enuToEcef"] = Gf.Matrix4d(m.T.tolist())
+    if "aoi_m" in geo:
+        values["o2g:geo:aoi"] = Gf.Vec4d(*geo["aoi_m"])
+        values["o2g:geo:zRange"] = Gf.Vec2d(*geo["z_range_m"])
+    for name, value in values.items():
+        type_name, doc = GEO_ATTRIBUTES[name]
+        attr = prim.CreateAttribute(name, getattr(Sdf.ValueTypeNames, type_name), custom=True)
+        attr.Set(value)
+        attr.SetDocumentation(doc)
+
+
 def _set_layer_metadata(stage: Usd.Stage, name: str, geo: dict[str, Any]) -> None:
     from pxr import UsdGeom, Vt
 
@@ -274,6 +348,22 @@ def _set_layer_metadata(stage: Usd.Stage, name: str, geo: dict[str, Any]) -> Non
     layer = stage.GetRootLayer()
     layer.customLayerData = {GEO_KEY: geo, "o2g:generator": f"o2g-warp {o2g_warp.__version__}"}
     layer.documentation = f"{name}: reconstructed city, ENU metres, Z up"
+
+
+def _texture_variants(stage: Usd.Stage, root: Any, shader_path: str,
+                      files: dict[str, str], default: str) -> None:
+    """Variant set :data:`TEXTURE_VARIANT_SET` on ``root``: each variant sets the texture
+    shader's ``inputs:file`` to its file (paths relative to the layer)."""
+    from pxr import Sdf
+
+    vset = root.GetVariantSets().AddVariantSet(TEXTURE_VARIANT_SET)
+    for nm, rel in files.items():
+        vset.AddVariant(nm)
+        vset.SetVariantSelection(nm)
+        with vset.GetVariantEditContext():
+            stage.GetPrimAtPath(shader_path).GetAttribute("inputs:file").Set(
+                Sdf.AssetPath(rel))
+    vset.SetVariantSelection(default)
 
 
 def write_usd(path: str | os.PathLike[str], asset: CityAsset, *, payloads: bool = False,
@@ -319,20 +409,36 @@ def write_usd(path: str | os.PathLike[str], asset: CityAsset, *, payloads: bool 
 
     texture_rel = None
     tex_dst = None
+    copies: dict[Path, Path] = {}
+    variant_files: dict[str, str] = {}
+    default_variant = ""
     if asset.texture is not None:
         tex_dst = out.parent / (texture_name or Path(asset.texture).name)
         texture_rel = f"./{tex_dst.name}"
+        copies[Path(asset.texture)] = tex_dst
+        for nm, src in asset.texture_variants.items():
+            dst = copies.setdefault(Path(src), out.parent / f"{tex_dst.stem}_{nm}"
+                                                            f"{Path(src).suffix.lower()}")
+            variant_files[nm] = f"./{dst.name}"
+            if Path(src) == Path(asset.texture):
+                default_variant = nm
 
     root = f"/{asset.name}"
     stage = Usd.Stage.CreateInMemory(f"{out.stem}.{ext}", load=Usd.Stage.LoadNone)
-    _set_layer_metadata(stage, asset.name, geo_metadata(asset.geo))
+    geo = geo_metadata(asset.geo)
+    _set_layer_metadata(stage, asset.name, geo)
     city = UsdGeom.Xform.Define(stage, root).GetPrim()
+    _set_geo_attributes(city, geo)
     stage.SetDefaultPrim(city)
     Usd.ModelAPI(city).SetKind(Kind.Tokens.assembly)
     geom = UsdGeom.Xform.Define(stage, f"{root}/Geometry").GetPrim()
     Usd.ModelAPI(geom).SetKind(Kind.Tokens.group)
     UsdGeom.Scope.Define(stage, f"{root}/Looks")
-    material = _define_material(stage, f"{root}/Looks/CityMaterial", texture_rel, base_color)
+    material = _define_material(stage, f"{root}/Looks/CityMaterial", texture_rel, base_color,
+                                set_file=not variant_files)
+    if variant_files:
+        _texture_variants(stage, city, f"{root}/Looks/CityMaterial/Texture", variant_files,
+                          default_variant)
     display = None if texture_rel is not None else base_color
 
     tdir = Path(tiles_dir) if tiles_dir is not None else out.parent / f"{out.stem}_tiles"
@@ -347,7 +453,7 @@ def write_usd(path: str | os.PathLike[str], asset: CityAsset, *, payloads: bool 
             tile = asset.tile(int(tid))
             tile_normals = all_normals if face_tile is None else all_normals[face_tile == tid]
             prim_path = f"{root}/Geometry/{tile.prim_name}"
-            n_points += len(tile.vertices)
+            n_points += len(np.unique(tile.vertices.astype(np.float32), axis=0))
             n_faces += len(tile.faces)
             if tiles_tmp is None:
                 _define_mesh(stage, prim_path, tile, tile_normals, display)
@@ -364,7 +470,7 @@ def write_usd(path: str | os.PathLike[str], asset: CityAsset, *, payloads: bool 
             prim = stage.DefinePrim(prim_path)
             prim.GetPayloads().AddPayload(Sdf.Payload(f"{tiles_rel}/{tile.prim_name}.{ext}"))
             Usd.ModelAPI(prim).SetKind(Kind.Tokens.component)
-            lo, hi = bounds(tile.vertices)
+            lo, hi = bounds(tile.vertices.astype(np.float32))
             UsdGeom.ModelAPI(prim).SetExtentsHint([tuple(map(float, lo)), tuple(map(float, hi))])
             _bind(prim, material)
 
@@ -378,8 +484,11 @@ def write_usd(path: str | os.PathLike[str], asset: CityAsset, *, payloads: bool 
             for nm, cam in zip(_unique_names([c.name for c in cams]), cams, strict=True):
                 _define_camera(stage, f"{root}/Cameras/{group}/{nm}", cam, lo, hi)
                 n_cams += 1
-        if asset.texture is not None and tex_dst is not None:
-            _copy_texture(Path(asset.texture), tex_dst)
+        for src, dst in copies.items():
+            _copy_texture(src, dst)
+        lo32, hi32 = bounds(asset.vertices.astype(np.float32))
+        UsdGeom.ModelAPI(city).SetExtentsHint([tuple(map(float, lo32)),
+                                               tuple(map(float, hi32))])
         with atomic_path(out) as tmp:
             if not stage.GetRootLayer().Export(str(tmp)):
                 raise InputError(out, "USD could not write the layer")
@@ -387,18 +496,25 @@ def write_usd(path: str | os.PathLike[str], asset: CityAsset, *, payloads: bool 
                           n_faces, n_cams)
 
 
-def write_usdz(usd_path: str | os.PathLike[str], usdz_path: str | os.PathLike[str]) -> Path:
-    """Package a written stage, its payload layers and its texture into one ``.usdz``.
+def write_usdz(usd_path: str | os.PathLike[str], usdz_path: str | os.PathLike[str],
+               up_axis: str = "Y") -> Path:
+    """Package a written stage, its payload layers and its textures into one ``.usdz``.
+
+    With ``up_axis="Y"`` (the default: AR viewers and the ARKit profile of pxr's compliance
+    checker want Y up) the package's root layer is a small Y-up layer whose root prim
+    references the Z-up stage and turns it by -90 degrees about x, so ENU (x, y, z) is
+    shown at (x, z, -y); the Z-up layer is packaged beside it unchanged.
 
     Args:
         usd_path: Root layer written by :func:`write_usd`.
         usdz_path: Output package (suffix ``.usdz``).
+        up_axis: ``Y`` (wrapped as above) or ``Z`` (the layer packaged as it is).
 
     Returns:
         ``usdz_path``.
 
     Raises:
-        InputError: Missing source layer, wrong suffix, or packaging failure.
+        InputError: Missing source layer, wrong suffix, bad axis, or packaging failure.
     """
     from pxr import Sdf, UsdUtils
 
@@ -407,11 +523,51 @@ def write_usdz(usd_path: str | os.PathLike[str], usdz_path: str | os.PathLike[st
         raise InputError(src, "USD layer to package not found")
     if dst.suffix.lower() != ".usdz":
         raise InputError(dst, "package path must end in .usdz")
+    if up_axis not in ("Y", "Z"):
+        raise InputError(dst, f"up_axis must be 'Y' or 'Z', got {up_axis!r}")
     check_writable(dst.parent)
-    with atomic_path(dst) as tmp:
-        if not UsdUtils.CreateNewUsdzPackage(Sdf.AssetPath(str(src)), str(tmp)):
-            raise InputError(src, "USD could not package the stage as usdz")
+    root = src
+    if up_axis == "Y":
+        root = src.with_name(f"{src.stem}_yup.usdc")
+        if root.exists():
+            raise InputError(root, "exists; it would be overwritten by the usdz root layer")
+    try:
+        if up_axis == "Y":
+            _write_y_up_wrapper(src, root)
+        with atomic_path(dst) as tmp:
+            if not UsdUtils.CreateNewUsdzPackage(Sdf.AssetPath(str(root)), str(tmp)):
+                raise InputError(src, "USD could not package the stage as usdz")
+    finally:
+        if root != src:
+            root.unlink(missing_ok=True)
     return dst
+
+
+def _write_y_up_wrapper(src: Path, out: Path) -> None:
+    """A Y-up layer whose root prim references ``src``'s default prim, turned Z-up -> Y-up."""
+    from pxr import Kind, Sdf, Usd, UsdGeom
+
+    zstage = Usd.Stage.Open(str(src), Usd.Stage.LoadNone)
+    if zstage is None or not zstage.GetDefaultPrim():
+        raise InputError(src, "stage has no default prim to package")
+    name = zstage.GetDefaultPrim().GetName()
+    geo = dict(zstage.GetRootLayer().customLayerData).get(GEO_KEY, {})
+    geo = {**dict(geo), "up_axis": "Y"}
+    stage = Usd.Stage.CreateNew(str(out), load=Usd.Stage.LoadNone)
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, UsdGeom.LinearUnits.meters)
+    layer = stage.GetRootLayer()
+    layer.customLayerData = {**dict(zstage.GetRootLayer().customLayerData), GEO_KEY: geo}
+    layer.documentation = (f"{name}: reconstructed city, Y up (ENU x, y, z shown at x, z, -y); "
+                           f"the Z-up layer is {src.name}")
+    xf = UsdGeom.Xform.Define(stage, f"/{name}")
+    prim = xf.GetPrim()
+    prim.GetReferences().AddReference(Sdf.Reference(f"./{src.name}"))
+    xf.AddRotateXOp().Set(-90.0)
+    Usd.ModelAPI(prim).SetKind(Kind.Tokens.assembly)
+    stage.SetDefaultPrim(prim)
+    if not layer.Save():
+        raise InputError(out, "USD could not write the Y-up root layer")
 
 
 # Reading back ----------------------------------------------------------------------------
@@ -420,8 +576,9 @@ class UsdMeshData:
     """Geometry read back from a stage (tests, round trips, the Blender check).
 
     Attributes:
-        tiles: Prim name -> (points (V_t, 3) float32, faces (F_t, 3) int32,
-            st (V_t, 2) float32 or None).
+        tiles: Tile name (the Mesh's parent Xform) -> (points (P_t, 3) float32,
+            faces (F_t, 3) int32 into points, st (F_t, 3, 2) float32 per face corner or
+            None).
         cameras: Prim path -> ``UsdGeom.Camera``'s ``Gf.Camera`` at the default time.
         custom_layer_data: The root layer's ``customLayerData``.
         texture_files: Resolved paths of every ``UsdUVTexture`` ``inputs:file``.
@@ -465,8 +622,18 @@ def read_usd(path: str | os.PathLike[str]) -> UsdMeshData:
             if not np.all(counts == 3):
                 raise InputError(p, f"{prim.GetPath()}: non-triangle faces")
             pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar("st")
-            st = np.asarray(pv.Get(), np.float32) if pv and pv.HasValue() else None
-            tiles[prim.GetName()] = (pts, idx.reshape(-1, 3), st)
+            st = None
+            if pv and pv.HasValue():
+                flat = np.asarray(pv.ComputeFlattened(), np.float32)
+                if pv.GetInterpolation() == UsdGeom.Tokens.vertex:
+                    flat = flat[idx]
+                elif pv.GetInterpolation() != UsdGeom.Tokens.faceVarying:
+                    raise InputError(p, f"{prim.GetPath()}: st is {pv.GetInterpolation()}")
+                st = flat.reshape(-1, 3, 2)
+            name = prim.GetName()
+            if name == TILE_MESH_NAME:
+                name = prim.GetParent().GetName()
+            tiles[name] = (pts, idx.reshape(-1, 3), st)
         elif prim.IsA(UsdGeom.Camera):
             cams[str(prim.GetPath())] = UsdGeom.Camera(prim).GetCamera(Usd.TimeCode.Default())
         elif prim.IsA(UsdShade.Shader):

@@ -188,8 +188,13 @@ def gather(ws: Workspace, cfg: ExportConfig) -> ExportInputs:
         files.append(ws.geo_json)
     else:
         notes.append("no geo.json: geo metadata holds axes and units only")
+    variants: dict[str, Path] = {}
+    if texture is not None and cfg.texture in ("auto", "refined") and \
+            texture == ws.texture_image and ws.texture_base_image.is_file():
+        variants = {"refined": ws.texture_image, "base": ws.texture_base_image}
+        files.append(ws.texture_base_image)
     asset = CityAsset(vertices, faces, uvs, face_tile, texture, cameras, test_cameras, geo,
-                      source=source)
+                      source=source, texture_variants=variants)
     asset.validate()
     return ExportInputs(asset, weld, files, notes)
 

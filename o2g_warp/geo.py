@@ -218,3 +218,47 @@ def enu_to_crs(enu: np.ndarray, frame: GeoFrame, epsg: int | None = None) -> np.
     tr = Transformer.from_crs("EPSG:4979", f"EPSG:{int(code)}", always_xy=True)
     e, n = tr.transform(lon, lat)
     return np.stack([np.asarray(e), np.asarray(n), alt], -1)
+
+
+# Coordinate reference systems of the outputs ------------------------------------------------
+LOCAL_CRS_NAME = "o2g local ENU (synthetic scene)"
+"""Name of the engineering CRS that synthetic scenes are written in."""
+
+
+def is_georeferenced(frame: GeoFrame | None) -> bool:
+    """Whether the frame is placed on the Earth (a real scene with a metric CRS).
+
+    Synthetic scenes have no CRS; their ENU origin (0, 0, 0) is no place on the globe.
+    """
+    return frame is not None and frame.epsg is not None
+
+
+def local_crs_wkt() -> str:
+    """WKT (OGC WKT 1, which GDAL writes into GeoTIFF and LAS) of the local engineering
+    CRS of synthetic scenes: x east, y north, metres, not tied to the Earth.
+    """
+    return (f'LOCAL_CS["{LOCAL_CRS_NAME}",LOCAL_DATUM["o2g synthetic scene",0],'
+            'UNIT["metre",1,AUTHORITY["EPSG","9001"]],AXIS["Easting",EAST],'
+            'AXIS["Northing",NORTH]]')
+
+
+def horizontal_crs_wkt(frame: GeoFrame | None) -> str:
+    """WKT of the frame's metric CRS (``EPSG:epsg``), or :func:`local_crs_wkt`."""
+    if not is_georeferenced(frame):
+        return local_crs_wkt()
+    from pyproj import CRS
+
+    assert frame is not None and frame.epsg is not None
+    return str(CRS.from_epsg(int(frame.epsg)).to_wkt("WKT1_GDAL"))
+
+
+def enu_to_ecef_matrix(frame: GeoFrame) -> np.ndarray:
+    """(4, 4) column-vector matrix taking local ENU metres to ECEF (EPSG:4978) metres.
+
+    ``ecef = M @ [e, n, u, 1]``: the columns of the rotation are the East, North and Up
+    unit vectors at the origin, the translation is the origin's ECEF position.
+    """
+    m = np.eye(4)
+    m[:3, :3] = enu_rotation(frame.lat_deg, frame.lon_deg).T
+    m[:3, 3] = geodetic_to_ecef(frame.lon_deg, frame.lat_deg, frame.alt_m)
+    return m

@@ -24,18 +24,17 @@ from o2g_warp.export.usd import (
 )
 
 
-def _recombine(asset: CityAsset, data) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-tile read-back -> (points, uvs) in asset vertex order and the tiles' faces."""
-    pts = np.full((len(asset.vertices), 3), np.nan, np.float32)
-    uvs = np.full((len(asset.vertices), 2), np.nan, np.float32)
-    faces = []
+def _corners(asset: CityAsset, data) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(corner positions, corner uvs) written vs read back, over all tiles in tile order."""
+    want_p, want_uv, got_p, got_uv = [], [], [], []
     for tid in asset.tile_ids:
         tile = asset.tile(int(tid))
         p, f, st = data.tiles[tile.prim_name]
-        pts[tile.vertex_index] = p
-        uvs[tile.vertex_index] = st
-        faces.append(tile.vertex_index[f])
-    return pts, uvs, np.concatenate(faces)
+        want_p.append(tile.vertices[tile.faces].astype(np.float32))
+        want_uv.append(tile.uvs[tile.faces])
+        got_p.append(p[f])
+        got_uv.append(st)
+    return tuple(np.concatenate(x) for x in (want_p, want_uv, got_p, got_uv))
 
 
 @pytest.mark.parametrize("ext", ["usdc", "usda"])
@@ -44,17 +43,56 @@ def test_round_trip_points_faces_uvs(tmp_path: Path, ext: str, payloads: bool) -
     asset, vmap = city_asset(tmp_path)
     out = tmp_path / "out" / f"city.{ext}"
     r = write_usd(out, asset, payloads=payloads, weld=vmap)
-    assert r.n_tiles == 2 and r.n_faces == len(asset.faces)
+    assert r.n_faces == len(asset.faces)
     assert len(r.tile_layers) == (2 if payloads else 0)
     data = read_usd(out)
     assert sorted(data.tiles) == ["tile_0000", "tile_0001"]
-    pts, uvs, faces = _recombine(asset, data)
-    np.testing.assert_allclose(pts, asset.vertices.astype(np.float32), rtol=0, atol=0)
-    np.testing.assert_array_equal(uvs, asset.uvs)
-    # Same triangles (with orientation), tile order aside.
-    want = {tuple(np.roll(t, -int(np.argmin(t)))) for t in np.asarray(asset.faces)}
-    got = {tuple(np.roll(t, -int(np.argmin(t)))) for t in faces}
-    assert got == want and len(faces) == len(asset.faces)
+    want_p, want_uv, got_p, got_uv = _corners(asset, data)
+    np.testing.assert_array_equal(got_p, want_p)
+    np.testing.assert_array_equal(got_uv, want_uv)
+    # Welded: one point per distinct position in each tile, fewer than the atlas vertices.
+    n_atlas = 0
+    for tid in asset.tile_ids:
+        tile = asset.tile(int(tid))
+        pts = data.tiles[tile.prim_name][0]
+        assert len(pts) == len(np.unique(tile.vertices.astype(np.float32), axis=0))
+        n_atlas += len(tile.vertices)
+    assert r.n_tiles == 2 and r.n_points == sum(len(t[0]) for t in data.tiles.values())
+    assert r.n_points < n_atlas
+
+
+def _open_edges(faces: np.ndarray) -> int:
+    """Edges used by exactly one triangle."""
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    _, n = np.unique(e, axis=0, return_counts=True)
+    return int((n == 1).sum())
+
+
+def test_welded_tiles_are_open_only_at_the_tile_border(tmp_path: Path) -> None:
+    """Closed boxes split into two tiles: each tile is open only where the other tile
+    continues it, and the two joined (positions merged) are closed."""
+    asset, _ = city_asset(tmp_path)
+    out = tmp_path / "out" / "city.usdc"
+    write_usd(out, asset)
+    data = read_usd(out)
+    joined_p, joined_f = [], []
+    border: list[set[tuple]] = []
+    for name in ("tile_0000", "tile_0001"):
+        p, f, _ = data.tiles[name]
+        e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+        uniq, n = np.unique(e, axis=0, return_counts=True)
+        assert n.max() == 2  # manifold inside the tile
+        border.append({tuple(sorted(map(tuple, p[k]))) for k in uniq[n == 1]})
+        joined_f.append(f + sum(len(x) for x in joined_p))
+        joined_p.append(p)
+    # Every open edge of one tile is an open edge of the other (the shared tile border).
+    assert border[0] and border[0] == border[1]
+    pts = np.concatenate(joined_p)
+    _, inv = np.unique(pts, axis=0, return_inverse=True)
+    assert _open_edges(inv.reshape(-1)[np.concatenate(joined_f)]) == 0
+    # Without welding (one point per atlas vertex) the UV seams would show as open edges.
+    tile = asset.tile(0)
+    assert _open_edges(tile.faces) > len(border[0])
 
 
 def test_stage_metadata_material_and_texture(tmp_path: Path) -> None:
@@ -69,7 +107,15 @@ def test_stage_metadata_material_and_texture(tmp_path: Path) -> None:
     geo = stage.GetRootLayer().customLayerData[GEO_KEY]
     assert geo["crs"] == "EPSG:32617" and geo["origin_lat_deg"] == pytest.approx(30.3)
     assert list(geo["aoi_m"]) == [-30.0, -20.0, 30.0, 20.0]
-    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/City/Geometry/tile_0000"))
+    tile = stage.GetPrimAtPath("/City/Geometry/tile_0000")
+    assert tile.IsA(UsdGeom.Xform) and Usd.ModelAPI(tile).GetKind() == "component"
+    assert [c.GetName() for c in tile.GetChildren()] == ["Mesh"]
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/City/Geometry/tile_0000/Mesh"))
+    hint = np.asarray(UsdGeom.ModelAPI(tile).GetExtentsHint())
+    np.testing.assert_allclose(hint, np.asarray(mesh.GetExtentAttr().Get()))
+    st = UsdGeom.PrimvarsAPI(mesh).GetPrimvar("st")
+    assert st.GetInterpolation() == UsdGeom.Tokens.faceVarying and st.IsIndexed()
+    assert len(st.GetIndices()) == 3 * len(mesh.GetFaceVertexCountsAttr().Get())
     assert mesh.GetSubdivisionSchemeAttr().Get() == UsdGeom.Tokens.none
     assert mesh.GetNormalsInterpolation() == UsdGeom.Tokens.faceVarying
     n = np.asarray(mesh.GetNormalsAttr().Get())
@@ -99,7 +145,7 @@ def test_untextured_mesh_exports(tmp_path: Path) -> None:
     (p, f, st), = data.tiles.values()
     assert st is None and len(p) == len(m.vertices) and len(f) == len(m.faces)
     stage = Usd.Stage.Open(str(out))
-    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/City/Geometry/tile_0000"))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/City/Geometry/tile_0000/Mesh"))
     assert np.allclose(mesh.GetDisplayColorAttr().Get()[0], (0.7, 0.7, 0.7))
 
 
@@ -115,8 +161,8 @@ def test_payloads_load_per_tile(tmp_path: Path) -> None:
     hint = UsdGeom.ModelAPI(tile).GetExtentsHint()
     assert len(hint) == 2 and hint[1][2] == pytest.approx(20.0)
     stage.Load("/City/Geometry/tile_0001")
-    meshes = [p.GetName() for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)]
-    assert meshes == ["tile_0001"]
+    meshes = [str(p.GetPath()) for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)]
+    assert meshes == ["/City/Geometry/tile_0001/Mesh"]
     mat, _ = UsdShade.MaterialBindingAPI(stage.GetPrimAtPath(
         "/City/Geometry/tile_0001")).ComputeBoundMaterial()
     assert mat and mat.GetPath() == "/City/Looks/CityMaterial"
@@ -146,6 +192,83 @@ def test_camera_projection_matches_pinhole(tmp_path: Path) -> None:
     assert near < depth.min() and far > depth.max()
 
 
+def test_camera_lens_in_tenths_of_a_metre(tmp_path: Path) -> None:
+    """On a metres stage USD reads focalLength and apertures in decimetres: a 36 mm wide
+    aperture is 0.36, and the focal length in mm is fx * 36 / width."""
+    cam = PinholeCamera.look_at((0.0, -50.0, 80.0), (0, 0, 0), (0, 0, 1), 50.0, 200, 120)
+    m = trimesh.creation.box((4, 4, 4))
+    out = tmp_path / "cam.usda"
+    write_usd(out, CityAsset(m.vertices, m.faces.astype(np.int32), test_cameras=[cam]))
+    stage = Usd.Stage.Open(str(out))
+    ucam = UsdGeom.Camera(stage.GetPrimAtPath("/City/Cameras/Test/camera"))
+    mpu = UsdGeom.GetStageMetersPerUnit(stage)
+    to_mm = 0.1 * mpu * 1000.0
+    assert ucam.GetHorizontalApertureAttr().Get() * to_mm == pytest.approx(36.0)
+    assert ucam.GetFocalLengthAttr().Get() * to_mm == pytest.approx(cam.fx * 36.0 / 200)
+    assert ucam.GetVerticalApertureAttr().Get() * to_mm == pytest.approx(
+        cam.fx * 36.0 / 200 * 120 / cam.fy)
+
+
+def test_geo_frame_as_documented_attributes(tmp_path: Path) -> None:
+    from o2g_warp.geo import GeoFrame, enu_to_ecef, geodetic_to_ecef
+
+    asset, _ = city_asset(tmp_path)
+    out = tmp_path / "out" / "city.usdc"
+    write_usd(out, asset)
+    stage = Usd.Stage.Open(str(out))
+    city = stage.GetPrimAtPath("/City")
+    attrs = {a.GetName(): a for a in city.GetAttributes() if a.GetName().startswith("o2g:geo:")}
+    assert set(attrs) == {"o2g:geo:crs", "o2g:geo:crsWkt", "o2g:geo:originLonLatHeight",
+                          "o2g:geo:enuToEcef", "o2g:geo:aoi", "o2g:geo:zRange"}
+    assert all(a.GetDocumentation() for a in attrs.values())
+    assert attrs["o2g:geo:crs"].Get() == "EPSG:32617"
+    assert "UTM zone 17N" in attrs["o2g:geo:crsWkt"].Get()
+    lon, lat, h = attrs["o2g:geo:originLonLatHeight"].Get()
+    assert (lon, lat, h) == pytest.approx((-81.7, 30.3, 5.0))
+    # Row-vector matrix: a stage point p lands at p * M in ECEF.
+    m = np.array(attrs["o2g:geo:enuToEcef"].Get())
+    p = np.array([10.0, 20.0, 5.0, 1.0])
+    np.testing.assert_allclose((p @ m)[:3], enu_to_ecef(p[:3], asset.geo), atol=1e-6)
+    np.testing.assert_allclose(m[3, :3], geodetic_to_ecef(-81.7, 30.3, 5.0), atol=1e-6)
+    # A synthetic scene (no CRS) says so, and carries no lat/lon.
+    asset.geo = GeoFrame(aoi=(-30.0, -20.0, 30.0, 20.0))
+    out = tmp_path / "synthetic" / "city.usdc"
+    write_usd(out, asset)
+    stage = Usd.Stage.Open(str(out))
+    city = stage.GetPrimAtPath("/City")
+    assert city.GetAttribute("o2g:geo:crs").Get() == "local"
+    assert "LOCAL_CS" in city.GetAttribute("o2g:geo:crsWkt").Get()
+    assert not city.HasAttribute("o2g:geo:originLonLatHeight")
+    geo = stage.GetRootLayer().customLayerData[GEO_KEY]
+    assert "origin_lat_deg" not in geo and geo["crs"] == "local"
+
+
+def test_texture_variant_set_switches_files(tmp_path: Path) -> None:
+    asset, _ = city_asset(tmp_path)
+    base = tmp_path / "src" / "base.png"
+    checker_texture(base, 32)
+    asset.texture_variants = {"refined": asset.texture, "base": base}
+    out = tmp_path / "out" / "city.usdc"
+    write_usd(out, asset, texture_name="texture.png")
+    stage = Usd.Stage.Open(str(out))
+    city = stage.GetPrimAtPath("/City")
+    vset = city.GetVariantSets().GetVariantSet("texture")
+    assert vset.GetVariantNames() == ["base", "refined"]
+    assert vset.GetVariantSelection() == "refined"
+    shader = UsdShade.Shader(stage.GetPrimAtPath("/City/Looks/CityMaterial/Texture"))
+
+    def resolved() -> Path:
+        return Path(shader.GetInput("file").Get().resolvedPath)
+
+    assert resolved().read_bytes() == Path(asset.texture).read_bytes()
+    vset.SetVariantSelection("base")
+    assert resolved().read_bytes() == base.read_bytes()
+    assert resolved().parent == out.parent.resolve()
+    z = write_usdz(out, tmp_path / "out" / "city.usdz")
+    with zipfile.ZipFile(z) as zf:
+        assert {"texture.png", "texture_base.png"} <= set(zf.namelist())
+
+
 def test_camera_skew_is_refused() -> None:
     base = PinholeCamera.look_at((0, -10, 10), (0, 0, 0), (0, 0, 1), 50.0, 64, 48)
     K = base.K.copy()
@@ -161,15 +284,22 @@ def test_usdz_opens_and_holds_texture(tmp_path: Path) -> None:
     z = write_usdz(out, tmp_path / "out" / "city.usdz")
     with zipfile.ZipFile(z) as zf:
         names = zf.namelist()
-        assert names[0] == "city.usdc"
-        assert "texture.png" in names and "city_tiles/tile_0000.usdc" in names
+        assert names[0] == "city_yup.usdc"  # the Y-up root layer over the Z-up city.usdc
+        assert "city.usdc" in names and "texture.png" in names and "city_tiles/tile_0000.usdc" in names
         assert all(i.compress_type == zipfile.ZIP_STORED for i in zf.infolist())
     data = read_usd(z)
     assert sorted(data.tiles) == ["tile_0000", "tile_0001"]
     assert data.texture_files and data.texture_files[0].endswith("[texture.png]")
-    pts, _, _ = _recombine(asset, data)
-    np.testing.assert_array_equal(pts, asset.vertices.astype(np.float32))
+    want_p, _, got_p, _ = _corners(asset, data)
+    np.testing.assert_array_equal(got_p, want_p)
     assert len(data.cameras) == 3
+    stage = Usd.Stage.Open(str(z))
+    assert UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.y
+    # The 20 m tower top is at world y = 20 in the Y-up package.
+    bbox = UsdGeom.BBoxCache(Usd.TimeCode.Default(), ["default"]).ComputeWorldBound(
+        stage.GetPrimAtPath("/City/Geometry"))
+    rng = bbox.ComputeAlignedRange()
+    assert rng.GetMax()[1] == pytest.approx(20.0) and rng.GetMin()[2] == pytest.approx(-20.0)
 
 
 def test_corner_normals_flat_and_smooth() -> None:

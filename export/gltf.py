@@ -5,8 +5,9 @@ maps it back to Z-up exactly. Vertices are split wherever a corner's normal diff
 (crease-angle shading) or the atlas already split them at UV seams. UVs are handed to
 trimesh in the OBJ convention and flipped to glTF's top-left origin on export.
 Satellite and test cameras become glTF perspective cameras (glTF has no principal point
-offset, so off-centre cameras are approximated; USD keeps them exact). Geo metadata goes
-into ``asset.extras["o2g:geo"]``.
+offset, so off-centre cameras are approximated; USD keeps them exact) named after their
+images. The texture is sampled with clamping at the edges (as in the USD). Geo metadata
+goes into ``asset.extras["o2g:geo"]`` with ``up_axis`` "Y" and the axis mapping.
 """
 
 from __future__ import annotations
@@ -34,6 +35,12 @@ from o2g_warp.export.usd import camera_to_world_gl, clipping_range
 
 ENU_TO_GLTF = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 """(3, 3) rotation taking ENU (Z up) vectors to glTF (Y up) vectors."""
+
+GLTF_AXES = "glTF +X = east, +Y = up, +Z = south (ENU (x, y, z) stored as (x, z, -y))"
+"""How the file's axes relate to the ENU frame (written into ``asset.extras``)."""
+
+GL_LINEAR, GL_LINEAR_MIPMAP_LINEAR, GL_CLAMP_TO_EDGE = 9729, 9987, 33071
+GL_ARRAY_BUFFER, GL_ELEMENT_ARRAY_BUFFER = 34962, 34963
 
 
 def split_by_corners(tile: TileMesh, normals: np.ndarray, decimals: int = 4
@@ -68,13 +75,21 @@ def _camera_entries(asset: CityAsset) -> list[tuple[str, dict[str, Any], np.ndar
     a4 = np.eye(4)
     a4[:3, :3] = ENU_TO_GLTF
     out = []
+    taken: set[str] = set()
     for group, cams in (("sat", asset.cameras), ("test", asset.test_cameras)):
         for cam in cams:
             near, far = clipping_range(cam, lo, hi)
             persp = {"yfov": 2 * math.atan(cam.height / (2 * cam.fy)),
                      "aspectRatio": cam.width * cam.fy / (cam.height * cam.fx),
                      "znear": near, "zfar": far}
-            out.append((f"{group}_{Path(cam.name).stem}", persp, a4 @ camera_to_world_gl(cam)))
+            name = Path(cam.name).stem or "camera"
+            if name in taken:
+                name = f"{group}_{name}"
+            base, k = name, 1
+            while name in taken:
+                name, k = f"{base}_{k}", k + 1
+            taken.add(name)
+            out.append((name, persp, a4 @ camera_to_world_gl(cam)))
     return out
 
 
@@ -138,13 +153,26 @@ def write_glb(path: str | os.PathLike[str], asset: CityAsset, *, crease_deg: flo
         n_face += len(f)
 
     cams = _camera_entries(asset) if include_cameras else []
-    geo = geo_metadata(asset.geo)
+    geo = {**geo_metadata(asset.geo, up_axis="Y"), "axes": GLTF_AXES}
 
     def post(tree: dict[str, Any]) -> None:
         import o2g_warp
 
         tree["asset"]["generator"] = f"o2g-warp {o2g_warp.__version__} (trimesh)"
         tree["asset"]["extras"] = {"o2g:geo": geo}
+        if tree.get("textures"):
+            tree["samplers"] = [{"magFilter": GL_LINEAR, "minFilter": GL_LINEAR_MIPMAP_LINEAR,
+                                 "wrapS": GL_CLAMP_TO_EDGE, "wrapT": GL_CLAMP_TO_EDGE}]
+            for tex in tree["textures"]:
+                tex["sampler"] = 0
+        views = tree.get("bufferViews", [])
+        for mesh in tree.get("meshes", []):
+            for prim in mesh["primitives"]:
+                for acc in prim["attributes"].values():
+                    views[tree["accessors"][acc]["bufferView"]]["target"] = GL_ARRAY_BUFFER
+                if "indices" in prim:
+                    view = views[tree["accessors"][prim["indices"]]["bufferView"]]
+                    view["target"] = GL_ELEMENT_ARRAY_BUFFER
         if cams:
             tree.setdefault("cameras", [])
             nodes = tree.setdefault("nodes", [])

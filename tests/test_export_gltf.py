@@ -84,7 +84,11 @@ def test_glb_embedded_texture_and_material(tmp_path: Path) -> None:
     assert mat["name"] == "CityMaterial"
     assert mat["pbrMetallicRoughness"]["baseColorTexture"]["index"] == 0
     geo = tree["asset"]["extras"]["o2g:geo"]
-    assert geo["crs"] == "EPSG:32617" and geo["up_axis"] == "Z"
+    assert geo["crs"] == "EPSG:32617" and geo["up_axis"] == "Y"  # glTF is Y up
+    assert "+Y = up" in geo["axes"]
+    # The texture is clamped at its edges (the USD's wrap mode), not repeated.
+    sampler = tree["samplers"][tree["textures"][0]["sampler"]]
+    assert sampler["wrapS"] == sampler["wrapT"] == 33071
     # trimesh reads it back as two textured meshes.
     scene = trimesh.load(out)
     assert len(scene.geometry) == 2
@@ -126,7 +130,7 @@ def test_glb_cameras(tmp_path: Path) -> None:
     assert counts["n_cameras"] == 3
     tree, _ = read_glb_json(out)
     cam_nodes = [n for n in tree["nodes"] if "camera" in n]
-    assert [n["name"] for n in cam_nodes] == ["sat_sat_000", "sat_sat_001", "test_test_000"]
+    assert [n["name"] for n in cam_nodes] == ["sat_000", "sat_001", "test_000"]
     scene_nodes = set(tree["scenes"][0]["nodes"])
     assert all(tree["nodes"].index(n) in scene_nodes for n in cam_nodes)
     test_cam = asset.test_cameras[0]

@@ -270,8 +270,12 @@ def geo_metadata(geo: GeoFrame | None, up_axis: str = "Z") -> dict[str, Any]:
         ``epsg`` and ``enu_to_ecef`` (16 values, row-major 4x4); with a frame ``aoi_m`` and
         ``z_range_m``.
     """
-    from o2g_warp.geo import LOCAL_CRS_NAME, enu_to_ecef_matrix, horizontal_crs_wkt, \
-        is_georeferenced
+    from o2g_warp.geo import (
+        LOCAL_CRS_NAME,
+        enu_to_ecef_matrix,
+        horizontal_crs_wkt,
+        is_georeferenced,
+    )
 
     out: dict[str, Any] = {"frame": "ENU", "units": "metres", "up_axis": up_axis,
                            "crs": "local", "crs_wkt": horizontal_crs_wkt(geo),

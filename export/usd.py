@@ -232,7 +232,8 @@ def _define_mesh(stage: Usd.Stage, path: str, tile: TileMesh, normals: np.ndarra
 def _define_material(stage: Usd.Stage, path: str, texture_rel: str | None,
                      base_color: tuple[float, float, float], set_file: bool = True) -> Any:
     """UsdPreviewSurface material; ``set_file=False`` declares the texture's
-    ``inputs:file`` without a value (variants set it)."""
+    ``inputs:file`` without a value (variants set it).
+    """
     from pxr import Gf, Sdf, UsdShade
 
     material = UsdShade.Material.Define(stage, path)
@@ -353,7 +354,8 @@ def _set_layer_metadata(stage: Usd.Stage, name: str, geo: dict[str, Any]) -> Non
 def _texture_variants(stage: Usd.Stage, root: Any, shader_path: str,
                       files: dict[str, str], default: str) -> None:
     """Variant set :data:`TEXTURE_VARIANT_SET` on ``root``: each variant sets the texture
-    shader's ``inputs:file`` to its file (paths relative to the layer)."""
+    shader's ``inputs:file`` to its file (paths relative to the layer).
+    """
     from pxr import Sdf
 
     vset = root.GetVariantSets().AddVariantSet(TEXTURE_VARIANT_SET)

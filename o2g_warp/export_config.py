@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-FORMATS = ("usdc", "usda", "usdz", "glb")
+FORMATS = ("usdc", "usda", "usdz", "glb", "dsm", "ortho", "las", "obj")
 """Output formats the export stage writes."""
 
 
@@ -14,9 +14,14 @@ class ExportConfig:
     """What ``o2g export`` writes and checks.
 
     Attributes:
-        formats: Subset of ``usdc``, ``usda``, ``usdz``, ``glb``. ``usdz`` packages the
-            first of ``usdc``/``usda`` written (a ``usdc`` is written for it if neither is
-            asked for).
+        formats: Subset of :data:`FORMATS`. ``usdz`` packages the first of
+            ``usdc``/``usda`` written (a ``usdc`` is written for it if neither is asked
+            for). ``dsm``: the surface heights as a Cloud-Optimised GeoTIFF; ``ortho``: a
+            true orthophoto (RGBA COG) rendered top-down from the textured mesh; ``las``:
+            the fused MVS cloud (``mvs/points.ply``) as LAS 1.4; ``obj``: the textured mesh
+            as OBJ/MTL with a JSON placement sidecar. Rasters and points are in the scene's
+            CRS (UTM + ellipsoidal height for real scenes, a local engineering CRS for
+            synthetic ones).
         payloads: One USD layer per tile, loaded as a payload (large cities open unloaded).
         texture: ``auto`` (refined texture, else the base texture, else untextured),
             ``refined``/``base`` (that texture, an error when missing) or ``none``.
@@ -29,9 +34,10 @@ class ExportConfig:
             preview; fails when bpy is missing or what Blender sees differs from ours.
         preview_size: (width, height) of the Blender preview (pixels).
         preview_samples: Cycles samples per pixel of the preview.
+        raster_gsd_m: Cell size of the DSM and orthophoto GeoTIFFs (metres).
     """
 
-    formats: tuple[str, ...] = ("usdc", "usdz", "glb")
+    formats: tuple[str, ...] = ("usdc", "usdz", "glb", "dsm", "ortho", "las", "obj")
     payloads: bool = False
     texture: Literal["auto", "refined", "base", "none"] = "auto"
     cameras: bool = True
@@ -42,6 +48,7 @@ class ExportConfig:
     blender_check: bool = False
     preview_size: tuple[int, int] = (160, 120)
     preview_samples: int = 8
+    raster_gsd_m: float = 0.5
 
     def __post_init__(self) -> None:
         bad = [f for f in self.formats if f not in FORMATS]
@@ -52,5 +59,7 @@ class ExportConfig:
             raise ValueError(f"formats lists a format twice: {list(self.formats)}")
         if not 0.0 <= self.crease_deg <= 180.0:
             raise ValueError(f"crease_deg must be in [0, 180], got {self.crease_deg}")
+        if not self.raster_gsd_m > 0:
+            raise ValueError(f"raster_gsd_m must be > 0, got {self.raster_gsd_m}")
         if min(self.preview_size) < 8 or self.preview_samples < 1:
             raise ValueError("preview_size needs >= 8 pixels a side and preview_samples >= 1")

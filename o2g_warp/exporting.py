@@ -315,6 +315,9 @@ def _write_outputs(ws: Workspace, cfg: ExportConfig, inputs: ExportInputs, tmp: 
         outputs["glb"] = ws.export_glb
         counts["glb_vertices"] = g["n_vertices"]
         validation[ws.export_glb.name] = {"errors": [], "checked": "structure"}
+    if any(f in cfg.formats for f in ("dsm", "ortho", "las", "obj")):
+        with timed("gis"):
+            _write_gis(ws, cfg, inputs, local, outputs, counts)
     if cfg.blender_check:
         with timed("blender_check"):
             blender = _blender_check(ws, cfg, local, outputs, counts, asset.texture is not None)
@@ -322,6 +325,60 @@ def _write_outputs(ws: Workspace, cfg: ExportConfig, inputs: ExportInputs, tmp: 
         write_json(local(ws.export_validation), validation)
     _shareable(tmp)
     return outputs, counts, validation, blender
+
+
+def _write_gis(ws: Workspace, cfg: ExportConfig, inputs: ExportInputs,
+               local: Callable[[Path], Path], outputs: dict[str, Path],
+               counts: dict[str, int]) -> None:
+    """DSM and orthophoto COGs, LAS points and OBJ with its placement sidecar."""
+    import shutil
+
+    from o2g_warp.export import gis
+    from o2g_warp.export.obj import write_obj
+
+    asset = inputs.asset
+    crs_wkt = gis.scene_crs_wkt(asset.geo, vertical=False)
+    tex = None
+    if asset.texture is not None:
+        from PIL import Image
+
+        with Image.open(asset.texture) as im:
+            tex = np.asarray(im.convert("RGB"))
+    if "dsm" in cfg.formats or ("ortho" in cfg.formats and tex is not None):
+        td = gis.top_down(gis.to_scene_crs(asset.vertices, asset.geo), asset.faces,
+                          cfg.raster_gsd_m, asset.uvs, tex)
+        if "dsm" in cfg.formats:
+            gis.write_dsm_cog(local(ws.export_output("dsm")), td, crs_wkt,
+                              gis.vertical_reference(asset.geo))
+            outputs["dsm"] = ws.export_output("dsm")
+        if "ortho" in cfg.formats and td.rgb is not None:
+            gis.write_ortho_cog(local(ws.export_output("ortho")), td, crs_wkt)
+            outputs["ortho"] = ws.export_output("ortho")
+    if "ortho" in cfg.formats and tex is None:
+        inputs.notes.append("untextured: no orthophoto")
+    if "las" in cfg.formats:
+        if ws.mvs_points.is_file():
+            from o2g_warp.pointcloud import read_points
+
+            pc = read_points(ws.mvs_points)
+            gis.write_las(local(ws.export_output("las")), gis.to_scene_crs(pc.xyz, asset.geo),
+                          pc.rgb, gis.scene_crs_wkt(asset.geo))
+            outputs["las"] = ws.export_output("las")
+            counts["las_points"] = len(pc)
+        else:
+            inputs.notes.append("no mvs/points.ply: no LAS point cloud")
+    if "obj" in cfg.formats:
+        if asset.uvs is not None and asset.texture is not None:
+            obj = ws.export_output("obj")
+            tex_copy = local(ws.export_texture)
+            if not tex_copy.is_file():
+                shutil.copyfile(asset.texture, tex_copy)
+            write_obj(local(obj), local(obj.with_suffix(".mtl")), asset.vertices, asset.faces,
+                      asset.uvs, tex_copy.name)
+            gis.write_placement(local(obj.with_name(obj.name + ".json")), asset.geo, obj.name)
+            outputs["obj"] = obj
+        else:
+            inputs.notes.append("untextured: no OBJ (it carries the texture atlas)")
 
 
 def _umask() -> int:

@@ -296,6 +296,12 @@ class Workspace:
         """USD stage path for ``ext`` in {usdc, usda, usdz}."""
         return self.export_dir / f"city.{ext}"
 
+    def export_output(self, fmt: str) -> Path:
+        """Main file of an export format (see ``o2g_warp.export_config.FORMATS``)."""
+        names = {"glb": "city.glb", "dsm": "dsm.tif", "ortho": "ortho.tif",
+                 "las": "points.las", "obj": "city.obj"}
+        return self.export_dir / names[fmt] if fmt in names else self.export_usd(fmt)
+
     @property
     def export_glb(self) -> Path:
         """Binary glTF with embedded texture."""

@@ -1,8 +1,9 @@
-"""o2g export: the textured (or untextured) city as USD (usdc/usda/usdz) and glTF/GLB.
+"""o2g export: the city as USD (usdc/usda/usdz), glTF/GLB, OBJ and GIS rasters and points.
 
 Reads ``geometry/atlas.npz`` (or ``geometry/mesh.ply``), ``texture/texture.png``, the
 cameras of ``sparse/`` and ``gt/test/cameras.json`` and ``geo.json``; writes ``export/``
-(``city.usdc``, ``city.usdz``, ``city.glb``, ``texture.png``, ``validation.json``). Every USD
+(``city.usdc``, ``city.usdz``, ``city.glb``, ``texture.png``, ``dsm.tif``, ``ortho.tif``,
+``points.las``, ``city.obj`` with ``city.obj.json``, ``validation.json``). Every USD
 output is checked with pxr's validators; an error fails the stage. ``--blender`` also
 imports the results into Blender (``bpy``) and renders a small preview.
 """
@@ -32,9 +33,10 @@ def main(args: argparse.Namespace) -> int:
         args.overrides = [*args.overrides, "blender_check=true"]
     cfg = stage_common.resolve_config(args, "export")
     inputs = [p for p in (ws.geometry_atlas, ws.geometry_mesh, ws.texture_image,
-                          ws.texture_base_image, ws.sparse_dir, ws.gt_test_cameras, ws.geo_json)
+                          ws.texture_base_image, ws.sparse_dir, ws.gt_test_cameras, ws.geo_json,
+                          ws.mvs_points)
               if p.exists()]
-    expected = [ws.export_glb if f == "glb" else ws.export_usd(f) for f in cfg.formats]
+    expected = [ws.export_output(f) for f in cfg.formats]
     if stage_common.should_skip(ws, "export", cfg, inputs, expected, args.force):
         return 0
     from o2g_warp import config as cfgmod

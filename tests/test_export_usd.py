@@ -285,7 +285,7 @@ def test_usdz_opens_and_holds_texture(tmp_path: Path) -> None:
     with zipfile.ZipFile(z) as zf:
         names = zf.namelist()
         assert names[0] == "city_yup.usdc"  # the Y-up root layer over the Z-up city.usdc
-        assert "city.usdc" in names and "texture.png" in names and "city_tiles/tile_0000.usdc" in names
+        assert {"city.usdc", "texture.png", "city_tiles/tile_0000.usdc"} <= set(names)
         assert all(i.compress_type == zipfile.ZIP_STORED for i in zf.infolist())
     data = read_usd(z)
     assert sorted(data.tiles) == ["tile_0000", "tile_0001"]

@@ -36,7 +36,12 @@ def main(args: argparse.Namespace) -> int:
                           ws.texture_base_image, ws.sparse_dir, ws.gt_test_cameras, ws.geo_json,
                           ws.mvs_points)
               if p.exists()]
-    expected = [ws.export_output(f) for f in cfg.formats]
+    textured = (cfg.texture != "none" and ws.geometry_atlas.is_file()
+                and (ws.texture_image.is_file() or ws.texture_base_image.is_file()))
+    # Outputs the inputs allow: no LAS without an MVS cloud, no orthophoto or OBJ untextured.
+    expected = [ws.export_output(f) for f in cfg.formats
+                if not (f == "las" and not ws.mvs_points.is_file())
+                and not (f in ("ortho", "obj") and not textured)]
     if stage_common.should_skip(ws, "export", cfg, inputs, expected, args.force):
         return 0
     from o2g_warp import config as cfgmod

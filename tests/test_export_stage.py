@@ -151,7 +151,9 @@ def test_no_mesh_is_a_clear_error(tmp_path: Path) -> None:
 
 def test_config_checks() -> None:
     with pytest.raises(ConfigError, match="formats"):
-        cfgmod.resolve("export", "test", None, ['formats=["obj"]'])
+        cfgmod.resolve("export", "test", None, ['formats=["fbx"]'])
+    with pytest.raises(ConfigError, match="raster_gsd_m"):
+        cfgmod.resolve("export", "test", None, ["raster_gsd_m=0"])
     with pytest.raises(ConfigError, match="crease_deg"):
         cfgmod.resolve("export", "test", None, ["crease_deg=200"])
     for preset in cfgmod.presets():

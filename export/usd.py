@@ -69,8 +69,6 @@ GEO_KEY = "o2g:geo"
 USD_FORMATS = ("usdc", "usda")
 """Layer formats :func:`write_usd` writes (``usdz`` is a package: :func:`write_usdz`)."""
 
-TILE_MESH_NAME = "Mesh"
-"""Name of the Mesh prim under each tile's Xform."""
 
 _CV_TO_GL = np.diag([1.0, -1.0, -1.0])
 
@@ -194,11 +192,15 @@ def weld_tile(tile: TileMesh) -> tuple[np.ndarray, np.ndarray]:
 
 def _define_mesh(stage: Usd.Stage, path: str, tile: TileMesh, normals: np.ndarray,
                  display_color: tuple[float, float, float] | None) -> None:
-    """Define the tile's component Xform at ``path`` and its welded Mesh below it."""
+    """Define the tile's component Xform at ``path`` and its welded Mesh below it.
+
+    The Mesh has the tile's name too (``.../tile_0000/tile_0000``): Blender's USD importer
+    folds a single-child Xform into its child and names the object after the Mesh prim.
+    """
     from pxr import Gf, Kind, Sdf, Usd, UsdGeom, Vt
 
     xform = UsdGeom.Xform.Define(stage, path)
-    mesh = UsdGeom.Mesh.Define(stage, f"{path}/{TILE_MESH_NAME}")
+    mesh = UsdGeom.Mesh.Define(stage, f"{path}/{path.rsplit('/', 1)[-1]}")
     pts, point_of = weld_tile(tile)
     mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(pts))
     mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(
@@ -632,10 +634,7 @@ def read_usd(path: str | os.PathLike[str]) -> UsdMeshData:
                 elif pv.GetInterpolation() != UsdGeom.Tokens.faceVarying:
                     raise InputError(p, f"{prim.GetPath()}: st is {pv.GetInterpolation()}")
                 st = flat.reshape(-1, 3, 2)
-            name = prim.GetName()
-            if name == TILE_MESH_NAME:
-                name = prim.GetParent().GetName()
-            tiles[name] = (pts, idx.reshape(-1, 3), st)
+            tiles[prim.GetName()] = (pts, idx.reshape(-1, 3), st)
         elif prim.IsA(UsdGeom.Camera):
             cams[str(prim.GetPath())] = UsdGeom.Camera(prim).GetCamera(Usd.TimeCode.Default())
         elif prim.IsA(UsdShade.Shader):

@@ -24,6 +24,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from o2g_warp.atomic import atomic_path
 from o2g_warp.errors import InputError, StageNotBuiltError
 
@@ -91,6 +93,9 @@ class ImportSummary:
             ``size`` (w, h) and ``loaded`` (pixels readable).
         n_cameras: Number of camera objects.
         texture_resolved: Some material samples an image whose pixels loaded.
+        open_edges: Edges with one face, summed over the mesh objects as imported.
+        open_edges_joined: Edges with one face once all mesh objects are joined in world
+            space and their vertices at the same position (within 1e-4 m) are merged.
     """
 
     path: str
@@ -101,6 +106,8 @@ class ImportSummary:
     images: list[dict[str, Any]] = field(default_factory=list)
     n_cameras: int = 0
     texture_resolved: bool = False
+    open_edges: int = 0
+    open_edges_joined: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form."""
@@ -114,20 +121,41 @@ def reset() -> None:
         bpy.ops.wm.read_factory_settings(use_empty=True)
 
 
+def _open_edges(corners: list[np.ndarray]) -> int:
+    """Edges used by exactly one polygon; ``corners`` holds each polygon's vertex ids."""
+    edges = [np.stack([c, np.roll(c, -1)], 1) for c in corners]
+    if not edges:
+        return 0
+    e = np.sort(np.concatenate(edges), axis=1)
+    _, counts = np.unique(e, axis=0, return_counts=True)
+    return int(np.sum(counts == 1))
+
+
 def _summarise(path: Path) -> ImportSummary:
     bpy = _bpy()
     s = ImportSummary(str(path))
     mats: dict[str, Any] = {}
+    world: list[np.ndarray] = []
+    joined: list[np.ndarray] = []
     for obj in bpy.context.scene.objects:
         if obj.type == "MESH":
             s.mesh_objects.append(obj.name)
             s.n_vertices += len(obj.data.vertices)
             s.n_faces += len(obj.data.polygons)
+            co = np.array([obj.matrix_world @ v.co for v in obj.data.vertices], np.float64)
+            polys = [np.asarray(p.vertices, np.int64) for p in obj.data.polygons]
+            s.open_edges += _open_edges(polys)
+            base = sum(len(w) for w in world)
+            world.append(co.reshape(-1, 3))
+            joined += [p + base for p in polys]
             for slot in obj.material_slots:
                 if slot.material is not None:
                     mats[slot.material.name] = slot.material
         elif obj.type == "CAMERA":
             s.n_cameras += 1
+    if world:
+        _, same = np.unique(np.round(np.concatenate(world) / 1e-4), axis=0, return_inverse=True)
+        s.open_edges_joined = _open_edges([same.reshape(-1)[p] for p in joined])
     s.materials = sorted(mats)
     seen: set[str] = set()
     for mat in mats.values():

@@ -45,6 +45,8 @@ def test_blender_imports_usd_usdz_and_glb(tmp_path: Path) -> None:
         assert s.materials == ["CityMaterial"]
         assert s.texture_resolved and s.images[0]["size"] == [64, 64]
         assert s.n_cameras == 3
+        # welded tiles: open only along the tile border as imported, closed once joined
+        assert s.open_edges > 0 and s.open_edges_joined == 0, s
     write_usd(out / "payload" / "city.usdc", asset, weld=vmap, payloads=True)
     s = bc.import_usd(out / "payload" / "city.usdc")  # Blender loads the tile payloads
     assert sorted(s.mesh_objects) == ["tile_0000", "tile_0001"]

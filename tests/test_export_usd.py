@@ -109,8 +109,8 @@ def test_stage_metadata_material_and_texture(tmp_path: Path) -> None:
     assert list(geo["aoi_m"]) == [-30.0, -20.0, 30.0, 20.0]
     tile = stage.GetPrimAtPath("/City/Geometry/tile_0000")
     assert tile.IsA(UsdGeom.Xform) and Usd.ModelAPI(tile).GetKind() == "component"
-    assert [c.GetName() for c in tile.GetChildren()] == ["Mesh"]
-    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/City/Geometry/tile_0000/Mesh"))
+    assert [c.GetName() for c in tile.GetChildren()] == ["tile_0000"]
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/City/Geometry/tile_0000/tile_0000"))
     hint = np.asarray(UsdGeom.ModelAPI(tile).GetExtentsHint())
     np.testing.assert_allclose(hint, np.asarray(mesh.GetExtentAttr().Get()))
     st = UsdGeom.PrimvarsAPI(mesh).GetPrimvar("st")
@@ -145,7 +145,7 @@ def test_untextured_mesh_exports(tmp_path: Path) -> None:
     (p, f, st), = data.tiles.values()
     assert st is None and len(p) == len(m.vertices) and len(f) == len(m.faces)
     stage = Usd.Stage.Open(str(out))
-    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/City/Geometry/tile_0000/Mesh"))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/City/Geometry/tile_0000/tile_0000"))
     assert np.allclose(mesh.GetDisplayColorAttr().Get()[0], (0.7, 0.7, 0.7))
 
 
@@ -162,7 +162,7 @@ def test_payloads_load_per_tile(tmp_path: Path) -> None:
     assert len(hint) == 2 and hint[1][2] == pytest.approx(20.0)
     stage.Load("/City/Geometry/tile_0001")
     meshes = [str(p.GetPath()) for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)]
-    assert meshes == ["/City/Geometry/tile_0001/Mesh"]
+    assert meshes == ["/City/Geometry/tile_0001/tile_0001"]
     mat, _ = UsdShade.MaterialBindingAPI(stage.GetPrimAtPath(
         "/City/Geometry/tile_0001")).ComputeBoundMaterial()
     assert mat and mat.GetPath() == "/City/Looks/CityMaterial"

@@ -96,7 +96,8 @@ def _camera_entries(asset: CityAsset) -> list[tuple[str, dict[str, Any], np.ndar
 def write_glb(path: str | os.PathLike[str], asset: CityAsset, *, crease_deg: float = 40.0,
               weld: np.ndarray | None = None, normals: np.ndarray | None = None,
               include_cameras: bool = True,
-              base_color: tuple[float, float, float] = (0.7, 0.7, 0.7)) -> dict[str, int]:
+              base_color: tuple[float, float, float] = (0.7, 0.7, 0.7),
+              vertex_colors: np.ndarray | None = None) -> dict[str, int]:
     """Write the city as a GLB with the texture embedded.
 
     Args:
@@ -107,6 +108,8 @@ def write_glb(path: str | os.PathLike[str], asset: CityAsset, *, crease_deg: flo
         normals: (F, 3, 3) precomputed corner normals; overrides ``crease_deg`` and ``weld``.
         include_cameras: Add the satellite and test cameras as camera nodes.
         base_color: Linear RGB of the untextured material.
+        vertex_colors: (V, 3) uint8 sRGB colour per asset vertex, written as ``COLOR_0``
+            of an untextured asset (the material's base colour is then white).
 
     Returns:
         Counts: ``n_tiles``, ``n_vertices`` (after splitting), ``n_faces``, ``n_cameras``.
@@ -122,6 +125,15 @@ def write_glb(path: str | os.PathLike[str], asset: CityAsset, *, crease_deg: flo
         raise InputError(out, "glTF binary output must end in .glb")
     asset.validate()
     check_writable(out.parent)
+    colors = None
+    if vertex_colors is not None:
+        colors = np.asarray(vertex_colors)
+        if colors.shape != (len(asset.vertices), 3) or asset.texture is not None:
+            raise InputError(asset.source, f"vertex_colors must have shape "
+                                           f"({len(asset.vertices)}, 3) on an untextured asset")
+        colors = np.concatenate([colors.astype(np.uint8),
+                                 np.full((len(colors), 1), 255, np.uint8)], axis=1)
+        base_color = (1.0, 1.0, 1.0)
     tex_bytes: tuple[bytes, str] | None = None
     if asset.texture is not None:
         tex_bytes = _texture_bytes(Path(asset.texture))
@@ -142,9 +154,15 @@ def write_glb(path: str | os.PathLike[str], asset: CityAsset, *, crease_deg: flo
     for tid in asset.tile_ids:
         tile = asset.tile(int(tid))
         tile_normals = all_normals if ft is None else all_normals[ft == tid]
-        v, f, vn, uv, _ = split_by_corners(tile, tile_normals)
-        visual = (trimesh.visual.TextureVisuals(uv=uv, material=material) if uv is not None
-                  else trimesh.visual.TextureVisuals(material=material))
+        v, f, vn, uv, src = split_by_corners(tile, tile_normals)
+        visual: Any
+        if colors is not None:
+            # trimesh writes COLOR_0 without a material; ``post`` adds the material.
+            visual = trimesh.visual.ColorVisuals(vertex_colors=colors[tile.vertex_index[src]])
+        elif uv is not None:
+            visual = trimesh.visual.TextureVisuals(uv=uv, material=material)
+        else:
+            visual = trimesh.visual.TextureVisuals(material=material)
         mesh = trimesh.Trimesh(vertices=v @ ENU_TO_GLTF.T, faces=f,
                                vertex_normals=vn @ ENU_TO_GLTF.T.astype(np.float32),
                                visual=visual, process=False, validate=False)
@@ -160,6 +178,13 @@ def write_glb(path: str | os.PathLike[str], asset: CityAsset, *, crease_deg: flo
 
         tree["asset"]["generator"] = f"o2g-warp {o2g_warp.__version__} (trimesh)"
         tree["asset"]["extras"] = {"o2g:geo": geo}
+        if colors is not None:
+            tree["materials"] = [{"name": "CityMaterial", "pbrMetallicRoughness": {
+                "baseColorFactor": [*base_color, 1.0], "metallicFactor": 0.0,
+                "roughnessFactor": 0.9}}]
+            for mesh in tree.get("meshes", []):
+                for prim in mesh["primitives"]:
+                    prim["material"] = 0
         if tree.get("textures"):
             tree["samplers"] = [{"magFilter": GL_LINEAR, "minFilter": GL_LINEAR_MIPMAP_LINEAR,
                                  "wrapS": GL_CLAMP_TO_EDGE, "wrapT": GL_CLAMP_TO_EDGE}]

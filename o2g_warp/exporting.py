@@ -318,6 +318,17 @@ def _write_outputs(ws: Workspace, cfg: ExportConfig, inputs: ExportInputs, tmp: 
     if any(f in cfg.formats for f in ("dsm", "ortho", "las", "obj")):
         with timed("gis"):
             _write_gis(ws, cfg, inputs, local, outputs, counts)
+    if "3dtiles" in cfg.formats:
+        from o2g_warp.export.tiles3d import write_tileset
+
+        with timed("write_3dtiles"):
+            t = write_tileset(local(ws.export_output("3dtiles")).parent, asset, normals=normals,
+                              crease_deg=cfg.crease_deg, coarse_ratio=cfg.tiles_coarse_ratio)
+        outputs["3dtiles"] = ws.export_output("3dtiles")
+        counts.update(tiles3d_contents=t.n_tiles + 1, tiles3d_coarse_faces=t.n_coarse_faces)
+        if not t.ecef:
+            inputs.notes.append("synthetic scene: 3D Tiles root transform is the identity "
+                                "(no ECEF placement)")
     if cfg.blender_check:
         with timed("blender_check"):
             blender = _blender_check(ws, cfg, local, outputs, counts, asset.texture is not None)

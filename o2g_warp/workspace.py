@@ -299,7 +299,8 @@ class Workspace:
     def export_output(self, fmt: str) -> Path:
         """Main file of an export format (see ``o2g_warp.export_config.FORMATS``)."""
         names = {"glb": "city.glb", "dsm": "dsm.tif", "ortho": "ortho.tif",
-                 "las": "points.las", "obj": "city.obj"}
+                 "las": "points.las", "obj": "city.obj",
+                 "3dtiles": "3dtiles/tileset.json"}
         return self.export_dir / names[fmt] if fmt in names else self.export_usd(fmt)
 
     @property

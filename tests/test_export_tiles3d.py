@@ -19,8 +19,8 @@ from tools_util import (
     web_modules_missing,
 )
 
-from o2g_warp.export.tiles3d import root_matrix, write_tileset
 from o2g_warp.export.tiles3d import read_tileset as read_json
+from o2g_warp.export.tiles3d import root_matrix, write_tileset
 from o2g_warp.geo import GeoFrame
 
 JAX = REPO.parent / "shared" / "data" / "jax068"

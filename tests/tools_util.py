@@ -129,7 +129,7 @@ def screenshot_tileset(tiles_dir: Path, png: Path, size: tuple[int, int] = (800,
                 return str(tiles_dir / urllib.parse.unquote(p[len("/tiles/"):]))
             return super().translate_path(path)
 
-        def log_message(self, format: str, *args: Any) -> None:  # noqa: A002
+        def log_message(self, format: str, *args: Any) -> None:
             pass
 
     exe = chromium()

@@ -81,12 +81,31 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
         raise
 
 
+_KEPT: set[Path] = set()
+
+
+def keep_on_replace(path: str | os.PathLike[str]) -> None:
+    """Carry the file ``path`` over when :func:`atomic_dir` replaces the folder it lies in
+    (a stage's log, appended to while the stage replaces its folder).
+
+    Args:
+        path: The file; it need not exist yet.
+    """
+    _KEPT.add(Path(os.path.abspath(path)))
+
+
+def release_on_replace(path: str | os.PathLike[str]) -> None:
+    """Undo :func:`keep_on_replace`."""
+    _KEPT.discard(Path(os.path.abspath(path)))
+
+
 @contextlib.contextmanager
 def atomic_dir(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary folder; on success it replaces ``path`` as a whole.
 
     A symbolic link at ``path`` is replaced by the folder; the link's target is not
-    touched.
+    touched. Files registered with :func:`keep_on_replace` directly in ``path`` move into
+    the new folder.
 
     Args:
         path: Final folder path.
@@ -102,6 +121,12 @@ def atomic_dir(path: str | os.PathLike[str]) -> Iterator[Path]:
         old = target.with_name(f".{target.name}.old")
         remove(old)
         if os.path.lexists(target):
+            if target.is_dir() and not target.is_symlink():
+                here = Path(os.path.abspath(target))
+                for kept in _KEPT:
+                    if kept.parent == here and kept.is_file() and not kept.is_symlink() \
+                            and not os.path.lexists(tmp / kept.name):
+                        os.replace(kept, tmp / kept.name)
             os.replace(target, old)
             _commit(tmp, target)
             remove(old)

@@ -3,8 +3,11 @@
 Errors derived from :class:`o2g_warp.errors.O2GError` and operating-system errors (a
 read-only or full disk, a file where a folder belongs) are printed as one line naming the
 path, and the process exits with status 2; ``--traceback`` (before or after the subcommand)
-shows the full stack instead. SIGTERM is handled as SIGINT: the stage stops where it is,
-its atomic writes leave no partial file, and a re-run continues.
+shows the full stack instead. ``--quiet`` (errors and the final summary line only) and
+``--verbose`` (debug lines too) set the console level, before or after the subcommand; a
+stage also appends what it says to ``WS/<stage>/log.txt`` (:mod:`o2g_warp.logs`).
+SIGTERM is handled as SIGINT: the stage stops where it is, its atomic writes leave no
+partial file, and a re-run continues.
 """
 
 from __future__ import annotations
@@ -14,13 +17,14 @@ import contextlib
 import errno
 import importlib
 import os
+import shlex
 import signal
 import sys
 from collections.abc import Sequence
 from types import FrameType
 from typing import Any
 
-from o2g_warp import __version__
+from o2g_warp import __version__, logs
 from o2g_warp.errors import O2GError
 
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -34,7 +38,19 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("eval", "metrics against ground truth and a report with pictures"),
     "train-restorer": ("train_restorer", "train the single-step restorer, export to ONNX"),
     "run": ("run", "all stages in order on one workspace"),
+    "config": ("config", "list a stage's config keys with value, default and meaning"),
 }
+
+
+def _add_global(parser: argparse.ArgumentParser, top: bool) -> None:
+    """Options accepted before and after the subcommand (after it they win)."""
+    default: Any = False if top else argparse.SUPPRESS
+    parser.add_argument("--traceback", action="store_true", default=default,
+                        help="show the full traceback on errors")
+    parser.add_argument("--quiet", "-q", action="store_true", default=default,
+                        help="errors and the final summary line only")
+    parser.add_argument("--verbose", "-v", action="store_true", default=default,
+                        help="debug lines too (e.g. the time of each step)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,16 +58,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="o2g", description="Satellite images to a textured city mesh (USD, glTF).")
     parser.add_argument("--version", action="version", version=f"o2g-warp {__version__}")
-    parser.add_argument("--traceback", action="store_true",
-                        help="show the full traceback on errors")
+    _add_global(parser, top=True)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, (module, help_text) in COMMANDS.items():
         mod = importlib.import_module(f"o2g_warp.stages.{module}")
         p = sub.add_parser(name, help=help_text, description=mod.__doc__,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
         mod.add_arguments(p)
-        p.add_argument("--traceback", action="store_true", default=argparse.SUPPRESS,
-                       help="show the full traceback on errors")
+        _add_global(p, top=False)
         p.set_defaults(_module=mod)
     return parser
 
@@ -65,8 +79,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     Returns:
         The process exit status.
     """
+    argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.quiet and args.verbose:
+        parser.error("--quiet and --verbose exclude each other")
+    level = logs.QUIET if args.quiet else logs.VERBOSE if args.verbose else logs.NORMAL
+    in_run = getattr(args, "in_run", False)
+    command = "o2g " + shlex.join(argv)
+    with logs.Console(level, summaries=not in_run), \
+            logs.StageLog(stage_log_path(args), command, level):
+        return _main(args)
+
+
+def _main(args: argparse.Namespace) -> int:
+    log = logs.get()
     previous = _install_sigterm()
     try:
         with _guard(args):
@@ -74,22 +101,46 @@ def main(argv: Sequence[str] | None = None) -> int:
     except O2GError as e:
         if args.traceback:
             raise
-        print(f"o2g {args.command}: error: {e}", file=sys.stderr)
+        log.error(f"o2g {args.command}: error: {e}")
+        logs.set_outcome("failed (exit 2)")
         return 2
     except OSError as e:
         if args.traceback:
             raise
-        print(f"o2g {args.command}: error: {describe_os_error(e)}", file=sys.stderr)
+        log.error(f"o2g {args.command}: error: {describe_os_error(e)}")
+        logs.set_outcome("failed (exit 2)")
         return 2
     except Terminated:
-        print(f"o2g {args.command}: terminated; re-run to continue", file=sys.stderr)
+        log.error(f"o2g {args.command}: terminated; re-run to continue")
+        logs.set_outcome("terminated (SIGTERM)")
         return 128 + signal.SIGTERM
     except KeyboardInterrupt:
-        print(f"o2g {args.command}: interrupted; re-run to continue", file=sys.stderr)
+        log.error(f"o2g {args.command}: interrupted; re-run to continue")
+        logs.set_outcome("interrupted (SIGINT)")
         return 130
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+
+
+def stage_log_path(args: argparse.Namespace) -> Any:
+    """``WS/<stage>/log.txt`` of a stage subcommand, or ``None``: for other commands, for a
+    workspace that does not exist (unless the stage creates it) and for a stage folder that
+    is a link out of the workspace or a file.
+    """
+    from o2g_warp.stage_common import CREATES_WORKSPACE
+    from o2g_warp.workspace import STAGES, Workspace
+
+    if args.command not in STAGES or getattr(args, "workspace", None) is None:
+        return None
+    ws = Workspace(args.workspace)
+    if not ws.root.is_dir() and args.command not in CREATES_WORKSPACE:
+        return None
+    try:
+        ws.check_inside(ws.stage_dir(args.command))
+    except O2GError:
+        return None
+    return ws.stage_log(args.command)
 
 
 class Terminated(KeyboardInterrupt):

@@ -215,6 +215,55 @@ def to_dict(cfg: Any) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
 
 
+def attribute_docs(cls: type) -> dict[str, str]:
+    """The one-line meaning of each key, from the ``Attributes:`` section of the config
+    dataclass's docstring (a key's first sentence, its continuation lines joined).
+
+    Args:
+        cls: A config dataclass.
+
+    Returns:
+        Key -> meaning, for the keys the docstring describes.
+    """
+    import inspect
+
+    lines = inspect.cleandoc(cls.__doc__ or "").splitlines()
+    try:
+        start = lines.index("Attributes:") + 1
+    except ValueError:
+        return {}
+    entries: dict[str, list[str]] = {}
+    key_indent: int | None = None
+    current: list[str] | None = None
+    for line in lines[start:]:
+        if not line.strip():
+            continue
+        indent = len(line) - len(line.lstrip())
+        if key_indent is None:
+            key_indent = indent
+        if indent < key_indent:
+            break
+        head, sep, rest = line.strip().partition(":")
+        if indent == key_indent and sep and head.isidentifier():
+            current = entries.setdefault(head, [])
+            current.append(rest.strip())
+        elif current is not None:
+            current.append(line.strip())
+    return {k: _first_sentence(" ".join(v)) for k, v in entries.items()}
+
+
+def _first_sentence(text: str) -> str:
+    """``text`` up to the end of its first sentence (a full stop before a capital or a
+    backquote; abbreviations such as "e.g." are not ends).
+    """
+    for i in range(len(text) - 2):
+        if text[i] == "." and text[i + 1] == " " and (text[i + 2].isupper()
+                                                     or text[i + 2] == "`"):
+            if not text[:i + 1].endswith(("e.g.", "i.e.", "cf.", "vs.")):
+                return text[:i + 1]
+    return text
+
+
 def format_config(section: str, cfg: Any) -> str:
     """The resolved config as TOML-like text, for printing at stage start."""
     lines = [f"[{section}]"]

@@ -15,15 +15,13 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
-from o2g_warp import atomic, metrics
+from o2g_warp import atomic, logs, metrics
 from o2g_warp.errors import InputError
 from o2g_warp.workspace import Workspace
 
@@ -252,7 +250,7 @@ def image_metrics(ws: Workspace, cfg: EvalConfig
             continue
         per: dict[str, Any] = {}
         shown[variant] = []
-        for g in tqdm(gts, desc=f"eval: {variant} views", file=sys.stderr, leave=False):
+        for g in logs.progress(gts, desc=f"eval: {variant} views", leave=False):
             p = d / g.name
             if not p.is_file():
                 continue

@@ -22,6 +22,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from o2g_warp import logs
 from o2g_warp.atomic import remove, write_json
 
 _VERSIONED = ("o2g-warp", "warp-lang", "numpy", "torch", "onnxruntime", "trimesh", "xatlas",
@@ -98,12 +99,14 @@ class StageRecord:
 
     @contextlib.contextmanager
     def step(self, name: str) -> Iterator[None]:
-        """Time a named step."""
+        """Time a named step (a debug line gives its time)."""
         t0 = time.perf_counter()
         try:
             yield
         finally:
-            self.steps[name] = self.steps.get(name, 0.0) + time.perf_counter() - t0
+            seconds = time.perf_counter() - t0
+            self.steps[name] = self.steps.get(name, 0.0) + seconds
+            logs.get(self.stage).debug(f"o2g {self.stage}: step {name}: {seconds:.2f} s")
 
     def write(self) -> Path:
         """Write ``manifest.json`` (call after all outputs exist)."""

@@ -6,13 +6,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import sys
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
 from o2g_warp import config as cfgmod
-from o2g_warp import lock, manifest
+from o2g_warp import lock, logs, manifest
 from o2g_warp.atomic import remove
 from o2g_warp.workspace import Workspace
 
@@ -30,8 +29,9 @@ CREATES_WORKSPACE = ("synth", "cameras")
 
 
 def add_common(parser: argparse.ArgumentParser, workspace_flag: str = "--workspace") -> None:
-    """Add ``-w/--workspace`` (or another flag), ``--preset``, ``--config``, ``--set``,
-    ``--force`` and ``--quiet``.
+    """Add ``-w/--workspace`` (or another flag), ``--preset``, ``--config``, ``--set`` and
+    ``--force`` (``--quiet`` and ``--verbose`` come with every subcommand, see
+    :mod:`o2g_warp.cli`).
     """
     if workspace_flag == "--out":
         parser.add_argument("--out", "-o", dest="workspace", required=True, type=Path,
@@ -46,14 +46,19 @@ def add_common(parser: argparse.ArgumentParser, workspace_flag: str = "--workspa
                         metavar="KEY=VALUE", help="override one config key (repeatable)")
     parser.add_argument("--force", action="store_true",
                         help="run even when inputs and config are unchanged")
-    parser.add_argument("--quiet", "-q", action="store_true", help="no config print-out")
+    # Set by ``o2g run``: the config print-out (and, when quiet, the stage's summary line)
+    # go to the stage's log only.
+    parser.add_argument("--in-run", action="store_true", help=argparse.SUPPRESS)
 
 
 def resolve_config(args: argparse.Namespace, section: str) -> Any:
-    """Resolve and print the stage's config."""
+    """Resolve the stage's config, start its log (:mod:`o2g_warp.logs`) and print the
+    config (to the log only under ``o2g run``).
+    """
     cfg = cfgmod.resolve(section, args.preset, args.config, args.overrides)
-    if not getattr(args, "quiet", False):
-        print(cfgmod.format_config(section, cfg), file=sys.stderr)
+    logs.start_stage_log(logs.config_digest(cfgmod.to_dict(cfg)))
+    logs.get(section).info(cfgmod.format_config(section, cfg),
+                           extra=logs.FILE_ONLY if getattr(args, "in_run", False) else None)
     return cfg
 
 
@@ -64,8 +69,8 @@ def should_skip(ws: Workspace, stage: str, cfg: Any, inputs: Iterable[Path],
         return False
     digests = manifest.digest_inputs(list(inputs), ws.root)
     if manifest.up_to_date(ws.stage_dir(stage), cfgmod.to_dict(cfg), digests, outputs):
-        print(f"o2g {stage}: up to date (inputs and config unchanged); --force to re-run",
-              file=sys.stderr)
+        logs.get(stage).info(f"o2g {stage}: up to date (inputs and config unchanged); "
+                             "--force to re-run", extra=logs.SUMMARY)
         return True
     return False
 

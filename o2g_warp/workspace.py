@@ -9,6 +9,7 @@ A workspace is one folder per scene::
       views.json            per-image metadata (sun angles, date, split, GSD)
       gt/                   ground truth, kept apart (synthetic scenes and evaluation only)
       mvs/ geometry/ texture/ export/ eval/   one folder per stage, each with manifest.json
+                            and log.txt
       .o2g/                 stage locks and markers of stage runs that have not finished
 
 Every other module asks a :class:`Workspace` for paths; nothing else spells a file name.
@@ -151,6 +152,10 @@ class Workspace:
     def manifest(self, stage: str) -> Path:
         """``manifest.json`` of a stage."""
         return self.stage_dir(stage) / "manifest.json"
+
+    def stage_log(self, stage: str) -> Path:
+        """``log.txt`` of a stage: what each run said, appended run after run."""
+        return self.stage_dir(stage) / "log.txt"
 
     @property
     def state_dir(self) -> Path:

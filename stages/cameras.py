@@ -14,11 +14,12 @@ Example::
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
-from o2g_warp import stage_common
+from o2g_warp import logs, stage_common
 from o2g_warp.workspace import Workspace
+
+_log = logs.get("cameras")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -48,7 +49,7 @@ def main(args: argparse.Namespace) -> int:
         return 0
     rec = stage_common.begin(ws, "cameras", cfg, inputs)
     with rec.step("build"):
-        res = build_workspace(args.images, args.rpc, ws, cfg, progress=not args.quiet)
+        res = build_workspace(args.images, args.rpc, ws, cfg, progress=True)
     fits = res.fits
     rec.extra.update({
         "images": len(res.cameras), "tie_points": res.n_points,
@@ -63,7 +64,7 @@ def main(args: argparse.Namespace) -> int:
     if res.bundle is not None and res.bundle.n_points:
         msg += (f"; {res.bundle.n_points} tie points, reprojection mean "
                 f"{res.bundle.before['mean']:.3f} -> {res.bundle.after['mean']:.3f} px")
-    print(msg + f" ({sum(rec.steps.values()):.1f} s)", file=sys.stderr)
+    _log.info(msg + f" ({sum(rec.steps.values()):.1f} s)", extra=logs.SUMMARY)
     for note in res.notes:
-        print(f"o2g cameras: note: {note}", file=sys.stderr)
+        _log.info(f"o2g cameras: note: {note}")
     return 0

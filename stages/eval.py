@@ -8,10 +8,11 @@ Example::
 from __future__ import annotations
 
 import argparse
-import sys
 
-from o2g_warp import stage_common
+from o2g_warp import logs, stage_common
 from o2g_warp.workspace import Workspace
+
+_log = logs.get("eval")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -44,5 +45,5 @@ def main(args: argparse.Namespace) -> int:
             summary += f", {variant} PSNR {m['mean_psnr']:.2f} dB"
     rec.extra["summary"] = summary
     rec.write()
-    print(f"o2g eval: {summary}; report {ws.eval_report_md}", file=sys.stderr)
+    _log.info(f"o2g eval: {summary}; report {ws.eval_report_md}", extra=logs.SUMMARY)
     return 0

@@ -10,11 +10,12 @@ imports the results into Blender (``bpy``) and renders a small preview.
 from __future__ import annotations
 
 import argparse
-import sys
 
-from o2g_warp import stage_common
+from o2g_warp import logs, stage_common
 from o2g_warp.exporting import export_workspace
 from o2g_warp.workspace import Workspace
+
+_log = logs.get("export")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -47,10 +48,10 @@ def main(args: argparse.Namespace) -> int:
     rec.write()
     c = result.counts
     n_warn = sum(len(v.get("warnings", [])) for v in result.validation.values())
-    print(f"o2g export: {c.get('n_tiles', 0)} tiles, {c.get('n_points', 0)} points, "
-          f"{c.get('n_faces', 0)} faces, {c.get('n_cameras', 0)} cameras -> "
-          f"{', '.join(p.name for p in result.outputs.values())} in {ws.export_dir} "
-          f"(validation: 0 errors, {n_warn} warnings"
-          f"{'; Blender check passed' if result.blender is not None else ''})",
-          file=sys.stderr)
+    _log.info(f"o2g export: {c.get('n_tiles', 0)} tiles, {c.get('n_points', 0)} points, "
+              f"{c.get('n_faces', 0)} faces, {c.get('n_cameras', 0)} cameras -> "
+              f"{', '.join(p.name for p in result.outputs.values())} in {ws.export_dir} "
+              f"(validation: 0 errors, {n_warn} warnings"
+              f"{'; Blender check passed' if result.blender is not None else ''})",
+              extra=logs.SUMMARY)
     return 0

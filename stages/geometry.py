@@ -9,10 +9,11 @@ CRS, geometry/dsm.npz without) and pictures (geometry/pictures/).
 from __future__ import annotations
 
 import argparse
-import sys
 
-from o2g_warp import stage_common
+from o2g_warp import logs, stage_common
 from o2g_warp.workspace import Workspace
+
+_log = logs.get("geometry")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -48,19 +49,19 @@ def main(args: argparse.Namespace) -> int:
                                 outputs, args.force):
         return 0
     rec = stage_common.begin(ws, "geometry", cfg, [p for p in inputs if p.exists()])
-    result = run_geometry(ws, cfg, progress=not args.quiet, timer=rec.step)
+    result = run_geometry(ws, cfg, progress=True, timer=rec.step)
     rec.extra.update(result)
     if args.baselines:
         with rec.step("baselines"):
-            rec.extra["baselines"] = run_baselines(ws, cfg, progress=not args.quiet)
-        print(ws.geometry_baselines_table.read_text(encoding="utf-8"), file=sys.stderr)
+            rec.extra["baselines"] = run_baselines(ws, cfg, progress=True)
+        _log.info(ws.geometry_baselines_table.read_text(encoding="utf-8"))
     rec.write()
     secs = sum(t.get("seconds", 0.0) for t in result["tiles"])
     skipped = sum(bool(t.get("skipped")) for t in result["tiles"])
     err = result.get("median_abs_height_error_m")
     err_text = "n/a" if err is None else f"{err:.2f} m"
-    print(f"o2g geometry: {len(result['tiles'])} tiles ({skipped} reused, {secs:.0f} s "
-          f"optimising) -> {ws.geometry_mesh} ({result['faces']} faces, "
-          f"watertight={result['watertight']}), DSM {result['dsm']}, median height error "
-          f"{err_text}", file=sys.stderr)
+    _log.info(f"o2g geometry: {len(result['tiles'])} tiles ({skipped} reused, {secs:.0f} s "
+              f"optimising) -> {ws.geometry_mesh} ({result['faces']} faces, "
+              f"watertight={result['watertight']}), DSM {result['dsm']}, median height error "
+              f"{err_text}", extra=logs.SUMMARY)
     return 0

@@ -9,11 +9,12 @@ stage are taken by ``o2g mvs --points FILE``.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
-from o2g_warp import scene_io
+from o2g_warp import logs, scene_io
 from o2g_warp.errors import ConfigError
+
+_log = logs.get("import")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -34,5 +35,5 @@ def main(args: argparse.Namespace) -> int:
     else:
         ws = scene_io.import_skyfall(args.skyfall, args.out)
     n = len(list(ws.images_dir.iterdir()))
-    print(f"o2g import: workspace {ws.root} with {n} images", file=sys.stderr)
+    _log.info(f"o2g import: workspace {ws.root} with {n} images", extra=logs.SUMMARY)
     return 0

@@ -9,11 +9,12 @@ depth maps (mvs/depth/<stem>.npz), the fused cloud with colours and normals
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
-from o2g_warp import stage_common
+from o2g_warp import logs, stage_common
 from o2g_warp.workspace import Workspace
+
+_log = logs.get("mvs")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -46,7 +47,8 @@ def main(args: argparse.Namespace) -> int:
     rec.extra.update({k: v for k, v in result.stats.items() if k != "per_view"})
     rec.extra["per_view"] = result.stats.get("per_view", {})
     rec.write()
-    print(f"o2g mvs: {len(result.cloud)} points -> {ws.mvs_points} "
-          f"({len(result.depth_maps)} depth maps, DSM picture {ws.mvs_dsm_png}, "
-          f"{100 * result.stats.get('dsm_fill', 0):.0f}% of the aoi filled)", file=sys.stderr)
+    _log.info(f"o2g mvs: {len(result.cloud)} points -> {ws.mvs_points} "
+              f"({len(result.depth_maps)} depth maps, DSM picture {ws.mvs_dsm_png}, "
+              f"{100 * result.stats.get('dsm_fill', 0):.0f}% of the aoi filled)",
+              extra=logs.SUMMARY)
     return 0

@@ -3,8 +3,10 @@
 Synthetic scene (default): synth -> mvs -> geometry -> texture -> export -> eval.
 Real scene (``--real DIR`` with ``images/`` and ``rpc_ba/`` or ``rpc_raw/``, as DFC2019
 JAX_068): cameras -> mvs -> geometry -> texture -> export -> eval.
-Each stage runs in its own process (so its manifest records its own peak memory) and is
-skipped when its inputs and config are unchanged. Overrides address a stage's table:
+Each stage runs in its own process (so its manifest records its own peak memory), writes
+its own ``WS/<stage>/log.txt`` (with the resolved config, which the console does not show
+here) and is skipped when its inputs and config are unchanged. ``--quiet`` leaves errors
+and the summary table; ``--verbose`` passes on to every stage. Overrides address a stage's table:
 ``--set geometry.steps=200``.
 """
 
@@ -18,6 +20,7 @@ import time
 from pathlib import Path
 
 from o2g_warp import config as cfgmod
+from o2g_warp import logs
 from o2g_warp.errors import ConfigError, O2GError
 from o2g_warp.workspace import Workspace
 
@@ -42,7 +45,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _stage_argv(stage: str, args: argparse.Namespace) -> list[str]:
     ws = str(args.workspace)
-    argv = [stage, "--preset", args.preset, "--quiet"]
+    argv = [stage, "--preset", args.preset, "--in-run"]
+    if args.quiet:
+        argv.append("--quiet")
+    elif args.verbose:
+        argv.append("--verbose")
     if stage in ("synth", "cameras"):
         argv += ["--out", ws]
     else:
@@ -152,7 +159,7 @@ def main(args: argparse.Namespace) -> int:
     ws = Workspace(args.workspace)
     started = time.time()
     for i, stage in enumerate(chain, 1):
-        print(f"\n== [{i}/{len(chain)}] o2g {stage}", file=sys.stderr, flush=True)
+        logs.get("run").info(f"\n== [{i}/{len(chain)}] o2g {stage}")
         cmd = [sys.executable, "-m", "o2g_warp.cli", *_stage_argv(stage, args)]
         rc = _call(cmd)
         if rc != 0:

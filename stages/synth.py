@@ -8,10 +8,11 @@ Example::
 from __future__ import annotations
 
 import argparse
-import sys
 
-from o2g_warp import stage_common
+from o2g_warp import logs, stage_common
 from o2g_warp.workspace import Workspace
+
+_log = logs.get("synth")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -38,7 +39,7 @@ def main(args: argparse.Namespace) -> int:
     rec.extra.update({"preset": args.preset, **meta["counts"]})
     rec.write()
     c = meta["counts"]
-    print(f"o2g synth: {ws.root}: {c['train_views']} satellite views, {c['test_views']} test "
-          f"views, {c['buildings']} buildings, {c['faces']} faces, {c['gt_points']} GT points "
-          f"({sum(rec.steps.values()):.1f} s)", file=sys.stderr)
+    _log.info(f"o2g synth: {ws.root}: {c['train_views']} satellite views, {c['test_views']} test "
+              f"views, {c['buildings']} buildings, {c['faces']} faces, {c['gt_points']} GT points "
+              f"({sum(rec.steps.values()):.1f} s)", extra=logs.SUMMARY)
     return 0

@@ -12,11 +12,12 @@ and restored targets (texture/views/), renders of gt/test cameras
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
-from o2g_warp import stage_common
+from o2g_warp import logs, stage_common
 from o2g_warp.workspace import Workspace
+
+_log = logs.get("texture")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -40,7 +41,7 @@ def main(args: argparse.Namespace) -> int:
     if stage_common.should_skip(ws, "texture", cfg, inputs, outputs, args.force):
         return 0
     rec = stage_common.begin(ws, "texture", cfg, inputs)
-    summary = run_texture(ws, cfg, progress=not args.quiet, timer=rec.step)
+    summary = run_texture(ws, cfg, progress=True, timer=rec.step)
     rec.extra.update(summary)
     rec.write()
     line = (f"o2g texture: {summary['satellite_views']} satellite + {summary['pseudo_views']} "
@@ -53,5 +54,5 @@ def main(args: argparse.Namespace) -> int:
         label = "held-out views" if alt == "other" else f"{alt} m"
         line += (f"\n  test {label}: PSNR base {num(b['psnr'], 2)} -> refined "
                  f"{num(r['psnr'], 2)} dB, SSIM {num(b['ssim'], 3)} -> {num(r['ssim'], 3)}")
-    print(line, file=sys.stderr)
+    _log.info(line, extra=logs.SUMMARY)
     return 0

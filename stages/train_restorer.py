@@ -16,11 +16,12 @@ Example::
 from __future__ import annotations
 
 import argparse
-import sys
 
 from o2g_warp import config as cfgmod
-from o2g_warp import manifest, stage_common
+from o2g_warp import logs, manifest, stage_common
 from o2g_warp.workspace import Workspace
+
+_log = logs.get("train-restorer")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,8 +38,8 @@ def main(args: argparse.Namespace) -> int:
     outputs = [ws.restorer_onnx, ws.restorer_metrics, ws.restorer_model_card]
     if not args.force and manifest.up_to_date(ws.restorer_dir, cfgmod.to_dict(cfg), {},
                                               outputs):
-        print("o2g train-restorer: up to date (config unchanged); --force to re-run",
-              file=sys.stderr)
+        _log.info("o2g train-restorer: up to date (config unchanged); --force to re-run",
+                  extra=logs.SUMMARY)
         return 0
     rec = manifest.begin("train-restorer", ws.restorer_dir, cfgmod.to_dict(cfg), [], ws.root)
     metrics = run_training(cfg, ws, quiet=args.quiet, on_step=rec.step)

@@ -13,15 +13,15 @@ import importlib
 import importlib.util
 import os
 import socket
-import sys
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
-from tqdm import tqdm
-
+from o2g_warp import logs
 from o2g_warp.engine.tasks import TileResult, TileTask, format_failure, run_tile
 from o2g_warp.errors import O2GError
+
+_log = logs.get("geometry")
 
 
 class TileFailures(O2GError):
@@ -132,7 +132,7 @@ def client_for(cfg: EngineConfig) -> Iterator[object]:
         link = getattr(client, "dashboard_link", None)
         # The dashboard is served only where bokeh is installed (or by a remote scheduler).
         if link and (cfg.scheduler or importlib.util.find_spec("bokeh") is not None):
-            print(f"dask dashboard: {link}", file=sys.stderr)
+            _log.info(f"dask dashboard: {link}")
         if cfg.warmup:
             client.register_plugin(_Warmup(cfg.warmup), name=f"o2g-warmup-{cfg.warmup}")
         yield client
@@ -160,8 +160,8 @@ def run_tiles(tasks: Sequence[TileTask], cfg: EngineConfig | None = None,
     if len(set(ids)) != len(ids):
         raise ValueError("tile ids must be unique")
     results: dict[str, TileResult] = {}
-    bar = tqdm(total=len(tasks), desc=desc, unit="tile", file=sys.stderr,
-               disable=not tasks or os.environ.get("O2G_NO_PROGRESS") == "1")
+    bar = logs.progress(total=len(tasks), desc=desc, unit="tile",
+               enabled=bool(tasks) and os.environ.get("O2G_NO_PROGRESS") != "1")
     if cfg.engine == "inline":
         if cfg.warmup:
             _warm(cfg.warmup)

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import warp as wp
 
-from o2g_warp import warp_util
+from o2g_warp import logs, warp_util
 from o2g_warp.geometry import losses
 from o2g_warp.geometry.config import GeometryConfig
 from o2g_warp.geometry.extract import ExtractedMesh, make_extractor
@@ -326,19 +326,17 @@ class TileOptimizer:
 
         Args:
             steps: Number of steps (default ``cfg.steps``).
-            progress: Show a tqdm bar on stderr.
+            progress: Show progress on stderr (:func:`o2g_warp.logs.progress`).
             desc: Bar label.
 
         Returns:
             The :class:`TileResult`.
         """
-        from tqdm import tqdm
-
         n = self.cfg.steps if steps is None else steps
         hist: dict[str, list[float]] = {k: [] for k in
                                         ("step", "total", "height", "lap", "nrm", "reg")}
         t0 = time.perf_counter()
-        bar = tqdm(range(n), desc=desc, disable=not progress, leave=False)
+        bar = logs.progress(range(n), desc=desc, enabled=progress, leave=False)
         for i in bar:
             terms = self.step()
             if not terms:

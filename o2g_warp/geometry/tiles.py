@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from o2g_warp import urls
+from o2g_warp import logs, urls
 from o2g_warp.atomic import save_npz, write_json
 from o2g_warp.config import from_mapping, to_dict
 from o2g_warp.errors import InputError
@@ -204,15 +204,13 @@ def run_tiles(tile_dirs: Sequence[Path], workers: int = 2, progress: bool = True
     Returns:
         Summaries in the order of ``tile_dirs``.
     """
-    from tqdm import tqdm
-
     todo = [str(d) for d in tile_dirs]
     if workers <= 1 or len(todo) <= 1:
         return [run_tile(d, progress=progress) for d in todo]
     out: dict[str, dict] = {}
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as ex:
         futs = {ex.submit(_worker, d): d for d in todo}
-        with tqdm(total=len(todo), desc="tiles", disable=not progress) as bar:
+        with logs.progress(total=len(todo), desc="tiles", enabled=progress) as bar:
             from concurrent.futures import as_completed
 
             for f in as_completed(futs):

@@ -8,16 +8,18 @@ was found (a cloud in UTM or ECEF coordinates falls outside every image).
 from __future__ import annotations
 
 import os
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from o2g_warp import logs
 from o2g_warp.cameras import PinholeCamera
 from o2g_warp.errors import InputError
 from o2g_warp.mvs.planesweep import DepthMap
 from o2g_warp.pointcloud import PointCloud, read_points
+
+_log = logs.get("mvs")
 
 
 def visible_mask(xyz: np.ndarray, cameras: Sequence[PinholeCamera]) -> np.ndarray:
@@ -100,8 +102,8 @@ def load_points(path: str | os.PathLike[str], cameras: Sequence[PinholeCamera],
     pc = read_points(path)
     seen = check_overlap(path, pc.xyz, cameras, min_fraction)
     if not seen.all():
-        print(f"o2g mvs: warning: {path}: {int((~seen).sum())} points outside every image "
-              "were dropped", file=sys.stderr)
+        _log.warning(f"o2g mvs: warning: {path}: {int((~seen).sum())} points outside every image "
+                     "were dropped")
     pc = pc.subset(seen)
     if pc.rgb is None:
         pc.rgb = sample_colours(pc.xyz, cameras, images)
@@ -134,8 +136,8 @@ def load_depths(folder: str | os.PathLike[str], cameras: Sequence[PinholeCamera]
     stray = sorted(p.name for p in d.iterdir() if p.suffix in (".npz", ".npy")
                    and p.stem not in names)
     if stray:
-        print(f"o2g mvs: warning: {d}: ignoring {len(stray)} depth file(s) without a camera "
-              f"({', '.join(stray[:3])}{', ...' if len(stray) > 3 else ''})", file=sys.stderr)
+        _log.warning(f"o2g mvs: warning: {d}: ignoring {len(stray)} depth file(s) without a camera "
+                     f"({', '.join(stray[:3])}{', ...' if len(stray) > 3 else ''})")
     for cam in cameras:
         stem = Path(cam.name).stem
         path = next((p for p in (d / f"{stem}.npz", d / f"{stem}.npy") if p.is_file()), None)

@@ -13,7 +13,6 @@ import hashlib
 import json
 import os
 import shutil
-import sys
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import AbstractContextManager
@@ -25,7 +24,7 @@ import numpy as np
 import warp as wp
 
 from o2g_warp import config as cfgmod
-from o2g_warp import warp_util
+from o2g_warp import logs, warp_util
 from o2g_warp.atomic import atomic_dir, load_keyed_npz, save_npz
 from o2g_warp.cameras import PinholeCamera
 from o2g_warp.errors import InputError
@@ -47,6 +46,8 @@ from o2g_warp.mvs.segments import fit_segment_planes
 from o2g_warp.mvs.selection import PairScore, select_neighbours
 from o2g_warp.pointcloud import PointCloud, write_ply
 from o2g_warp.workspace import Workspace
+
+_log = logs.get("mvs")
 
 
 @dataclass
@@ -87,7 +88,7 @@ def neighbours_or_fail(ws: Workspace, scene: MVSScene, cfg: MVSConfig
         msg = (f"{len(lonely)} view(s) have no usable neighbour and are not used as "
                f"reference: {', '.join(lonely[:5])}")
         scene.warnings.append(msg)
-        print(f"o2g mvs: warning: {msg}", file=sys.stderr)
+        _log.warning(f"o2g mvs: warning: {msg}")
     return neighbours, scores
 
 
@@ -152,8 +153,6 @@ def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfi
     Returns:
         depth maps, the scene index of each, and plane settings per view.
     """
-    from tqdm import tqdm
-
     warp_util.init()
     wp.load_module(stereo_kernels, device=warp_util.device())
     grays = [to_gray(im, cfg.prefilter_sigma_px) for im in scene.images]
@@ -204,8 +203,8 @@ def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfi
         return dm
 
     with ThreadPoolExecutor(max_workers=cfg.threads) as pool:
-        maps = list(tqdm(pool.map(one, refs), total=len(refs), desc="o2g mvs: sweep",
-                         unit="view", disable=not progress, file=sys.stderr))
+        maps = list(logs.progress(pool.map(one, refs), total=len(refs), desc="o2g mvs: sweep",
+                                  unit="view", enabled=progress))
     return maps, refs, planes_info
 
 
@@ -309,8 +308,7 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
                    for r, m in zip(refs, maps, strict=True)]
         min_consistent = cfg.min_consistent
         if len(maps) < 2 and min_consistent > 0:
-            print("o2g mvs: warning: one depth map only; geometric consistency skipped",
-                  file=sys.stderr)
+            _log.warning("o2g mvs: warning: one depth map only; geometric consistency skipped")
             min_consistent = 0
         with timer("fusion"):
             cloud, fstats = fuse(maps, colours, _consistency_neighbours(refs, neighbours,

@@ -7,15 +7,17 @@ size its camera says; images are resized together with their cameras by
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from o2g_warp import logs
 from o2g_warp.cameras import PinholeCamera
 from o2g_warp.errors import InputError
 from o2g_warp.geo import GeoFrame
 from o2g_warp.workspace import Workspace
+
+_log = logs.get("mvs")
 
 
 @dataclass
@@ -71,8 +73,7 @@ def scene_frame(ws: Workspace, cameras: list[PinholeCamera], points: np.ndarray)
                                       "points to bound the height sweep")
     lo = np.percentile(points, 2, axis=0)
     hi = np.percentile(points, 98, axis=0)
-    print(f"o2g mvs: warning: {ws.geo_json} missing; aoi and z_range from sparse points",
-          file=sys.stderr)
+    _log.warning(f"o2g mvs: warning: {ws.geo_json} missing; aoi and z_range from sparse points")
     return GeoFrame(aoi=(lo[0], lo[1], hi[0], hi[1]), z_range=(lo[2], hi[2]))
 
 

@@ -13,7 +13,6 @@ import dataclasses
 import json
 import math
 import shutil
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -22,8 +21,8 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
+from o2g_warp import logs
 from o2g_warp.atomic import atomic_path, save_image, write_json, write_text
 from o2g_warp.restorer.config import RestorerConfig
 from o2g_warp.restorer.data import (
@@ -77,8 +76,8 @@ def prepare_data(cfg: RestorerConfig, ws: Workspace, quiet: bool = False
     train_seeds, held_seeds = city_seeds(cfg)
     todo = [(s, p) for s, p in iter_city_caches(ws.restorer_data_dir, train_seeds + held_seeds,
                                                 cfg) if not p.is_file()]
-    bar = tqdm(total=len(todo) * cfg.views_per_city, desc="render pairs", unit="view",
-               file=sys.stderr, disable=quiet or not todo)
+    bar = logs.progress(total=len(todo) * cfg.views_per_city, desc="render pairs", unit="view",
+                        enabled=not quiet and bool(todo))
     for seed, path in todo:
         render_city_pairs(cfg, seed, progress=bar.update).save(path)
     bar.close()
@@ -214,8 +213,8 @@ def train_model(cfg: RestorerConfig, train: PairSet, held: PairSet, ws: Workspac
                            "input_psnr": base["psnr"], "input_ssim": base["ssim"]})
     budget = cfg.time_budget_min * 60.0 if cfg.time_budget_min > 0 else math.inf
     start = clock() - hist.train_s
-    bar = tqdm(total=cfg.steps, initial=hist.step, desc="train restorer", unit="step",
-               file=sys.stderr, disable=quiet)
+    bar = logs.progress(total=cfg.steps, initial=hist.step, desc="train restorer", unit="step",
+                        enabled=not quiet)
     last_save = clock()
     while hist.step < cfg.steps and clock() - start < budget:
         model.train()

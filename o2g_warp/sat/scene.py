@@ -26,9 +26,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
-from o2g_warp import colmap_io
+from o2g_warp import colmap_io, logs
 from o2g_warp.atomic import atomic_dir, atomic_path, save_image, write_json
 from o2g_warp.cameras import PinholeCamera, save_cameras
 from o2g_warp.errors import InputError
@@ -295,7 +294,7 @@ def build_workspace(images_dir: str | os.PathLike[str],
     cams, fits = _fit_all(sats, frame, cfg, progress)
     images: dict[str, np.ndarray] = {}
     radiometry: dict[str, dict[str, Any]] = {}
-    for s in tqdm(sats, desc="radiometry", disable=not progress, leave=False):
+    for s in logs.progress(sats, desc="radiometry", enabled=progress, leave=False):
         rgb, info = to_display_rgb(read_pixels(s.image_path), cfg.radiometry_percentiles,
                                    s.image_path)
         if rgb.shape[:2] != (s.height, s.width):
@@ -427,8 +426,8 @@ def _fit_all(sats: Sequence[SatImage], frame: GeoFrame, cfg: CamerasConfig, prog
             raise InputError(sat.rpc_path, f"cannot fit a pinhole to this RPC ({e})") from e
 
     with ThreadPoolExecutor(max(1, cfg.threads)) as pool:
-        fitted = list(tqdm(pool.map(fit_one, sats), total=len(sats), desc="fit pinholes",
-                           disable=not progress, leave=False))
+        fitted = list(logs.progress(pool.map(fit_one, sats), total=len(sats), desc="fit pinholes",
+                           enabled=progress, leave=False))
     cams, fits = [], []
     for s, (cam, rep) in zip(sats, fitted, strict=True):
         if not rep.mean_px <= cfg.max_fit_mean_px:

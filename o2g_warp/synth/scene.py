@@ -10,16 +10,14 @@ training view, test-view images, cameras and depth, per-point object/material la
 from __future__ import annotations
 
 import os
-import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
-from o2g_warp import atomic, colmap_io
+from o2g_warp import atomic, colmap_io, logs
 from o2g_warp import config as cfgmod
 from o2g_warp.cameras import PinholeCamera, save_cameras
 from o2g_warp.geo import GeoFrame
@@ -158,8 +156,8 @@ def write_workspace(preset: str | SynthConfig, out: str | os.PathLike[str],
     sat_previews: list[tuple[str, np.ndarray]] = []
     ids0 = np.zeros((1, 1), np.int32)
     with rec.step("render_train"):
-        for k, cam in enumerate(tqdm(cams, desc="synth: satellite views", disable=not progress,
-                                     file=sys.stderr)):
+        for k, cam in enumerate(logs.progress(cams, desc="synth: satellite views",
+                                              enabled=progress)):
             degrade = (SatDegradation(cfg.blur_sigma_px, cfg.haze, noise_std=cfg.noise_std,
                                       gain=tuple(float(g) for g in gains[k]))  # type: ignore[arg-type]
                        if cfg.degrade else None)
@@ -194,7 +192,7 @@ def write_workspace(preset: str | SynthConfig, out: str | os.PathLike[str],
     tcams = test_cameras(cfg)
     test_previews: list[tuple[str, np.ndarray]] = []
     with rec.step("render_test"):
-        for cam in tqdm(tcams, desc="synth: test views", disable=not progress, file=sys.stderr):
+        for cam in logs.progress(tcams, desc="synth: test views", enabled=progress):
             r = renderer.render(cam, threads=cfg.threads, spp=cfg.test_spp)
             atomic.save_image(ws.gt_test_images_dir / cam.name, r.rgb)
             atomic.save_npy(ws.gt_test_depth_dir / f"{Path(cam.name).stem}.npy", r.depth)

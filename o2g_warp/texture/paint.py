@@ -23,9 +23,8 @@ from pathlib import Path
 import numpy as np
 import torch
 import warp as wp
-from tqdm import tqdm
 
-from o2g_warp import warp_util
+from o2g_warp import logs, warp_util
 from o2g_warp.cameras import PinholeCamera
 from o2g_warp.errors import InputError
 from o2g_warp.kernels import raster as rk
@@ -480,8 +479,8 @@ def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: fl
     t0 = t_saved = time.perf_counter()
     try:
         with ThreadPoolExecutor(max(1, threads)) as ex:
-            bar = tqdm(range(start, steps), desc=desc, disable=not progress, leave=False,
-                       initial=start, total=steps)
+            bar = logs.progress(range(start, steps), desc=desc, unit="step", enabled=progress,
+                                leave=False, initial=start, total=steps)
             for step in bar:
                 batch = []
                 for _ in range(min(views_per_step, len(views))):

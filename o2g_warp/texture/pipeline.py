@@ -12,16 +12,15 @@ from __future__ import annotations
 import contextlib
 import gc
 import shutil
-import sys
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from o2g_warp import config as cfgmod
+from o2g_warp import logs
 from o2g_warp.atomic import save_image, write_json
 from o2g_warp.cameras import PinholeCamera, load_cameras
 from o2g_warp.errors import InputError
@@ -33,6 +32,8 @@ from o2g_warp.texture.refine import refine
 from o2g_warp.workspace import Workspace
 
 Timer = Callable[[str], contextlib.AbstractContextManager[None]]
+
+_log = logs.get("texture")
 
 
 @contextlib.contextmanager
@@ -169,8 +170,8 @@ def render_test_views(ws: Workspace, atlas: paint.Atlas, textures: dict[str, np.
     chunk = 2 * max(1, cfg.threads)
     items = list(enumerate(cams))
     with ThreadPoolExecutor(max(1, cfg.threads)) as ex, \
-            tqdm(total=len(cams), desc="texture: test views", disable=not progress,
-                 file=sys.stderr, leave=False) as bar:
+            logs.progress(total=len(cams), desc="texture: test views", enabled=progress,
+                          leave=False) as bar:
         for c0 in range(0, len(items), chunk):
             for res in ex.map(one, items[c0:c0 + chunk]):
                 t_render += res["s"]
@@ -236,20 +237,35 @@ def run_texture(ws: Workspace, cfg: TextureConfig, progress: bool = True,
         torch.set_num_threads(old_threads)
 
 
+class _Phases:
+    """``timer`` that first logs ``o2g texture: [k/n] what`` for each phase."""
+
+    def __init__(self, timer: Timer, total: int) -> None:
+        self.timer = timer
+        self.total = total
+        self.k = 0
+
+    def __call__(self, name: str, what: str) -> contextlib.AbstractContextManager[None]:
+        self.k += 1
+        _log.info(f"o2g texture: [{self.k}/{self.total}] {what}")
+        return self.timer(name)
+
+
 def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
                  timer: Timer) -> dict[str, Any]:
     from o2g_warp.export.obj import write_obj
     from o2g_warp.restorer.runtime import Restorer
 
     t_start = time.perf_counter()
-    with timer("load"):
+    phase = _Phases(timer, 9)
+    with phase("load", "load the atlas, satellite views and restorer"):
         atlas = paint.load_atlas(ws.geometry_atlas)
         cams, imgs = load_satellite_views(ws, cfg)
         restorer = Restorer(cfg.restorer_model or None, tile=cfg.restorer_tile,
                             overlap=cfg.restorer_overlap, threads=cfg.threads)
-    with timer("rasterize_satellite"):
+    with phase("rasterize_satellite", f"rasterize {len(cams)} satellite views"):
         sat = paint.prepare_views(atlas, cams, imgs, cfg.threads, source=ws.sparse_dir)
-    with timer("backproject"):
+    with phase("backproject", f"back-project into a {cfg.texture_size}^2 texture"):
         tex0, weight = paint.backproject(atlas, sat, cfg.texture_size, cfg.backproject_power,
                                          cfg.backproject_min_cos, cfg.visibility_tol_px,
                                          threads=cfg.threads)
@@ -258,7 +274,7 @@ def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
                     [ws.geometry_atlas, restorer.model_path,
                      *[ws.images_dir / c.name for c in cams],
                      *sorted(p for p in ws.sparse_dir.iterdir() if p.is_file())])
-    with timer("optimise_base"):
+    with phase("optimise_base", f"base texture: {cfg.sat_steps} steps"):
         done = load_phase(partial, "base", key)
         if done is None:
             base = paint.optimise(
@@ -277,7 +293,7 @@ def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
                                         done["losses"], float(info["step_s"]),
                                         float(info.get("wall_s", 0.0)), True)
         save_image(ws.texture_base_image, base.texture)
-    with timer("rasterize_pseudo"):
+    with phase("rasterize_pseudo", "rasterize the pseudo drone views"):
         aoi = None
         if ws.geo_json.is_file():
             from o2g_warp.geo import GeoFrame
@@ -286,7 +302,8 @@ def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
         pcams = pseudo_cameras(atlas, cfg, aoi)
         pseudo = paint.prepare_views(atlas, pcams, [None] * len(pcams), cfg.threads,
                                      gain_indices=[-1] * len(pcams), source=ws.geometry_atlas)
-    with timer("refine"):
+    with phase("refine", f"refine: {cfg.refine_iterations} rounds of "
+                                 f"{cfg.refine_steps} steps"):
         ref = refine(base.texture, sat, pseudo, restorer, cfg, base.gains, base.biases,
                      out_dir=ws.texture_views_dir, progress=progress, resume=(partial, key))
         save_image(ws.texture_image, ref.texture)
@@ -295,13 +312,13 @@ def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
     painted = float((weight > 0).mean())
     del sat, pseudo, tex0, weight
     gc.collect()
-    with timer("write_mesh"):
+    with phase("write_mesh", f"write {ws.texture_mesh.name}"):
         write_obj(ws.texture_mesh, ws.texture_mtl, atlas.vertices, atlas.faces, atlas.uvs,
                   ws.texture_image.name)
-    with timer("test_views"):
+    with phase("test_views", "render the test views"):
         tests = render_test_views(ws, atlas, {"base": base.texture, "refined": ref.texture},
                                   cfg, progress)
-    with timer("pictures"):
+    with phase("pictures", "pictures"):
         pictures.atlas_pair(ws.texture_pictures_dir / "atlas.png", base.texture, ref.texture)
         pictures.loss_curves(ws.texture_pictures_dir / "loss.png",
                              {"base (satellite)": base.losses,

@@ -18,6 +18,7 @@ from typing import Protocol
 
 import numpy as np
 
+from o2g_warp import logs
 from o2g_warp.atomic import save_image
 from o2g_warp.texture import paint
 from o2g_warp.texture.checkpoint import load_phase, phase_checkpoint, save_phase
@@ -186,6 +187,8 @@ def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
         # A few views at a time: at paper size (196 views of 1024^2) the renders and
         # restored images of a whole round would hold several GB at once.
         chunk = 4 * max(1, cfg.threads)
+        bar = logs.progress(total=len(pviews), desc=f"refine {k + 1}: restore", unit="view",
+                            enabled=progress, leave=False)
         for c0 in range(0, len(pviews), chunk):
             part = pviews[c0:c0 + chunk]
             renders = render_views(res.texture, part, cfg.threads)
@@ -205,6 +208,8 @@ def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
                     save_image(out_dir / f"round{k}" / f"{stem}_render.png", r)
                     save_image(out_dir / f"round{k}" / f"{stem}_restored.png", t)
                     save_image(out_dir / f"round{k}" / f"{stem}_target.png", v.target)
+            bar.update(len(part))
+        bar.close()
         if out_dir is not None:
             _contact_sheet(out_dir / f"round{k}_sheet.png", rows)
         views = pviews + (sviews if cfg.refine_sat_weight > 0 else [])

@@ -164,10 +164,11 @@ class _File(logging.Handler):
 class StageLog:
     """The part of ``WS/<stage>/log.txt`` one command run appends (a context manager).
 
-    Records are held back until :meth:`start` (called once the stage's config is resolved)
-    writes the header line ``==== o2g <command> | config <digest> | started <time>`` and
-    them after it. A run refused before it starts (a busy or unfinished upstream stage, a
-    stage folder that leads out of the workspace) writes no log and creates no folder. On
+    Records are held back until :meth:`start` (called when the stage starts changing its
+    outputs) writes the header line ``==== o2g <command> | config <digest> | started
+    <time>`` and them after it. A run that ends before that (up to date, refused by a busy
+    or unfinished upstream stage, a config error) writes its log only where the stage
+    folder exists (digest ``-`` when no config was resolved), and creates no folder. On
     exit the run's last line says how it ended; an unexpected error adds its traceback.
 
     Args:
@@ -181,6 +182,7 @@ class StageLog:
         self.command = command
         self.started = time.time()
         self.outcome: str | None = None
+        self.digest = "-"
         self.handler = _File(path, min(level, NORMAL)) if path is not None else None
 
     def __enter__(self) -> StageLog:
@@ -190,12 +192,8 @@ class StageLog:
             _current.append(self)
         return self
 
-    def start(self, digest: str) -> None:
-        """Write the header and the records held back so far (once per run).
-
-        Args:
-            digest: The config digest (:func:`config_digest`).
-        """
+    def start(self) -> None:
+        """Write the header and the records held back so far (once per run)."""
         h = self.handler
         if h is None or h.buffer is None:
             return
@@ -204,7 +202,7 @@ class StageLog:
         when = time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(self.started))
         head = time.strftime(_TIME_FORMAT, time.localtime(self.started))
         held, h.buffer = h.buffer, None
-        h.write(f"{head} ==== {self.command} | config {digest} | started {when}\n"
+        h.write(f"{head} ==== {self.command} | config {self.digest} | started {when}\n"
                 + "".join(held))
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
@@ -212,6 +210,8 @@ class StageLog:
         h = self.handler
         if h is None:
             return
+        if h.buffer is not None and self.path is not None and self.path.parent.is_dir():
+            self.start()
         try:
             if h.buffer is None:
                 seconds = time.time() - self.started
@@ -235,10 +235,18 @@ class StageLog:
 _current: list[StageLog] = []
 
 
-def start_stage_log(digest: str) -> None:
+def set_config_digest(digest: str) -> None:
+    """Give the innermost open :class:`StageLog` its config digest (:func:`config_digest`)
+    for the header (no-op outside one).
+    """
+    if _current:
+        _current[-1].digest = digest
+
+
+def start_stage_log() -> None:
     """Start the innermost open :class:`StageLog` (no-op outside one)."""
     if _current:
-        _current[-1].start(digest)
+        _current[-1].start()
 
 
 def set_outcome(text: str) -> None:

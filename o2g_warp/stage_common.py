@@ -52,11 +52,9 @@ def add_common(parser: argparse.ArgumentParser, workspace_flag: str = "--workspa
 
 
 def resolve_config(args: argparse.Namespace, section: str) -> Any:
-    """Resolve the stage's config, start its log (:mod:`o2g_warp.logs`) and print the
-    config (to the log only under ``o2g run``).
-    """
+    """Resolve the stage's config and print it (to the log only under ``o2g run``)."""
     cfg = cfgmod.resolve(section, args.preset, args.config, args.overrides)
-    logs.start_stage_log(logs.config_digest(cfgmod.to_dict(cfg)))
+    logs.set_config_digest(logs.config_digest(cfgmod.to_dict(cfg)))
     logs.get(section).info(cfgmod.format_config(section, cfg),
                            extra=logs.FILE_ONLY if getattr(args, "in_run", False) else None)
     return cfg
@@ -101,9 +99,10 @@ def guarded(ws: Workspace, stage: str) -> Iterator[None]:
 def begin(ws: Workspace, stage: str, cfg: Any, inputs: Iterable[Path]) -> manifest.StageRecord:
     """Start the work of a stage that is not up to date.
 
-    Refuses folders that lead out of the workspace, then deletes the stage's old manifest
-    (it no longer describes the outputs about to change) and marks the stage unfinished
-    until :meth:`o2g_warp.manifest.StageRecord.write` writes the new manifest.
+    Refuses folders that lead out of the workspace, starts the stage's log
+    (:class:`o2g_warp.logs.StageLog`), deletes the stage's old manifest (it no longer
+    describes the outputs about to change) and marks the stage unfinished until
+    :meth:`o2g_warp.manifest.StageRecord.write` writes the new manifest.
 
     Args:
         ws: The workspace.
@@ -118,6 +117,7 @@ def begin(ws: Workspace, stage: str, cfg: Any, inputs: Iterable[Path]) -> manife
         InputError: A folder the stage writes into is a link out of the workspace or a file.
     """
     ws.check_inside(*ws.stage_write_dirs(stage))
+    logs.start_stage_log()
     lock.mark_unfinished(ws, stage)
     remove(ws.manifest(stage))
     rec = manifest.begin(stage, ws.stage_dir(stage), cfgmod.to_dict(cfg), inputs, ws.root)

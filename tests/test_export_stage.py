@@ -159,7 +159,7 @@ def test_config_checks() -> None:
         assert cfgmod.resolve("export", preset).validate is True
 
 
-def test_interrupted_export_leaves_nothing_and_reruns(tmp_path: Path, monkeypatch) -> None:
+def test_interrupted_export_leaves_only_its_log_and_reruns(tmp_path: Path, monkeypatch) -> None:
     root = make_workspace(tmp_path / "ws")
     ws = Workspace(root)
     from o2g_warp.export import gltf
@@ -171,7 +171,9 @@ def test_interrupted_export_leaves_nothing_and_reruns(tmp_path: Path, monkeypatc
 
     monkeypatch.setattr(gltf, "write_glb", interrupted)
     assert _run(root) == 130
-    assert not ws.export_dir.exists()
+    # Only the stage's log is left, and it says how the run ended.
+    assert [p.name for p in ws.export_dir.iterdir()] == ["log.txt"]
+    assert "interrupted (SIGINT)" in ws.stage_log("export").read_text(encoding="utf-8")
     assert [p.name for p in ws.root.iterdir() if p.name.startswith(".")] == [".o2g"]
     assert ws.unfinished_marker("export").is_file()  # the interrupted run is on record
     monkeypatch.setattr(gltf, "write_glb", real)

@@ -68,8 +68,11 @@ class _Console(logging.Handler):
             self.summaries and getattr(record, "summary", False))
         if not shown:
             return
+        msg = record.getMessage()
+        if record.name == "py.warnings":
+            msg = msg.rstrip("\n")  # formatted by the warnings module with its own newline
         try:
-            sys.stderr.write(record.getMessage() + "\n")
+            sys.stderr.write(msg + "\n")
             sys.stderr.flush()
         except (OSError, ValueError):
             pass
@@ -152,7 +155,7 @@ class _File(logging.Handler):
 
     def emit(self, record: logging.LogRecord) -> None:
         try:
-            text = self.format(record) + "\n"
+            text = self.format(record).rstrip("\n") + "\n"
         except Exception:
             text = f"unformattable log record {record.msg!r}\n"
         if self.buffer is not None:

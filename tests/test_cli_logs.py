@@ -218,3 +218,17 @@ def test_first_sentence_keeps_abbreviations() -> None:
     assert cfgmod._first_sentence("Foo, e.g. bar. Second one.") == "Foo, e.g. bar."
     assert cfgmod._first_sentence("No end") == "No end"
     assert sys.modules["o2g_warp.config"] is cfgmod
+
+
+def test_warnings_reach_the_console_unchanged_and_the_log(tmp_path: Path, capsys) -> None:
+    import warnings
+
+    log = tmp_path / "stage" / "log.txt"
+    with logs.Console(logs.NORMAL), logs.StageLog(log, "o2g test") as sl:
+        sl.start()
+        warnings.warn("careful", UserWarning, stacklevel=1)
+    err = capsys.readouterr().err
+    assert re.fullmatch(r"\S+:\d+: UserWarning: careful\n(  .*\n)?", err)
+    text = log.read_text()
+    assert re.search(r"WARNING +\S+:\d+: UserWarning: careful\n", text)
+    assert "\n\n" not in text

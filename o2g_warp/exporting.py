@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from o2g_warp import logs
 from o2g_warp.atomic import atomic_dir, write_json
 from o2g_warp.errors import InputError
 from o2g_warp.export.asset import CityAsset, check_writable, corner_normals
@@ -256,7 +256,7 @@ def export_workspace(ws: Workspace, cfg: ExportConfig,
     except PermissionError as e:
         raise InputError(ws.export_dir, f"cannot write the export folder ({e})") from e
     for n in inputs.notes:
-        print(f"o2g export: note: {n}", file=sys.stderr)
+        logs.get("export").warning(f"o2g export: note: {n}")
     return ExportResult(outputs, counts, validation, blender, inputs.notes)
 
 

@@ -10,14 +10,13 @@ view saw the ground, and stays roof where every view saw the roof.
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import warp as wp
 
-from o2g_warp import warp_util
+from o2g_warp import logs, warp_util
 from o2g_warp.errors import InputError
 
 
@@ -131,6 +130,7 @@ def views_for(folder: Path, carve: bool, min_confidence: float) -> DepthViews | 
         return None
     views = load_depth_views(folder, min_confidence)
     if views is None:
-        print(f"geometry: no depth maps in {folder}: holes of the height target are filled "
-              "without the free-space ceiling (carve)", file=sys.stderr)
+        logs.get("geometry").warning(f"o2g geometry: no depth maps in {folder}: holes of the "
+                                     "height target are filled without the free-space "
+                                     "ceiling (carve)")
     return views

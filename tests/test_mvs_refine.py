@@ -384,3 +384,41 @@ def test_textureless_segment_is_spanned_from_its_border():
     # Border pixels keep their own heights.
     ring = np.isfinite(z) & ~fit.planar
     np.testing.assert_array_equal(fit.height[ring], z[ring].astype(np.float32))
+
+
+def test_edge_lower_candidate_must_win_by_the_margin(monkeypatch):
+    """The selection rule of the lower candidate, with the fine matches stubbed: with
+    ``refine_edge_down_margin`` it replaces a match only where its NCC is higher by more
+    than the margin (a tiled roof whose ground alias matches a little better stays a roof)."""
+    from mvs_scene_util import satellite_rig
+
+    from o2g_warp.mvs import planesweep as ps
+
+    cam = satellite_rig(n_side=1, size=32, gsd=0.5, altitude=500.0)[0]
+    h = w = 32
+    base = np.zeros((h, w))
+    base[:, 16:] = 12.0  # a roof on the right
+    own = np.full((h, w), 0.6, np.float32)
+    low_ncc = np.where(np.arange(h)[:, None] < 16, 0.65, 0.9).repeat(w, 1).astype(np.float32)
+
+    def dm(height, conf):
+        height = np.asarray(height, np.float32)
+        return ps.DepthMap("v", cam, ps.depth_from_height(cam, height.astype(np.float64)),
+                           height, np.asarray(conf, np.float32), np.ones((h, w), np.float32))
+
+    def fake_run(self, sources, hyp, name=""):
+        if hyp.base.max() < 1.0:  # the minimum-filtered base: the ground everywhere
+            return dm(hyp.base, low_ncc)
+        return dm(np.full((h, w), np.nan), np.full((h, w), -1.0))  # no upper candidate
+
+    monkeypatch.setattr(ps.PlaneSweep, "run", fake_run)
+    hyp = ps.Surface(base=base, z0=-1.0, dz=0.25, n=9)
+    for margin, lowered_rows in ((0.0, slice(0, h)), (0.1, slice(16, h))):
+        cfg = MVSConfig(refine_edge_px=16, refine_edge_m=1.0, refine_edge_down_margin=margin)
+        matcher = ps.PlaneSweep(cam, np.zeros((h, w), np.float32), cfg)
+        out = ps._edge_candidates(dm(base, own), hyp, matcher, [], cfg)
+        want = base.copy()
+        want[lowered_rows, 16:] = 0.0  # taken where the lower NCC wins by the margin
+        np.testing.assert_array_equal(out.height, want)
+    with pytest.raises(ValueError, match="refine_edge_down_margin"):
+        MVSConfig(refine_edge_down_margin=-0.1)

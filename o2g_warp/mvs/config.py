@@ -53,6 +53,10 @@ class MVSConfig:
         refine_edge_up_ncc: The highest nearby height is only tried for pixels whose
             fine NCC is below this, and taken only where its own NCC reaches it (the
             lowest is tried for all pixels and taken where it matches better).
+        refine_edge_down_margin: The lowest nearby height replaces a pixel's match only
+            where its NCC is higher by more than this (0 = any higher NCC). A periodic
+            roof texture (tiles) can match the ground's height a little better by
+            aliasing; a real fattened band matches its own ground clearly better.
         refine_edge_passes: Passes of the height-jump candidates; each later pass finds
             the jumps in the heights the previous one matched (3 x 3 median), so ground
             won back next to a roof or tree offers its height a further
@@ -138,6 +142,7 @@ class MVSConfig:
     refine_edge_px: int = 0
     refine_edge_m: float = 1.0
     refine_edge_up_ncc: float = 0.5
+    refine_edge_down_margin: float = 0.0
     refine_edge_passes: int = 1
     refine_sgm_paths: int = 8
     refine_sgm_p1: float = 0.02
@@ -196,6 +201,9 @@ class MVSConfig:
             raise ValueError("segment_min_px must be >= 1, segment_tol_m and segment_edge > 0")
         if self.segment_border_px < 0 or self.fill_min_consistent < 0:
             raise ValueError("segment_border_px and fill_min_consistent must be >= 0")
+        if not 0.0 <= self.refine_edge_down_margin < 2.0:
+            raise ValueError("refine_edge_down_margin must be in [0, 2) (an NCC difference), "
+                             f"got {self.refine_edge_down_margin}")
         if self.free_space_m < 0 or self.max_conflict_ratio < 0:
             raise ValueError("free_space_m and max_conflict_ratio must be >= 0")
         if self.max_volume_mb < 0 or self.strip_overlap < 0:

@@ -688,7 +688,7 @@ def _edge_candidates(fine: DepthMap, hyp: Surface, matcher: PlaneSweep,
             resolution, window and SGM of the refinement).
         sources: (camera, gray image) per neighbour, at that resolution.
         cfg: Stage config (``refine_edge_px`` in pixels, ``refine_edge_m`` in metres,
-            ``refine_edge_up_ncc``).
+            ``refine_edge_up_ncc``, ``refine_edge_down_margin``).
 
     Returns:
         ``fine`` with the pixels where a candidate matched better replaced.
@@ -704,8 +704,9 @@ def _edge_candidates(fine: DepthMap, hyp: Surface, matcher: PlaneSweep,
         if not jump.any():
             continue
         alt = matcher.run(sources, replace(hyp, base=cand), fine.name)
+        margin = 0.0 if upper else cfg.refine_edge_down_margin
         take = jump & np.isfinite(alt.height) & (~np.isfinite(fine.height)
-                                                 | (alt.confidence > fine.confidence))
+                                                 | (alt.confidence > fine.confidence + margin))
         if upper:
             take &= alt.confidence >= cfg.refine_edge_up_ncc
         fine = DepthMap(fine.name, fine.camera, np.where(take, alt.depth, fine.depth),

@@ -91,9 +91,16 @@ def guarded(ws: Workspace, stage: str) -> Iterator[None]:
     if not ws.root.is_dir() and stage not in CREATES_WORKSPACE:
         yield
         return
-    with lock.stage_lock(ws, stage):
-        lock.check_finished(ws, stage, UPSTREAM.get(stage, ()))
-        yield
+    created = not ws.root.exists()
+    try:
+        with lock.stage_lock(ws, stage):
+            lock.check_finished(ws, stage, UPSTREAM.get(stage, ()))
+            yield
+    finally:
+        # a stage that creates its workspace and stopped before writing anything (a refused
+        # config, say) leaves no folder that holds only its lock
+        if created and ws.root.is_dir() and {p.name for p in ws.root.iterdir()} <= {".o2g"}:
+            remove(ws.root)
 
 
 def begin(ws: Workspace, stage: str, cfg: Any, inputs: Iterable[Path]) -> manifest.StageRecord:

@@ -13,6 +13,7 @@ import dataclasses
 import json
 import math
 import shutil
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -170,9 +171,8 @@ def load_checkpoint(path: Path, model: torch.nn.Module, opt: torch.optim.Optimiz
         gen.set_state(state["gen"])
     except Exception as e:  # torch and pickle raise many kinds of errors on bad files
         why = str(e).strip().splitlines()[0][:200] if str(e).strip() else ""
-        logs.get("train-restorer").warning(
-            f"o2g train-restorer: warning: {path}: checkpoint discarded, training restarts "
-            f"({type(e).__name__}: {why})")
+        print(f"o2g train-restorer: warning: {path}: checkpoint discarded, training restarts "
+              f"({type(e).__name__}: {why})", file=sys.stderr)
         return None
     return hist
 

@@ -62,7 +62,7 @@ def _copy(src: Path, dst: Path) -> None:
 def _row(name: str, ws: Workspace, wall: float | None) -> dict[str, Any]:
     m = json.loads(ws.eval_metrics.read_text())["geometry"]
     d, bd = m["dsm"], m.get("dsm_breakdown", {})
-    geo = json.loads((ws.geometry_dir / "manifest.json").read_text())
+    geo = json.loads(ws.manifest("geometry").read_text())
     return {"name": name, "dsm_mae": d["mae"], "dsm_rmse": d["rmse"],
             "dsm_median": d["median_abs"], "within_1m": d["within_1m"],
             "f1": {k: v["f1"] for k, v in m["f1_metric"].items()},

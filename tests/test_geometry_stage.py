@@ -109,3 +109,50 @@ def test_scene_with_crs_gets_a_geotiff_in_that_crs(tmp_path):
         assert 400_000 < src.transform.c < 480_000
         assert np.nanmedian(a) == pytest.approx(10.0, abs=0.05)
         assert np.isfinite(a).mean() > 0.8
+
+
+def test_carving_lowers_a_hole_beside_a_block_to_the_ground_a_view_sees(tmp_path):
+    """A hole of the cloud beside a 10 m block: the nearest fill carries the roof into it;
+    with ``carve`` a depth map that sees the ground there brings it back down, and a run
+    without depth maps says (in its log) that it fills without the ceiling."""
+    import json
+
+    from test_geometry_carve import box_depth, look_at
+
+    def make(name: str, with_depth: bool) -> Workspace:
+        ws = Workspace(tmp_path / name)
+        GeoFrame(aoi=(-20.0, -20.0, 20.0, 20.0), z_range=(-2.0, 15.0)).save(ws.geo_json)
+        rng = np.random.default_rng(0)
+        xy = rng.uniform(-20, 20, (30000, 2))
+        z = np.where((xy[:, 0] >= 0) & (xy[:, 0] < 10) & (xy[:, 1] >= 0) & (xy[:, 1] < 10),
+                     10.0, 0.0)
+        keep = ~((xy[:, 0] >= 10) & (xy[:, 0] < 14))  # the hole beside the block
+        write_ply(ws.mvs_points, PointCloud(np.c_[xy, z][keep]))
+        if with_depth:
+            ws.mvs_depth_dir.mkdir(parents=True)
+            K, R, t = look_at(np.array([40.0, 5.0, 120.0]), np.array([5.0, 5.0, 0.0]), 400.0,
+                              160, 160)
+            np.savez(ws.mvs_depth_dir / "v.npz", K=K, R=R, t=t,
+                     depth=box_depth(K, R, t, 160, 160, (10.0, 10.0, 10.0)),
+                     confidence=np.ones((160, 160)))
+        return ws
+
+    def strip_height(ws: Workspace) -> float:
+        with np.load(ws.geometry_dsm_npz) as d:
+            dsm, (x0, y0), gsd = d["dsm"], d["origin"], float(d["gsd"])
+        cols = slice(int((10.5 - x0) / gsd), int((11.5 - x0) / gsd))
+        rows = slice(int((y0 - 8.0) / gsd), int((y0 - 2.0) / gsd))
+        return float(np.nanmedian(dsm[rows, cols]))
+
+    plain, carved, blind = make("plain", True), make("carved", True), make("blind", False)
+    assert cli.main(["geometry", "-w", str(plain.root), "--preset", "test", "-q"]) == 0
+    for ws in (carved, blind):
+        assert cli.main(["geometry", "-w", str(ws.root), "--preset", "test", "-q",
+                         "--set", "carve=true"]) == 0
+    assert strip_height(plain) > 6.0  # the roof spread over the hole
+    assert strip_height(carved) < 2.0  # carved back to the ground
+    assert json.loads(carved.manifest("geometry").read_text())["extra"]["carved"] is True
+    assert json.loads(blind.manifest("geometry").read_text())["extra"]["carved"] is False
+    assert "without the free-space ceiling" in blind.stage_log("geometry").read_text()
+    with np.load(carved.geometry_tiles_dir / "t1_1" / "input.npz") as z:
+        assert "ceiling" in z.files

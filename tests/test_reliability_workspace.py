@@ -401,3 +401,39 @@ def test_traceback_is_accepted_before_and_after_the_subcommand(tmp_path: Path) -
     for full in (["--traceback", *argv], [*argv, "--traceback"]):
         with pytest.raises(O2GError, match="no Dask scheduler answers"):
             cli.main(full)
+
+
+def _fail_commits(monkeypatch, code: int) -> None:
+    def fail(tmp: Path, target: Path) -> None:
+        raise OSError(code, os.strerror(code), str(target))
+
+    monkeypatch.setattr(atomic, "_commit", fail)
+
+
+def test_a_full_disk_in_mvs_ends_as_one_line(synth_ws: Workspace, monkeypatch,
+                                             capsys) -> None:
+    _fail_commits(monkeypatch, errno.ENOSPC)
+    capsys.readouterr()
+    assert cli.main(["mvs", "-w", str(synth_ws.root), "--preset", "test", "-q", "--force"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith(f"o2g mvs: error: {synth_ws.root}")
+    assert os.strerror(errno.ENOSPC) in err and "free some space" in err
+    assert not synth_ws.manifest("mvs").exists() and not synth_ws.mvs_points.exists()
+    assert _tmp_leftovers(synth_ws.root) == []
+
+
+def test_a_read_only_workspace_ends_the_texture_stage_as_one_line(tmp_path: Path,
+                                                                  monkeypatch,
+                                                                  capsys) -> None:
+    root = tmp_path / "ws"
+    for argv in (["synth", "--out", str(root)], ["mvs", "-w", str(root)],
+                 ["geometry", "-w", str(root), "--set", "engine=inline"]):
+        assert cli.main([*argv, "--preset", "test", "-q"]) == 0
+    ws = Workspace(root)
+    _fail_commits(monkeypatch, errno.EROFS)
+    capsys.readouterr()
+    assert cli.main(["texture", "-w", str(root), "--preset", "test", "-q"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith(f"o2g texture: error: {root}") and "read-only" in err
+    assert not ws.manifest("texture").exists()
+    assert _tmp_leftovers(root) == []

@@ -153,7 +153,8 @@ def test_browser_draws_the_city(tmp_path: Path) -> None:
 @pytest.mark.skipif(not JAX.is_dir(), reason=f"shared data absent ({JAX})")
 def test_jax068_tileset_centre_in_ecef(tmp_path: Path) -> None:
     """The cameras stage's geo frame of JAX_068 (from the RPCs) and a box mesh over its AOI:
-    the root transform puts the AOI centre within 1 m of its ECEF point."""
+    the root transform puts the AOI centre within 1 m of its ECEF point; the DSM COG and
+    the LAS are in UTM 17N where the frame puts the box."""
     import trimesh
 
     from o2g_warp.cli import main as cli_main
@@ -176,7 +177,29 @@ def test_jax068_tileset_centre_in_ecef(tmp_path: Path) -> None:
     box.apply_translation(((x0 + x1) / 2, (y0 + y1) / 2, (z0 + z1) / 2))
     ws.geometry_mesh.parent.mkdir(parents=True, exist_ok=True)
     box.export(ws.geometry_mesh)
-    assert cli_main(["export", "-w", str(out), "--set", 'formats=["3dtiles"]', "-q"]) == 0
+    from o2g_warp.pointcloud import PointCloud, write_ply
+
+    rng = np.random.default_rng(0)
+    top = np.column_stack([rng.uniform(x0, x1, 400), rng.uniform(y0, y1, 400), np.full(400, z1)])
+    write_ply(ws.mvs_points, PointCloud(top))
+    assert cli_main(["export", "-w", str(out), "--set", 'formats=["3dtiles", "dsm", "las"]',
+                     "-q"]) == 0
+    # the DSM COG and the LAS in the scene's UTM zone, where the ENU frame puts the AOI
+    import laspy
+    import rasterio
+
+    from o2g_warp.geo import enu_to_crs
+
+    utm_box = enu_to_crs(np.asarray(box.vertices), g)  # the ENU box, a little turned in UTM
+    with rasterio.open(ws.export_output("dsm")) as d:
+        assert d.crs.to_epsg() == g.epsg == 32617
+        assert d.transform.c == pytest.approx(utm_box[:, 0].min(), abs=1.0)
+        assert d.transform.f == pytest.approx(utm_box[:, 1].max(), abs=1.0)
+        assert np.nanmedian(d.read(1)) == pytest.approx(utm_box[:, 2].max(), abs=0.5)
+    las = laspy.read(ws.export_output("las"))
+    assert las.header.parse_crs().to_2d().to_epsg() == 32617
+    utm = enu_to_crs(top, g)
+    assert float(las.x.min()) == pytest.approx(utm[:, 0].min(), abs=0.01)
     ts = json.loads((ws.export_dir / "3dtiles" / "tileset.json").read_text())
     centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2, (z0 + z1) / 2, 1.0])
     got = (root_matrix(ts) @ centre)[:3]

@@ -348,6 +348,7 @@ def image_metrics(ws: Workspace, cfg: EvalConfig
                 row["psnr"], row["ssim"] = metrics.psnr(img, ref, m), metrics.masked_mean(smap, m)
             else:
                 row["psnr"], row["ssim"] = row["psnr_full"], row["ssim_full"]
+            row["gmsd"], row["ms_ssim"] = metrics.gmsd(img, ref, m), metrics.ms_ssim(img, ref, m)
             per[g.name] = row
             if len(shown[variant]) < cfg.report_views:
                 shown[variant].append((g.name, ref, img))
@@ -395,8 +396,14 @@ def _aoi_masks(ws: Workspace) -> dict[str, np.ndarray]:
 
 def _means(rows: Any) -> dict[str, float | None]:
     rows = list(rows)
-    return {"mean_psnr": float(np.mean([m["psnr"] for m in rows])) if rows else None,
-            "mean_ssim": float(np.mean([m["ssim"] for m in rows])) if rows else None}
+    out: dict[str, float | None] = {
+        "mean_psnr": float(np.mean([m["psnr"] for m in rows])) if rows else None,
+        "mean_ssim": float(np.mean([m["ssim"] for m in rows])) if rows else None}
+    for key in ("gmsd", "ms_ssim"):  # perceptual proxies (no LPIPS weights here)
+        vals = [m[key] for m in rows if key in m and math.isfinite(m[key])]
+        if vals:
+            out[f"mean_{key}"] = float(np.mean(vals))
+    return out
 
 
 def _by_altitude(per: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
@@ -623,6 +630,16 @@ def _report(res: dict[str, Any], figs: list[tuple[str, str]]) -> str:
             by = m.get("by_altitude", {})
             cells = [f"{_fmt(by.get(a, {}).get('mean_psnr'), 2)} | "
                      f"{_fmt(by.get(a, {}).get('mean_ssim'))}" for a in alts]
+            lines.append(f"| {names.get(variant, variant)} | " + " | ".join(cells) + " |")
+        lines += ["", "Perceptual proxies (LPIPS weights cannot be had here): GMSD, gradient "
+                  "magnitude similarity deviation (lower is better), and multi-scale SSIM "
+                  "(higher is better).", "",
+                  "| variant | " + " | ".join(f"GMSD {a} | MS-SSIM {a}" for a in alts) + " |",
+                  "|---|" + "---|---|" * len(alts)]
+        for variant, m in res.get("images", {}).items():
+            by = m.get("by_altitude", {})
+            cells = [f"{_fmt(by.get(a, {}).get('mean_gmsd'), 4)} | "
+                     f"{_fmt(by.get(a, {}).get('mean_ms_ssim'))}" for a in alts]
             lines.append(f"| {names.get(variant, variant)} | " + " | ".join(cells) + " |")
     lines += ["", "LPIPS is not reported: it needs pretrained AlexNet weights, which are not "
               "shipped.", ""]

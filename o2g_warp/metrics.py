@@ -268,6 +268,116 @@ def ssim(img: np.ndarray, ref: np.ndarray, mask: np.ndarray | None = None,
     return masked_mean(ssim_map(img, ref, window), m)
 
 
+def _luma(a: np.ndarray) -> np.ndarray:
+    """(H, W) luma (ITU-R BT.601 weights) of an (H, W, C) image in [0, 1]."""
+    if a.shape[2] == 1:
+        return a[..., 0]
+    return 0.299 * a[..., 0] + 0.587 * a[..., 1] + 0.114 * a[..., 2]  # type: ignore[no-any-return]
+
+
+def _halve(x: np.ndarray) -> np.ndarray:
+    """2 x 2 mean pooling of the leading two axes (an odd last row or column is dropped)."""
+    h, w = (x.shape[0] // 2) * 2, (x.shape[1] // 2) * 2
+    x = x[:h, :w]
+    return 0.25 * (x[0::2, 0::2] + x[1::2, 0::2] + x[0::2, 1::2] + x[1::2, 1::2])  # type: ignore[no-any-return]
+
+
+def gmsd(img: np.ndarray, ref: np.ndarray, mask: np.ndarray | None = None,
+         c: float = 170.0 / 255.0**2) -> float:
+    """Gradient magnitude similarity deviation (Xue et al., 2014); 0 = identical, lower is better.
+
+    Luma of both images, 2 x 2 mean pooling, Prewitt gradient magnitudes ``m_i``, ``m_r``,
+    the similarity ``(2 m_i m_r + c) / (m_i^2 + m_r^2 + c)`` per pixel and its standard
+    deviation over the pixels (those whose pooled mask is more than half true).
+
+    Args:
+        img: (H, W, C) or (H, W) image in [0, 1].
+        ref: Reference of the same shape.
+        mask: Optional (H, W) bool.
+        c: Stability constant (the paper's 170 for 8-bit images, scaled to [0, 1]).
+
+    Returns:
+        GMSD (NaN for an empty mask or an image smaller than 4 x 4).
+    """
+    from scipy import ndimage
+
+    a, b, m = _images(img, ref, mask)
+    if min(a.shape[:2]) < 4:
+        return math.nan
+    ya, yb = _halve(_luma(a)), _halve(_luma(b))
+    mh = _halve(m.astype(np.float64)) > 0.5
+    px = np.array([[1.0, 0.0, -1.0]] * 3) / 3.0
+
+    def mag(y: np.ndarray) -> np.ndarray:
+        gx = ndimage.correlate(y, px, mode="nearest")
+        gy = ndimage.correlate(y, px.T, mode="nearest")
+        return np.sqrt(gx**2 + gy**2)  # type: ignore[no-any-return]
+
+    ma, mb = mag(ya), mag(yb)
+    gms = (2.0 * ma * mb + c) / (ma**2 + mb**2 + c)
+    return float(gms[mh].std()) if mh.any() else math.nan
+
+
+MS_SSIM_WEIGHTS = (0.0448, 0.2856, 0.3001, 0.2363, 0.1333)
+"""Scale weights of MS-SSIM (Wang, Simoncelli and Bovik, 2003), finest first."""
+
+
+def ms_ssim(img: np.ndarray, ref: np.ndarray, mask: np.ndarray | None = None,
+            weights: tuple[float, ...] = MS_SSIM_WEIGHTS, sigma: float = 1.5) -> float:
+    """Multi-scale SSIM (Wang et al., 2003); 1 = identical.
+
+    Per channel and scale j (the images 2 x 2 mean pooled j times): the contrast-structure
+    term ``cs_j = (2 s_ab + C2) / (s_a^2 + s_b^2 + C2)`` averaged over the pixels, and at the
+    coarsest scale the luminance ``l = (2 mu_a mu_b + C1) / (mu_a^2 + mu_b^2 + C1)`` too, with
+    Gaussian local statistics (``sigma`` pixels, 11 taps), C1 = 0.01^2 and C2 = 0.03^2;
+    ``MS-SSIM = l^w_M prod_j cs_j^w_j`` (negative terms clipped to 0), averaged over the
+    channels. With a mask, each scale averages over the pixels whose pooled mask is more
+    than half true.
+
+    Args:
+        img: (H, W, C) or (H, W) image in [0, 1].
+        ref: Reference of the same shape.
+        mask: Optional (H, W) bool.
+        weights: Scale weights, finest first.
+        sigma: Gaussian window width (pixels).
+
+    Returns:
+        MS-SSIM (NaN for an empty mask or an image too small for its scales).
+    """
+    from scipy import ndimage
+
+    a, b, m = _images(img, ref, mask)
+    if min(a.shape[:2]) < 2 ** (len(weights) - 1):
+        return math.nan
+    c1, c2 = 0.01**2, 0.03**2
+    mf = m.astype(np.float64)
+
+    def blur(x: np.ndarray) -> np.ndarray:
+        return ndimage.gaussian_filter(x, sigma, truncate=5.0 / sigma, mode="reflect")  # type: ignore[no-any-return]
+
+    out = []
+    for ch in range(a.shape[2]):
+        x, y, mm = a[..., ch], b[..., ch], mf
+        value = 1.0
+        for j, w in enumerate(weights):
+            sel = mm > 0.5
+            if not sel.any():
+                return math.nan
+            mx, my = blur(x), blur(y)
+            vx = blur(x * x) - mx**2
+            vy = blur(y * y) - my**2
+            cov = blur(x * y) - mx * my
+            cs = float(((2.0 * cov + c2) / (vx + vy + c2))[sel].mean())
+            value *= max(cs, 0.0) ** w
+            if j == len(weights) - 1:
+                lum = float(((2.0 * mx * my + c1) / (mx**2 + my**2 + c1))[sel].mean())
+                value *= max(lum, 0.0) ** w
+            else:
+                x, y, mm = _halve(x), _halve(y), _halve(mm)
+        out.append(value)
+    return float(np.mean(out))
+
+
 def depth_errors(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None
                  ) -> dict[str, float]:
     """Depth map errors over pixels finite in both (and in ``mask``).

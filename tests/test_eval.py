@@ -62,6 +62,10 @@ def test_gt_mesh_as_reconstruction(ws: Workspace):
     r = res["images"]
     assert r["refined"]["mean_psnr"] > r["base"]["mean_psnr"] > 20.0
     assert r["refined"]["mean_ssim"] > r["base"]["mean_ssim"]
+    # the perceptual proxies agree: less noise, lower GMSD and higher MS-SSIM
+    assert 0 < r["refined"]["mean_gmsd"] < r["base"]["mean_gmsd"]
+    assert 1 > r["refined"]["mean_ms_ssim"] > r["base"]["mean_ms_ssim"]
+    assert "GMSD" in ws.eval_report_md.read_text()
     assert res["depth"]["mesh_mean_mae_m"] > 0.5
     saved = json.loads(ws.eval_metrics.read_text())
     assert saved["geometry"]["f1_d_tau"]["tau_m"] == pytest.approx(0.036 * 32.0)

@@ -204,3 +204,76 @@ def test_dsm_class_errors_shares_add_up():
     assert out["b"]["n"] == 1 and out["b"]["rmse"] == 2.0
     assert out["a"]["share_abs"] + out["b"]["share_abs"] == pytest.approx(1.0)
     assert out["a"]["share_abs"] == pytest.approx(0.5)
+
+
+def _gauss_blur_ref(x: np.ndarray, sigma: float = 1.5) -> np.ndarray:
+    """11-tap Gaussian filter by explicit 11 x 11 windows (symmetric padding)."""
+    t = np.arange(-5, 6)
+    g = np.exp(-(t**2) / (2 * sigma**2))
+    k = np.outer(g, g) / np.outer(g, g).sum()
+    win = np.lib.stride_tricks.sliding_window_view(np.pad(x, 5, mode="symmetric"), (11, 11))
+    return np.einsum("ijkl,kl->ij", win, k)
+
+
+def _halve_ref(x: np.ndarray) -> np.ndarray:
+    h, w = x.shape[0] // 2, x.shape[1] // 2
+    return x[: 2 * h, : 2 * w].reshape(h, 2, w, 2).mean((1, 3))
+
+
+def _ms_ssim_ref(a: np.ndarray, b: np.ndarray) -> float:
+    w = (0.0448, 0.2856, 0.3001, 0.2363, 0.1333)
+    vals = []
+    for ch in range(a.shape[2]):
+        x, y, v = a[..., ch], b[..., ch], 1.0
+        for j, wj in enumerate(w):
+            mx, my = _gauss_blur_ref(x), _gauss_blur_ref(y)
+            sx = _gauss_blur_ref(x * x) - mx**2
+            sy = _gauss_blur_ref(y * y) - my**2
+            sxy = _gauss_blur_ref(x * y) - mx * my
+            v *= max(np.mean((2 * sxy + 9e-4) / (sx + sy + 9e-4)), 0) ** wj
+            if j == 4:
+                v *= max(np.mean((2 * mx * my + 1e-4) / (mx**2 + my**2 + 1e-4)), 0) ** wj
+            else:
+                x, y = _halve_ref(x), _halve_ref(y)
+        vals.append(v)
+    return float(np.mean(vals))
+
+
+def _gmsd_ref(a: np.ndarray, b: np.ndarray) -> float:
+    def luma(x):
+        return 0.299 * x[..., 0] + 0.587 * x[..., 1] + 0.114 * x[..., 2]
+
+    def mag(y):
+        p = np.pad(y, 1, mode="edge")
+        gx = (p[:-2, :-2] + p[1:-1, :-2] + p[2:, :-2] - p[:-2, 2:] - p[1:-1, 2:] - p[2:, 2:]) / 3
+        gy = (p[:-2, :-2] + p[:-2, 1:-1] + p[:-2, 2:] - p[2:, :-2] - p[2:, 1:-1] - p[2:, 2:]) / 3
+        return np.hypot(gx, gy)
+
+    c = 170.0 / 255.0**2
+    ma, mb = mag(_halve_ref(luma(a))), mag(_halve_ref(luma(b)))
+    return float(((2 * ma * mb + c) / (ma**2 + mb**2 + c)).std())
+
+
+def test_gmsd_and_ms_ssim_match_numpy_references_and_order_degradations():
+    from scipy import ndimage
+
+    rng = np.random.default_rng(3)
+    ref = np.clip(ndimage.gaussian_filter(rng.random((70, 90, 3)), (1.2, 1.2, 0)) * 2 - 0.5,
+                  0, 1)
+    soft = ndimage.gaussian_filter(ref, (1.0, 1.0, 0))
+    softer = ndimage.gaussian_filter(ref, (2.5, 2.5, 0))
+    for img in (soft, softer):
+        assert metrics.gmsd(img, ref) == pytest.approx(_gmsd_ref(img, ref), rel=1e-9)
+        assert metrics.ms_ssim(img, ref) == pytest.approx(_ms_ssim_ref(img, ref), rel=1e-9)
+    assert metrics.gmsd(ref, ref) == 0.0 and metrics.ms_ssim(ref, ref) == pytest.approx(1.0)
+    assert 0 < metrics.gmsd(soft, ref) < metrics.gmsd(softer, ref)
+    assert 1 > metrics.ms_ssim(soft, ref) > metrics.ms_ssim(softer, ref)
+    # a mask keeps the score to its pixels: damage outside it is not seen
+    mask = np.zeros(ref.shape[:2], bool)
+    mask[:, :40] = True
+    hurt = ref.copy()
+    hurt[:, 48:] = rng.random((70, 42, 3))
+    assert metrics.gmsd(hurt, ref, mask) == 0.0
+    assert metrics.ms_ssim(hurt, ref, mask) == pytest.approx(1.0, abs=0.02)
+    assert metrics.ms_ssim(hurt, ref) < 0.9 and metrics.gmsd(hurt, ref) > 0.05
+    assert math.isnan(metrics.ms_ssim(ref[:8, :8], ref[:8, :8]))  # too small for 5 scales

@@ -254,38 +254,49 @@ def test_a_second_edge_pass_reaches_further_into_a_wide_band():
     assert share[1] > 0.7  # 0.76
 
 
-def test_edge_upper_candidate_needs_a_weak_match_and_a_good_one_of_its_own(monkeypatch):
-    """The selection rule of the upper candidate, with the fine matches stubbed: it is
-    tried only where the pixel's own NCC is below ``refine_edge_up_ncc`` and taken only
-    where it reaches that NCC itself (a weak match beside a tower keeps its height)."""
+def _stub_edge_pass(monkeypatch, base: np.ndarray, lower_ncc, upper_ncc):
+    """A 32 x 32 satellite view whose fine matches are stubbed for ``_edge_candidates``:
+    the minimum-filtered base (the ground) matches with ``lower_ncc`` and the maximum-
+    filtered one with ``upper_ncc`` (None: no match). Returns ``(make_depth_map, matcher
+    factory, hypotheses)``."""
     from mvs_scene_util import satellite_rig
 
     from o2g_warp.mvs import planesweep as ps
 
     cam = satellite_rig(n_side=1, size=32, gsd=0.5, altitude=500.0)[0]
+    shape = base.shape
+
+    def dm(height, conf):
+        height = np.asarray(height, np.float32)
+        return ps.DepthMap("v", cam, ps.depth_from_height(cam, height.astype(np.float64)),
+                           height, np.asarray(conf, np.float32), np.ones(shape, np.float32))
+
+    def fake_run(self, sources, hyp, name=""):
+        ncc = lower_ncc if hyp.base.max() < 1.0 else upper_ncc
+        if ncc is None:
+            return dm(np.full(shape, np.nan), np.full(shape, -1.0))
+        return dm(hyp.base, ncc)
+
+    monkeypatch.setattr(ps.PlaneSweep, "run", fake_run)
+    return (dm, lambda cfg: ps.PlaneSweep(cam, np.zeros(shape, np.float32), cfg),
+            ps.Surface(base=base, z0=-1.0, dz=0.25, n=9))
+
+
+def test_edge_upper_candidate_needs_a_weak_match_and_a_good_one_of_its_own(monkeypatch):
+    """The selection rule of the upper candidate, with the fine matches stubbed: it is
+    tried only where the pixel's own NCC is below ``refine_edge_up_ncc`` and taken only
+    where it reaches that NCC itself (a weak match beside a tower keeps its height)."""
+    from o2g_warp.mvs import planesweep as ps
+
     h = w = 32
     base = np.zeros((h, w))
     base[:, 24:] = 40.0  # a tower on the right
     own = np.full((h, w), 0.9, np.float32)
     own[:, 12:24] = 0.3  # weak matches beside it
     up_ncc = np.where(np.arange(h)[:, None] < 16, 0.6, 0.4).repeat(w, 1).astype(np.float32)
-
-    def dm(height, conf):
-        height = np.asarray(height, np.float32)
-        return ps.DepthMap("v", cam, ps.depth_from_height(cam, height.astype(np.float64)),
-                           height, np.asarray(conf, np.float32), np.ones((h, w), np.float32))
-
-    def fake_run(self, sources, hyp, name=""):
-        lower = hyp.base.max() < 1.0  # the minimum-filtered base: the ground everywhere
-        if lower:
-            return dm(np.full((h, w), np.nan), np.full((h, w), -1.0))
-        return dm(hyp.base, up_ncc)
-
-    monkeypatch.setattr(ps.PlaneSweep, "run", fake_run)
+    dm, matcher_for, hyp = _stub_edge_pass(monkeypatch, base, None, up_ncc)
     cfg = MVSConfig(refine_edge_px=16, refine_edge_m=1.0, refine_edge_up_ncc=0.5)
-    hyp = ps.Surface(base=base, z0=-1.0, dz=0.25, n=9)
-    matcher = ps.PlaneSweep(cam, np.zeros((h, w), np.float32), cfg)
-    out = ps._edge_candidates(dm(base, own), hyp, matcher, [], cfg)
+    out = ps._edge_candidates(dm(base, own), hyp, matcher_for(cfg), [], cfg)
     weak = own < 0.5
     np.testing.assert_array_equal(out.height[weak & (up_ncc >= 0.5)], 40.0)  # taken
     np.testing.assert_array_equal(out.height[weak & (up_ncc < 0.5)], 0.0)  # too weak itself
@@ -390,33 +401,17 @@ def test_edge_lower_candidate_must_win_by_the_margin(monkeypatch):
     """The selection rule of the lower candidate, with the fine matches stubbed: with
     ``refine_edge_down_margin`` it replaces a match only where its NCC is higher by more
     than the margin (a tiled roof whose ground alias matches a little better stays a roof)."""
-    from mvs_scene_util import satellite_rig
-
     from o2g_warp.mvs import planesweep as ps
 
-    cam = satellite_rig(n_side=1, size=32, gsd=0.5, altitude=500.0)[0]
     h = w = 32
     base = np.zeros((h, w))
     base[:, 16:] = 12.0  # a roof on the right
     own = np.full((h, w), 0.6, np.float32)
     low_ncc = np.where(np.arange(h)[:, None] < 16, 0.65, 0.9).repeat(w, 1).astype(np.float32)
-
-    def dm(height, conf):
-        height = np.asarray(height, np.float32)
-        return ps.DepthMap("v", cam, ps.depth_from_height(cam, height.astype(np.float64)),
-                           height, np.asarray(conf, np.float32), np.ones((h, w), np.float32))
-
-    def fake_run(self, sources, hyp, name=""):
-        if hyp.base.max() < 1.0:  # the minimum-filtered base: the ground everywhere
-            return dm(hyp.base, low_ncc)
-        return dm(np.full((h, w), np.nan), np.full((h, w), -1.0))  # no upper candidate
-
-    monkeypatch.setattr(ps.PlaneSweep, "run", fake_run)
-    hyp = ps.Surface(base=base, z0=-1.0, dz=0.25, n=9)
+    dm, matcher_for, hyp = _stub_edge_pass(monkeypatch, base, low_ncc, None)
     for margin, lowered_rows in ((0.0, slice(0, h)), (0.1, slice(16, h))):
         cfg = MVSConfig(refine_edge_px=16, refine_edge_m=1.0, refine_edge_down_margin=margin)
-        matcher = ps.PlaneSweep(cam, np.zeros((h, w), np.float32), cfg)
-        out = ps._edge_candidates(dm(base, own), hyp, matcher, [], cfg)
+        out = ps._edge_candidates(dm(base, own), hyp, matcher_for(cfg), [], cfg)
         want = base.copy()
         want[lowered_rows, 16:] = 0.0  # taken where the lower NCC wins by the margin
         np.testing.assert_array_equal(out.height, want)

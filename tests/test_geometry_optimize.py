@@ -186,3 +186,17 @@ def test_tile_optimizer_fill_radius_needs_the_cell_size():
         TileOptimizer(cfg, t, v)
     opt = TileOptimizer(cfg, t, v, cell_m=1.0)
     assert opt.heights.numpy().shape == (16, 16)
+
+
+def test_ceiling_lowers_only_the_holes():
+    t, v = _target(32)
+    v = v.copy()
+    v[:, :8] = 0  # a hole along one side
+    ceiling = np.full((16, 16), -0.9, np.float32)
+    free = initial_heights(t, v, 16, "target")
+    low = initial_heights(t, v, 16, "target", ceiling=ceiling)
+    np.testing.assert_array_equal(low[:, 4:], free[:, 4:])  # cells with points keep their start
+    np.testing.assert_array_equal(low[:, :4], np.minimum(free[:, :4], -0.9))
+    assert np.any(free[:, :4] > -0.9)
+    with pytest.raises(ValueError, match="ceiling"):
+        initial_heights(t, v, 16, "target", ceiling=np.full((8, 8), 0.0, np.float32))

@@ -119,7 +119,8 @@ class Adam:
 
 
 def initial_heights(target: np.ndarray, valid: np.ndarray, grid_res: int,
-                    mode: str = "target", fill_radius: float = 0.0) -> np.ndarray:
+                    mode: str = "target", fill_radius: float = 0.0,
+                    ceiling: np.ndarray | None = None) -> np.ndarray:
     """Starting heights of the learnable grid.
 
     Args:
@@ -130,6 +131,8 @@ def initial_heights(target: np.ndarray, valid: np.ndarray, grid_res: int,
         fill_radius: With "target", holes within this many grid cells of a valid cell take
             the lowest valid value in that radius (:func:`targets.fill_lower`), the others
             the nearest one; 0 = the nearest valid value everywhere.
+        ceiling: With "target", an optional (G, G) normalised free-space ceiling
+            (``geometry.carve``): grid cells without a point start no higher than it.
 
     Returns:
         (G, G) float32 heights in [-1, 1].
@@ -144,28 +147,11 @@ def initial_heights(target: np.ndarray, valid: np.ndarray, grid_res: int,
     pooled, pok = pool_max(target, ok, grid_res)
     filled = (fill_lower(pooled, pok, fill_radius) if fill_radius > 0.0
               else fill_nearest(pooled, pok))
+    if ceiling is not None:
+        if ceiling.shape != filled.shape or not np.all(np.isfinite(ceiling)):
+            raise ValueError(f"ceiling must be finite {filled.shape}, got {ceiling.shape}")
+        filled = np.where(pok, filled, np.minimum(filled, ceiling))
     return np.clip(filled, -1.0, 1.0).astype(np.float32)
-
-
-def below_ceiling(h0: np.ndarray, ceiling: np.ndarray, target: np.ndarray,
-                  valid: np.ndarray) -> np.ndarray:
-    """Lower the starting heights of grid cells without a point to the free-space ceiling.
-
-    Args:
-        h0: (G, G) starting heights (normalised).
-        ceiling: (G, G) free-space ceiling (normalised, ``geometry.carve``).
-        target: (R, R) target heights.
-        valid: (R, R) validity mask.
-
-    Returns:
-        (G, G) float32 heights: ``min(h0, ceiling)`` where no target cell of the grid cell
-        holds a point, ``h0`` elsewhere.
-    """
-    g = h0.shape[0]
-    if ceiling.shape != h0.shape or not np.all(np.isfinite(ceiling)):
-        raise ValueError(f"ceiling must be finite {h0.shape}, got {ceiling.shape}")
-    _, has = pool_max(target, np.asarray(valid).astype(bool), g)
-    return np.where(has, h0, np.minimum(h0, ceiling)).astype(np.float32)
 
 
 @dataclass
@@ -223,9 +209,7 @@ class TileOptimizer:
             raise ValueError("fill_radius_m is set: the tile's cell size (cell_m) is needed")
         fill_cells = cfg.fill_radius_m / cell_m if cell_m else 0.0
         h0 = init if init is not None else initial_heights(target, valid, cfg.grid_res,
-                                                             cfg.init, fill_cells)
-        if init is None and ceiling is not None:
-            h0 = below_ceiling(h0, ceiling, target, valid)
+                                                             cfg.init, fill_cells, ceiling)
         if h0.shape != (cfg.grid_res, cfg.grid_res) or not np.all(np.isfinite(h0)):
             raise ValueError(f"initial heights must be finite ({cfg.grid_res}, {cfg.grid_res})")
         self.zsdf = ZSDF(grid_res=cfg.grid_res, k=cfg.k)

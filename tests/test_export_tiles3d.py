@@ -144,8 +144,6 @@ def test_browser_draws_the_city(tmp_path: Path) -> None:
     background = np.array([0x20, 0x30, 0x40])
     drawn = (np.abs(img - background).sum(-1) > 30).mean()
     assert drawn > 0.05, f"only {drawn:.1%} of the pixels differ from the background"
-    out = REPO / "benchmarks" / "results" / "tiles3d_view.png"
-    shutil.copyfile(png, out)
 
 
 @pytest.mark.slow

@@ -88,19 +88,32 @@ def guarded(ws: Workspace, stage: str) -> Iterator[None]:
         o2g_warp.lock.StageBusyError: The stage runs elsewhere on this workspace.
         O2GError: An upstream stage has not finished.
     """
-    if not ws.root.is_dir() and stage not in CREATES_WORKSPACE:
-        yield
-        return
     created = not ws.root.exists()
     try:
-        with lock.stage_lock(ws, stage):
-            lock.check_finished(ws, stage, UPSTREAM.get(stage, ()))
+        if not ws.root.is_dir() and stage not in CREATES_WORKSPACE:
             yield
+        else:
+            with lock.stage_lock(ws, stage):
+                lock.check_finished(ws, stage, UPSTREAM.get(stage, ()))
+                yield
     finally:
-        # a stage that creates its workspace and stopped before writing anything (a refused
-        # config, say) leaves no folder that holds only its lock
-        if created and ws.root.is_dir() and {p.name for p in ws.root.iterdir()} <= {".o2g"}:
+        # a stage that stopped before writing anything (a refused config, a workspace path
+        # that holds no workspace) leaves no folder with only its lock or unfinished marker
+        if created and ws.root.is_dir() and _holds_no_output(ws.root):
             remove(ws.root)
+
+
+def _holds_no_output(root: Path) -> bool:
+    """Whether ``root`` holds no file outside its ``.o2g`` state folder (empty folders
+    aside).
+    """
+    for p in root.iterdir():
+        if p.name == ".o2g":
+            continue
+        if p.is_symlink() or not p.is_dir() or any(q.is_file() or q.is_symlink()
+                                                   for q in p.rglob("*")):
+            return False
+    return True
 
 
 def begin(ws: Workspace, stage: str, cfg: Any, inputs: Iterable[Path]) -> manifest.StageRecord:

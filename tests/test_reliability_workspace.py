@@ -437,3 +437,12 @@ def test_a_read_only_workspace_ends_the_texture_stage_as_one_line(tmp_path: Path
     assert err.startswith(f"o2g texture: error: {root}") and "read-only" in err
     assert not ws.manifest("texture").exists()
     assert _tmp_leftovers(root) == []
+
+
+@pytest.mark.parametrize("stage", ["mvs", "geometry", "texture", "export", "eval"])
+def test_a_stage_on_a_missing_workspace_leaves_no_folder(tmp_path: Path, stage: str,
+                                                          capsys) -> None:
+    root = tmp_path / "nowhere"
+    assert cli.main([stage, "-w", str(root), "--preset", "test", "-q"]) == 2
+    assert str(root) in capsys.readouterr().err
+    assert not root.exists()

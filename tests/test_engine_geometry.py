@@ -96,6 +96,7 @@ def test_worker_killed_mid_tile_on_a_real_cluster(tmp_path) -> None:
              "--no-nanny", "--host", "127.0.0.1", "--no-dashboard"],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
     killed: list[int] = []
+    victims: list[str] = []  # task keys the killed worker was running when it was killed
     try:
         cfg = _cfg(engine="dask", scheduler=addr, steps=120)
         client = Client(addr, timeout="30s")
@@ -108,9 +109,14 @@ def test_worker_killed_mid_tile_on_a_real_cluster(tmp_path) -> None:
                 busy = [w for w, keys in client.processing().items() if keys]
                 if busy:
                     time.sleep(0.5)  # into the tile, past loading
-                    pid = pids[busy[0]]
-                    os.kill(pid, signal.SIGKILL)
-                    killed.append(pid)
+                    # a short tile may have finished meanwhile (its result stands): kill
+                    # only a worker that is running one now, and remember which
+                    running = client.processing().get(busy[0], ())
+                    if running:
+                        victims.extend(running)
+                        pid = pids[busy[0]]
+                        os.kill(pid, signal.SIGKILL)
+                        killed.append(pid)
                 time.sleep(0.05)
 
         th = threading.Thread(target=killer, daemon=True)
@@ -119,8 +125,10 @@ def test_worker_killed_mid_tile_on_a_real_cluster(tmp_path) -> None:
         res = run_geometry(ws, cfg, progress=False)
         th.join(5)
         client.close()
-        assert killed, "no worker was killed during a tile"
-        assert all(t["worker"].split(":")[-1] != str(killed[0]) for t in res["tiles"])
+        assert killed and victims, "no worker was killed during a tile"
+        cut = [t for t in res["tiles"] if any(f"tile-{t['tid']}-" in k for k in victims)]
+        assert cut, (victims, [t["tid"] for t in res["tiles"]])
+        assert all(t["worker"].split(":")[-1] != str(killed[0]) for t in cut)
         clean = _scene(tmp_path / "clean")
         run_geometry(clean, replace(cfg, engine="inline", scheduler=""), progress=False)
         v1, f1 = _mesh(ws)

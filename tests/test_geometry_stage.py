@@ -156,3 +156,14 @@ def test_carving_lowers_a_hole_beside_a_block_to_the_ground_a_view_sees(tmp_path
     assert "without the free-space ceiling" in blind.stage_log("geometry").read_text()
     with np.load(carved.geometry_tiles_dir / "t1_1" / "input.npz") as z:
         assert "ceiling" in z.files
+
+
+@pytest.mark.parametrize("setting", ["lap_sigma=-0.1", "fill_radius_m=-1", "cell_m=-2",
+                                     "carve_step_m=0", "carve_min_views=0", "carve_tol_m=-1"])
+def test_bad_settings_of_the_new_pieces_are_refused(workspace, capsys, setting):
+    ws = workspace
+    assert cli.main(["geometry", "-w", str(ws.root), "--preset", "test", "-q",
+                     "--set", setting]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and setting.split("=")[0] in err
+    assert not ws.stage_dir("geometry").exists()

@@ -204,7 +204,7 @@ def dsm_breakdown(ws: Workspace, meta: dict[str, Any], gt: Any, err: np.ndarray,
 
     bids = [i for i, k in enumerate(kinds) if k == "building"]
     # everything that stands on the ground: buildings, rooftop units, trees, bridges
-    elevated_ids = [i for i, k in enumerate(kinds) if k not in ("ground", "road")]
+    elevated = np.isin(obj, [i for i, k in enumerate(kinds) if k not in ("ground", "road")])
     is_b = np.isin(obj, bids)
     dist = np.where(is_b, ndimage.distance_transform_edt(is_b),
                     ndimage.distance_transform_edt(~is_b)) * gsd
@@ -212,9 +212,9 @@ def dsm_breakdown(ws: Workspace, meta: dict[str, Any], gt: Any, err: np.ndarray,
     ground_m, roof, trees = of("ground"), of("roof"), of("vegetation")
     classes = {"edge_band": band, "roof": roof & ~band, "ground": ground_m & ~band,
                "trees": trees & ~band, "other": ~(band | roof | ground_m | trees)}
-    ground = metrics.ground_height(G, ground_m & ~np.isin(obj, elevated_ids))
+    ground = metrics.ground_height(G, ground_m & ~elevated)
     pred = G + np.asarray(err, np.float64)
-    ious = metrics.footprint_ious(pred, G, obj, ground, bids, np.isin(obj, elevated_ids), gsd)
+    ious = metrics.footprint_ious(pred, G, obj, ground, bids, elevated, gsd)
     rr, cc = np.nonzero(is_b)
     x0, y0 = (float(v) for v in gt["origin"])
     xyz = np.stack([x0 + (cc + 0.5) * gsd, y0 - (rr + 0.5) * gsd, G[rr, cc]], 1)

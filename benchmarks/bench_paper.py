@@ -98,7 +98,7 @@ def main() -> None:
                                         _fmt(cdm, 2), *cells]) + " |")
     stage_rows = ["| stage | wall (s) | peak RSS (MiB) | ran |", "|---|---|---|---|"]
     for stage in ("synth", "mvs", "geometry", "texture", "export", "eval"):
-        man = read_manifest(ws.stage_dir(stage)) or {}
+        man = read_manifest(ws.manifest(stage)) or {}
         when = "this run"
         try:
             fin = datetime.datetime.strptime(man["finished"], "%Y-%m-%dT%H:%M:%S%z")
@@ -108,7 +108,7 @@ def main() -> None:
             when = "?"
         stage_rows.append(f"| {stage} | {_fmt(man.get('wall_s'), 1)} | "
                           f"{_fmt(man.get('peak_rss_mb'), 0)} | {when} |")
-    tex_extra = (read_manifest(ws.stage_dir("texture")) or {}).get("extra", {})
+    tex_extra = (read_manifest(ws.manifest("texture")) or {}).get("extra", {})
     if tex_extra.get("resumed"):
         parts = ", ".join(f"{k} {v:.0f} s" for k, v in tex_extra.get("phase_wall_s", {}).items())
         stage_rows += ["", "The texture stage resumed an interrupted run from "

@@ -1,4 +1,5 @@
-"""The ``o2g`` command: one subcommand per stage, each a thin script in ``stages/``.
+"""The ``o2g`` command: one subcommand per entry of :mod:`o2g_warp.stages_registry`, each a
+thin script in ``stages/``.
 
 Errors derived from :class:`o2g_warp.errors.O2GError` and operating-system errors (a
 read-only or full disk, a file where a folder belongs) are printed as one line naming the
@@ -26,20 +27,10 @@ from typing import Any
 
 from o2g_warp import __version__, logs
 from o2g_warp.errors import O2GError
+from o2g_warp.stages_registry import BY_NAME, SOURCES, STAGES
 
-COMMANDS: dict[str, tuple[str, str]] = {
-    "import": ("import_scene", "bring a COLMAP model or a Skyfall-GS scene into a workspace"),
-    "synth": ("synth", "render a procedural city into a workspace (images, cameras, GT)"),
-    "cameras": ("cameras", "RPC/pinhole cameras -> local frame, fitted pinholes, COLMAP model"),
-    "mvs": ("mvs", "multi-view stereo: per-view depth maps and a fused point cloud"),
-    "geometry": ("geometry", "Z-Monotonic SDF per tile with FlexiCubes -> watertight mesh, UVs"),
-    "texture": ("texture", "texture by differentiable rendering, refined with the restorer"),
-    "export": ("export", "USD stage (usdc/usda/usdz) and glTF/GLB"),
-    "eval": ("eval", "metrics against ground truth and a report with pictures"),
-    "train-restorer": ("train_restorer", "train the single-step restorer, export to ONNX"),
-    "run": ("run", "all stages in order on one workspace"),
-    "config": ("config", "list a stage's config keys with value, default and meaning"),
-}
+COMMANDS: dict[str, tuple[str, str]] = {c.name: (c.module, c.help) for c in BY_NAME.values()}
+"""Subcommand -> (its module under ``o2g_warp.stages``, its help line)."""
 
 
 def _add_global(parser: argparse.ArgumentParser, top: bool) -> None:
@@ -128,13 +119,12 @@ def stage_log_path(args: argparse.Namespace) -> Any:
     workspace that does not exist (unless the stage creates it) and for a stage folder that
     is a link out of the workspace or a file.
     """
-    from o2g_warp.stage_common import CREATES_WORKSPACE
-    from o2g_warp.workspace import STAGES, Workspace
+    from o2g_warp.workspace import Workspace
 
     if args.command not in STAGES or getattr(args, "workspace", None) is None:
         return None
     ws = Workspace(args.workspace)
-    if not ws.root.is_dir() and args.command not in CREATES_WORKSPACE:
+    if not ws.root.is_dir() and args.command not in SOURCES:
         return None
     try:
         ws.check_inside(ws.stage_dir(args.command))
@@ -164,7 +154,7 @@ def _install_sigterm() -> Any:
 def _guard(args: argparse.Namespace) -> Any:
     """The workspace lock and upstream check of a stage subcommand (nothing for others)."""
     from o2g_warp import stage_common
-    from o2g_warp.workspace import STAGES, Workspace
+    from o2g_warp.workspace import Workspace
 
     if args.command not in STAGES or getattr(args, "workspace", None) is None:
         return contextlib.nullcontext()

@@ -1,6 +1,6 @@
 """Typed stage configuration: dataclasses, TOML presets and ``--set key=value`` overrides.
 
-Each stage owns one dataclass (registered in :data:`SECTIONS`); a preset file
+Each stage owns one dataclass (named in :mod:`o2g_warp.stages_registry`); a preset file
 (``o2g_warp/presets/<name>.toml``) holds one table per stage. Resolution order: dataclass
 defaults, then the preset's table, then an optional user TOML file, then command-line
 overrides. Unknown presets, keys and ill-typed values raise :class:`ConfigError`.
@@ -26,20 +26,9 @@ from typing import Any, Protocol, TypeVar, runtime_checkable
 
 from o2g_warp import limits
 from o2g_warp.errors import ConfigError
+from o2g_warp.stages_registry import SECTIONS
 
 PRESET_DIR = Path(__file__).with_name("presets")
-
-SECTIONS: dict[str, str] = {
-    "synth": "o2g_warp.synth.config:SynthConfig",
-    "cameras": "o2g_warp.sat.config:CamerasConfig",
-    "mvs": "o2g_warp.mvs.config:MVSConfig",
-    "geometry": "o2g_warp.geometry.config:GeometryConfig",
-    "texture": "o2g_warp.texture.config:TextureConfig",
-    "export": "o2g_warp.export_config:ExportConfig",
-    "eval": "o2g_warp.evaluation:EvalConfig",
-    "train-restorer": "o2g_warp.restorer.config:RestorerConfig",
-}
-"""Stage name -> ``module:Class`` of its config dataclass (imported lazily)."""
 
 T = TypeVar("T")
 
@@ -278,7 +267,7 @@ def resolve(section: str, preset: str = "demo", config_file: str | None = None,
     so that a mistake there is reported by the first stage that sees it.
 
     Args:
-        section: Stage name (key of :data:`SECTIONS`).
+        section: Stage name (key of :data:`o2g_warp.stages_registry.SECTIONS`).
         preset: Preset name.
         config_file: Optional user TOML file with the same tables as a preset.
         overrides: ``key=value`` strings.

@@ -505,13 +505,13 @@ def _figures(ws: Workspace, geo_arrays: dict[str, Any] | None,
 def pipeline_summary(ws: Workspace) -> dict[str, Any]:
     """Wall time, peak memory and step times of every stage that has a manifest."""
     from o2g_warp.manifest import read_manifest
-    from o2g_warp.workspace import STAGES
+    from o2g_warp.stages_registry import STAGES
 
     out: dict[str, Any] = {}
     for stage in STAGES:
         if stage == "eval":
             continue
-        m = read_manifest(ws.stage_dir(stage))
+        m = read_manifest(ws.manifest(stage))
         if m is not None:
             out[stage] = {k: m.get(k) for k in ("wall_s", "peak_rss_mb", "steps_s")}
     return out

@@ -24,6 +24,7 @@ from o2g_warp.atomic import atomic_dir, write_json
 from o2g_warp.errors import InputError
 from o2g_warp.export.asset import CityAsset, check_writable, corner_normals
 from o2g_warp.export_config import ExportConfig
+from o2g_warp.manifest import StepTimer, no_timer
 from o2g_warp.workspace import Workspace
 
 _ATLAS_KEYS = ("vertices", "faces")
@@ -224,14 +225,14 @@ def check_glb(path: Path, expect_vertices: int, expect_faces: int, textured: boo
 
 
 def export_workspace(ws: Workspace, cfg: ExportConfig,
-                     step: Callable[[str], Any] | None = None) -> ExportResult:
+                     timer: StepTimer = no_timer) -> ExportResult:
     """Write the workspace's city as USD (usdc/usda/usdz) and GLB, validate, optionally
     check in Blender.
 
     Args:
         ws: The workspace.
         cfg: Export settings.
-        step: Optional ``name -> context manager`` timing hook (``StageRecord.step``).
+        timer: Times the named steps (:data:`o2g_warp.manifest.StepTimer`).
 
     Returns:
         Paths, counts, validation and Blender summaries.
@@ -240,19 +241,14 @@ def export_workspace(ws: Workspace, cfg: ExportConfig,
         InputError: Bad inputs, an unwritable export folder, validation errors, or a
             Blender check that disagrees with what was written.
     """
-    import contextlib
-
-    def timed(name: str) -> Any:
-        return step(name) if step is not None else contextlib.nullcontext()
-
-    with timed("gather"):
+    with timer("gather"):
         inputs = gather(ws, cfg)
     check_writable(ws.export_dir.parent)
     if ws.export_dir.exists() and not ws.export_dir.is_dir():
         raise InputError(ws.export_dir, "exists and is not a folder; move it away")
     try:
         with atomic_dir(ws.export_dir) as tmp:
-            outputs, counts, validation, blender = _write_outputs(ws, cfg, inputs, tmp, timed)
+            outputs, counts, validation, blender = _write_outputs(ws, cfg, inputs, tmp, timer)
     except PermissionError as e:
         raise InputError(ws.export_dir, f"cannot write the export folder ({e})") from e
     for n in inputs.notes:
@@ -261,7 +257,7 @@ def export_workspace(ws: Workspace, cfg: ExportConfig,
 
 
 def _write_outputs(ws: Workspace, cfg: ExportConfig, inputs: ExportInputs, tmp: Path,
-                   timed: Callable[[str], Any]) -> tuple[
+                   timer: StepTimer) -> tuple[
                        dict[str, Path], dict[str, int], dict[str, Any], dict[str, Any] | None]:
     """Write every output into ``tmp`` (the future ``export/``); see :func:`export_workspace`."""
     from o2g_warp.export.gltf import write_glb
@@ -277,7 +273,7 @@ def _write_outputs(ws: Workspace, cfg: ExportConfig, inputs: ExportInputs, tmp: 
     def local(p: Path) -> Path:
         return tmp / p.relative_to(ws.export_dir)
 
-    with timed("normals"):
+    with timer("normals"):
         normals = corner_normals(asset.vertices, asset.faces, cfg.crease_deg, inputs.weld)
     layers = [f for f in cfg.formats if f in ("usdc", "usda")]
     if "usdz" in cfg.formats and not layers:
@@ -286,7 +282,7 @@ def _write_outputs(ws: Workspace, cfg: ExportConfig, inputs: ExportInputs, tmp: 
         tiles = local(ws.export_tiles_dir)
         if ext != layers[0]:
             tiles = tiles.with_name(f"{tiles.name}_{ext}")
-        with timed(f"write_{ext}"):
+        with timer(f"write_{ext}"):
             r = write_usd(local(ws.export_usd(ext)), asset, payloads=cfg.payloads,
                           tiles_dir=tiles, texture_name=ws.export_texture.name,
                           normals=normals)
@@ -294,11 +290,11 @@ def _write_outputs(ws: Workspace, cfg: ExportConfig, inputs: ExportInputs, tmp: 
         counts.update(n_tiles=r.n_tiles, n_points=r.n_points, n_faces=r.n_faces,
                       n_cameras=r.n_cameras)
     if "usdz" in cfg.formats:
-        with timed("write_usdz"):
+        with timer("write_usdz"):
             write_usdz(local(ws.export_usd(layers[0])), local(ws.export_usd("usdz")))
         outputs["usdz"] = ws.export_usd("usdz")
     if cfg.validate:
-        with timed("validate"):
+        with timer("validate"):
             for ext in [*layers, *(["usdz"] if "usdz" in cfg.formats else [])]:
                 rep = validate_usd(local(ws.export_usd(ext)))
                 validation[ws.export_usd(ext).name] = rep.to_dict()
@@ -308,7 +304,7 @@ def _write_outputs(ws: Workspace, cfg: ExportConfig, inputs: ExportInputs, tmp: 
                     raise InputError(ws.export_usd(ext), f"USD validation failed with "
                                                          f"{len(bad)} finding(s): {shown}")
     if "glb" in cfg.formats:
-        with timed("write_glb"):
+        with timer("write_glb"):
             g = write_glb(local(ws.export_glb), asset, normals=normals)
             check_glb(local(ws.export_glb), g["n_vertices"], g["n_faces"],
                       asset.texture is not None)
@@ -316,12 +312,12 @@ def _write_outputs(ws: Workspace, cfg: ExportConfig, inputs: ExportInputs, tmp: 
         counts["glb_vertices"] = g["n_vertices"]
         validation[ws.export_glb.name] = {"errors": [], "checked": "structure"}
     if any(f in cfg.formats for f in ("dsm", "ortho", "las", "obj")):
-        with timed("gis"):
+        with timer("gis"):
             _write_gis(ws, cfg, inputs, local, outputs, counts)
     if "3dtiles" in cfg.formats:
         from o2g_warp.export.tiles3d import write_tileset
 
-        with timed("write_3dtiles"):
+        with timer("write_3dtiles"):
             t = write_tileset(local(ws.export_output("3dtiles")).parent, asset, normals=normals,
                               crease_deg=cfg.crease_deg, coarse_ratio=cfg.tiles_coarse_ratio)
         outputs["3dtiles"] = ws.export_output("3dtiles")
@@ -330,7 +326,7 @@ def _write_outputs(ws: Workspace, cfg: ExportConfig, inputs: ExportInputs, tmp: 
             inputs.notes.append("synthetic scene: 3D Tiles root transform is the identity "
                                 "(no ECEF placement)")
     if cfg.blender_check:
-        with timed("blender_check"):
+        with timer("blender_check"):
             blender = _blender_check(ws, cfg, local, outputs, counts, asset.texture is not None)
     if validation:
         write_json(local(ws.export_validation), validation)

@@ -1,9 +1,10 @@
-"""Stage manifests: what a stage ran with, and whether it must run again.
+"""Stage manifests: what a stage ran with and whether it must run again; the step timer.
 
-A stage's ``manifest.json`` is written last, atomically, after all its outputs. It holds the
-resolved config, a SHA-256 digest of every input file, software versions and wall time per
-step. A stage whose manifest matches the current config and input digests is skipped unless
-forced; a stage interrupted before its manifest was written runs again from the start.
+A stage's manifest (``Workspace.manifest(stage)``) is written last, atomically, after all its
+outputs. It holds the resolved config, a SHA-256 digest of every input file, software
+versions and wall time per step. A stage whose manifest matches the current config and input
+digests is skipped unless forced; a stage interrupted before its manifest was written runs
+again from the start. Steps are timed by a :data:`StepTimer` (:meth:`StageRecord.step`).
 """
 
 from __future__ import annotations
@@ -16,7 +17,8 @@ import platform
 import resource
 import sys
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -24,6 +26,16 @@ from typing import Any
 
 from o2g_warp import logs
 from o2g_warp.atomic import remove, write_json
+
+StepTimer = Callable[[str], AbstractContextManager[Any]]
+"""Times named steps: ``with timer("name"):`` around each (:meth:`StageRecord.step` is one).
+Library calls that a stage makes take it as their ``timer`` keyword."""
+
+
+def no_timer(name: str) -> AbstractContextManager[Any]:
+    """The :data:`StepTimer` that times nothing (the default of library calls)."""
+    return contextlib.nullcontext()
+
 
 _VERSIONED = ("o2g-warp", "warp-lang", "numpy", "torch", "onnxruntime", "trimesh", "xatlas",
               "usd-core", "pycolmap", "kornia")
@@ -79,7 +91,7 @@ class StageRecord:
 
     Attributes:
         stage: Stage name.
-        stage_dir: Output folder.
+        path: The manifest file to write.
         config: Resolved config as a plain dict.
         inputs: Input digests.
         steps: Wall time (s) per named step.
@@ -89,7 +101,7 @@ class StageRecord:
     """
 
     stage: str
-    stage_dir: Path
+    path: Path
     config: dict[str, Any]
     inputs: dict[str, str]
     steps: dict[str, float] = field(default_factory=dict)
@@ -109,9 +121,8 @@ class StageRecord:
             logs.get(self.stage).debug(f"o2g {self.stage}: step {name}: {seconds:.2f} s")
 
     def write(self) -> Path:
-        """Write ``manifest.json`` (call after all outputs exist)."""
-        path = self.stage_dir / "manifest.json"
-        write_json(path, {
+        """Write the manifest (call after all outputs exist)."""
+        write_json(self.path, {
             "stage": self.stage,
             "config": self.config,
             "inputs": self.inputs,
@@ -124,12 +135,11 @@ class StageRecord:
         })
         if self.marker is not None:
             remove(self.marker)
-        return path
+        return self.path
 
 
-def read_manifest(stage_dir: Path) -> dict[str, Any] | None:
-    """The stage's manifest, or ``None`` when missing or unreadable."""
-    path = stage_dir / "manifest.json"
+def read_manifest(path: Path) -> dict[str, Any] | None:
+    """A manifest (``Workspace.manifest(stage)``), or ``None`` when missing or unreadable."""
     try:
         return json.loads(path.read_text(encoding="utf-8"))  # type: ignore[no-any-return]
     except (OSError, json.JSONDecodeError):
@@ -140,10 +150,12 @@ def _normalise(obj: Any) -> Any:
     return json.loads(json.dumps(obj, default=str))
 
 
-def up_to_date(stage_dir: Path, config: dict[str, Any], inputs: dict[str, str],
+def up_to_date(path: Path, config: dict[str, Any], inputs: dict[str, str],
                outputs: Iterable[Path] = ()) -> bool:
-    """Whether a finished run with the same config and inputs exists and its outputs remain."""
-    m = read_manifest(stage_dir)
+    """Whether the manifest at ``path`` records a finished run with the same config and
+    inputs, and its outputs remain.
+    """
+    m = read_manifest(path)
     if m is None:
         return False
     if m.get("config") != _normalise(config) or m.get("inputs") != _normalise(inputs):
@@ -151,7 +163,7 @@ def up_to_date(stage_dir: Path, config: dict[str, Any], inputs: dict[str, str],
     return all(Path(o).exists() for o in outputs)
 
 
-def begin(stage: str, stage_dir: Path, config: dict[str, Any],
+def begin(stage: str, path: Path, config: dict[str, Any],
           input_paths: Iterable[str | os.PathLike[str]], root: Path) -> StageRecord:
-    """Start recording a stage run (digests its inputs now)."""
-    return StageRecord(stage, stage_dir, _normalise(config), digest_inputs(input_paths, root))
+    """Start recording a stage run whose manifest goes to ``path`` (digests its inputs now)."""
+    return StageRecord(stage, path, _normalise(config), digest_inputs(input_paths, root))

@@ -1,37 +1,45 @@
-"""What every stage script shares: common options, config resolution, skip logic, the
-workspace lock and the start of a stage's work.
+"""What every stage script shares: common options, config resolution, the workspace lock
+and the skip / begin / write frame of a stage's work (:func:`run_stage`).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from o2g_warp import config as cfgmod
 from o2g_warp import lock, logs, manifest
 from o2g_warp.atomic import remove
+from o2g_warp.stages_registry import SOURCES, UPSTREAM
 from o2g_warp.workspace import Workspace
 
-UPSTREAM: dict[str, tuple[str, ...]] = {
-    "mvs": ("synth", "cameras"),
-    "geometry": ("mvs",),
-    "texture": ("geometry",),
-    "export": ("geometry", "texture"),
-    "eval": ("mvs", "geometry", "texture"),
-}
-"""Stages whose outputs each stage reads (an unfinished one is refused)."""
+T = TypeVar("T")
 
-CREATES_WORKSPACE = ("synth", "cameras")
-"""Stages that may start in a folder that does not exist yet."""
+
+def add_config_options(parser: argparse.ArgumentParser,
+                       set_help: str = "override one config key (repeatable)",
+                       set_metavar: str = "KEY=VALUE") -> None:
+    """Add ``--preset``, ``--config`` and ``--set`` (the layers of :func:`o2g_warp.config.resolve`).
+
+    Args:
+        parser: The subcommand's parser.
+        set_help: Help line of ``--set``.
+        set_metavar: Metavariable of ``--set`` (``o2g run`` takes ``STAGE.KEY=VALUE``).
+    """
+    parser.add_argument("--preset", default="demo",
+                        help=f"config preset ({', '.join(cfgmod.presets())}); default demo")
+    parser.add_argument("--config", default=None, help="TOML file with per-stage tables")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar=set_metavar, help=set_help)
 
 
 def add_common(parser: argparse.ArgumentParser, workspace_flag: str = "--workspace") -> None:
-    """Add ``-w/--workspace`` (or another flag), ``--preset``, ``--config``, ``--set`` and
-    ``--force`` (``--quiet`` and ``--verbose`` come with every subcommand, see
-    :mod:`o2g_warp.cli`).
+    """Add ``-w/--workspace`` (or another flag), the config options
+    (:func:`add_config_options`) and ``--force`` (``--quiet`` and ``--verbose`` come with
+    every subcommand, see :mod:`o2g_warp.cli`).
     """
     if workspace_flag == "--out":
         parser.add_argument("--out", "-o", dest="workspace", required=True, type=Path,
@@ -39,11 +47,7 @@ def add_common(parser: argparse.ArgumentParser, workspace_flag: str = "--workspa
     else:
         parser.add_argument("--workspace", "-w", dest="workspace", required=True, type=Path,
                             help="scene workspace folder")
-    parser.add_argument("--preset", default="demo",
-                        help=f"config preset ({', '.join(cfgmod.presets())}); default demo")
-    parser.add_argument("--config", default=None, help="TOML file with per-stage tables")
-    parser.add_argument("--set", dest="overrides", action="append", default=[],
-                        metavar="KEY=VALUE", help="override one config key (repeatable)")
+    add_config_options(parser)
     parser.add_argument("--force", action="store_true",
                         help="run even when inputs and config are unchanged")
     # Set by ``o2g run``: the config print-out (and, when quiet, the stage's summary line)
@@ -66,7 +70,7 @@ def should_skip(ws: Workspace, stage: str, cfg: Any, inputs: Iterable[Path],
     if force:
         return False
     digests = manifest.digest_inputs(list(inputs), ws.root)
-    if manifest.up_to_date(ws.stage_dir(stage), cfgmod.to_dict(cfg), digests, outputs):
+    if manifest.up_to_date(ws.manifest(stage), cfgmod.to_dict(cfg), digests, outputs):
         logs.get(stage).info(f"o2g {stage}: up to date (inputs and config unchanged); "
                              "--force to re-run", extra=logs.SUMMARY)
         return True
@@ -90,7 +94,7 @@ def guarded(ws: Workspace, stage: str) -> Iterator[None]:
     """
     created = not ws.root.exists()
     try:
-        if not ws.root.is_dir() and stage not in CREATES_WORKSPACE:
+        if not ws.root.is_dir() and stage not in SOURCES:
             yield
         else:
             with lock.stage_lock(ws, stage):
@@ -119,8 +123,8 @@ def _holds_no_output(root: Path) -> bool:
 def begin(ws: Workspace, stage: str, cfg: Any, inputs: Iterable[Path]) -> manifest.StageRecord:
     """Start the work of a stage that is not up to date.
 
-    Refuses folders that lead out of the workspace, starts the stage's log
-    (:class:`o2g_warp.logs.StageLog`), deletes the stage's old manifest (it no longer
+    Refuses folders that lead out of the workspace, creates the stage's folder, starts the
+    stage's log (:class:`o2g_warp.logs.StageLog`), deletes the stage's old manifest (it no longer
     describes the outputs about to change) and marks the stage unfinished until
     :meth:`o2g_warp.manifest.StageRecord.write` writes the new manifest.
 
@@ -137,9 +141,38 @@ def begin(ws: Workspace, stage: str, cfg: Any, inputs: Iterable[Path]) -> manife
         InputError: A folder the stage writes into is a link out of the workspace or a file.
     """
     ws.check_inside(*ws.stage_write_dirs(stage))
+    ws.stage_dir(stage).mkdir(parents=True, exist_ok=True)
     logs.start_stage_log()
     lock.mark_unfinished(ws, stage)
     remove(ws.manifest(stage))
-    rec = manifest.begin(stage, ws.stage_dir(stage), cfgmod.to_dict(cfg), inputs, ws.root)
+    rec = manifest.begin(stage, ws.manifest(stage), cfgmod.to_dict(cfg), inputs, ws.root)
     rec.marker = ws.unfinished_marker(stage)
     return rec
+
+
+def run_stage(ws: Workspace, stage: str, cfg: Any, inputs: Iterable[Path],
+              outputs: Iterable[Path], force: bool,
+              work: Callable[[manifest.StageRecord], T]) -> T | None:
+    """The frame of a stage's work: skip it when up to date, else begin, work, write.
+
+    Args:
+        ws: The workspace.
+        stage: Stage name.
+        cfg: The stage's resolved config (dataclass).
+        inputs: Files and folders it reads (digested; those that do not exist are left out).
+        outputs: Files whose absence makes it run again.
+        force: Run even when config and inputs are unchanged.
+        work: Does the stage's work given the record (:meth:`~o2g_warp.manifest.StageRecord.step`
+            as the step timer; what the manifest keeps goes into its ``extra``); the manifest
+            is written when it returns.
+
+    Returns:
+        What ``work`` returned, or ``None`` when the stage was up to date (and said so).
+    """
+    present = [p for p in inputs if p.exists()]
+    if should_skip(ws, stage, cfg, present, outputs, force):
+        return None
+    rec = begin(ws, stage, cfg, present)
+    result = work(rec)
+    rec.write()
+    return result

@@ -22,9 +22,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from o2g_warp.errors import InputError
+from o2g_warp.stages_registry import STAGES
 
-STAGES: tuple[str, ...] = ("synth", "cameras", "mvs", "geometry", "texture", "export", "eval")
-"""Stage names in pipeline order (``synth`` and ``cameras`` both create a workspace)."""
+MANIFEST = "manifest.json"
+"""File name of a stage's manifest (:mod:`o2g_warp.manifest`), last written of its outputs."""
 
 
 @dataclass(frozen=True)
@@ -137,7 +138,7 @@ class Workspace:
         """Output folder of a stage.
 
         Args:
-            stage: One of :data:`STAGES`.
+            stage: One of :data:`o2g_warp.stages_registry.STAGES`.
 
         Returns:
             ``root / stage``.
@@ -151,7 +152,7 @@ class Workspace:
 
     def manifest(self, stage: str) -> Path:
         """``manifest.json`` of a stage."""
-        return self.stage_dir(stage) / "manifest.json"
+        return self.stage_dir(stage) / MANIFEST
 
     def stage_log(self, stage: str) -> Path:
         """``log.txt`` of a stage: what each run said, appended run after run."""
@@ -421,6 +422,11 @@ class Workspace:
     def restorer_dir(self) -> Path:
         """Output folder of ``o2g train-restorer`` (holds its ``manifest.json``)."""
         return self.root / "restorer"
+
+    @property
+    def restorer_manifest(self) -> Path:
+        """``manifest.json`` of a training run."""
+        return self.restorer_dir / MANIFEST
 
     @property
     def restorer_data_dir(self) -> Path:

@@ -17,18 +17,16 @@ import sys
 from typing import Any
 
 from o2g_warp import config as cfgmod
+from o2g_warp import stage_common
+from o2g_warp.stages_registry import SECTIONS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``show STAGE`` and the config options of a stage."""
     parser.add_argument("action", choices=("show",), help="what to do (show)")
     parser.add_argument("stage", metavar="STAGE",
-                        help=f"stage whose config to show ({', '.join(cfgmod.SECTIONS)})")
-    parser.add_argument("--preset", default="demo",
-                        help=f"config preset ({', '.join(cfgmod.presets())}); default demo")
-    parser.add_argument("--config", default=None, help="TOML file with per-stage tables")
-    parser.add_argument("--set", dest="overrides", action="append", default=[],
-                        metavar="KEY=VALUE", help="override one config key (repeatable)")
+                        help=f"stage whose config to show ({', '.join(SECTIONS)})")
+    stage_common.add_config_options(parser)
 
 
 def key_rows(section: str, preset: str, config_file: str | None,

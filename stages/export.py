@@ -13,7 +13,8 @@ from __future__ import annotations
 import argparse
 
 from o2g_warp import logs, stage_common
-from o2g_warp.exporting import export_workspace
+from o2g_warp.exporting import ExportResult, export_workspace
+from o2g_warp.manifest import StageRecord
 from o2g_warp.workspace import Workspace
 
 _log = logs.get("export")
@@ -33,26 +34,27 @@ def main(args: argparse.Namespace) -> int:
     if args.blender:
         args.overrides = [*args.overrides, "blender_check=true"]
     cfg = stage_common.resolve_config(args, "export")
-    inputs = [p for p in (ws.geometry_atlas, ws.geometry_mesh, ws.texture_image,
-                          ws.texture_base_image, ws.sparse_dir, ws.gt_test_cameras, ws.geo_json,
-                          ws.mvs_points)
-              if p.exists()]
+    inputs = [ws.geometry_atlas, ws.geometry_mesh, ws.texture_image, ws.texture_base_image,
+              ws.sparse_dir, ws.gt_test_cameras, ws.geo_json, ws.mvs_points]
     textured = (cfg.texture != "none" and ws.geometry_atlas.is_file()
                 and (ws.texture_image.is_file() or ws.texture_base_image.is_file()))
     # Outputs the inputs allow: no LAS without an MVS cloud, no orthophoto or OBJ untextured.
     expected = [ws.export_output(f) for f in cfg.formats
                 if not (f == "las" and not ws.mvs_points.is_file())
                 and not (f in ("ortho", "obj") and not textured)]
-    if stage_common.should_skip(ws, "export", cfg, inputs, expected, args.force):
+
+    def work(rec: StageRecord) -> ExportResult:
+        result = export_workspace(ws, cfg, timer=rec.step)
+        rec.extra.update(counts=result.counts, outputs={k: str(v.relative_to(ws.root))
+                                                        for k, v in result.outputs.items()},
+                         validation=result.validation, notes=result.notes)
+        if result.blender is not None:
+            rec.extra["blender"] = {k: v for k, v in result.blender.items() if k != "problems"}
+        return result
+
+    result = stage_common.run_stage(ws, "export", cfg, inputs, expected, args.force, work)
+    if result is None:
         return 0
-    rec = stage_common.begin(ws, "export", cfg, inputs)
-    result = export_workspace(ws, cfg, step=rec.step)
-    rec.extra.update(counts=result.counts, outputs={k: str(v.relative_to(ws.root))
-                                                    for k, v in result.outputs.items()},
-                     validation=result.validation, notes=result.notes)
-    if result.blender is not None:
-        rec.extra["blender"] = {k: v for k, v in result.blender.items() if k != "problems"}
-    rec.write()
     c = result.counts
     n_warn = sum(len(v.get("warnings", [])) for v in result.validation.values())
     _log.info(f"o2g export: {c.get('n_tiles', 0)} tiles, {c.get('n_points', 0)} points, "

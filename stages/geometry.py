@@ -9,8 +9,10 @@ CRS, geometry/dsm.npz without) and pictures (geometry/pictures/).
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 from o2g_warp import logs, stage_common
+from o2g_warp.manifest import StageRecord
 from o2g_warp.workspace import Workspace
 
 _log = logs.get("geometry")
@@ -45,17 +47,19 @@ def main(args: argparse.Namespace) -> int:
         outputs.append(ws.geometry_atlas)
     if args.baselines:
         outputs.append(ws.geometry_baselines_table)
-    if stage_common.should_skip(ws, "geometry", cfg, [p for p in inputs if p.exists()],
-                                outputs, args.force):
+
+    def work(rec: StageRecord) -> dict[str, Any]:
+        result = run_geometry(ws, cfg, progress=True, timer=rec.step)
+        rec.extra.update(result)
+        if args.baselines:
+            with rec.step("baselines"):
+                rec.extra["baselines"] = run_baselines(ws, cfg, progress=True)
+            _log.info(ws.geometry_baselines_table.read_text(encoding="utf-8"))
+        return result
+
+    result = stage_common.run_stage(ws, "geometry", cfg, inputs, outputs, args.force, work)
+    if result is None:
         return 0
-    rec = stage_common.begin(ws, "geometry", cfg, [p for p in inputs if p.exists()])
-    result = run_geometry(ws, cfg, progress=True, timer=rec.step)
-    rec.extra.update(result)
-    if args.baselines:
-        with rec.step("baselines"):
-            rec.extra["baselines"] = run_baselines(ws, cfg, progress=True)
-        _log.info(ws.geometry_baselines_table.read_text(encoding="utf-8"))
-    rec.write()
     secs = sum(t.get("seconds", 0.0) for t in result["tiles"])
     skipped = sum(bool(t.get("skipped")) for t in result["tiles"])
     err = result.get("median_abs_height_error_m")

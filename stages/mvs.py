@@ -12,6 +12,7 @@ import argparse
 from pathlib import Path
 
 from o2g_warp import logs, stage_common
+from o2g_warp.manifest import StageRecord
 from o2g_warp.workspace import Workspace
 
 _log = logs.get("mvs")
@@ -29,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Run the stage; returns the exit status."""
-    from o2g_warp.mvs.pipeline import run_mvs
+    from o2g_warp.mvs.pipeline import MVSResult, run_mvs
 
     ws = Workspace(args.workspace)
     cfg = stage_common.resolve_config(args, "mvs")
@@ -38,15 +39,17 @@ def main(args: argparse.Namespace) -> int:
         inputs.append(args.points)
     if args.depths is not None:
         inputs.append(args.depths)
-    inputs = [p for p in inputs if p.exists()]
     outputs = [ws.mvs_points, ws.mvs_dsm_png]
-    if stage_common.should_skip(ws, "mvs", cfg, inputs, outputs, args.force):
+
+    def work(rec: StageRecord) -> MVSResult:
+        result = run_mvs(ws, cfg, points=args.points, depths=args.depths, timer=rec.step)
+        rec.extra.update({k: v for k, v in result.stats.items() if k != "per_view"})
+        rec.extra["per_view"] = result.stats.get("per_view", {})
+        return result
+
+    result = stage_common.run_stage(ws, "mvs", cfg, inputs, outputs, args.force, work)
+    if result is None:
         return 0
-    rec = stage_common.begin(ws, "mvs", cfg, inputs)
-    result = run_mvs(ws, cfg, points=args.points, depths=args.depths, step=rec.step)
-    rec.extra.update({k: v for k, v in result.stats.items() if k != "per_view"})
-    rec.extra["per_view"] = result.stats.get("per_view", {})
-    rec.write()
     _log.info(f"o2g mvs: {len(result.cloud)} points -> {ws.mvs_points} "
               f"({len(result.depth_maps)} depth maps, DSM picture {ws.mvs_dsm_png}, "
               f"{100 * result.stats.get('dsm_fill', 0):.0f}% of the aoi filled)",

@@ -2,7 +2,8 @@
 
 Synthetic scene (default): synth -> mvs -> geometry -> texture -> export -> eval.
 Real scene (``--real DIR`` with ``images/`` and ``rpc_ba/`` or ``rpc_raw/``, as DFC2019
-JAX_068): cameras -> mvs -> geometry -> texture -> export -> eval.
+JAX_068): cameras -> mvs -> geometry -> texture -> export -> eval
+(:func:`o2g_warp.stages_registry.chain`).
 Each stage runs in its own process (so its manifest records its own peak memory), writes
 its own ``WS/<stage>/log.txt`` (with the resolved config, which the console does not show
 here) and is skipped when its inputs and config are unchanged. ``--quiet`` leaves errors
@@ -20,23 +21,18 @@ import time
 from pathlib import Path
 
 from o2g_warp import config as cfgmod
-from o2g_warp import logs
+from o2g_warp import logs, stage_common
 from o2g_warp.errors import ConfigError, O2GError
+from o2g_warp.stages_registry import SECTIONS, SOURCES, chain
 from o2g_warp.workspace import Workspace
-
-SYNTH_CHAIN = ("synth", "mvs", "geometry", "texture", "export", "eval")
-REAL_CHAIN = ("cameras", "mvs", "geometry", "texture", "export", "eval")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``o2g run``."""
     parser.add_argument("--out", "-o", dest="workspace", type=Path, required=True,
                         help="workspace folder")
-    parser.add_argument("--preset", default="demo",
-                        help=f"config preset ({', '.join(cfgmod.presets())}); default demo")
-    parser.add_argument("--config", default=None, help="TOML file with per-stage tables")
-    parser.add_argument("--set", dest="overrides", action="append", default=[],
-                        metavar="STAGE.KEY=VALUE", help="override a stage's config key")
+    stage_common.add_config_options(parser, set_help="override a stage's config key",
+                                    set_metavar="STAGE.KEY=VALUE")
     parser.add_argument("--real", type=Path, default=None, metavar="DIR",
                         help="real scene folder (images/ + rpc_ba/ or rpc_raw/) instead of synth")
     parser.add_argument("--only", default="", help="comma-separated stages to run (default all)")
@@ -50,7 +46,7 @@ def _stage_argv(stage: str, args: argparse.Namespace) -> list[str]:
         argv.append("--quiet")
     elif args.verbose:
         argv.append("--verbose")
-    if stage in ("synth", "cameras"):
+    if stage in SOURCES:
         argv += ["--out", ws]
     else:
         argv += ["--workspace", ws]
@@ -85,9 +81,9 @@ def _call(cmd: list[str]) -> int:
         raise
 
 
-def _summary(ws: Workspace, chain: tuple[str, ...], started: float) -> str:
+def _summary(ws: Workspace, stages: tuple[str, ...], started: float) -> str:
     rows = [("stage", "wall s", "peak MiB", "status")]
-    for st in chain:
+    for st in stages:
         m_path = ws.manifest(st)
         try:
             m = json.loads(m_path.read_text())
@@ -146,26 +142,26 @@ def main(args: argparse.Namespace) -> int:
     """Run the chain, stopping at the first failing stage."""
     for o in args.overrides:
         head = o.split("=", 1)[0]
-        if "." not in head or head.split(".")[0] not in cfgmod.SECTIONS:
+        if "." not in head or head.split(".")[0] not in SECTIONS:
             raise ConfigError(f"override {o!r}: o2g run needs STAGE.KEY=VALUE")
-    chain: tuple[str, ...] = REAL_CHAIN if args.real is not None else SYNTH_CHAIN
+    stages = chain("cameras" if args.real is not None else "synth")
     if args.only:
         wanted = [s.strip() for s in args.only.split(",") if s.strip()]
-        unknown = [s for s in wanted if s not in chain]
+        unknown = [s for s in wanted if s not in stages]
         if unknown:
-            raise ConfigError(f"--only: unknown stages {unknown}; chain is {', '.join(chain)}")
-        chain = tuple(s for s in chain if s in wanted)
+            raise ConfigError(f"--only: unknown stages {unknown}; chain is {', '.join(stages)}")
+        stages = tuple(s for s in stages if s in wanted)
     # Every key of every stage (and of any other stage an override names) is checked now,
     # not when its stage comes up after the earlier ones have run.
-    cfgmod.resolve_all(chain, args.preset, args.config, args.overrides)
+    cfgmod.resolve_all(stages, args.preset, args.config, args.overrides)
     ws = Workspace(args.workspace)
     started = time.time()
-    for i, stage in enumerate(chain, 1):
-        logs.get("run").info(f"\n== [{i}/{len(chain)}] o2g {stage}")
+    for i, stage in enumerate(stages, 1):
+        logs.get("run").info(f"\n== [{i}/{len(stages)}] o2g {stage}")
         cmd = [sys.executable, "-m", "o2g_warp.cli", *_stage_argv(stage, args)]
         rc = _call(cmd)
         if rc != 0:
             raise O2GError(f"stage {stage} failed (exit {rc}); fix the cause and re-run: "
                            "finished stages are skipped")
-    print("\n" + _summary(ws, chain, started))
+    print("\n" + _summary(ws, stages, started))
     return 0

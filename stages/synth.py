@@ -8,8 +8,11 @@ Example::
 from __future__ import annotations
 
 import argparse
+import json
+from typing import Any
 
 from o2g_warp import logs, stage_common
+from o2g_warp.manifest import StageRecord
 from o2g_warp.workspace import Workspace
 
 _log = logs.get("synth")
@@ -28,18 +31,18 @@ def main(args: argparse.Namespace) -> int:
     ws = Workspace(args.workspace)
     outputs = [ws.images_dir, ws.sparse_dir, ws.geo_json, ws.views_json, ws.gt_mesh,
                ws.gt_points, ws.gt_dsm, ws.gt_test_cameras, ws.gt_meta]
-    if stage_common.should_skip(ws, "synth", cfg, [], outputs, args.force):
-        return 0
-    ws.stage_dir("synth").mkdir(parents=True, exist_ok=True)
-    rec = stage_common.begin(ws, "synth", cfg, [])
-    write_workspace(cfg, ws.root, record=rec, progress=True, preset_name=args.preset)
-    import json
 
-    meta = json.loads(ws.gt_meta.read_text(encoding="utf-8"))
-    rec.extra.update({"preset": args.preset, **meta["counts"]})
-    rec.write()
-    c = meta["counts"]
+    def work(rec: StageRecord) -> tuple[dict[str, Any], float]:
+        write_workspace(cfg, ws.root, timer=rec.step, progress=True, preset_name=args.preset)
+        meta = json.loads(ws.gt_meta.read_text(encoding="utf-8"))
+        rec.extra.update({"preset": args.preset, **meta["counts"]})
+        return meta["counts"], sum(rec.steps.values())
+
+    done = stage_common.run_stage(ws, "synth", cfg, [], outputs, args.force, work)
+    if done is None:
+        return 0
+    c, seconds = done
     _log.info(f"o2g synth: {ws.root}: {c['train_views']} satellite views, {c['test_views']} test "
               f"views, {c['buildings']} buildings, {c['faces']} faces, {c['gt_points']} GT points "
-              f"({sum(rec.steps.values()):.1f} s)", extra=logs.SUMMARY)
+              f"({seconds:.1f} s)", extra=logs.SUMMARY)
     return 0

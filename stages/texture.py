@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 from o2g_warp import logs, stage_common
+from o2g_warp.manifest import StageRecord
 from o2g_warp.workspace import Workspace
 
 _log = logs.get("texture")
@@ -33,17 +35,20 @@ def main(args: argparse.Namespace) -> int:
     ws = Workspace(args.workspace)
     cfg = stage_common.resolve_config(args, "texture")
     model = cfg.restorer_model or str(DEFAULT_MODEL)
-    inputs = [p for p in (ws.geometry_atlas, ws.sparse_dir, ws.images_dir, ws.views_json,
-                          ws.gt_test_cameras) if p.exists()]
+    inputs = [ws.geometry_atlas, ws.sparse_dir, ws.images_dir, ws.views_json,
+              ws.gt_test_cameras]
     if Path(model).is_file():
         inputs.append(Path(model))
     outputs = [ws.texture_image, ws.texture_base_image, ws.texture_mesh, ws.texture_metrics]
-    if stage_common.should_skip(ws, "texture", cfg, inputs, outputs, args.force):
+
+    def work(rec: StageRecord) -> dict[str, Any]:
+        summary = run_texture(ws, cfg, progress=True, timer=rec.step)
+        rec.extra.update(summary)
+        return summary
+
+    summary = stage_common.run_stage(ws, "texture", cfg, inputs, outputs, args.force, work)
+    if summary is None:
         return 0
-    rec = stage_common.begin(ws, "texture", cfg, inputs)
-    summary = run_texture(ws, cfg, progress=True, timer=rec.step)
-    rec.extra.update(summary)
-    rec.write()
     line = (f"o2g texture: {summary['satellite_views']} satellite + {summary['pseudo_views']} "
             f"pseudo views, {cfg.texture_size}^2 texture -> {ws.texture_image}")
     def num(x: float | None, digits: int) -> str:

@@ -36,13 +36,14 @@ def main(args: argparse.Namespace) -> int:
     cfg = stage_common.resolve_config(args, "train-restorer")
     ws = Workspace(args.workspace)
     outputs = [ws.restorer_onnx, ws.restorer_metrics, ws.restorer_model_card]
-    if not args.force and manifest.up_to_date(ws.restorer_dir, cfgmod.to_dict(cfg), {},
+    if not args.force and manifest.up_to_date(ws.restorer_manifest, cfgmod.to_dict(cfg), {},
                                               outputs):
         _log.info("o2g train-restorer: up to date (config unchanged); --force to re-run",
                   extra=logs.SUMMARY)
         return 0
-    rec = manifest.begin("train-restorer", ws.restorer_dir, cfgmod.to_dict(cfg), [], ws.root)
-    metrics = run_training(cfg, ws, quiet=args.quiet, on_step=rec.step)
+    rec = manifest.begin("train-restorer", ws.restorer_manifest, cfgmod.to_dict(cfg), [],
+                         ws.root)
+    metrics = run_training(cfg, ws, quiet=args.quiet, timer=rec.step)
     rec.extra.update(metrics)
     rec.write()
     ho = metrics["heldout"]

@@ -126,17 +126,18 @@ def test_manifest_skip_logic(tmp_path) -> None:
     inp = tmp_path / "in.txt"
     inp.write_text("x")
     out = tmp_path / "stage"
-    rec = manifest.begin("mvs", out, {"a": 1}, [inp], tmp_path)
+    path = out / "manifest.json"
+    rec = manifest.begin("mvs", path, {"a": 1}, [inp], tmp_path)
     with rec.step("work"):
         (out / "result").parent.mkdir(parents=True, exist_ok=True)
         (out / "result").write_text("r")
     rec.write()
     digests = manifest.digest_inputs([inp], tmp_path)
-    assert manifest.up_to_date(out, {"a": 1}, digests, [out / "result"])
-    assert not manifest.up_to_date(out, {"a": 2}, digests, [out / "result"])
+    assert manifest.up_to_date(path, {"a": 1}, digests, [out / "result"])
+    assert not manifest.up_to_date(path, {"a": 2}, digests, [out / "result"])
     inp.write_text("y")
-    assert not manifest.up_to_date(out, {"a": 1}, manifest.digest_inputs([inp], tmp_path))
-    m = manifest.read_manifest(out)
+    assert not manifest.up_to_date(path, {"a": 1}, manifest.digest_inputs([inp], tmp_path))
+    m = manifest.read_manifest(path)
     assert m is not None and "work" in m["steps_s"] and m["versions"]["warp-lang"]
 
 

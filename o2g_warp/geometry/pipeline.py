@@ -9,8 +9,6 @@ interrupted run picks up with the tiles it had finished.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from contextlib import AbstractContextManager, nullcontext
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -39,14 +37,9 @@ from o2g_warp.geometry.tiles import (
     tiles_for_cell,
     write_tile_input,
 )
+from o2g_warp.manifest import StepTimer, no_timer
 from o2g_warp.pointcloud import read_points
 from o2g_warp.workspace import Workspace
-
-StepTimer = Callable[[str], AbstractContextManager[Any]]
-
-
-def _no_timer(_: str) -> AbstractContextManager[Any]:
-    return nullcontext()
 
 
 def load_inputs(ws: Workspace) -> tuple[np.ndarray, GeoFrame]:
@@ -94,7 +87,7 @@ def point_height_grid(xyz: np.ndarray, bounds: tuple[float, float, float, float]
 
 def optimise_and_merge(xyz: np.ndarray, frame: GeoFrame, cfg: GeometryConfig, tiles_dir: Path,
                        source: Path | None = None, progress: bool = True,
-                       timer: StepTimer = _no_timer, views: DepthViews | None = None,
+                       timer: StepTimer = no_timer, views: DepthViews | None = None,
                        ) -> tuple[MergedMesh, list[dict], list[Path]]:
     """Tile work units -> optimised tiles (``cfg.workers`` at a time) -> one merged mesh.
 
@@ -190,15 +183,14 @@ def _chart_runner(cfg: GeometryConfig, work_dir: Path) -> ChartRunner | None:
 
 
 def run_geometry(ws: Workspace, cfg: GeometryConfig, progress: bool = True,
-                 timer: StepTimer = _no_timer) -> dict[str, Any]:
+                 timer: StepTimer = no_timer) -> dict[str, Any]:
     """Run the whole geometry stage on a workspace.
 
     Args:
         ws: The workspace.
         cfg: Settings.
         progress: Progress bars on stderr.
-        timer: ``timer(name)`` returns a context manager timing a named step (e.g.
-            ``StageRecord.step``).
+        timer: Times the named steps (:data:`o2g_warp.manifest.StepTimer`).
 
     Returns:
         Summary for the manifest: tile summaries, mesh counts, watertightness, atlas fill,

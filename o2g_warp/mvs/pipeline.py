@@ -8,14 +8,11 @@ cloud (``points``) or external depth maps (``depths``) replace the sweep.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import os
 import shutil
-from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,6 +26,7 @@ from o2g_warp.atomic import atomic_dir, load_keyed_npz, save_npz
 from o2g_warp.cameras import PinholeCamera
 from o2g_warp.errors import InputError
 from o2g_warp.kernels import stereo as stereo_kernels
+from o2g_warp.manifest import StepTimer, no_timer
 from o2g_warp.mvs import external
 from o2g_warp.mvs.config import MVSConfig
 from o2g_warp.mvs.fusion import fuse, pca_normals, statistical_outliers
@@ -251,7 +249,7 @@ def write_outputs(ws: Workspace, result: MVSResult, scene: MVSScene, cfg: MVSCon
 def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None = None,
             depths: str | os.PathLike[str] | None = None, progress: bool = True,
             write: bool = True,
-            step: Callable[[str], AbstractContextManager[Any]] | None = None) -> MVSResult:
+            timer: StepTimer = no_timer) -> MVSResult:
     """Run the stage.
 
     Args:
@@ -261,8 +259,7 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
         depths: Folder of external depth maps (``<image stem>.npz``) to fuse instead.
         progress: Show progress bars.
         write: Write the outputs (else only return them).
-        step: Optional timer, ``with step("name"):`` around each phase (e.g.
-            :meth:`o2g_warp.manifest.StageRecord.step`).
+        timer: Times each phase (:data:`o2g_warp.manifest.StepTimer`).
 
     Returns:
         The result; its ``stats`` go into the manifest.
@@ -273,7 +270,6 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
     """
     if points is not None and depths is not None:
         raise InputError(None, "give either --points or --depths, not both")
-    timer = step if step is not None else (lambda _name: contextlib.nullcontext())
     with timer("load"):
         fine = cfg.refine_scale if cfg.refine and points is None and depths is None else None
         scene = load_scene(ws, cfg.image_scale, cfg.max_views, fine)

@@ -25,6 +25,7 @@ import torch
 
 from o2g_warp import logs
 from o2g_warp.atomic import atomic_path, save_image, write_json, write_text
+from o2g_warp.manifest import StepTimer, no_timer
 from o2g_warp.restorer.config import RestorerConfig
 from o2g_warp.restorer.data import (
     PairSet,
@@ -329,14 +330,14 @@ def onnx_metrics(onnx_path: Path, inputs: torch.Tensor, targets: torch.Tensor,
 
 
 def run_training(cfg: RestorerConfig, ws: Workspace, quiet: bool = False,
-                 on_step: Callable[[str], Any] | None = None) -> dict[str, Any]:
+                 timer: StepTimer = no_timer) -> dict[str, Any]:
     """Data, training, export, evaluation, pictures and model card of one run.
 
     Args:
         cfg: Stage config.
         ws: Run workspace (outputs under ``ws.restorer_dir``).
         quiet: No progress bars.
-        on_step: Context-manager factory per named step (a manifest's ``step``), or None.
+        timer: Times the named steps (:data:`o2g_warp.manifest.StepTimer`).
 
     Returns:
         The metrics written to ``metrics.json``.
@@ -344,22 +345,17 @@ def run_training(cfg: RestorerConfig, ws: Workspace, quiet: bool = False,
     from o2g_warp.export.onnx_export import export_onnx
     from o2g_warp.restorer.runtime import DEFAULT_MODEL
 
-    def step(name: str) -> Any:
-        import contextlib
-
-        return on_step(name) if on_step is not None else contextlib.nullcontext()
-
     t_all = time.perf_counter()
-    with step("data"):
+    with timer("data"):
         train, held = prepare_data(cfg, ws, quiet)
-    with step("train"):
+    with timer("train"):
         model, hist, ho = train_model(cfg, train, held, ws, quiet)
     spec = net_spec(cfg)
-    with step("export"):
+    with timer("export"):
         export_onnx(model, ws.restorer_onnx, exporter=cfg.exporter, opset=cfg.opset,  # type: ignore[arg-type]
                     align=2 ** spec.levels,
                     metadata={"o2g.spec": dataclasses.asdict(spec), "o2g.steps": hist.step})
-    with step("evaluate"):
+    with timer("evaluate"):
         with torch.no_grad():
             torch_out = torch.cat([model(ho["inputs"][i:i + 4])
                                    for i in range(0, len(ho["inputs"]), 4)])

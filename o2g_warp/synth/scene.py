@@ -13,7 +13,6 @@ import os
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -21,7 +20,7 @@ from o2g_warp import atomic, colmap_io, logs
 from o2g_warp import config as cfgmod
 from o2g_warp.cameras import PinholeCamera, save_cameras
 from o2g_warp.geo import GeoFrame
-from o2g_warp.manifest import StageRecord
+from o2g_warp.manifest import StepTimer, no_timer
 from o2g_warp.pointcloud import PointCloud, write_ply
 from o2g_warp.synth import materials as M
 from o2g_warp.synth.city import City, generate_city
@@ -34,13 +33,6 @@ from o2g_warp.workspace import Workspace
 
 D_TAU = 0.036
 """Paper's F1 threshold in normalised units (supplement C.3)."""
-
-
-class _NullRecord:
-    def step(self, name: str) -> Any:
-        import contextlib
-
-        return contextlib.nullcontext()
 
 
 def _resolve(preset: str | SynthConfig) -> tuple[SynthConfig, str]:
@@ -125,14 +117,14 @@ def _remove_stale(folder: Path, keep: set[str]) -> None:
 
 
 def write_workspace(preset: str | SynthConfig, out: str | os.PathLike[str],
-                    record: StageRecord | None = None, progress: bool = True,
+                    timer: StepTimer = no_timer, progress: bool = True,
                     preset_name: str | None = None) -> Workspace:
     """Generate, render and write a complete synthetic scene workspace.
 
     Args:
         preset: Preset name (its ``[synth]`` table) or a config.
         out: Workspace folder (created; files are replaced atomically one by one).
-        record: Optional stage record whose steps get timed.
+        timer: Times the named steps (:data:`o2g_warp.manifest.StepTimer`).
         progress: Show progress bars on stderr.
         preset_name: Name recorded in ``scene.json`` when ``preset`` is a config.
 
@@ -144,9 +136,8 @@ def write_workspace(preset: str | SynthConfig, out: str | os.PathLike[str],
     ws = Workspace(out)
     ws.root.mkdir(parents=True, exist_ok=True)
     ws.check_inside(*ws.stage_write_dirs("synth"))
-    rec: Any = record if record is not None else _NullRecord()
     t0 = time.perf_counter()
-    with rec.step("city"):
+    with timer("city"):
         city = generate_city(cfg.seed, cfg.extent_m, cfg.lod)
         renderer = Renderer(city, cfg.sun_elevation_deg, cfg.sun_azimuth_deg)
     cams = satellite_cameras(cfg)
@@ -155,7 +146,7 @@ def write_workspace(preset: str | SynthConfig, out: str | os.PathLike[str],
         -1, 1, size=(len(cams), 3)) * cfg.gain_jitter
     sat_previews: list[tuple[str, np.ndarray]] = []
     ids0 = np.zeros((1, 1), np.int32)
-    with rec.step("render_train"):
+    with timer("render_train"):
         for k, cam in enumerate(logs.progress(cams, desc="synth: satellite views",
                                               enabled=progress)):
             degrade = (SatDegradation(cfg.blur_sigma_px, cfg.haze, noise_std=cfg.noise_std,
@@ -173,7 +164,7 @@ def write_workspace(preset: str | SynthConfig, out: str | os.PathLike[str],
                 ids0 = r.object_id
     half = cfg.gt_half_m
     box = (-half, -half, half, half)
-    with rec.step("ground_truth"):
+    with timer("ground_truth"):
         caster = RayCaster(city.vertices, city.faces)
         rng = np.random.default_rng(cfg.seed + 1)
         surf = exterior_points(caster, city.vertices, city.faces, box, cfg.gt_points_per_m2, rng)
@@ -191,7 +182,7 @@ def write_workspace(preset: str | SynthConfig, out: str | os.PathLike[str],
             mesh.export(tmp, file_type="ply")
     tcams = test_cameras(cfg)
     test_previews: list[tuple[str, np.ndarray]] = []
-    with rec.step("render_test"):
+    with timer("render_test"):
         for cam in logs.progress(tcams, desc="synth: test views", enabled=progress):
             r = renderer.render(cam, threads=cfg.threads, spp=cfg.test_spp)
             atomic.save_image(ws.gt_test_images_dir / cam.name, r.rgb)
@@ -199,7 +190,7 @@ def write_workspace(preset: str | SynthConfig, out: str | os.PathLike[str],
             if len(test_previews) < 2:
                 test_previews.append((cam.name, r.rgb))
         save_cameras(ws.gt_test_cameras, tcams)
-    with rec.step("scene_files"):
+    with timer("scene_files"):
         _remove_stale(ws.images_dir, {c.name for c in cams})
         _remove_stale(ws.gt_depth_dir, {f"{Path(c.name).stem}.npy" for c in cams})
         _remove_stale(ws.gt_test_images_dir, {c.name for c in tcams})

@@ -13,7 +13,6 @@ import contextlib
 import gc
 import shutil
 import time
-from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -24,6 +23,7 @@ from o2g_warp import logs
 from o2g_warp.atomic import save_image, write_json
 from o2g_warp.cameras import PinholeCamera, load_cameras
 from o2g_warp.errors import InputError
+from o2g_warp.manifest import StepTimer, no_timer
 from o2g_warp.texture import paint, pictures, raster
 from o2g_warp.texture.checkpoint import load_phase, phase_checkpoint, save_phase, stage_key
 from o2g_warp.texture.config import TextureConfig
@@ -31,14 +31,7 @@ from o2g_warp.texture.pseudo_views import drone_grid, scene_scaled
 from o2g_warp.texture.refine import refine
 from o2g_warp.workspace import Workspace
 
-Timer = Callable[[str], contextlib.AbstractContextManager[None]]
-
 _log = logs.get("texture")
-
-
-@contextlib.contextmanager
-def _no_timer(name: str) -> Iterator[None]:
-    yield
 
 
 def _resize(img: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -208,7 +201,7 @@ def _json_safe(obj: Any) -> Any:
 
 
 def run_texture(ws: Workspace, cfg: TextureConfig, progress: bool = True,
-                timer: Timer = _no_timer) -> dict[str, Any]:
+                timer: StepTimer = no_timer) -> dict[str, Any]:
     """Run the whole appearance stage on ``cfg.threads`` cores.
 
     The parallel work: satellite and pseudo-view rasterization, pseudo-view renders and
@@ -222,7 +215,7 @@ def run_texture(ws: Workspace, cfg: TextureConfig, progress: bool = True,
         ws: The workspace.
         cfg: Stage config.
         progress: Progress bars on stderr.
-        timer: ``timer(name)`` context manager timing each step (a manifest's ``step``).
+        timer: Times each step (:data:`o2g_warp.manifest.StepTimer`).
 
     Returns:
         Summary (counts, losses, timings, test-view scores) for the manifest.
@@ -240,19 +233,19 @@ def run_texture(ws: Workspace, cfg: TextureConfig, progress: bool = True,
 class _Phases:
     """``timer`` that first logs ``o2g texture: [k/n] what`` for each phase."""
 
-    def __init__(self, timer: Timer, total: int) -> None:
+    def __init__(self, timer: StepTimer, total: int) -> None:
         self.timer = timer
         self.total = total
         self.k = 0
 
-    def __call__(self, name: str, what: str) -> contextlib.AbstractContextManager[None]:
+    def __call__(self, name: str, what: str) -> contextlib.AbstractContextManager[Any]:
         self.k += 1
         _log.info(f"o2g texture: [{self.k}/{self.total}] {what}")
         return self.timer(name)
 
 
 def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
-                 timer: Timer) -> dict[str, Any]:
+                 timer: StepTimer) -> dict[str, Any]:
     from o2g_warp.export.obj import write_obj
     from o2g_warp.restorer.runtime import Restorer
 

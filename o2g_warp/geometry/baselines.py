@@ -26,6 +26,7 @@ from o2g_warp.geo import GeoFrame
 from o2g_warp.geometry.carve import DepthViews, views_for
 from o2g_warp.geometry.config import GeometryConfig
 from o2g_warp.geometry.merge import extract_closed
+from o2g_warp.geometry.reconstruct import optimise_and_merge, write_mesh_ply
 from o2g_warp.geometry.targets import Box, fill_nearest, height_target
 from o2g_warp.workspace import Workspace
 
@@ -76,8 +77,6 @@ def zsdf_mc(xyz: np.ndarray, frame: GeoFrame, cfg: GeometryConfig, tiles_dir: Pa
     Returns:
         ``(vertices, faces)`` of the merged mesh.
     """
-    from o2g_warp.geometry.pipeline import optimise_and_merge
-
     tiles_dir.mkdir(parents=True, exist_ok=True)
     mc_cfg = dataclasses.replace(cfg, extractor="mc", learn_weights=False)
     merged, _, _ = optimise_and_merge(xyz, frame, mc_cfg, tiles_dir, progress=progress,
@@ -169,7 +168,6 @@ def compare(ws: Workspace, cfg: GeometryConfig, ours: tuple[np.ndarray, np.ndarr
     import time
 
     from o2g_warp.atomic import write_text
-    from o2g_warp.geometry.pipeline import mesh_to_world_ply
 
     rows: dict[str, Any] = {}
     for name in variants:
@@ -183,7 +181,7 @@ def compare(ws: Workspace, cfg: GeometryConfig, ours: tuple[np.ndarray, np.ndarr
         else:
             raise ValueError(f"unknown baseline {name!r}")
         secs = time.perf_counter() - t0
-        mesh_to_world_ply(ws.geometry_baseline_mesh(name), v, f)
+        write_mesh_ply(ws.geometry_baseline_mesh(name), v, f)
         rows[name] = {**point_metrics(ws, v, f), "seconds": round(secs, 2)}
     rows["ours"] = point_metrics(ws, *ours)
     lines = ["| variant | F1 (d_tau) | precision | recall | Chamfer (m) | Chamfer (norm.) | "

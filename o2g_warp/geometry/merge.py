@@ -23,7 +23,6 @@ import numpy as np
 import warp as wp
 
 from o2g_warp import warp_util
-from o2g_warp.geometry.targets import Box
 from o2g_warp.geometry.tiles import TileSpec
 
 
@@ -45,6 +44,22 @@ class MergedMesh:
     face_tile: np.ndarray
     grid_shape: tuple[int, int, int]
     is_bottom: np.ndarray | None = None
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The mesh as arrays (the result of an array task): the attributes by name,
+        ``grid_shape`` (3,) int64 and ``is_bottom`` empty when there is none.
+        """
+        return {"vertices": self.vertices, "faces": self.faces, "face_tile": self.face_tile,
+                "grid_shape": np.asarray(self.grid_shape, np.int64),
+                "is_bottom": (np.zeros(0, bool) if self.is_bottom is None else self.is_bottom)}
+
+    @staticmethod
+    def from_arrays(d: dict[str, np.ndarray]) -> MergedMesh:
+        """Inverse of :meth:`to_arrays`."""
+        bottom = d["is_bottom"]
+        return MergedMesh(d["vertices"], d["faces"], d["face_tile"],
+                          tuple(int(x) for x in d["grid_shape"]),  # type: ignore[arg-type]
+                          bottom if len(bottom) else None)
 
 
 def _ramp(x: np.ndarray, lo: float, hi: float, m: float, open_lo: bool,
@@ -276,12 +291,6 @@ def decimate_flat(vertices: np.ndarray, faces: np.ndarray,
     return np.asarray(v2, np.float64), np.asarray(f2, np.int32)
 
 
-def scene_box(tiles: Sequence[TileSpec]) -> Box:
-    """The world box covering every tile's core in xy and the padded z range."""
-    return Box((min(s.core[0] for s in tiles), min(s.core[1] for s in tiles), tiles[0].box.lo[2]),
-               (max(s.core[2] for s in tiles), max(s.core[3] for s in tiles), tiles[0].box.hi[2]))
-
-
 def decimate_bottom(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray,
                                                                        np.ndarray]:
     """Replace the flat bottom cap of a closed merged mesh by a fan over its outline.
@@ -357,7 +366,8 @@ def merge_arrays(boxes: np.ndarray, cores: np.ndarray, grid_pos: np.ndarray,
     """:func:`merge_tiles` with array arguments and results (an engine array task).
 
     Args:
-        boxes: (T, 6) tile boxes ``[xmin, ymin, zmin, xmax, ymax, zmax]``.
+        boxes: (T, 6) tile boxes (:meth:`TileSpec.to_arrays`, like ``cores`` and
+            ``grid_pos``).
         cores: (T, 4) tile core areas.
         grid_pos: (T, 2) tile grid positions (ix, iy).
         heights: (T, G, G) optimised heights.
@@ -368,23 +378,9 @@ def merge_arrays(boxes: np.ndarray, cores: np.ndarray, grid_pos: np.ndarray,
         flat_tol: Error bound of the flat-region decimation (metres; absent or 0 = off).
 
     Returns:
-        ``vertices``, ``faces``, ``face_tile``, ``grid_shape`` and ``is_bottom`` (empty
-        when there is none).
+        :meth:`MergedMesh.to_arrays` of the merged mesh.
     """
-    specs = [TileSpec(f"t{int(ix)}_{int(iy)}", int(ix), int(iy),
-                      tuple(float(c) for c in core),  # type: ignore[arg-type]
-                      Box.from_list(box))
-             for box, core, (ix, iy) in zip(boxes, cores, grid_pos, strict=True)]
-    m = merge_tiles(specs, list(heights), float(k), int(res), int(n), bool(decimate),
+    m = merge_tiles(TileSpec.from_arrays(boxes, cores, grid_pos), list(heights), float(k),
+                    int(res), int(n), bool(decimate),
                     0.0 if flat_tol is None else float(flat_tol))
-    return {"vertices": m.vertices, "faces": m.faces, "face_tile": m.face_tile,
-            "grid_shape": np.asarray(m.grid_shape, np.int64),
-            "is_bottom": (np.zeros(0, bool) if m.is_bottom is None else m.is_bottom)}
-
-
-def merged_from_arrays(d: dict[str, np.ndarray]) -> MergedMesh:
-    """Inverse of the dict :func:`merge_arrays` returns."""
-    bottom = d["is_bottom"]
-    return MergedMesh(d["vertices"], d["faces"], d["face_tile"],
-                      tuple(int(x) for x in d["grid_shape"]),  # type: ignore[arg-type]
-                      bottom if len(bottom) else None)
+    return m.to_arrays()

@@ -9,34 +9,24 @@ interrupted run picks up with the tiles it had finished.
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from o2g_warp.atomic import atomic_path, remove
 from o2g_warp.engine.arrays import map_arrays
-from o2g_warp.engine.dask_engine import EngineConfig
 from o2g_warp.errors import InputError
 from o2g_warp.geo import GeoFrame
 from o2g_warp.geometry import dsm as dsm_mod
 from o2g_warp.geometry import pictures
 from o2g_warp.geometry.atlas import ChartRunner, build_atlas
-from o2g_warp.geometry.carve import DepthViews, views_for
+from o2g_warp.geometry.baselines import compare
+from o2g_warp.geometry.carve import views_for
 from o2g_warp.geometry.config import GeometryConfig
-from o2g_warp.geometry.merge import MergedMesh, merge_tiles, merged_from_arrays
+from o2g_warp.geometry.merge import MergedMesh
+from o2g_warp.geometry.reconstruct import engine_config, optimise_and_merge, write_mesh_ply
 from o2g_warp.geometry.targets import check_points
-from o2g_warp.geometry.tiles import (
-    OUTPUT_NPZ,
-    TileSpec,
-    load_tile_output,
-    plan_tiles,
-    run_tiles,
-    run_tiles_engine,
-    tiles_for_cell,
-    write_tile_input,
-)
+from o2g_warp.geometry.tiles import OUTPUT_NPZ
 from o2g_warp.manifest import StepTimer, no_timer
 from o2g_warp.pointcloud import read_points
 from o2g_warp.workspace import Workspace
@@ -63,15 +53,6 @@ def load_inputs(ws: Workspace) -> tuple[np.ndarray, GeoFrame]:
     return xyz, frame
 
 
-def mesh_to_world_ply(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
-    """Write a binary PLY mesh atomically."""
-    import trimesh
-
-    mesh = trimesh.Trimesh(vertices, faces, process=False)
-    with atomic_path(path) as tmp:
-        mesh.export(tmp, file_type="ply", encoding="binary")
-
-
 def point_height_grid(xyz: np.ndarray, bounds: tuple[float, float, float, float],
                       gsd: float, shape: tuple[int, int]) -> np.ndarray:
     """Max point height per DSM cell (north-up, NaN where no point), for the error map."""
@@ -83,85 +64,6 @@ def point_height_grid(xyz: np.ndarray, bounds: tuple[float, float, float, float]
     np.maximum.at(out, row[ok] * w + col[ok], xyz[ok, 2])
     out[~np.isfinite(out)] = np.nan
     return out.reshape(h, w)
-
-
-def optimise_and_merge(xyz: np.ndarray, frame: GeoFrame, cfg: GeometryConfig, tiles_dir: Path,
-                       source: Path | None = None, progress: bool = True,
-                       timer: StepTimer = no_timer, views: DepthViews | None = None,
-                       ) -> tuple[MergedMesh, list[dict], list[Path]]:
-    """Tile work units -> optimised tiles (``cfg.workers`` at a time) -> one merged mesh.
-
-    Args:
-        xyz: (N, 3) world points.
-        frame: Scene frame (aoi, z_range).
-        cfg: Settings.
-        tiles_dir: Folder of the tile work units (stale tiles in it are removed).
-        source: The point-cloud file (for messages).
-        progress: Progress bars.
-        timer: Step timer.
-        views: MVS depth maps for ``cfg.carve`` (``geometry.carve.views_for``).
-
-    Returns:
-        ``(merged mesh, tile summaries, tile folders)``.
-    """
-    cfg = replace(cfg, tiles=tiles_for_cell(frame.aoi, cfg), cell_m=0.0)
-    with timer("tile_inputs"):
-        tiles = plan_tiles(frame.aoi, frame.z_range, cfg.tiles, cfg.overlap, cfg.z_pad)
-        dirs = []
-        bad: list[str] = []
-        for s in tiles:
-            d = tiles_dir / s.tid
-            if d.is_symlink():
-                remove(d)
-            try:
-                write_tile_input(d, s, xyz, cfg, source, views)
-            except InputError as e:
-                if len(tiles) == 1:
-                    raise
-                bad.append(f"tile {s.tid}: {e.problem}")
-                continue
-            dirs.append(d)
-        for old in tiles_dir.iterdir():
-            if old not in dirs and (old.is_dir() or old.is_symlink()):
-                remove(old)
-    with timer("optimise"):
-        if cfg.engine == "process":
-            summaries = run_tiles(dirs, workers=cfg.workers, progress=progress)
-        else:
-            summaries = run_tiles_engine(dirs, cfg.workers, cfg.scheduler,
-                                         inline=cfg.engine == "inline")
-    if bad:
-        raise InputError(source, f"{len(bad)} of {len(tiles)} tiles failed ("
-                                 f"{len(dirs)} finished and are kept; a re-run skips them): "
-                                 + "; ".join(bad))
-    with timer("merge"):
-        specs: list[TileSpec] = []
-        heights = []
-        for d in dirs:
-            spec, h = load_tile_output(d)
-            specs.append(spec)
-            heights.append(h)
-        res = cfg.merge_res or cfg.extract_res
-        if cfg.engine == "process":
-            merged = merge_tiles(specs, heights, cfg.k, res, cfg.tiles, cfg.decimate,
-                                 cfg.flat_tol_m)
-        else:
-            call: dict[str, Any] = {"boxes": np.array([s.box.to_list() for s in specs]),
-                    "cores": np.array([s.core for s in specs]),
-                    "grid_pos": np.array([(s.ix, s.iy) for s in specs]),
-                    "heights": np.stack(heights), "k": np.float64(cfg.k), "res": np.int64(res),
-                    "n": np.int64(cfg.tiles), "decimate": np.bool_(cfg.decimate),
-                    "flat_tol": np.float64(cfg.flat_tol_m)}
-            out = map_arrays("o2g_warp.geometry.merge:merge_arrays", [call], ["merge"],
-                             tiles_dir.parent / "merge_task", engine_config(cfg), desc="merge")
-            merged = merged_from_arrays(out[0])
-    return merged, summaries, dirs
-
-
-def engine_config(cfg: GeometryConfig) -> EngineConfig:
-    """Engine settings of the stage's non-tile tasks (merge, UV charts)."""
-    return EngineConfig(engine="inline" if cfg.engine == "inline" else "dask",
-                        scheduler=cfg.scheduler, workers=cfg.workers)
 
 
 def _chart_runner(cfg: GeometryConfig, work_dir: Path) -> ChartRunner | None:
@@ -204,7 +106,7 @@ def run_geometry(ws: Workspace, cfg: GeometryConfig, progress: bool = True,
     merged, summaries, dirs = optimise_and_merge(xyz, frame, cfg, ws.geometry_tiles_dir,
                                                  ws.mvs_points, progress, timer, views)
     with timer("write_mesh"):
-        mesh_to_world_ply(ws.geometry_mesh, merged.vertices, merged.faces)
+        write_mesh_ply(ws.geometry_mesh, merged.vertices, merged.faces)
         tm = trimesh.Trimesh(merged.vertices, merged.faces, process=False)
         watertight = bool(tm.is_watertight)
     out: dict[str, Any] = {"tiles": summaries, "carved": views is not None,
@@ -264,8 +166,6 @@ def run_baselines(ws: Workspace, cfg: GeometryConfig, progress: bool = True) -> 
         ``{variant: metrics}`` (see :func:`o2g_warp.geometry.baselines.compare`).
     """
     import trimesh
-
-    from o2g_warp.geometry.baselines import compare
 
     xyz, frame = load_inputs(ws)
     mesh = trimesh.load(ws.geometry_mesh, process=False, force="mesh")

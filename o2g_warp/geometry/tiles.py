@@ -46,12 +46,17 @@ OUTPUT_NPZ = "output.npz"
 DONE_JSON = "done.json"
 
 
+def tile_id(ix: int, iy: int) -> str:
+    """Id (and folder name) of the tile at grid position ``(ix, iy)``: ``t<ix>_<iy>``."""
+    return f"t{ix}_{iy}"
+
+
 @dataclass(frozen=True)
 class TileSpec:
     """One tile of the scene.
 
     Attributes:
-        tid: Tile id, ``t<ix>_<iy>``.
+        tid: Tile id, :func:`tile_id` of its grid position.
         ix: Column index along x (0 .. N-1).
         iy: Row index along y.
         core: (xmin, ymin, xmax, ymax) of the tile's own area, world metres.
@@ -63,6 +68,39 @@ class TileSpec:
     iy: int
     core: tuple[float, float, float, float]
     box: Box
+
+    @staticmethod
+    def to_arrays(specs: Sequence[TileSpec]) -> dict[str, np.ndarray]:
+        """Tiles as arrays (for array tasks, :mod:`o2g_warp.engine.arrays`).
+
+        Args:
+            specs: T tiles.
+
+        Returns:
+            ``boxes`` (T, 6) float64 ``[xmin, ymin, zmin, xmax, ymax, zmax]`` world metres,
+            ``cores`` (T, 4) float64 and ``grid_pos`` (T, 2) int64 ``(ix, iy)``.
+        """
+        return {"boxes": np.array([s.box.to_list() for s in specs], np.float64),
+                "cores": np.array([s.core for s in specs], np.float64),
+                "grid_pos": np.array([(s.ix, s.iy) for s in specs], np.int64)}
+
+    @staticmethod
+    def from_arrays(boxes: np.ndarray, cores: np.ndarray,
+                    grid_pos: np.ndarray) -> list[TileSpec]:
+        """Inverse of :meth:`to_arrays`.
+
+        Args:
+            boxes: (T, 6) tile boxes.
+            cores: (T, 4) tile cores.
+            grid_pos: (T, 2) grid positions.
+
+        Returns:
+            The T tiles.
+        """
+        return [TileSpec(tile_id(int(ix), int(iy)), int(ix), int(iy),
+                         tuple(float(c) for c in core),  # type: ignore[arg-type]
+                         Box.from_list(box))
+                for box, core, (ix, iy) in zip(boxes, cores, grid_pos, strict=True)]
 
 
 def tiles_for_cell(aoi: Sequence[float], cfg: GeometryConfig) -> int:
@@ -109,7 +147,7 @@ def plan_tiles(aoi: Sequence[float], z_range: Sequence[float], n: int, overlap: 
             core = (x0 + ix * sx, y0 + iy * sy, x0 + (ix + 1) * sx, y0 + (iy + 1) * sy)
             mx, my = overlap * sx, overlap * sy
             box = Box((core[0] - mx, core[1] - my, z0 - dz), (core[2] + mx, core[3] + my, z1 + dz))
-            out.append(TileSpec(f"t{ix}_{iy}", ix, iy, core, box))
+            out.append(TileSpec(tile_id(ix, iy), ix, iy, core, box))
     return out
 
 

@@ -58,7 +58,9 @@ def main() -> None:
     gcfg = cfgmod.resolve("geometry", a.preset, None,
                           [o for o in a.overrides if o.startswith("geometry.")])
     t1 = time.perf_counter()
-    base = run_baselines(ws, gcfg)
+    ecfg = cfgmod.resolve("eval", a.preset, None,
+                          [o for o in a.overrides if o.startswith("eval.")])
+    base = run_baselines(ws, gcfg, ecfg)
     base_wall = time.perf_counter() - t1
     m = json.loads(ws.eval_metrics.read_text())
     g, imgs = m["geometry"], m["images"]

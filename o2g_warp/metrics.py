@@ -106,7 +106,8 @@ def precision_recall_f1(pred: np.ndarray, gt: np.ndarray, tau: float, workers: i
 def normalisation_scale(box: tuple[float, float, float, float]) -> float:
     """Metres per normalised unit for an evaluation box (xmin, ymin, xmax, ymax): the
     longest horizontal half side, so the box maps to [-1, 1] along its longest axis.
-    The paper's threshold d_tau = 0.036 is ``0.036 * scale`` metres.
+    A threshold of ``d_tau`` normalised units (``EvalConfig.d_tau``) is ``d_tau * scale``
+    metres.
     """
     return 0.5 * max(box[2] - box[0], box[3] - box[1])
 

@@ -64,13 +64,24 @@ def resolve_config(args: argparse.Namespace, section: str) -> Any:
     return cfg
 
 
+def manifest_config(cfg: Any, also: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The config a stage's manifest records: its own keys and, under their section names,
+    the configs of the other sections ``also`` names (settings of another stage that its
+    outputs depend on).
+    """
+    return {**cfgmod.to_dict(cfg), **{k: cfgmod.to_dict(v) for k, v in (also or {}).items()}}
+
+
 def should_skip(ws: Workspace, stage: str, cfg: Any, inputs: Iterable[Path],
-                outputs: Iterable[Path], force: bool) -> bool:
-    """True (and say so) when the stage's last run matches config and inputs."""
+                outputs: Iterable[Path], force: bool, also: dict[str, Any] | None = None
+                ) -> bool:
+    """True (and say so) when the stage's last run matches config (with ``also``, see
+    :func:`manifest_config`) and inputs.
+    """
     if force:
         return False
     digests = manifest.digest_inputs(list(inputs), ws.root)
-    if manifest.up_to_date(ws.manifest(stage), cfgmod.to_dict(cfg), digests, outputs):
+    if manifest.up_to_date(ws.manifest(stage), manifest_config(cfg, also), digests, outputs):
         logs.get(stage).info(f"o2g {stage}: up to date (inputs and config unchanged); "
                              "--force to re-run", extra=logs.SUMMARY)
         return True
@@ -120,7 +131,8 @@ def _holds_no_output(root: Path) -> bool:
     return True
 
 
-def begin(ws: Workspace, stage: str, cfg: Any, inputs: Iterable[Path]) -> manifest.StageRecord:
+def begin(ws: Workspace, stage: str, cfg: Any, inputs: Iterable[Path],
+          also: dict[str, Any] | None = None) -> manifest.StageRecord:
     """Start the work of a stage that is not up to date.
 
     Refuses folders that lead out of the workspace, creates the stage's folder, starts the
@@ -133,6 +145,7 @@ def begin(ws: Workspace, stage: str, cfg: Any, inputs: Iterable[Path]) -> manife
         stage: Stage name.
         cfg: The stage's resolved config (dataclass).
         inputs: Input files and folders (digested now).
+        also: Configs of other sections its outputs depend on (:func:`manifest_config`).
 
     Returns:
         The record to time steps with and write at the end.
@@ -145,14 +158,16 @@ def begin(ws: Workspace, stage: str, cfg: Any, inputs: Iterable[Path]) -> manife
     logs.start_stage_log()
     lock.mark_unfinished(ws, stage)
     remove(ws.manifest(stage))
-    rec = manifest.begin(stage, ws.manifest(stage), cfgmod.to_dict(cfg), inputs, ws.root)
+    rec = manifest.begin(stage, ws.manifest(stage), manifest_config(cfg, also), inputs,
+                         ws.root)
     rec.marker = ws.unfinished_marker(stage)
     return rec
 
 
 def run_stage(ws: Workspace, stage: str, cfg: Any, inputs: Iterable[Path],
               outputs: Iterable[Path], force: bool,
-              work: Callable[[manifest.StageRecord], T]) -> T | None:
+              work: Callable[[manifest.StageRecord], T],
+              also: dict[str, Any] | None = None) -> T | None:
     """The frame of a stage's work: skip it when up to date, else begin, work, write.
 
     Args:
@@ -165,14 +180,16 @@ def run_stage(ws: Workspace, stage: str, cfg: Any, inputs: Iterable[Path],
         work: Does the stage's work given the record (:meth:`~o2g_warp.manifest.StageRecord.step`
             as the step timer; what the manifest keeps goes into its ``extra``); the manifest
             is written when it returns.
+        also: Configs of other sections its outputs depend on, by section name
+            (:func:`manifest_config`).
 
     Returns:
         What ``work`` returned, or ``None`` when the stage was up to date (and said so).
     """
     present = [p for p in inputs if p.exists()]
-    if should_skip(ws, stage, cfg, present, outputs, force):
+    if should_skip(ws, stage, cfg, present, outputs, force, also):
         return None
-    rec = begin(ws, stage, cfg, present)
+    rec = begin(ws, stage, cfg, present, also)
     result = work(rec)
     rec.write()
     return result

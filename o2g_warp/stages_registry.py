@@ -60,7 +60,7 @@ COMMANDS: tuple[Command, ...] = (
             "o2g_warp.export_config:ExportConfig", stage=True,
             upstream=("geometry", "texture")),
     Command("eval", "eval", "metrics against ground truth and a report with pictures",
-            "o2g_warp.evaluation:EvalConfig", stage=True,
+            "o2g_warp.eval.config:EvalConfig", stage=True,
             upstream=("mvs", "geometry", "texture")),
     Command("train-restorer", "train_restorer",
             "train the single-step restorer, export to ONNX",

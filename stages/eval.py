@@ -23,7 +23,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Evaluate what the workspace holds and write ``eval/metrics.json`` and ``report.md``."""
-    from o2g_warp.evaluation import evaluate
+    from o2g_warp.eval.pipeline import evaluate
 
     cfg = stage_common.resolve_config(args, "eval")
     ws = Workspace(args.workspace)

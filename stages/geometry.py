@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from o2g_warp import config as cfgmod
 from o2g_warp import logs, stage_common
 from o2g_warp.manifest import StageRecord
 from o2g_warp.workspace import Workspace
@@ -26,7 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "instead of a local cluster (same as --set scheduler=ADDRESS)")
     parser.add_argument("--baselines", action="store_true",
                         help="also build the ablation meshes (naive MC-128/256, Z-SDF with "
-                             "marching cubes) and their F1/Chamfer table (needs gt/)")
+                             "marching cubes) and their F1/Chamfer table, scored with the "
+                             "[eval] settings (needs gt/)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -37,6 +39,9 @@ def main(args: argparse.Namespace) -> int:
     if args.scheduler:
         args.overrides = [*args.overrides, "engine=dask", f"scheduler={args.scheduler}"]
     cfg = stage_common.resolve_config(args, "geometry")
+    # the ablation table is scored with the eval stage's settings (its [eval] table, eval.*)
+    also = ({"eval": cfgmod.resolve_all(["geometry", "eval"], args.preset, args.config,
+                                        args.overrides)["eval"]} if args.baselines else {})
     if cfg.engine == "dask" and cfg.scheduler:
         from o2g_warp.engine.dask_engine import check_scheduler
 
@@ -53,11 +58,12 @@ def main(args: argparse.Namespace) -> int:
         rec.extra.update(result)
         if args.baselines:
             with rec.step("baselines"):
-                rec.extra["baselines"] = run_baselines(ws, cfg, progress=True)
+                rec.extra["baselines"] = run_baselines(ws, cfg, also["eval"], progress=True)
             _log.info(ws.geometry_baselines_table.read_text(encoding="utf-8"))
         return result
 
-    result = stage_common.run_stage(ws, "geometry", cfg, inputs, outputs, args.force, work)
+    result = stage_common.run_stage(ws, "geometry", cfg, inputs, outputs, args.force, work,
+                                    also)
     if result is None:
         return 0
     secs = sum(t.get("seconds", 0.0) for t in result["tiles"])

@@ -11,7 +11,8 @@ import trimesh
 
 from o2g_warp.atomic import save_image
 from o2g_warp.cli import main as cli_main
-from o2g_warp.evaluation import EvalConfig, evaluate
+from o2g_warp.eval.config import EvalConfig
+from o2g_warp.eval.pipeline import evaluate
 from o2g_warp.images import read_image
 from o2g_warp.workspace import Workspace
 
@@ -68,7 +69,7 @@ def test_gt_mesh_as_reconstruction(ws: Workspace):
     assert "GMSD" in ws.eval_report_md.read_text()
     assert res["depth"]["mesh_mean_mae_m"] > 0.5
     saved = json.loads(ws.eval_metrics.read_text())
-    assert saved["geometry"]["f1_d_tau"]["tau_m"] == pytest.approx(0.036 * 32.0)
+    assert saved["geometry"]["f1_d_tau"]["tau_m"] == pytest.approx(EvalConfig().d_tau * 32.0)
     assert (ws.eval_figures_dir / "dsm.png").is_file()
 
 
@@ -101,23 +102,38 @@ def test_eval_stage_cli_exact_mesh(ws: Workspace):
 
 
 def test_baseline_point_metrics_thresholds(ws: Workspace):
-    """The ablation protocol (``baselines.point_metrics``): the GT mesh scores F1 near 1 at
-    every threshold; lifted by 1.5 m, its roofs and ground fail at 1 m (the walls still
-    match) and everything passes at 2 m."""
-    from o2g_warp.geometry.baselines import point_metrics
+    """The ablation table's rows (``baselines.ablation_row``, the eval stage's point metrics):
+    the GT mesh scores F1 near 1 at every threshold; lifted by 1.5 m, its roofs and ground
+    fail at 1 m (the walls still match) and everything passes at 2 m."""
+    from o2g_warp.geometry.baselines import ablation_row
 
     m = trimesh.load(ws.gt_mesh, process=False)
     v, f = np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
-    exact = point_metrics(ws, v, f, points_per_m2=2.0)
+    cfg = EvalConfig(points_per_m2=2.0, taus_m=[1.0, 2.0])
+    exact = ablation_row(ws, v, f, cfg)
     assert min(exact["f1_1m"], exact["f1_2m"], exact["f1"]) > 0.97
-    lifted = point_metrics(ws, v + np.array([0.0, 0.0, 1.5]), f, points_per_m2=2.0)
+    assert exact["tau_m"] == pytest.approx(cfg.d_tau * 32.0)
+    lifted = ablation_row(ws, v + np.array([0.0, 0.0, 1.5]), f, cfg)
     assert lifted["f1_1m"] < exact["f1_1m"] - 0.4 and lifted["f1_2m"] > 0.97
     assert exact["chamfer_m"] < 0.5 < 0.8 < lifted["chamfer_m"] < 1.5
 
 
+def test_baselines_table_takes_the_threshold_of_the_eval_config(ws: Workspace):
+    """An ``eval.d_tau`` setting reaches the ablation table (its rows and its footer)."""
+    from o2g_warp.geometry.baselines import compare
+    from o2g_warp.geometry.config import GeometryConfig
+
+    m = trimesh.load(ws.gt_mesh, process=False)
+    ours = (np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64))
+    rows = compare(ws, GeometryConfig(), EvalConfig(points_per_m2=1.0, d_tau=0.05), ours,
+                   np.zeros((0, 3)), None, variants=())  # type: ignore[arg-type]
+    assert rows["ours"]["tau_m"] == pytest.approx(0.05 * 32.0)
+    assert "d_tau = 0.05 normalised = 1.600 m" in ws.geometry_baselines_table.read_text()
+
+
 def test_depth_metrics_same_with_two_threads(ws: Workspace):
     """Views scored two at a time give the same per-view depth errors as one at a time."""
-    from o2g_warp.evaluation import depth_metrics
+    from o2g_warp.eval.depth import depth_metrics
     from o2g_warp.synth.render import RayCaster
 
     m = trimesh.load(ws.gt_mesh, process=False)

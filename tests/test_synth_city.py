@@ -128,7 +128,7 @@ def test_workspace_is_complete_and_consistent(ws: Workspace):
     for c in tc:
         assert (ws.gt_test_images_dir / c.name).is_file()
     meta = json.loads(ws.gt_meta.read_text())
-    assert meta["normalisation"]["d_tau_m"] == pytest.approx(0.036 * 32.0)
+    assert meta["normalisation"]["scale_m"] == pytest.approx(32.0)
     assert ws.gt_preview.is_file() and ws.gt_mesh.is_file()
 
 

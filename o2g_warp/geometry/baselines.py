@@ -8,20 +8,20 @@
   edge interpolation) in place of FlexiCubes: no per-cube weights, no FlexiCubes regulariser.
 
 :func:`compare` evaluates meshes against a synthetic workspace's ground-truth points with
-the eval stage's protocol (area-uniform samples in the evaluation box, Chamfer and F1 at
-d_tau = 0.036 normalised units, :mod:`o2g_warp.metrics`).
+the eval stage's own function and settings (:func:`o2g_warp.eval.geometry.point_metrics`:
+area-uniform samples in the evaluation box, Chamfer and F1 at ``EvalConfig.d_tau``).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from o2g_warp.errors import InputError
+from o2g_warp.eval.config import EvalConfig
+from o2g_warp.eval.geometry import load_meta, point_metrics
 from o2g_warp.geo import GeoFrame
 from o2g_warp.geometry.carve import DepthViews, views_for
 from o2g_warp.geometry.config import GeometryConfig
@@ -84,70 +84,39 @@ def zsdf_mc(xyz: np.ndarray, frame: GeoFrame, cfg: GeometryConfig, tiles_dir: Pa
     return merged.vertices, merged.faces
 
 
-def point_metrics(ws: Workspace, vertices: np.ndarray, faces: np.ndarray,
-                  points_per_m2: float = 4.0, d_tau: float = 0.036, seed: int = 0,
-                  max_points: int = 2_000_000,
-                  taus_m: tuple[float, ...] = (1.0, 2.0)) -> dict[str, float]:
-    """Chamfer and F1 of a mesh against ``ws.gt_points`` (protocol of the eval stage).
+def ablation_row(ws: Workspace, vertices: np.ndarray, faces: np.ndarray,
+                 cfg: EvalConfig) -> dict[str, Any]:
+    """One row of the ablation table: the eval stage's point metrics of a mesh
+    (:func:`o2g_warp.eval.geometry.point_metrics`).
 
     Args:
         ws: A synthetic workspace (``gt/scene.json``, ``gt/points.ply``).
-        vertices: (V, 3) world mesh vertices.
+        vertices: (V, 3) world mesh vertices, metres.
         faces: (F, 3) faces.
-        points_per_m2: Sample density on the mesh.
-        d_tau: F1 threshold in normalised units.
-        seed: Sampling seed.
-        max_points: Cap per cloud.
-        taus_m: Extra F1 thresholds in metres (d_tau is loose on a large scene).
+        cfg: The eval stage's settings (sampling, ``d_tau``, ``taus_m``).
 
     Returns:
-        ``chamfer_m``, ``chamfer_norm``, ``precision``, ``recall``, ``f1``, ``tau_m``, and
-        ``f1_{t}m`` per extra threshold.
-    """
-    from o2g_warp import metrics
-    from o2g_warp.pointcloud import read_points
-    from o2g_warp.synth.groundtruth import face_normals_areas, faces_in_box, sample_surface
+        ``chamfer_m``, ``chamfer_norm``, ``precision``, ``recall``, ``f1`` and ``tau_m`` at
+        ``d_tau``, ``faces``, and ``f1_{t}m`` per metric threshold of ``cfg.taus_m``.
 
-    if not ws.gt_meta.is_file():
-        raise InputError(ws.gt_meta, "no ground truth in this workspace (run o2g synth)")
-    meta = json.loads(ws.gt_meta.read_text(encoding="utf-8"))
-    reg = meta["eval_region"]
-    box = (reg["xmin"], reg["ymin"], reg["xmax"], reg["ymax"])
-    scale = float(meta.get("normalisation", {}).get("scale_m",
-                                                    metrics.normalisation_scale(box)))
-    rng = np.random.default_rng(seed)
-    f = np.asarray(faces, np.int64)
-    sub = faces_in_box(vertices, f, box)
-    _, area = face_normals_areas(vertices, f[sub])
-    n = max(1, min(round(float(points_per_m2 * area.sum())), 4 * max_points))
-    pts, _ = sample_surface(vertices, f, n, rng, sub)
-    # As the eval stage: the box in xy, and z within 10 m of the GT range (drops the closed
-    # solids' bottom caps, which lie below the padded floor).
-    inside = ((pts[:, 0] >= box[0]) & (pts[:, 0] <= box[2]) & (pts[:, 1] >= box[1])
-              & (pts[:, 1] <= box[3]) & (pts[:, 2] >= reg["zmin"] - 10.0)
-              & (pts[:, 2] <= reg["zmax"] + 10.0))
-    pred = pts[inside]
-    if len(pred) > max_points:
-        pred = pred[rng.choice(len(pred), max_points, replace=False)]
-    gt = read_points(ws.gt_points).xyz
-    if len(gt) > max_points:
-        gt = gt[rng.choice(len(gt), max_points, replace=False)]
-    d_pred = metrics.nearest_distances(pred, gt)
-    d_gt = metrics.nearest_distances(gt, pred)
-    ch = metrics.chamfer_from_distances(d_pred, d_gt)
-    tau = d_tau * scale
-    prf = metrics.prf_from_distances(d_pred, d_gt, tau)
-    out = {"chamfer_m": float(ch["chamfer"]), "chamfer_norm": float(ch["chamfer"]) / scale,
-           "precision": float(prf["precision"]), "recall": float(prf["recall"]),
-           "f1": float(prf["f1"]), "tau_m": tau, "faces": len(faces)}
-    for t in taus_m:
-        out[f"f1_{t:g}m"] = metrics.prf_from_distances(d_pred, d_gt, t)["f1"]
+    Raises:
+        InputError: No ground truth, or no part of the mesh inside the evaluation box.
+    """
+    m, _ = point_metrics(ws, vertices, faces, cfg, load_meta(ws))
+    f1 = m["f1_d_tau"]
+    out: dict[str, Any] = {"chamfer_m": float(m["chamfer_m"]),
+                           "chamfer_norm": float(m["chamfer_norm"]),
+                           "precision": float(f1["precision"]), "recall": float(f1["recall"]),
+                           "f1": float(f1["f1"]), "tau_m": f1["tau_m"], "faces": len(faces)}
+    for name, prf in m["f1_metric"].items():
+        out[f"f1_{name}"] = prf["f1"]
     return out
 
 
-def compare(ws: Workspace, cfg: GeometryConfig, ours: tuple[np.ndarray, np.ndarray],
-            xyz: np.ndarray, frame: GeoFrame, variants: tuple[str, ...] = (
-                "mc128", "mc256", "zsdf_mc"), progress: bool = True) -> dict[str, Any]:
+def compare(ws: Workspace, cfg: GeometryConfig, eval_cfg: EvalConfig,
+            ours: tuple[np.ndarray, np.ndarray], xyz: np.ndarray, frame: GeoFrame,
+            variants: tuple[str, ...] = ("mc128", "mc256", "zsdf_mc"),
+            progress: bool = True) -> dict[str, Any]:
     """The ablation table: each variant's mesh and its metrics, beside ours.
 
     Meshes go to ``ws.geometry_baseline_mesh(name)``, the table to
@@ -156,6 +125,7 @@ def compare(ws: Workspace, cfg: GeometryConfig, ours: tuple[np.ndarray, np.ndarr
     Args:
         ws: Synthetic workspace with ground truth.
         cfg: Geometry settings (for ``zsdf_mc``).
+        eval_cfg: The eval stage's settings the meshes are scored with.
         ours: ``(vertices, faces)`` of our merged mesh.
         xyz: The input points used by every variant.
         frame: Scene frame.
@@ -182,14 +152,14 @@ def compare(ws: Workspace, cfg: GeometryConfig, ours: tuple[np.ndarray, np.ndarr
             raise ValueError(f"unknown baseline {name!r}")
         secs = time.perf_counter() - t0
         write_mesh_ply(ws.geometry_baseline_mesh(name), v, f)
-        rows[name] = {**point_metrics(ws, v, f), "seconds": round(secs, 2)}
-    rows["ours"] = point_metrics(ws, *ours)
+        rows[name] = {**ablation_row(ws, v, f, eval_cfg), "seconds": round(secs, 2)}
+    rows["ours"] = ablation_row(ws, *ours, eval_cfg)
     lines = ["| variant | F1 (d_tau) | precision | recall | Chamfer (m) | Chamfer (norm.) | "
              "faces |", "|---|---|---|---|---|---|---|"]
     for name, r in rows.items():
         lines.append(f"| {name} | {r['f1']:.3f} | {r['precision']:.3f} | {r['recall']:.3f} | "
                      f"{r['chamfer_m']:.3f} | {r['chamfer_norm']:.4f} | {r['faces']} |")
     tau = next(iter(rows.values()))["tau_m"]
-    write_text(ws.geometry_baselines_table, "\n".join(lines) + f"\n\nd_tau = 0.036 normalised = "
-               f"{tau:.3f} m\n")
+    write_text(ws.geometry_baselines_table, "\n".join(lines) + f"\n\nd_tau = {eval_cfg.d_tau:g} "
+               f"normalised = {tau:.3f} m\n")
     return rows

@@ -16,6 +16,7 @@ import numpy as np
 
 from o2g_warp.engine.arrays import map_arrays
 from o2g_warp.errors import InputError
+from o2g_warp.eval.config import EvalConfig
 from o2g_warp.geo import GeoFrame
 from o2g_warp.geometry import dsm as dsm_mod
 from o2g_warp.geometry import pictures
@@ -159,8 +160,15 @@ def _write_dsm(ws: Workspace, frame: GeoFrame, merged: MergedMesh, xyz: np.ndarr
     return info
 
 
-def run_baselines(ws: Workspace, cfg: GeometryConfig, progress: bool = True) -> dict[str, Any]:
+def run_baselines(ws: Workspace, cfg: GeometryConfig, eval_cfg: EvalConfig,
+                  progress: bool = True) -> dict[str, Any]:
     """The ablation table on a workspace whose geometry stage has run (needs ``gt/``).
+
+    Args:
+        ws: The workspace.
+        cfg: Geometry settings.
+        eval_cfg: The eval stage's settings the meshes are scored with.
+        progress: Progress bars.
 
     Returns:
         ``{variant: metrics}`` (see :func:`o2g_warp.geometry.baselines.compare`).
@@ -172,4 +180,4 @@ def run_baselines(ws: Workspace, cfg: GeometryConfig, progress: bool = True) -> 
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise InputError(ws.geometry_mesh, "not a triangle mesh (run o2g geometry first)")
     ours = (np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
-    return compare(ws, cfg, ours, xyz, frame, progress=progress)
+    return compare(ws, cfg, eval_cfg, ours, xyz, frame, progress=progress)

@@ -31,9 +31,6 @@ from o2g_warp.synth.render import RayCaster, Renderer, SatDegradation
 from o2g_warp.views import ViewMeta, save_views
 from o2g_warp.workspace import Workspace
 
-D_TAU = 0.036
-"""Paper's F1 threshold in normalised units (supplement C.3)."""
-
 
 def _resolve(preset: str | SynthConfig) -> tuple[SynthConfig, str]:
     if isinstance(preset, SynthConfig):
@@ -228,8 +225,7 @@ def write_workspace(preset: str | SynthConfig, out: str | os.PathLike[str],
             "normalisation": {
                 "definition": "evaluation region mapped to [-1, 1] by its longest horizontal "
                               "half side: x_norm = (x - center) / scale_m",
-                "center": [0.0, 0.0, 0.0], "scale_m": half,
-                "d_tau": D_TAU, "d_tau_m": D_TAU * half},
+                "center": [0.0, 0.0, 0.0], "scale_m": half},
             "sat_fov_x_deg": fov_from_gsd(cfg.sat_altitude_m, cfg.sat_width, cfg.sat_gsd_m),
             "counts": {"faces": city.num_faces, "buildings": len(city.buildings),
                        "objects": len(city.object_kind), "train_views": len(cams),

@@ -10,7 +10,7 @@ Measures, in one run on one synthetic tile (a field of random boxes):
 
 - our step with FlexiCubes (the method) and with marching cubes (the ablation), per part
   (Z-SDF, extraction, rasterization, losses, backward, Adam) and per FlexiCubes phase;
-- the dense PyTorch reference of our FlexiCubes step (``o2g_warp.geometry.torch_step``): the
+- the dense PyTorch reference of our FlexiCubes step (``o2g_warp.reference.tile_step``): the
   Z-SDF on all (res+1)^3 corners, FlexiCubes over all res^3 cubes with the same tables and
   weights, the same rasterization and losses, autograd, torch Adam (SparseAdam for the
   FlexiCubes weights), with 1 and with 2 torch threads;
@@ -45,8 +45,8 @@ from o2g_warp import warp_util
 from o2g_warp.geometry.config import GeometryConfig
 from o2g_warp.geometry.optimize import TileOptimizer, initial_heights
 from o2g_warp.geometry.targets import height_target
-from o2g_warp.geometry.torch_step import TorchFlexiStep
 from o2g_warp.geometry.zsdf import stencil_weights
+from o2g_warp.reference.tile_step import TorchFlexiStep
 
 
 def boxes_target(res: int, seed: int = 0, n_points: int = 3_000_000):

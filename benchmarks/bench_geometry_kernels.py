@@ -22,8 +22,9 @@ import warp as wp
 
 from o2g_warp import warp_util
 from o2g_warp.geometry.flexicubes import FlexiCubes
-from o2g_warp.geometry.torch_reference import flexicubes_torch, zsdf_dense_torch
 from o2g_warp.geometry.zsdf import ZSDF
+from o2g_warp.reference.flexicubes import flexicubes_torch
+from o2g_warp.reference.zsdf import zsdf_dense_torch
 
 
 def city_heights(g: int, seed: int = 0) -> np.ndarray:

@@ -34,7 +34,7 @@ from o2g_warp import warp_util
 from o2g_warp.cameras import PinholeCamera
 from o2g_warp.kernels import stereo as K
 from o2g_warp.mvs.planesweep import box_stats, plane_homographies
-from o2g_warp.mvs.torch_ref import ncc_cost_torch, warp_planes_torch
+from o2g_warp.reference.stereo import ncc_cost_torch, warp_planes_torch
 
 
 def setup(size: int, planes: int, seed: int = 0):

@@ -3,7 +3,7 @@
 Pipeline per reference view: warp each neighbour image onto the reference through one
 homography per height plane (:func:`warp_planes`); windowed NCC against the reference,
 box-filtered in two sliding passes whose cost does not grow with the window
-(:func:`warp_row_sums` = warp fused with :func:`ncc_row_sums`, then :func:`ncc_col_cost`;
+(:func:`warp_row_sums` = warp fused with ``ncc_row_sums``, then :func:`ncc_col_cost`;
 optionally the lowest cost of the shifted windows that hold the pixel,
 :func:`shifted_window_min`;
 :func:`ncc_cost` is the direct reference; :func:`warp_row_sums_surface` does the same for
@@ -131,30 +131,6 @@ def window_terms(a: float, b: float) -> wp.vec4d:
     return wp.vec4d(bd, bd * bd, wp.float64(a) * bd, wp.float64(0.0))
 
 
-@wp.kernel
-def ncc_row_sums(ref: wp.array2d(dtype=float), warped: wp.array3d(dtype=float), radius: int,
-                 out: wp.array3d(dtype=wp.vec4)):
-    """First pass of the box-filtered NCC: sums along each row's window.
-
-    Launch dim (D, H). ``out[k, i, j]`` = sum over columns j - r .. j + r (clipped) of
-    (b, b^2, a b, invalid) with a the reference and b the warped source. The window
-    slides in float64, so the cost per pixel does not grow with the window.
-    """
-    k, i = wp.tid()
-    w = warped.shape[2]
-    acc = wp.vec4d()
-    for jj in range(wp.min(radius, w - 1) + 1):
-        acc += window_terms(ref[i, jj], warped[k, i, jj])
-    for j in range(w):
-        out[k, i, j] = wp.vec4(float(acc[0]), float(acc[1]), float(acc[2]), float(acc[3]))
-        ja = j + radius + 1
-        if ja < w:
-            acc += window_terms(ref[i, ja], warped[k, i, ja])
-        jr = j - radius
-        if jr >= 0:
-            acc -= window_terms(ref[i, jr], warped[k, i, jr])
-
-
 @wp.func
 def sample_projective(src: wp.array2d(dtype=float), p: wp.vec3) -> float:
     """Source intensity at homogeneous source pixel coordinates ``p``, or INVALID."""
@@ -176,12 +152,13 @@ def window_terms32(a: float, b: float) -> wp.vec4d:
 def warp_row_sums(src: wp.array2d(dtype=float), homographies: wp.array(dtype=wp.mat33),
                   ref: wp.array2d(dtype=float), radius: int, warped: wp.array3d(dtype=float),
                   out: wp.array3d(dtype=wp.vec4)):
-    """:func:`warp_planes` fused with :func:`ncc_row_sums` (one pass over the volume).
+    """:func:`warp_planes` fused with ``ncc_row_sums`` (one pass over the volume; the unfused
+    row sums are the reference, ``o2g_warp.reference.stereo_kernels``).
 
     Launch dim (D, H). Each warped sample is computed once, when it enters the sliding
     window, and kept in ``warped`` (D, H, W) until it leaves. Along a row the homogeneous
     source coordinate grows by the homography's first column per pixel. ``out`` as in
-    :func:`ncc_row_sums` (products in float32, window sums in float64).
+    ``ncc_row_sums`` (products in float32, window sums in float64).
     """
     k, i = wp.tid()
     w = warped.shape[2]

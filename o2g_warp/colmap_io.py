@@ -201,9 +201,3 @@ def read_model(sparse_dir: str | os.PathLike[str]
         raise InputError(d, f"{int((~np.isfinite(pts)).any(1).sum())} 3D points have NaN or "
                             "Inf coordinates")
     return cams, pts, cols
-
-
-def copy_model(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> None:
-    """Validate a COLMAP model folder and rewrite it as binary into ``dst``."""
-    cams, pts, cols = read_model(src)
-    write_model(dst, cams, pts, cols)

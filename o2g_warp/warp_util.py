@@ -1,4 +1,6 @@
-"""Warp set-up shared by every module that launches kernels (CPU device by default)."""
+"""Warp set-up shared by every module that launches kernels (CPU device by default), and the
+tape that is recording.
+"""
 
 from __future__ import annotations
 
@@ -40,3 +42,9 @@ def init() -> str:
 def device() -> str:
     """The Warp device kernels run on."""
     return init()
+
+
+def active_tape() -> wp.Tape | None:
+    """The ``wp.Tape`` currently recording (entered with ``with tape:``), or ``None``."""
+    ctx = getattr(getattr(wp, "_src", None), "context", None) or getattr(wp, "context", None)
+    return getattr(getattr(ctx, "runtime", None), "tape", None)

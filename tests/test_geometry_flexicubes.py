@@ -424,7 +424,7 @@ def test_gradients_match_finite_differences(target: str) -> None:
 def test_matches_dense_torch_twin_including_gradients(training: bool) -> None:
     import torch
 
-    from o2g_warp.geometry.torch_reference import flexicubes_torch
+    from o2g_warp.reference.flexicubes import flexicubes_torch
 
     sdf, beta, alpha, gamma = _grad_setup(seed=3)
     fc = FlexiCubes(RES)
@@ -547,7 +547,7 @@ def test_close_boundary_helper_closes_a_half_space() -> None:
 def test_per_cube_positions_match_per_pair_kernels_and_their_adjoints() -> None:
     """The fused per-cube kernel and its hand-written adjoint against the per-pair kernels
     (same formulas, one thread per (cube, edge) pair, Warp's generated adjoints)."""
-    from o2g_warp.kernels import flexicubes as kf
+    from o2g_warp.reference import flexicubes_kernels as kf
 
     sdf, beta, alpha, _ = _grad_setup(seed=5)
     fc = FlexiCubes(RES)

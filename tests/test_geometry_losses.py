@@ -10,6 +10,7 @@ import warp as wp
 from o2g_warp import warp_util
 from o2g_warp.geometry import losses
 from o2g_warp.kernels import mesh_losses as mk
+from o2g_warp.reference import losses as ref_losses
 
 
 def _scalar(arr: wp.array) -> float:
@@ -27,7 +28,7 @@ def test_height_l1_value_and_gradient():
     p = wp.array(pred, dtype=float, requires_grad=True)
     tape = wp.Tape()
     with tape:
-        loss = losses.height_loss(p, wp.array(target, dtype=float), wp.array(valid), n)
+        loss = ref_losses.height_loss(p, wp.array(target, dtype=float), wp.array(valid), n)
     tape.backward(loss)
     ref = np.abs(pred - target)[valid > 0].mean()
     assert abs(_scalar(loss) - ref) < 1e-5
@@ -52,7 +53,7 @@ def _lap_reference(v: np.ndarray, faces: np.ndarray, sigma: float = 0.0) -> floa
 
 
 def _lap(v: np.ndarray, f: wp.array, sigma: float = 0.0) -> float:
-    return _scalar(losses.laplacian_loss(wp.array(v.astype(np.float32), dtype=wp.vec3), f,
+    return _scalar(ref_losses.laplacian_loss(wp.array(v.astype(np.float32), dtype=wp.vec3), f,
                                          sigma=sigma))
 
 
@@ -69,7 +70,7 @@ def test_laplacian_matches_uniform_reference_on_closed_mesh(sigma):
     vw = wp.array(v.astype(np.float32), dtype=wp.vec3, requires_grad=True)
     tape = wp.Tape()
     with tape:
-        loss = losses.laplacian_loss(vw, f, sigma=sigma)
+        loss = ref_losses.laplacian_loss(vw, f, sigma=sigma)
     tape.backward(loss)
     grad = vw.grad.numpy().astype(np.float64)
     eps = 1e-3
@@ -103,7 +104,7 @@ def test_robust_laplacian_keeps_a_step_that_the_quadratic_smooths():
         vw = wp.array(v.astype(np.float32), dtype=wp.vec3, requires_grad=True)
         tape = wp.Tape()
         with tape:
-            loss = losses.laplacian_loss(vw, f, sigma=sigma)
+            loss = ref_losses.laplacian_loss(vw, f, sigma=sigma)
         tape.backward(loss)
         g = np.linalg.norm(vw.grad.numpy(), axis=1)
         return float(g[edge].mean() / g[inner].mean())
@@ -130,14 +131,14 @@ def test_normal_tv_value_and_gradient():
     eps = 1e-10
 
     def tv(x: np.ndarray) -> float:
-        return _scalar(losses.normal_tv_loss(wp.array(x.astype(np.float32), dtype=wp.vec3),
+        return _scalar(ref_losses.normal_tv_loss(wp.array(x.astype(np.float32), dtype=wp.vec3),
                                              tri_w, eps))
 
     assert abs(tv(n) - _tv_reference(n, tri >= 0, eps)) < 1e-5
     nw = wp.array(n.astype(np.float32), dtype=wp.vec3, requires_grad=True)
     tape = wp.Tape()
     with tape:
-        loss = losses.normal_tv_loss(nw, tri_w, eps)
+        loss = ref_losses.normal_tv_loss(nw, tri_w, eps)
     tape.backward(loss)
     grad = nw.grad.numpy().astype(np.float64)
     assert np.all(np.isfinite(grad))
@@ -192,15 +193,15 @@ def test_mesh_forms_of_height_and_tv_losses_match_rendered_maps_and_fd():
         tri = top_triangles(vw, fw, r) if tri is None else tri
         tape = wp.Tape()
         with tape:
-            lh = losses.height_loss_mesh(vw, fw, tri, tw, vw_, n)
-            ln = losses.normal_tv_loss_mesh(vw, fw, tri)
+            lh = ref_losses.height_loss_mesh(vw, fw, tri, tw, vw_, n)
+            ln = ref_losses.normal_tv_loss_mesh(vw, fw, tri)
         return vw, tape, lh, ln, tri
 
     vw, tape, lh, ln, tri = both(v)
     # Against the rendered maps.
     hm = rasterize_heightmap(wp.array(v.astype(np.float32), dtype=wp.vec3), fw, r)
-    ref_h = losses.height_loss(hm.height, tw, vw_, n)
-    ref_n = losses.normal_tv_loss(hm.normal, hm.tri_id)
+    ref_h = ref_losses.height_loss(hm.height, tw, vw_, n)
+    ref_n = ref_losses.normal_tv_loss(hm.normal, hm.tri_id)
     tri_np = hm.tri_id.numpy()
     same = ((tri_np[1:] == tri_np[:-1]) & (tri_np[1:] >= 0)).sum() + \
         ((tri_np[:, 1:] == tri_np[:, :-1]) & (tri_np[:, 1:] >= 0)).sum()
@@ -255,10 +256,10 @@ def test_fused_pixel_losses_match_separate_kernels_and_fd():
         tape = wp.Tape()
         with tape:
             if fused:
-                lh, ln = losses.pixel_losses_mesh(vw, fw, top, tw, vw_, n)
+                lh, ln = ref_losses.pixel_losses_mesh(vw, fw, top, tw, vw_, n)
             else:
-                lh = losses.height_loss_mesh(vw, fw, tri, tw, vw_, n)
-                ln = losses.normal_tv_loss_mesh(vw, fw, tri)
+                lh = ref_losses.height_loss_mesh(vw, fw, tri, tw, vw_, n)
+                ln = ref_losses.normal_tv_loss_mesh(vw, fw, tri)
             wp.launch(mk.weighted_total, dim=1, inputs=[lh, zero, ln, zero, 0.0, w_n, 0.0],
                       outputs=[total])
         tape.backward(total)
@@ -313,8 +314,8 @@ def test_mesh_losses_match_separate_terms(lap_sigma):
             if fused:
                 lh, ll, ln = losses.mesh_losses(vw, fw, keys, tw, vw_, n, lap_sigma=lap_sigma)
             else:
-                lh, ln = losses.pixel_losses_mesh(vw, fw, keys, tw, vw_, n)
-                ll = losses.laplacian_loss(vw, fw, sigma=lap_sigma)
+                lh, ln = ref_losses.pixel_losses_mesh(vw, fw, keys, tw, vw_, n)
+                ll = ref_losses.laplacian_loss(vw, fw, sigma=lap_sigma)
             wp.launch(mk.weighted_total, dim=1,
                       inputs=[lh, ll, ln, zero, weights[0], weights[1], 0.0], outputs=[total])
         tape.backward(total)

@@ -8,8 +8,8 @@ import torch
 
 from o2g_warp.geometry.config import GeometryConfig
 from o2g_warp.geometry.optimize import TileOptimizer
-from o2g_warp.geometry.torch_step import TorchFlexiStep, top_triangles_torch
 from o2g_warp.kernels import heightmap as hk
+from o2g_warp.reference.tile_step import TorchFlexiStep, top_triangles_torch
 
 
 def _setup(seed: int = 0) -> tuple[GeometryConfig, np.ndarray, np.ndarray, np.ndarray]:

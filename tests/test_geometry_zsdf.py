@@ -8,12 +8,10 @@ import warp as wp
 
 from o2g_warp import warp_util
 from o2g_warp.errors import InputError
-from o2g_warp.geometry.zsdf import (
-    ZSDF,
-    corner_coords,
+from o2g_warp.geometry.zsdf import ZSDF, corner_coords, stencil_weights
+from o2g_warp.reference.zsdf import (
     nearest_node_reference,
     stencil_heights_reference,
-    stencil_weights,
     zsdf_reference,
 )
 
@@ -217,7 +215,7 @@ def test_bad_heights_raise_clear_errors() -> None:
 def test_grid_matches_dense_torch_twin_and_its_gradient() -> None:
     import torch
 
-    from o2g_warp.geometry.torch_reference import zsdf_dense_torch
+    from o2g_warp.reference.zsdf import zsdf_dense_torch
 
     g, res, k = 16, 20, 30.0
     h = _heights(g, seed=8)

@@ -160,6 +160,13 @@ def test_kernels_import_nothing_of_the_library_but_kernels() -> None:
             assert all(d.startswith("o2g_warp.kernels") for d in deps), (module, deps)
 
 
+def test_library_does_not_import_the_oracles() -> None:
+    graph = import_graph(package_roots(REPO / "pyproject.toml"))
+    for module, deps in graph.items():
+        if not module.startswith("o2g_warp.reference"):
+            assert not any(d.startswith("o2g_warp.reference") for d in deps), (module, deps)
+
+
 def test_cycle_finder_sees_a_cycle_through_a_function_level_import(tmp_path: Path) -> None:
     pkg = tmp_path / "src"
     (pkg / "sub").mkdir(parents=True)

@@ -10,6 +10,7 @@ from o2g_warp import warp_util
 from o2g_warp.cameras import PinholeCamera
 from o2g_warp.kernels import stereo as K
 from o2g_warp.mvs.planesweep import box_stats, plane_homographies, ray_matrix, sgm_starts
+from o2g_warp.reference import stereo_kernels as ref_kernels
 
 DEV = warp_util.device()
 
@@ -290,7 +291,7 @@ def test_depth_consistency_matches_numpy():
 
 
 def test_warp_and_ncc_match_pytorch_twin():
-    from o2g_warp.mvs.torch_ref import plane_cost_torch
+    from o2g_warp.reference.stereo import plane_cost_torch
 
     rng = np.random.default_rng(7)
     ref_cam, src_cam = rig()
@@ -334,7 +335,8 @@ def test_box_filtered_ncc_matches_direct(radius):
     rows = wp.empty(shape, dtype=wp.vec4, device=DEV)
     acc = wp.empty((4, ref_cam.width), dtype=wp.vec4d, device=DEV)
     box = wp.empty(shape, dtype=float, device=DEV)
-    wp.launch(K.ncc_row_sums, dim=shape[:2], inputs=[arr(ref), warped, radius, rows], device=DEV)
+    wp.launch(ref_kernels.ncc_row_sums, dim=shape[:2], inputs=[arr(ref), warped, radius, rows],
+              device=DEV)
     wp.launch(K.ncc_col_cost, dim=4, inputs=[rows, arr(mean), arr(std), radius, 0.01, acc, box],
               device=DEV)
     # Fused warp + row sums.

@@ -11,7 +11,8 @@ Our own implementation of FlexiCubes (Shen et al. 2023) for a ``res^3`` grid ove
    oriented counter-clockwise seen from the +s (air) side, so triangle normals point out.
 2. Positions, differentiable, one thread per active cube (``kernels.flexicubes.cube_positions``
    with its hand-written adjoint ``cube_positions_backward``, recorded on the tape with
-   ``Tape.record_func``; the per-pair kernels of the same formulas are kept as a reference):
+   ``Tape.record_func``; per-pair kernels of the same formulas are the reference,
+   :mod:`o2g_warp.reference.flexicubes_kernels`):
    the crossing point of edge (a, b) is
    ``u_e = (x_a alpha_b s_b - x_b alpha_a s_a) / (alpha_b s_b - alpha_a s_a)`` (the alphas
    of that cube's corners), the dual vertex is ``sum beta_e u_e / sum beta_e`` over its
@@ -50,7 +51,6 @@ import warp as wp
 from o2g_warp import warp_util
 from o2g_warp.errors import InputError
 from o2g_warp.geometry import fc_tables
-from o2g_warp.geometry.zsdf import active_tape
 from o2g_warp.kernels import flexicubes as kf
 
 
@@ -286,7 +286,7 @@ class FlexiCubes:
                 tanh_w]
         wp.launch(kf.cube_positions, dim=n_active, inputs=args, outputs=[vertices, reg],
                   device=d, record_tape=False)
-        rec = active_tape() if tape is None else tape
+        rec = warp_util.active_tape() if tape is None else tape
         if grad_v and rec is not None:
             def backward() -> None:
                 grads = [sdf.grad if sdf.requires_grad else self._dummy1,

@@ -74,12 +74,6 @@ def stencil_weights(eps: float = 0.5) -> np.ndarray:
     return e / (e[0] + 4.0 * e[1] + 4.0 * e[2])  # type: ignore[no-any-return]
 
 
-def active_tape() -> wp.Tape | None:
-    """The ``wp.Tape`` currently recording, or ``None``."""
-    ctx = getattr(getattr(wp, "_src", None), "context", None) or getattr(wp, "context", None)
-    return getattr(getattr(ctx, "runtime", None), "tape", None)
-
-
 def launch(kernel: Any, dim: int, inputs: list[Any], outputs: list[Any], device: Any,
            tape: wp.Tape | None = None) -> None:
     """``wp.launch`` recorded on ``tape`` when given, else on the active tape (if any).
@@ -178,7 +172,7 @@ class ZSDF:
         wp.launch(kz.zsdf_grid_forward, dim=r1 * r1,
                   inputs=[*args, b, int(close_boundary)], outputs=[sdf, bands],
                   device=self.device, record_tape=False)
-        tape = active_tape() if tape is None else tape
+        tape = warp_util.active_tape() if tape is None else tape
         if grad and tape is not None:
             def backward() -> None:
                 wp.launch(kz.zsdf_grid_backward, dim=r1 * r1,
@@ -206,87 +200,3 @@ class ZSDF:
         launch(kz.zsdf_points_kernel, points.shape[0],
                [heights, points, self.grid_res, self.k, self._wts], [out], self.device, tape)
         return out
-
-
-def stencil_heights_reference(heights: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """NumPy float64 reference of the nine bilinear neighbour heights of each query.
-
-    Args:
-        heights: ``(G, G)`` heights.
-        xy: ``(N, 2)`` (or ``(N, 3)``, z ignored) query positions in [-1, 1].
-
-    Returns:
-        ``(N, 9)`` heights at stencil offsets ``(u, v)``, row-major over u, v in -1, 0, 1.
-    """
-    h = np.asarray(heights, dtype=np.float64)
-    g = h.shape[0]
-    p = np.asarray(xy, dtype=np.float64)
-    fa = (p[:, 0] + 1.0) * g / 2.0 - 0.5
-    fb = (p[:, 1] + 1.0) * g / 2.0 - 0.5
-    a0 = np.floor(fa).astype(np.int64)
-    b0 = np.floor(fb).astype(np.int64)
-    t = fa - a0
-    s = fb - b0
-    out = []
-    for u in (-1, 0, 1):
-        for v in (-1, 0, 1):
-            a, b = a0 + u, b0 + v
-            ia, ia1 = np.clip(a, 0, g - 1), np.clip(a + 1, 0, g - 1)
-            ib, ib1 = np.clip(b, 0, g - 1), np.clip(b + 1, 0, g - 1)
-            out.append((1 - t) * ((1 - s) * h[ia, ib] + s * h[ia, ib1])
-                       + t * ((1 - s) * h[ia1, ib] + s * h[ia1, ib1]))
-    return np.stack(out, axis=1)
-
-
-def zsdf_reference(heights: np.ndarray, points: np.ndarray, k: float = 80.0,
-                   eps: float = 0.5) -> np.ndarray:
-    """NumPy float64 reference of the Z-SDF (same conventions as ``ZSDF``).
-
-    Args:
-        heights: ``(G, G)`` heights.
-        points: ``(N, 3)`` query points in [-1, 1]^3.
-        k: Curve sharpness.
-        eps: Softmax radius offset in cells.
-
-    Returns:
-        ``(N,)`` float64 SDF values.
-    """
-    p = np.asarray(points, dtype=np.float64)
-    hj = stencil_heights_reference(heights, p)
-    w = stencil_weights(eps)
-    wj = np.array([w[abs(u) + abs(v)] for u in (-1, 0, 1) for v in (-1, 0, 1)])
-    return np.tanh(k * (p[:, 2:3] - hj)) @ wj  # type: ignore[no-any-return]
-
-
-def nearest_node_reference(heights: np.ndarray, points: np.ndarray, k: float = 80.0,
-                           eps: float = 0.5) -> np.ndarray:
-    """The rejected reading, for the continuity measurement: the 3 x 3 grid nodes around the
-    nearest node, weights ``softmax(1 / (dist + eps))`` of the true xy distance (in cells).
-
-    Args:
-        heights: ``(G, G)`` heights.
-        points: ``(N, 3)`` query points.
-        k: Curve sharpness.
-        eps: Distance offset in cells.
-
-    Returns:
-        ``(N,)`` float64 SDF values (discontinuous where the nearest node changes).
-    """
-    h = np.asarray(heights, dtype=np.float64)
-    g = h.shape[0]
-    p = np.asarray(points, dtype=np.float64)
-    fa = (p[:, 0] + 1.0) * g / 2.0 - 0.5
-    fb = (p[:, 1] + 1.0) * g / 2.0 - 0.5
-    na = np.rint(fa).astype(np.int64)
-    nb = np.rint(fb).astype(np.int64)
-    logits, tanhs = [], []
-    for u in (-1, 0, 1):
-        for v in (-1, 0, 1):
-            a, b = na + u, nb + v
-            d = np.hypot(fa - a, fb - b)
-            logits.append(1.0 / (d + eps))
-            tanhs.append(np.tanh(k * (p[:, 2] - h[np.clip(a, 0, g - 1), np.clip(b, 0, g - 1)])))
-    lg = np.stack(logits)
-    w = np.exp(lg - lg.max(axis=0))
-    w /= w.sum(axis=0)
-    return (w * np.stack(tanhs)).sum(axis=0)  # type: ignore[no-any-return]

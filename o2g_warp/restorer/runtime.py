@@ -15,7 +15,6 @@ untiled run.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -301,9 +300,3 @@ class Restorer:
                     wsum[ys:ys + gy.size, xs:xs + gx.size] += wt
         out = acc / wsum
         return out[:, :, :h, :w].astype(np.float32)
-
-
-def restore_images(images: np.ndarray, model_path: str | os.PathLike[str] | None = None,
-                   **kwargs: int) -> np.ndarray:
-    """One-shot convenience: build a :class:`Restorer` and restore ``images``."""
-    return Restorer(None if model_path is None else Path(model_path), **kwargs).restore(images)

@@ -18,7 +18,7 @@ import numpy as np
 
 from o2g_warp import atomic, colmap_io, logs
 from o2g_warp import config as cfgmod
-from o2g_warp.cameras import PinholeCamera, save_cameras
+from o2g_warp.cameras import save_cameras
 from o2g_warp.geo import GeoFrame
 from o2g_warp.manifest import StepTimer, no_timer
 from o2g_warp.pointcloud import PointCloud, write_ply
@@ -239,9 +239,3 @@ def write_workspace(preset: str | SynthConfig, out: str | os.PathLike[str],
         atomic.write_json(ws.gt_meta, meta)
         _preview(ws, dsm, sat_previews, test_previews, ids0)
     return ws
-
-
-def camera_list(ws: Workspace) -> list[PinholeCamera]:
-    """Training cameras of a synthetic workspace (from its COLMAP model)."""
-    cams, _, _ = colmap_io.read_model(ws.sparse_dir)
-    return cams

@@ -1,8 +1,9 @@
-"""Dense PyTorch twins of the Z-SDF and FlexiCubes kernels (for tests and the speed baseline).
+"""Dense PyTorch twin of the FlexiCubes extraction (for tests and the speed baseline).
 
-Same conventions and outputs as ``o2g_warp.geometry.zsdf.ZSDF.evaluate_grid`` (without the
-narrow band: every corner is evaluated) and ``o2g_warp.geometry.flexicubes.FlexiCubes``
-(same vertex, quad and triangle order), written with torch ops and differentiated by autograd.
+Same conventions and outputs as ``o2g_warp.geometry.flexicubes.FlexiCubes`` (same vertex,
+quad and triangle order) over every cube of the grid, written with torch ops and
+differentiated by autograd. The per-pair Warp kernels of the same formulas are in
+:mod:`o2g_warp.reference.flexicubes_kernels`.
 """
 
 from __future__ import annotations
@@ -11,52 +12,8 @@ import numpy as np
 import torch
 
 from o2g_warp.geometry import fc_tables
-from o2g_warp.geometry.zsdf import stencil_weights
 
 WEIGHT_SCALE = 0.99
-
-
-def zsdf_dense_torch(heights: torch.Tensor, res: int, k: float = 80.0, eps: float = 0.5,
-                     close_boundary: bool = False) -> torch.Tensor:
-    """Z-SDF on all ``(res + 1)^3`` corners.
-
-    Args:
-        heights: ``(G, G)`` heights.
-        res: Cubes per axis.
-        k: Curve sharpness.
-        eps: Softmax radius offset in cells.
-        close_boundary: Outer corner layer set to +1.
-
-    Returns:
-        ``((res + 1)^3,)`` SDF values, flat index ``(i (res + 1) + j)(res + 1) + k``.
-    """
-    g = heights.shape[0]
-    r1 = res + 1
-    t = torch.linspace(-1.0, 1.0, r1, dtype=heights.dtype)
-    f = (t + 1.0) * g / 2.0 - 0.5
-    f0 = torch.floor(f)
-    fr = f - f0
-    i0 = f0.long()
-    w = stencil_weights(eps)
-    s = torch.zeros((r1, r1, r1), dtype=heights.dtype)
-    for u in (-1, 0, 1):
-        ia = torch.clamp(i0 + u, 0, g - 1)
-        ia1 = torch.clamp(i0 + u + 1, 0, g - 1)
-        for v in (-1, 0, 1):
-            ib = torch.clamp(i0 + v, 0, g - 1)
-            ib1 = torch.clamp(i0 + v + 1, 0, g - 1)
-            ta = fr[:, None]
-            tb = fr[None, :]
-            hj = ((1 - ta) * ((1 - tb) * heights[ia][:, ib] + tb * heights[ia][:, ib1])
-                  + ta * ((1 - tb) * heights[ia1][:, ib] + tb * heights[ia1][:, ib1]))
-            s = s + float(w[abs(u) + abs(v)]) * torch.tanh(k * (t[None, None, :] - hj[..., None]))
-    if close_boundary:
-        mask = torch.zeros((r1, r1, r1), dtype=torch.bool)
-        mask[0] = mask[-1] = True
-        mask[:, 0] = mask[:, -1] = True
-        mask[:, :, 0] = mask[:, :, -1] = True
-        s = torch.where(mask, torch.ones_like(s), s)
-    return s.reshape(-1)
 
 
 # ring of 4 cubes around each cube's owned edge (local m = 3): (offset i, j, k), local edge

@@ -3,9 +3,9 @@
 The same step as :meth:`o2g_warp.geometry.optimize.TileOptimizer.step` with FlexiCubes,
 written with torch ops and differentiated by autograd:
 
-1. Z-SDF (eq. 5) on all ``(res + 1)^3`` corners (:func:`torch_reference.zsdf_dense_torch`,
+1. Z-SDF (eq. 5) on all ``(res + 1)^3`` corners (:func:`.zsdf.zsdf_dense_torch`,
    no narrow band);
-2. FlexiCubes over all ``res^3`` cubes (:func:`torch_reference.flexicubes_torch`: sign
+2. FlexiCubes over all ``res^3`` cubes (:func:`.flexicubes.flexicubes_torch`: sign
    classification, the tables of ``fc_tables``, alpha-weighted crossings, beta-weighted dual
    vertices, training-mode quad split around the gamma-weighted centre, the regulariser);
 3. the top-down rasterization: every triangle's pixel bounding box enumerated with
@@ -31,7 +31,8 @@ import torch
 
 from o2g_warp.geometry.config import GeometryConfig
 from o2g_warp.geometry.raster import EMPTY_HEIGHT
-from o2g_warp.geometry.torch_reference import flexicubes_torch, zsdf_dense_torch
+from o2g_warp.reference.flexicubes import flexicubes_torch
+from o2g_warp.reference.zsdf import zsdf_dense_torch
 
 TORCH_PARTS = ("sdf", "extract", "raster", "losses", "backward", "adam")
 """Timed parts of a torch step (seconds, accumulated), named as ``optimize.PARTS``."""
@@ -49,7 +50,7 @@ EMPTY_KEY = -(2 ** 63) + 1
 """Key of an uncovered pixel (``kernels.heightmap.EMPTY_KEY``)."""
 
 TV_EPS = 1.0e-10
-"""Added under the square root of the normal TV, as in ``losses.TV_EPS``."""
+"""Added under the square root of the normal TV, as ``geometry.losses.TV_EPS``."""
 
 
 def _edge(ax: torch.Tensor, ay: torch.Tensor, bx: torch.Tensor, by: torch.Tensor,
@@ -146,7 +147,7 @@ def height_loss_torch(v: torch.Tensor, f: torch.Tensor, tri_id: torch.Tensor,
 
 
 def laplacian_loss_torch(v: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
-    """Uniform Laplacian (eq. A5), as ``losses.laplacian_loss``: neighbour sums per triangle."""
+    """Uniform Laplacian (eq. A5), as :func:`.losses.laplacian_loss`: sums per triangle."""
     nsum = torch.zeros_like(v)
     cnt = torch.zeros(v.shape[0], dtype=v.dtype)
     two = torch.full((f.shape[0],), 2.0, dtype=v.dtype)
@@ -160,7 +161,7 @@ def laplacian_loss_torch(v: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
 
 def normal_tv_loss_torch(v: torch.Tensor, f: torch.Tensor, tri_id: torch.Tensor,
                          r: int) -> torch.Tensor:
-    """Normal TV (eq. A6) from face normals, as ``losses.normal_tv_loss_mesh``."""
+    """Normal TV (eq. A6) from face normals, as :func:`.losses.normal_tv_loss_mesh`."""
     pa = v[f[:, 0]]
     n = torch.linalg.cross(v[f[:, 1]] - pa, v[f[:, 2]] - pa)
     n = torch.where(n[:, 2:3] < 0.0, -n, n)

@@ -178,10 +178,12 @@ def main() -> None:
             for k, a in enumerate(np.linspace(0, 2 * np.pi, 4, endpoint=False))]
     imgs = [rng.random((args.opt_height, args.opt_width, 3)).astype(np.float32) for _ in cams]
     views = paint.prepare_views(atlas, cams, imgs)
-    paint.optimise(tex, views, 1, views_per_step=2, threads=1, progress=False)  # warm-up
+    paint.optimise(tex, views, paint.OptimiseSettings(1, views_per_step=2, threads=1),
+                   progress=False)  # warm-up
     for th in (1, 2):
         c0 = time.process_time()
-        res = paint.optimise(tex, views, args.steps, views_per_step=2, threads=th,
+        res = paint.optimise(tex, views,
+                             paint.OptimiseSettings(args.steps, views_per_step=2, threads=th),
                              progress=False)
         cpu = (time.process_time() - c0) / args.steps
         rows.append((f"optimisation step, {args.size}^2 texture, 2 views of "

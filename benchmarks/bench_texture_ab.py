@@ -3,8 +3,9 @@
 Each measurement runs in a fresh subprocess whose ``PYTHONPATH`` selects the tree (an
 installed copy: ``pip install --no-deps --target DIR CHECKOUT``; ``.`` = this checkout's
 installed package). The step is that of ``bench_texture.py`` (height-field atlas of 180k faces,
-random texture and images, 2 views per step); only the public ``paint`` API is used, so
-older trees run the same code path.
+random texture and images, 2 views per step); only the public ``paint`` API is used (with
+its settings as keywords or, in newer trees, as one ``OptimiseSettings``), so older trees run
+the same code path.
 
     pip install --no-deps --no-build-isolation --target /tmp/old-site OLD_CHECKOUT
     python benchmarks/bench_texture_ab.py --tree old=/tmp/old-site --tree new=. \\
@@ -37,9 +38,14 @@ cams = [PinholeCamera.look_at([150 * np.sin(a), -150 * np.cos(a), 150], [0, 0, 0
         for k, a in enumerate(np.linspace(0, 2 * np.pi, 4, endpoint=False))]
 imgs = [rng.random((height, width, 3)).astype(np.float32) for _ in cams]
 views = paint.prepare_views(atlas, cams, imgs)
-paint.optimise(tex, views, 1, views_per_step=2, threads=threads, progress=False)
+def run(n):
+    if hasattr(paint, "OptimiseSettings"):  # settings as one dataclass
+        settings = paint.OptimiseSettings(n, views_per_step=2, threads=threads)
+        return paint.optimise(tex, views, settings, progress=False)
+    return paint.optimise(tex, views, n, views_per_step=2, threads=threads, progress=False)
+run(1)
 c0 = time.process_time()
-res = paint.optimise(tex, views, steps, views_per_step=2, threads=threads, progress=False)
+res = run(steps)
 print("RESULT", json.dumps({{"step_s": res.step_s,
                             "cpu_s": (time.process_time() - c0) / steps,
                             "loss": res.losses[-1]}}))

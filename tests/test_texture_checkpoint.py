@@ -34,9 +34,10 @@ def _run(views, start, steps, ckpt=None, stop_at=None):
         if stop_at is not None and step == stop_at:
             raise Interrupt
 
-    return paint.optimise(start, views, steps, lr=0.02, learn_gain=True, gain_lr=0.01,
-                          views_per_step=2, ssim_crop=48, progress=False, seed=3,
-                          callback=cb, checkpoint=ckpt)
+    settings = paint.OptimiseSettings(steps, lr=0.02, learn_gain=True, gain_lr=0.01,
+                                      views_per_step=2, ssim_crop=48, seed=3)
+    return paint.optimise(start, views, settings, progress=False, callback=cb,
+                          checkpoint=ckpt)
 
 
 def test_optimise_resumes_bit_for_bit(views, tmp_path: Path) -> None:

@@ -35,9 +35,11 @@ def test_paint_cube_recovers_texture(cube_scene) -> None:
     assert (weight[valid] > 0).mean() > 0.99
     p_bp = paint.psnr(tex, gt, valid)
     start = np.full_like(gt, 0.5)
-    res = paint.optimise(start, views, 30, lr=0.03, learn_gain=False, progress=False)
+    res = paint.optimise(start, views, paint.OptimiseSettings(30, lr=0.03, learn_gain=False),
+                         progress=False)
     p_opt_grey = paint.psnr(res.texture, gt, valid)
-    res2 = paint.optimise(tex, views, 10, lr=0.005, learn_gain=False, progress=False)
+    res2 = paint.optimise(tex, views, paint.OptimiseSettings(10, lr=0.005, learn_gain=False),
+                          progress=False)
     p_opt = paint.psnr(res2.texture, gt, valid)
     print(f"PSNR back-projection {p_bp:.1f} dB, optimised {p_opt:.1f} dB, "
           f"from grey {p_opt_grey:.1f} dB")
@@ -56,8 +58,9 @@ def test_gain_bias_absorb_per_image_colour(cube_scene) -> None:
     imgs[3] = imgs[3] * gain  # one image taken "on another date"
     views = paint.prepare_views(atlas, cams, imgs)
     tex, _ = paint.backproject(atlas, views, gt.shape[0])
-    res = paint.optimise(tex, views, 40, lr=0.005, gain_lr=0.01, learn_gain=True,
-                         gain_reg=1e-4, progress=False, views_per_step=4)
+    settings = paint.OptimiseSettings(40, lr=0.005, gain_lr=0.01, learn_gain=True,
+                                      gain_reg=1e-4, views_per_step=4)
+    res = paint.optimise(tex, views, settings, progress=False)
     g3 = res.gains[3] / res.gains[[i for i in range(len(cams)) if i != 3]].mean(0)
     assert g3[0] > 1.1 and g3[1] < 0.92, g3
 

@@ -4,11 +4,12 @@
    view's depth buffer says it is visible, the image colour is added with weight
    ``cos(view angle) ** p``. Texels no view sees (and the atlas gutters) are filled by
    push-pull so that bilinear lookups at chart borders stay sensible.
-2. :func:`optimise`: Adam on the texels (and a per-image colour gain and bias) against the
-   views, loss ``a * MSE + b * (1 - SSIM)`` over the pixels that see the mesh. The texture
-   lookup runs in Warp under a tape (:func:`o2g_warp.texture.raster.texture_torch`, over each
-   view's pixels sorted by texel); the loss and SSIM (kornia) run in PyTorch and hand their
-   image gradient back to the tape.
+2. :func:`optimise` (:class:`TextureOptimiser`, its settings one :class:`OptimiseSettings`):
+   Adam on the texels (and a per-image colour gain and bias) against the views, loss
+   ``a * MSE + b * (1 - SSIM)`` over the pixels that see the mesh. The texture lookup runs
+   in Warp under a tape (:func:`o2g_warp.texture.raster.texture_torch`, over each view's
+   pixels sorted by texel); the loss and SSIM (kornia) run in PyTorch and hand their image
+   gradient back to the tape.
 """
 
 from __future__ import annotations
@@ -30,10 +31,11 @@ from o2g_warp.errors import InputError
 from o2g_warp.kernels import raster as rk
 from o2g_warp.texture import raster
 from o2g_warp.texture.checkpoint import Checkpoint
+from o2g_warp.texture.config import TextureConfig
 from o2g_warp.texture.losses import view_loss
 
-__all__ = ["Atlas", "PaintView", "backproject", "fill_holes", "load_atlas", "optimise",
-           "prepare_views", "view_loss"]
+__all__ = ["Atlas", "OptimiseSettings", "PaintView", "TextureOptimiser", "backproject",
+           "fill_holes", "load_atlas", "optimise", "prepare_views", "view_loss"]
 
 
 @dataclass
@@ -356,16 +358,58 @@ def _adam(groups: list[dict[str, object]]) -> torch.optim.Adam:
         return torch.optim.Adam(groups)
 
 
-def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: float = 0.01,
-             gains: np.ndarray | None = None, biases: np.ndarray | None = None,
-             learn_gain: bool = True, gain_lr: float = 0.002, gain_reg: float = 0.01,
-             views_per_step: int = 2, mse_weight: float = 1.0, ssim_weight: float = 0.2,
-             ssim_window: int = 11, ssim_crop: int = 256, threads: int = 2, seed: int = 0,
-             desc: str = "texture",
-             progress: bool = True,
-             callback: Callable[[int, float], None] | None = None,
-             checkpoint: Checkpoint | None = None) -> OptimiseResult:
-    """Optimise the texture (and per-image gain/bias) against the views with Adam.
+@dataclass(frozen=True)
+class OptimiseSettings:
+    """Settings of one texture optimisation (:class:`TextureOptimiser`).
+
+    Attributes:
+        steps: Number of Adam steps.
+        lr: Texel learning rate (colour units per step).
+        learn_gain: Optimise the per-image gain and bias.
+        gain_lr: Their learning rate.
+        gain_reg: Weight of ``|gain - 1|^2 + |bias|^2`` (removes the texture/gain ambiguity).
+        views_per_step: Views whose losses are summed per step.
+        mse_weight: Weight of the masked MSE term (:func:`view_loss`).
+        ssim_weight: Weight of the ``1 - SSIM`` term (:func:`view_loss`).
+        ssim_window: SSIM Gaussian window size (pixels, odd).
+        ssim_crop: Side of the random window (centred on a pixel that sees the mesh) the
+            SSIM term uses per view and step; 0 = whole image.
+        threads: Worker threads (one view each at a time, one torch thread each).
+        seed: Seed of the view order and the SSIM windows.
+    """
+
+    steps: int
+    lr: float = 0.01
+    learn_gain: bool = True
+    gain_lr: float = 0.002
+    gain_reg: float = 0.01
+    views_per_step: int = 2
+    mse_weight: float = 1.0
+    ssim_weight: float = 0.2
+    ssim_window: int = 11
+    ssim_crop: int = 256
+    threads: int = 2
+    seed: int = 0
+
+    @classmethod
+    def from_config(cls, cfg: TextureConfig, steps: int, lr: float, learn_gain: bool,
+                    seed: int) -> OptimiseSettings:
+        """The settings of one phase of the stage: ``cfg``'s loss, gain and view settings
+        with the phase's own step count, texel learning rate, gain learning and seed.
+        """
+        return cls(steps=steps, lr=lr, learn_gain=learn_gain, gain_lr=cfg.gain_lr,
+                   gain_reg=cfg.gain_reg, views_per_step=cfg.views_per_step,
+                   mse_weight=cfg.mse_weight, ssim_weight=cfg.ssim_weight,
+                   ssim_window=cfg.ssim_window, ssim_crop=cfg.ssim_crop, threads=cfg.threads,
+                   seed=seed)
+
+
+Crop = tuple[int, int, int, int] | None
+"""``(y0, x0, height, width)`` of the SSIM window of one view and step, or None (whole view)."""
+
+
+class TextureOptimiser:
+    """Adam on the texels (and a per-image colour gain and bias) against the views.
 
     Each step draws ``views_per_step`` views (a fresh shuffle per epoch), computes each
     view's loss and gradient in one of ``threads`` worker threads (the Warp launches and
@@ -373,98 +417,96 @@ def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: fl
     gradients and takes one (fused) Adam step; texels are clamped to [0, 1].
 
     Args:
+        settings: The optimisation's settings.
         texture: (S, S, 3) float32 start texture.
         views: Views with targets; ``gain_index`` -1 means identity colour.
-        steps: Number of Adam steps.
-        lr: Texel learning rate.
         gains: (N, 3) start gains (default ones) for N = max gain index + 1.
         biases: (N, 3) start biases (default zeros).
-        learn_gain: Optimise gain and bias.
-        gain_lr: Their learning rate.
-        gain_reg: Weight of ``|gain - 1|^2 + |bias|^2`` (removes the texture/gain ambiguity).
-        views_per_step: Views per step.
-        mse_weight: See :func:`view_loss`.
-        ssim_weight: See :func:`view_loss`.
-        ssim_window: See :func:`view_loss`.
-        ssim_crop: Side of the random window (centred on a pixel that sees the mesh) the
-            SSIM term uses per view and step; 0 = whole image.
-        threads: Worker threads.
-        seed: Seed of the view order.
-        desc: Progress-bar label.
-        progress: Show a progress bar (stderr).
-        callback: Called as ``callback(step, loss)`` after each step.
         checkpoint: Save the whole state there every ``checkpoint.every_s`` seconds, and
             start from it when it exists with the same key (the result is then the same
             as an uninterrupted run's).
-
-    Returns:
-        The :class:`OptimiseResult`.
     """
-    import time
 
-    n_gain = max([v.gain_index for v in views] + [-1]) + 1
-    g0 = np.ones((max(n_gain, 1), 3), np.float32) if gains is None else gains
-    b0 = np.zeros((max(n_gain, 1), 3), np.float32) if biases is None else biases
-    tex = torch.tensor(texture, dtype=torch.float32, requires_grad=True)
-    gain = torch.tensor(g0, dtype=torch.float32, requires_grad=learn_gain and n_gain > 0)
-    bias = torch.tensor(b0, dtype=torch.float32, requires_grad=learn_gain and n_gain > 0)
-    ident_g, ident_b = torch.ones(1, 3), torch.zeros(1, 3)
-    groups = [{"params": [tex], "lr": lr}]
-    if gain.requires_grad:
-        groups.append({"params": [gain, bias], "lr": gain_lr})
-    opt = _adam(groups)
-    rng = np.random.default_rng(seed)
-    masks = [v.mask if v.loss_mask is None else v.loss_mask & v.mask for v in views]
-    # Masks stay bool (1 byte per pixel) and become float per use: at paper size the
-    # float copies of all views' masks would hold about 1 GB.
-    cached = [(torch.from_numpy(np.ascontiguousarray(v.target, np.float32)),
-               torch.from_numpy(np.ascontiguousarray(m)))
-              for v, m in zip(views, masks, strict=True)]
-    hit_pixels = [np.nonzero(m[::8, ::8]) for m in masks]
-    hit_pixels = [(ys * 8, xs * 8) for ys, xs in hit_pixels]
-    order: list[int] = []
-    losses: list[float] = []
-    start, prior_s = 0, 0.0
-    if checkpoint is not None:
-        state = checkpoint.load([tex, gain, bias], opt, rng)
-        if state is not None:
-            start, order, losses, prior_s = state
+    def __init__(self, settings: OptimiseSettings, texture: np.ndarray,
+                 views: Sequence[PaintView], gains: np.ndarray | None = None,
+                 biases: np.ndarray | None = None, checkpoint: Checkpoint | None = None) -> None:
+        s = self.settings = settings
+        self.views = views
+        self.checkpoint = checkpoint
+        n_gain = max([v.gain_index for v in views] + [-1]) + 1
+        g0 = np.ones((max(n_gain, 1), 3), np.float32) if gains is None else gains
+        b0 = np.zeros((max(n_gain, 1), 3), np.float32) if biases is None else biases
+        self.tex = torch.tensor(texture, dtype=torch.float32, requires_grad=True)
+        self.gain = torch.tensor(g0, dtype=torch.float32,
+                                 requires_grad=s.learn_gain and n_gain > 0)
+        self.bias = torch.tensor(b0, dtype=torch.float32,
+                                 requires_grad=s.learn_gain and n_gain > 0)
+        self.ident_g, self.ident_b = torch.ones(1, 3), torch.zeros(1, 3)
+        groups = [{"params": [self.tex], "lr": s.lr}]
+        if self.gain.requires_grad:
+            groups.append({"params": [self.gain, self.bias], "lr": s.gain_lr})
+        self.opt = _adam(groups)
+        self.rng = np.random.default_rng(s.seed)
+        masks = [v.mask if v.loss_mask is None else v.loss_mask & v.mask for v in views]
+        # Masks stay bool (1 byte per pixel) and become float per use: at paper size the
+        # float copies of all views' masks would hold about 1 GB.
+        self.cached = [(torch.from_numpy(np.ascontiguousarray(v.target, np.float32)),
+                        torch.from_numpy(np.ascontiguousarray(m)))
+                       for v, m in zip(views, masks, strict=True)]
+        hit_pixels = [np.nonzero(m[::8, ::8]) for m in masks]
+        self.hit_pixels = [(ys * 8, xs * 8) for ys, xs in hit_pixels]
+        self.order: list[int] = []
+        self.losses: list[float] = []
+        self.start, self.prior_s = 0, 0.0
+        if checkpoint is not None:
+            state = checkpoint.load([self.tex, self.gain, self.bias], self.opt, self.rng)
+            if state is not None:
+                self.start, self.order, self.losses, self.prior_s = state
+        # The texture gradient of the views of one step lands in ``nbuf`` texture-sized
+        # buffers (the first is ``tex.grad``), one per worker, each filled by its share of
+        # the views in a fixed order: no texture-sized allocation per view, and a
+        # deterministic sum.
+        self.nbuf = max(1, min(s.threads, s.views_per_step, len(views)))
+        self.tex.grad = torch.zeros_like(self.tex)
+        self.bufs = [self.tex.grad] + [torch.zeros_like(self.tex) for _ in range(self.nbuf - 1)]
 
-    def pick_crop(i: int) -> tuple[int, int, int, int] | None:
-        v = views[i]
+    def _pick_crop(self, i: int) -> Crop:
+        """The SSIM window of view ``i`` for this step (draws from the seeded generator)."""
+        v = self.views[i]
+        crop = self.settings.ssim_crop
         h, w = v.face_id.shape
-        if ssim_crop <= 0 or (h <= ssim_crop and w <= ssim_crop):
+        if crop <= 0 or (h <= crop and w <= crop):
             return None
-        ys, xs = hit_pixels[i]
-        k = int(rng.integers(len(ys))) if len(ys) else 0
-        ch, cw = min(ssim_crop, h), min(ssim_crop, w)
+        ys, xs = self.hit_pixels[i]
+        k = int(self.rng.integers(len(ys))) if len(ys) else 0
+        ch, cw = min(crop, h), min(crop, w)
         cy = int(ys[k]) if len(ys) else h // 2
         cx = int(xs[k]) if len(xs) else w // 2
         y0 = min(max(cy - ch // 2, 0), h - ch)
         x0 = min(max(cx - cw // 2, 0), w - cw)
         return (y0, x0, ch, cw)
 
-    # The texture gradient of the views of one step lands in ``nbuf`` texture-sized buffers
-    # (the first is ``tex.grad``), one per worker, each filled by its share of the views in
-    # a fixed order: no texture-sized allocation per view, and a deterministic sum.
-    nbuf = max(1, min(threads, views_per_step, len(views)))
-    tex.grad = torch.zeros_like(tex)
-    bufs = [tex.grad] + [torch.zeros_like(tex) for _ in range(nbuf - 1)]
-
-    def grads_of(jobs: list[tuple[int, tuple[int, int, int, int] | None]], buf: torch.Tensor
-                 ) -> list[tuple[float, list[torch.Tensor | None]]]:
+    def _grads_of(self, jobs: list[tuple[int, Crop]], buf: torch.Tensor
+                  ) -> list[tuple[float, list[torch.Tensor | None]]]:
+        """Loss of each ``(view, crop)`` job; the texture gradient is added into ``buf``,
+        the gain and bias gradients are returned with the loss.
+        """
+        s = self.settings
+        tex, gain, bias = self.tex, self.gain, self.bias
         out: list[tuple[float, list[torch.Tensor | None]]] = []
         for i, crop in jobs:
-            v = views[i]
+            v = self.views[i]
             uv_w, fid_w = v.warp_inputs()
             pix = v.texel_pixels(tex.shape)
             if v.gain_index >= 0:
                 pred = raster.texture_torch(tex, gain, bias, v.gain_index, uv_w, fid_w, buf, pix)
             else:
-                pred = raster.texture_torch(tex, ident_g, ident_b, 0, uv_w, fid_w, buf, pix)
-            tgt, mb = cached[i]
+                pred = raster.texture_torch(tex, self.ident_g, self.ident_b, 0, uv_w, fid_w, buf,
+                                            pix)
+            tgt, mb = self.cached[i]
             m = mb.to(torch.float32)
-            loss = v.weight * view_loss(pred, tgt, m, mse_weight, ssim_weight, ssim_window, crop)
+            loss = v.weight * view_loss(pred, tgt, m, s.mse_weight, s.ssim_weight, s.ssim_window,
+                                        crop)
             wrt = [tex] + ([gain, bias] if gain.requires_grad else [])
             # The texture's gradient is ``buf`` itself (the lookup's adjoint adds into it);
             # only the gain and bias gradients are taken from the result.
@@ -472,70 +514,117 @@ def optimise(texture: np.ndarray, views: Sequence[PaintView], steps: int, lr: fl
             out.append((float(loss.detach()), list(gr[1:])))
         return out
 
-    # One torch thread per worker while the views' gradients run, so that ``threads`` is the
-    # number of cores the step uses.
-    old_threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    t0 = t_saved = time.perf_counter()
-    try:
-        with ThreadPoolExecutor(max(1, threads)) as ex:
-            bar = logs.progress(range(start, steps), desc=desc, unit="step", enabled=progress,
-                                leave=False, initial=start, total=steps)
-            for step in bar:
-                batch = []
-                for _ in range(min(views_per_step, len(views))):
-                    if not order:
-                        order = list(rng.permutation(len(views)))
-                    batch.append(order.pop())
-                jobs = [(i, pick_crop(i)) for i in batch]
-                shares = list(ex.map(grads_of, [jobs[b::nbuf] for b in range(nbuf)], bufs))
-                # The texture-sized element-wise work (gradient sum, Adam, clamp, clearing)
-                # is memory-bound; the workers are idle now, so torch takes all the threads.
-                torch.set_num_threads(max(1, threads))
-                try:
-                    for b in bufs[1:]:
-                        tex.grad.add_(b)
-                        b.zero_()
-                    for p in (gain, bias):
-                        if p.grad is not None:
-                            p.grad.zero_()
-                    total = 0.0
-                    small = [gain, bias] if gain.requires_grad else []
-                    for loss_v, gr in (shares[j % nbuf][j // nbuf] for j in range(len(jobs))):
-                        total += loss_v
-                        for p, g in zip(small, gr, strict=True):
-                            if g is not None:
-                                if p.grad is None:
-                                    p.grad = g.clone()
-                                else:
-                                    p.grad.add_(g)
-                    if gain.requires_grad and gain_reg > 0:
-                        reg = gain_reg * (((gain - 1.0) ** 2).mean() + (bias ** 2).mean())
-                        reg.backward()
-                    opt.step()
-                    with torch.no_grad():
-                        tex.clamp_(0.0, 1.0)
-                        if gain.requires_grad:
-                            gain.clamp_(0.2, 5.0)
-                    tex.grad.zero_()
-                finally:
-                    torch.set_num_threads(1)
-                losses.append(total / max(len(batch), 1))
-                if progress and step % 10 == 0:
-                    bar.set_postfix(loss=f"{losses[-1]:.4f}")
-                if (checkpoint is not None and step + 1 < steps
-                        and time.perf_counter() - t_saved >= checkpoint.every_s):
-                    checkpoint.save(step + 1, [tex, gain, bias], opt, rng, order, losses,
-                                    prior_s + time.perf_counter() - t0)
-                    t_saved = time.perf_counter()
-                if callback is not None:
-                    callback(step, losses[-1])
-    finally:
-        torch.set_num_threads(old_threads)
-    run_s = time.perf_counter() - t0
-    return OptimiseResult(tex.detach().numpy().copy(), gain.detach().numpy().copy(),
-                          bias.detach().numpy().copy(), losses, run_s / max(steps - start, 1),
-                          prior_s + run_s, start > 0)
+    def _update(self, shares: list[list[tuple[float, list[torch.Tensor | None]]]],
+                n_jobs: int) -> float:
+        """Sum the workers' gradients, take the Adam step and clamp; returns the summed loss.
+
+        The texture-sized element-wise work (gradient sum, Adam, clamp, clearing) is
+        memory-bound; the workers are idle now, so torch takes all the threads.
+        """
+        s = self.settings
+        tex, gain, bias = self.tex, self.gain, self.bias
+        assert tex.grad is not None
+        torch.set_num_threads(max(1, s.threads))
+        try:
+            for b in self.bufs[1:]:
+                tex.grad.add_(b)
+                b.zero_()
+            for p in (gain, bias):
+                if p.grad is not None:
+                    p.grad.zero_()
+            total = 0.0
+            small = [gain, bias] if gain.requires_grad else []
+            for loss_v, gr in (shares[j % self.nbuf][j // self.nbuf] for j in range(n_jobs)):
+                total += loss_v
+                for p, g in zip(small, gr, strict=True):
+                    if g is not None:
+                        if p.grad is None:
+                            p.grad = g.clone()
+                        else:
+                            p.grad.add_(g)
+            if gain.requires_grad and s.gain_reg > 0:
+                reg = s.gain_reg * (((gain - 1.0) ** 2).mean() + (bias ** 2).mean())
+                reg.backward()
+            self.opt.step()
+            with torch.no_grad():
+                tex.clamp_(0.0, 1.0)
+                if gain.requires_grad:
+                    gain.clamp_(0.2, 5.0)
+            tex.grad.zero_()
+        finally:
+            torch.set_num_threads(1)
+        return total
+
+    def run(self, desc: str = "texture", progress: bool = True,
+            callback: Callable[[int, float], None] | None = None) -> OptimiseResult:
+        """Take the remaining steps (all of them unless resumed from the checkpoint).
+
+        Args:
+            desc: Progress-bar label.
+            progress: Show a progress bar (stderr).
+            callback: Called as ``callback(step, loss)`` after each step.
+
+        Returns:
+            The :class:`OptimiseResult`.
+        """
+        import time
+
+        s, views, checkpoint = self.settings, self.views, self.checkpoint
+        steps, start = s.steps, self.start
+        # One torch thread per worker while the views' gradients run, so that ``threads`` is
+        # the number of cores the step uses.
+        old_threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        t0 = t_saved = time.perf_counter()
+        try:
+            with ThreadPoolExecutor(max(1, s.threads)) as ex:
+                bar = logs.progress(range(start, steps), desc=desc, unit="step",
+                                    enabled=progress, leave=False, initial=start, total=steps)
+                for step in bar:
+                    batch = []
+                    for _ in range(min(s.views_per_step, len(views))):
+                        if not self.order:
+                            self.order = list(self.rng.permutation(len(views)))
+                        batch.append(self.order.pop())
+                    jobs = [(i, self._pick_crop(i)) for i in batch]
+                    shares = list(ex.map(self._grads_of,
+                                         [jobs[b::self.nbuf] for b in range(self.nbuf)],
+                                         self.bufs))
+                    total = self._update(shares, len(jobs))
+                    self.losses.append(total / max(len(batch), 1))
+                    if progress and step % 10 == 0:
+                        bar.set_postfix(loss=f"{self.losses[-1]:.4f}")
+                    if (checkpoint is not None and step + 1 < steps
+                            and time.perf_counter() - t_saved >= checkpoint.every_s):
+                        checkpoint.save(step + 1, [self.tex, self.gain, self.bias], self.opt,
+                                        self.rng, self.order, self.losses,
+                                        self.prior_s + time.perf_counter() - t0)
+                        t_saved = time.perf_counter()
+                    if callback is not None:
+                        callback(step, self.losses[-1])
+        finally:
+            torch.set_num_threads(old_threads)
+        run_s = time.perf_counter() - t0
+        return OptimiseResult(self.tex.detach().numpy().copy(),
+                              self.gain.detach().numpy().copy(),
+                              self.bias.detach().numpy().copy(), self.losses,
+                              run_s / max(steps - start, 1), self.prior_s + run_s, start > 0)
+
+
+def optimise(texture: np.ndarray, views: Sequence[PaintView], settings: OptimiseSettings,
+             gains: np.ndarray | None = None, biases: np.ndarray | None = None,
+             desc: str = "texture", progress: bool = True,
+             callback: Callable[[int, float], None] | None = None,
+             checkpoint: Checkpoint | None = None) -> OptimiseResult:
+    """Optimise the texture (and per-image gain/bias) against the views with Adam.
+
+    :class:`TextureOptimiser` built and run in one call; the arguments are theirs.
+
+    Returns:
+        The :class:`OptimiseResult`.
+    """
+    return TextureOptimiser(settings, texture, views, gains, biases, checkpoint).run(
+        desc, progress, callback)
 
 
 def render_view(texture: np.ndarray, view: PaintView, gain: np.ndarray | None = None,

@@ -270,12 +270,10 @@ def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
     with phase("optimise_base", f"base texture: {cfg.sat_steps} steps"):
         done = load_phase(partial, "base", key)
         if done is None:
+            settings = paint.OptimiseSettings.from_config(
+                cfg, cfg.sat_steps, cfg.lr, learn_gain=cfg.gain_bias, seed=cfg.seed)
             base = paint.optimise(
-                tex0, sat, cfg.sat_steps, lr=cfg.lr, learn_gain=cfg.gain_bias,
-                gain_lr=cfg.gain_lr, gain_reg=cfg.gain_reg, views_per_step=cfg.views_per_step,
-                mse_weight=cfg.mse_weight, ssim_weight=cfg.ssim_weight,
-                ssim_window=cfg.ssim_window, ssim_crop=cfg.ssim_crop, threads=cfg.threads,
-                seed=cfg.seed, desc="texture: base", progress=progress,
+                tex0, sat, settings, desc="texture: base", progress=progress,
                 checkpoint=phase_checkpoint(partial, "base", key, cfg.checkpoint_s))
             save_phase(partial, "base", key, base.texture, base.gains, base.biases,
                        base.losses, {"step_s": base.step_s, "wall_s": base.wall_s,

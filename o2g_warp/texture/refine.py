@@ -213,14 +213,13 @@ def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
         if out_dir is not None:
             _contact_sheet(out_dir / f"round{k}_sheet.png", rows)
         views = pviews + (sviews if cfg.refine_sat_weight > 0 else [])
+        settings = paint.OptimiseSettings.from_config(
+            cfg, cfg.refine_steps, cfg.refine_lr,
+            learn_gain=cfg.gain_bias and cfg.refine_sat_weight > 0,
+            seed=cfg.seed + 1000 * (k + 1))
         opt = paint.optimise(
-            res.texture, views, cfg.refine_steps, lr=cfg.refine_lr, gains=res.gains,
-            biases=res.biases, learn_gain=cfg.gain_bias and cfg.refine_sat_weight > 0,
-            gain_lr=cfg.gain_lr, gain_reg=cfg.gain_reg, views_per_step=cfg.views_per_step,
-            mse_weight=cfg.mse_weight, ssim_weight=cfg.ssim_weight, ssim_window=cfg.ssim_window,
-            ssim_crop=cfg.ssim_crop, threads=cfg.threads, seed=cfg.seed + 1000 * (k + 1),
-            desc=f"refine {k + 1}",
-            progress=progress,
+            res.texture, views, settings, gains=res.gains, biases=res.biases,
+            desc=f"refine {k + 1}", progress=progress,
             checkpoint=None if resume is None else phase_checkpoint(
                 resume[0], f"round{k}", resume[1], cfg.checkpoint_s))
         res.texture, res.gains, res.biases = opt.texture, opt.gains, opt.biases

@@ -464,29 +464,40 @@ def _add_tree(b: _Builder, x: float, y: float, r: float, trunk_h: float, tint: i
     b.add(tris, tris[..., :2], M.MATERIALS["tree"], obj)
 
 
-def generate_city(seed: int, extent_m: float, lod: Lod = "full") -> City:
-    """Generate a procedural city.
+@dataclass
+class _Layout:
+    """The street grid and block plan of a city, with the objects of its ground.
 
-    Args:
-        seed: Layout seed; the same seed gives the same layout at both levels of detail.
-        extent_m: Side of the square city (metres), centred on the origin; >= 40.
-        lod: "full" or "reduced" (simplified geometry, box-filtered textures).
-
-    Returns:
-        The city mesh with ids and material coordinates.
-
-    Raises:
-        ValueError: Unknown ``lod`` or a city smaller than 40 m.
+    Attributes:
+        extent: Side of the city (metres).
+        ax: Intervals along x (:func:`_axis_intervals`).
+        ay: Intervals along y.
+        blocks_y: Indices into ``ay`` of the block intervals.
+        canal_col: Index into ``ax`` of the block column that is a canal, or None.
+        block_kind: ``(i, j)`` -> "water", "park" or "built".
+        ground: Object id of the plain ground.
+        road_obj_x: Index into ``ax`` of a road -> its object id; ``road_obj_y`` likewise.
+        road_obj_y: Index into ``ay`` of a road -> its object id.
+        plaza_obj: ``(i, j)`` -> object id of the block's plaza.
     """
-    if lod not in ("full", "reduced"):
-        raise ValueError(f"lod must be 'full' or 'reduced', got {lod!r}")
-    if extent_m < 40:
-        raise ValueError(f"extent_m {extent_m} too small (need >= 40 m)")
-    full = lod == "full"
-    rng = np.random.default_rng(seed)
-    b = _Builder()
+
+    extent: float
+    ax: list[tuple[str, float, float]]
+    ay: list[tuple[str, float, float]]
+    blocks_y: list[int]
+    canal_col: int | None
+    block_kind: dict[tuple[int, int], str]
+    ground: int
+    road_obj_x: dict[int, int]
+    road_obj_y: dict[int, int]
+    plaza_obj: dict[tuple[int, int], int]
+
+
+def _plan_layout(b: _Builder, rng: np.random.Generator, E: float) -> _Layout:
+    """Draw the street grid, the canal and each block's kind, and create the ground, road
+    and plaza objects (in this order: object ids depend on it).
+    """
     ground = b.new_object("ground", (0.3, 0.3, 0.3))
-    E = float(extent_m)
     ax = _axis_intervals(rng, E)
     ay = _axis_intervals(rng, E)
     blocks_x = [k for k, iv in enumerate(ax) if iv[0] == "block"]
@@ -506,8 +517,15 @@ def generate_city(seed: int, extent_m: float, lod: Lod = "full") -> City:
                   for k, iv in enumerate(ay) if iv[0] == "road"}
     plaza_obj = {key: b.new_object("ground", M.PLAZA_COLORS[plaza_color[key]])
                  for key in block_kind}
+    return _Layout(E, ax, ay, blocks_y, canal_col, block_kind, ground, road_obj_x, road_obj_y,
+                   plaza_obj)
 
-    # Ground cells -----------------------------------------------------------------------------
+
+def _add_ground(b: _Builder, lay: _Layout) -> None:
+    """Ground cells of the grid (roads, crossings, sidewalks, plazas, parks, the canal) and
+    the far ground ring around the city.
+    """
+    ax, ay, canal_col, ground = lay.ax, lay.ay, lay.canal_col, lay.ground
     for i, (tx, x0, x1) in enumerate(ax):
         for j, (ty, y0, y1) in enumerate(ay):
             q = np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]], np.float64)
@@ -520,23 +538,24 @@ def generate_city(seed: int, extent_m: float, lod: Lod = "full") -> City:
                 if tx == "road":
                     cx = 0.5 * (x0 + x1)
                     uv = np.stack([q[:, 1], q[:, 0] - cx], axis=-1)
-                    obj = road_obj_x[i]
+                    obj = lay.road_obj_x[i]
                 else:
                     cy = 0.5 * (y0 + y1)
                     uv = np.stack([q[:, 0], q[:, 1] - cy], axis=-1)
-                    obj = road_obj_y[j]
+                    obj = lay.road_obj_y[j]
                 if i == canal_col:
                     mat, obj = M.MATERIALS["water"], ground
             elif tx == "block" and ty == "block":
-                kind = block_kind[i, j]
+                kind = lay.block_kind[i, j]
                 mat = M.MATERIALS[{"water": "water", "park": "grass", "built": "plaza"}[kind]]
-                obj = plaza_obj[i, j] if kind == "built" else ground
+                obj = lay.plaza_obj[i, j] if kind == "built" else ground
             else:
                 mat = M.MATERIALS["sidewalk"]
                 if i == canal_col and ty == "sidewalk":
                     mat = M.MATERIALS["water"]
             b.quads(q[None], uv[None], mat, obj)
     # Far ground ring around the city.
+    E = lay.extent
     R = max(10.0 * E, 8000.0)
     h = E / 2
     ring = [((-R, -R), (R, -R), (R, -h), (-R, -h)), ((-R, h), (R, h), (R, R), (-R, R)),
@@ -545,11 +564,14 @@ def generate_city(seed: int, extent_m: float, lod: Lod = "full") -> City:
         q = np.array([[x, y, 0.0] for x, y in quad])
         b.quads(q[None], q[None, :, :2], M.MATERIALS["grass"], ground)
 
-    # Non-2.5D: bridges over the canal, one skybridge over a street --------------------------
+
+def _add_non_25d(b: _Builder, rng: np.random.Generator, lay: _Layout) -> list[int]:
+    """Bridges over the canal and one skybridge over a street; returns their object ids."""
+    ax, ay = lay.ax, lay.ay
     non_25d: list[int] = []
     concrete = M.MATERIALS["concrete"]
-    if canal_col is not None:
-        _, cx0, cx1 = ax[canal_col]
+    if lay.canal_col is not None:
+        _, cx0, cx1 = ax[lay.canal_col]
         for ty, y0, y1 in ay:
             if ty != "road":
                 continue
@@ -560,7 +582,7 @@ def generate_city(seed: int, extent_m: float, lod: Lod = "full") -> City:
             non_25d.append(obj)
     sky_i = [k for k, iv in enumerate(ax) if iv[0] == "road"][1:-1]
     sky_pick = int(rng.integers(len(sky_i))) if sky_i else -1
-    sky_j = blocks_y[int(rng.integers(len(blocks_y)))]
+    sky_j = lay.blocks_y[int(rng.integers(len(lay.blocks_y)))]
     sky_z = float(rng.uniform(7.0, 10.0))
     if sky_pick >= 0:
         _, rx0, rx1 = ax[sky_i[sky_pick]]
@@ -573,12 +595,22 @@ def generate_city(seed: int, extent_m: float, lod: Lod = "full") -> City:
         for px in (rx0 - 2.0, rx1 + 2.0):
             _box(b, fr, (px - 0.4, ym - 0.4, px + 0.4, ym + 0.4), 0.0, sky_z, concrete, obj)
         non_25d.append(obj)
+    return non_25d
 
-    # Buildings and trees ----------------------------------------------------------------------
+
+def _add_blocks(b: _Builder, rng: np.random.Generator, lay: _Layout, full: bool,
+                spheres: dict[int, Any], non_25d: list[int]) -> list[dict[str, Any]]:
+    """Trees of the parks, and the lots of the built blocks: a building each (the first one
+    not left empty overhangs) or, on an empty or too small lot, trees.
+
+    Returns:
+        One record per building (id, shape, height, centre, angle); overhanging buildings
+        are appended to ``non_25d``.
+    """
+    ax, ay, E = lay.ax, lay.ay, lay.extent
     buildings: list[dict[str, Any]] = []
-    spheres: dict[int, Any] = {}
     forced_overhang = True
-    for (i, j), kind in block_kind.items():
+    for (i, j), kind in lay.block_kind.items():
         _, x0, x1 = ax[i]
         _, y0, y1 = ay[j]
         if kind == "water":
@@ -632,8 +664,14 @@ def generate_city(seed: int, extent_m: float, lod: Lod = "full") -> City:
                 buildings.append(rec)
                 if shape == "overhang":
                     non_25d.append(obj)
-    # Street trees along sidewalks of x-running roads.
-    for ty, y0, y1 in ay:
+    return buildings
+
+
+def _add_street_trees(b: _Builder, rng: np.random.Generator, lay: _Layout, full: bool,
+                      spheres: dict[int, Any]) -> None:
+    """Street trees along the sidewalks of x-running roads (none on crossings or the canal)."""
+    ax, E, canal_col = lay.ax, lay.extent, lay.canal_col
+    for ty, y0, y1 in lay.ay:
         if ty != "sidewalk":
             continue
         xs = np.arange(-E / 2 + 6.0, E / 2 - 6.0, 11.0)
@@ -644,5 +682,40 @@ def generate_city(seed: int, extent_m: float, lod: Lod = "full") -> City:
             if canal_col is not None and ax[canal_col][1] - 1 < x < ax[canal_col][2] + 1:
                 continue
             _add_tree(b, float(x), 0.5 * (y0 + y1), 1.8, 2.5, 1, full, spheres)
+
+
+def generate_city(seed: int, extent_m: float, lod: Lod = "full") -> City:
+    """Generate a procedural city.
+
+    Its parts, in the order they draw from the seed's generator (which fixes the layout):
+    the plan (:func:`_plan_layout`), the ground (:func:`_add_ground`), the non-2.5D
+    structures (:func:`_add_non_25d`), the blocks' buildings and trees (:func:`_add_blocks`)
+    and the street trees (:func:`_add_street_trees`).
+
+    Args:
+        seed: Layout seed; the same seed gives the same layout at both levels of detail.
+        extent_m: Side of the square city (metres), centred on the origin; >= 40.
+        lod: "full" or "reduced" (simplified geometry, box-filtered textures).
+
+    Returns:
+        The city mesh with ids and material coordinates.
+
+    Raises:
+        ValueError: Unknown ``lod`` or a city smaller than 40 m.
+    """
+    if lod not in ("full", "reduced"):
+        raise ValueError(f"lod must be 'full' or 'reduced', got {lod!r}")
+    if extent_m < 40:
+        raise ValueError(f"extent_m {extent_m} too small (need >= 40 m)")
+    full = lod == "full"
+    rng = np.random.default_rng(seed)
+    b = _Builder()
+    E = float(extent_m)
+    lay = _plan_layout(b, rng, E)
+    _add_ground(b, lay)
+    non_25d = _add_non_25d(b, rng, lay)
+    spheres: dict[int, Any] = {}
+    buildings = _add_blocks(b, rng, lay, full, spheres, non_25d)
+    _add_street_trees(b, rng, lay, full, spheres)
     return b.build(seed=int(seed), extent_m=E, lod=lod, texture_detail=1.0 if full else 0.0,
                    buildings=buildings, non_25d=non_25d)

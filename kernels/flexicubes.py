@@ -380,6 +380,21 @@ def prefetch_quad_cubes(quad_cubes: wp.array(dtype=wp.vec4i), q: int,
             prefetch(per_cube, cn[i])
 
 
+@wp.func
+def diagonal_gammas(quad_cubes: wp.array(dtype=wp.vec4i), q: int, gamma: wp.array(dtype=float),
+                    use_gamma: int) -> wp.vec2:
+    """``(g02, g13)`` of quad ``q``: the products of the mapped gammas of the cubes on each
+    of its diagonals (cubes 0 and 2, 1 and 3); (1, 1), the neutral split, without gammas.
+    """
+    g02 = float(1.0)
+    g13 = float(1.0)
+    if use_gamma != 0:
+        cs = quad_cubes[q]
+        g02 = map_gamma(gamma[cs[0]]) * map_gamma(gamma[cs[2]])
+        g13 = map_gamma(gamma[cs[1]]) * map_gamma(gamma[cs[3]])
+    return wp.vec2(g02, g13)
+
+
 @wp.kernel
 def quad_centres(vertices: wp.array(dtype=wp.vec3), quads: wp.array(dtype=wp.vec4i),
                  quad_cubes: wp.array(dtype=wp.vec4i), gamma: wp.array(dtype=float),
@@ -392,12 +407,9 @@ def quad_centres(vertices: wp.array(dtype=wp.vec3), quads: wp.array(dtype=wp.vec
     if use_gamma != 0:
         prefetch_quad_cubes(quad_cubes, q, gamma)
     vs = quads[q]
-    g02 = float(1.0)
-    g13 = float(1.0)
-    if use_gamma != 0:
-        cs = quad_cubes[q]
-        g02 = map_gamma(gamma[cs[0]]) * map_gamma(gamma[cs[2]])
-        g13 = map_gamma(gamma[cs[1]]) * map_gamma(gamma[cs[3]])
+    g = diagonal_gammas(quad_cubes, q, gamma, use_gamma)
+    g02 = g[0]
+    g13 = g[1]
     d02 = (vertices[vs[0]] + vertices[vs[2]]) * 0.5
     d13 = (vertices[vs[1]] + vertices[vs[3]]) * 0.5
     out[first + q] = (d02 * g02 + d13 * g13) / (g02 + g13)
@@ -416,7 +428,8 @@ def quad_centres_backward(vertices: wp.array(dtype=wp.vec3), quads: wp.array(dty
     With ``G = g02 + g13`` and the split vertex ``m``: ``dm/dv0 = dm/dv2 = g02 / (2 G)``,
     ``dm/dv1 = dm/dv3 = g13 / (2 G)``, ``dm/dg02 = (d02 - m) / G``, ``dm/dg13 = (d13 - m) / G``;
     ``g02 = mg(c0) mg(c2)`` with ``mg(x) = 0.005 + 0.99 sigmoid(x)``,
-    ``mg'(x) = 0.99 sigmoid(x) (1 - sigmoid(x))``.
+    ``mg'(x) = 0.99 sigmoid(x) (1 - sigmoid(x))``. The products are those of
+    :func:`diagonal_gammas`, formed here from the sigmoids the derivative needs.
     """
     q = wp.tid()
     if use_gamma != 0:
@@ -489,13 +502,8 @@ def split_quads_infer(quads: wp.array(dtype=wp.vec4i), quad_cubes: wp.array(dtyp
     if use_gamma != 0:
         prefetch_quad_cubes(quad_cubes, q, gamma)
     vs = quads[q]
-    g02 = float(1.0)
-    g13 = float(1.0)
-    if use_gamma != 0:
-        cs = quad_cubes[q]
-        g02 = map_gamma(gamma[cs[0]]) * map_gamma(gamma[cs[2]])
-        g13 = map_gamma(gamma[cs[1]]) * map_gamma(gamma[cs[3]])
-    if g02 >= g13:
+    g = diagonal_gammas(quad_cubes, q, gamma, use_gamma)
+    if g[0] >= g[1]:
         tris[6 * q + 0] = vs[0]
         tris[6 * q + 1] = vs[1]
         tris[6 * q + 2] = vs[2]

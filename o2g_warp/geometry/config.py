@@ -42,8 +42,8 @@ class GeometryConfig:
         carve_step_m: Height step of the carving scan (metres).
         carve_min_confidence: Depth-map pixels matched with a lower confidence carve
             nothing.
-        tiles: Divisions per axis; the scene is split into tiles x tiles work units (paper: 4
-            divisions, i.e. 2 x 2).
+        tiles: Tiles per axis: the scene is split into ``tiles x tiles`` work units (paper:
+            2, its four tiles).
         cell_m: Resolution in metres: when > 0, the scene is split into the fewest tiles
             per axis whose extraction cells (tile box / ``extract_res``) are at most this
             size, so that a larger scene keeps the same detail (``tiles`` is then ignored).

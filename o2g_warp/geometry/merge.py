@@ -88,7 +88,7 @@ def tile_weights(tiles: Sequence[TileSpec], x: np.ndarray, y: np.ndarray,
         tiles: Tiles of an n x n split.
         x: (A,) x coordinates (metres).
         y: (B,) y coordinates.
-        n: Divisions per axis.
+        n: Tiles per axis.
 
     Returns:
         (T, A, B) float64 weights that sum to one at every (x, y).
@@ -112,7 +112,7 @@ def global_field(tiles: Sequence[TileSpec], heights: Sequence[np.ndarray], k: fl
         heights: (G, G) optimised heights per tile (normalised).
         k: Z-SDF sharpness.
         res: Cubes per axis of one tile's box (sets the spacing).
-        n: Divisions per axis.
+        n: Tiles per axis.
 
     Returns:
         ``(field (nx, ny, nz) float32, x (nx,), y (ny,), z (nz,))`` world coordinates.
@@ -191,7 +191,7 @@ def face_tiles(vertices: np.ndarray, faces: np.ndarray, tiles: Sequence[TileSpec
         vertices: (V, 3) world vertices.
         faces: (F, 3) indices.
         tiles: The n x n tiles, x-major (index ``ix * n + iy``).
-        n: Divisions per axis.
+        n: Tiles per axis.
 
     Returns:
         (F,) int32.
@@ -217,7 +217,7 @@ def merge_tiles(tiles: Sequence[TileSpec], heights: Sequence[np.ndarray], k: flo
         heights: Optimised (G, G) heights per tile.
         k: Z-SDF sharpness.
         res: Cubes per axis of a tile box in the global grid.
-        n: Divisions per axis.
+        n: Tiles per axis.
         decimate: Replace the flat bottom cap by a fan (:func:`decimate_bottom`).
         flat_tol: Decimate flat regions within this error (metres, :func:`decimate_flat`);
             0 = off.

@@ -71,8 +71,8 @@ def merge(specs: Sequence[TileSpec], heights: Sequence[np.ndarray], cfg: Geometr
     Args:
         specs: The n x n tiles.
         heights: (G, G) optimised normalised heights per tile.
-        cfg: Settings (``k``, ``merge_res`` or ``extract_res``, ``tiles`` as the divisions
-            per axis, ``decimate``, ``flat_tol_m``).
+        cfg: Settings (``k``, ``merge_res`` or ``extract_res``, ``tiles`` per axis,
+            ``decimate``, ``flat_tol_m``).
         work_dir: Folder of the task.
 
     Returns:

@@ -104,7 +104,7 @@ class TileSpec:
 
 
 def tiles_for_cell(aoi: Sequence[float], cfg: GeometryConfig) -> int:
-    """Divisions per axis: ``cfg.tiles``, or with ``cfg.cell_m`` the fewest whose extraction
+    """Tiles per axis: ``cfg.tiles``, or with ``cfg.cell_m`` the fewest whose extraction
     cells (tile box / ``extract_res``) are no larger than ``cell_m``.
 
     Args:
@@ -128,7 +128,7 @@ def plan_tiles(aoi: Sequence[float], z_range: Sequence[float], n: int, overlap: 
     Args:
         aoi: (xmin, ymin, xmax, ymax) world metres.
         z_range: (zmin, zmax) world metres.
-        n: Divisions per axis.
+        n: Tiles per axis.
         overlap: Margin added on every side of a tile, fraction of the core size.
         z_pad: Padding of the z range on both sides, fraction of its extent.
 

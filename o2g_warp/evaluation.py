@@ -94,7 +94,12 @@ def geometry_metrics(ws: Workspace, cfg: EvalConfig, meta: dict[str, Any]
         The metrics dict and arrays for the figures (``dsm_gt``, ``dsm_pred``, ``dsm_err``).
     """
     from o2g_warp.pointcloud import read_points
-    from o2g_warp.synth.groundtruth import face_normals_areas, faces_in_box, sample_surface
+    from o2g_warp.synth.groundtruth import (
+        closing_cap,
+        face_normals_areas,
+        faces_in_box,
+        sample_surface,
+    )
     from o2g_warp.synth.render import RayCaster
 
     reg = meta["eval_region"]
@@ -104,6 +109,7 @@ def geometry_metrics(ws: Workspace, cfg: EvalConfig, meta: dict[str, Any]
     v, f = _load_mesh(ws.geometry_mesh)
     rng = np.random.default_rng(cfg.seed)
     sub = faces_in_box(v, f, box)
+    sub = sub[~closing_cap(v, f[sub])]
     if len(sub) == 0:
         raise InputError(ws.geometry_mesh, f"mesh has no faces inside the evaluation box {box}")
     _, area = face_normals_areas(v, f[sub])

@@ -115,6 +115,52 @@ def test_baseline_point_metrics_thresholds(ws: Workspace):
     assert exact["chamfer_m"] < 0.5 < 0.8 < lifted["chamfer_m"] < 1.5
 
 
+def test_closing_cap_marks_only_the_floor():
+    """The cap is the straight-down faces at the lowest vertex: a box's bottom, not the
+    underside of a deck above the floor nor a tilted face."""
+    from o2g_warp.synth.groundtruth import closing_cap
+
+    box = trimesh.creation.box(extents=(4.0, 4.0, 2.0))
+    deck = trimesh.creation.box(extents=(1.0, 1.0, 0.2))
+    deck.apply_translation((0.0, 0.0, 3.0))
+    tilt = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    tilt.apply_transform(trimesh.transformations.rotation_matrix(0.3, (1.0, 0.0, 0.0)))
+    tilt.apply_translation((0.0, 0.0, 6.0))
+    m = trimesh.util.concatenate([box, deck, tilt])
+    cap = closing_cap(m.vertices, m.faces)
+    n = m.face_normals
+    assert cap.sum() == 2
+    assert np.all(n[cap][:, 2] < -0.999) and np.allclose(m.triangles[cap][..., 2], -1.0)
+    assert closing_cap(m.vertices, m.faces[:0]).shape == (0,)
+
+
+def test_bottom_cap_is_not_sampled(ws: Workspace):
+    """A closed solid's bottom cap 9 m under the ground (inside the +-10 m z window) is
+    never seen and holds no GT point: the eval and the ablation protocol score the GT mesh
+    the same with and without it."""
+    from o2g_warp.geometry.baselines import point_metrics
+
+    m = trimesh.load(ws.gt_mesh, process=False)
+    v, f = np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
+    meta = json.loads(ws.gt_meta.read_text())["eval_region"]
+    z = meta["zmin"] - 9.0
+    x0, y0, x1, y1 = (meta[k] for k in ("xmin", "ymin", "xmax", "ymax"))
+    cap_v = np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]])
+    cap_f = np.array([[0, 2, 1], [0, 3, 2]]) + len(v)  # facing down
+    vc, fc = np.vstack([v, cap_v]), np.vstack([f, cap_f])
+    a = point_metrics(ws, v, f, points_per_m2=2.0)
+    b = point_metrics(ws, vc, fc, points_per_m2=2.0)
+    assert b["precision"] == pytest.approx(a["precision"], abs=0.01)
+    assert b["chamfer_m"] == pytest.approx(a["chamfer_m"], rel=0.05)
+    trimesh.Trimesh(vc, fc, process=False).export(ws.geometry_mesh)
+    capped = evaluate(ws, EvalConfig(points_per_m2=1.0))["geometry"]
+    trimesh.Trimesh(v, f, process=False).export(ws.geometry_mesh)
+    plain = evaluate(ws, EvalConfig(points_per_m2=1.0))["geometry"]
+    assert capped["accuracy_m"] == pytest.approx(plain["accuracy_m"], rel=0.1, abs=0.02)
+    assert capped["f1_d_tau"]["precision"] == pytest.approx(plain["f1_d_tau"]["precision"],
+                                                           abs=0.01)
+
+
 def test_depth_metrics_same_with_two_threads(ws: Workspace):
     """Views scored two at a time give the same per-view depth errors as one at a time."""
     from o2g_warp.evaluation import depth_metrics

@@ -107,7 +107,12 @@ def point_metrics(ws: Workspace, vertices: np.ndarray, faces: np.ndarray,
     """
     from o2g_warp import metrics
     from o2g_warp.pointcloud import read_points
-    from o2g_warp.synth.groundtruth import face_normals_areas, faces_in_box, sample_surface
+    from o2g_warp.synth.groundtruth import (
+        closing_cap,
+        face_normals_areas,
+        faces_in_box,
+        sample_surface,
+    )
 
     if not ws.gt_meta.is_file():
         raise InputError(ws.gt_meta, "no ground truth in this workspace (run o2g synth)")
@@ -119,11 +124,11 @@ def point_metrics(ws: Workspace, vertices: np.ndarray, faces: np.ndarray,
     rng = np.random.default_rng(seed)
     f = np.asarray(faces, np.int64)
     sub = faces_in_box(vertices, f, box)
+    sub = sub[~closing_cap(vertices, f[sub])]
     _, area = face_normals_areas(vertices, f[sub])
     n = max(1, min(round(float(points_per_m2 * area.sum())), 4 * max_points))
     pts, _ = sample_surface(vertices, f, n, rng, sub)
-    # As the eval stage: the box in xy, and z within 10 m of the GT range (drops the closed
-    # solids' bottom caps, which lie below the padded floor).
+    # As the eval stage: no bottom cap, the box in xy, and z within 10 m of the GT range.
     inside = ((pts[:, 0] >= box[0]) & (pts[:, 0] <= box[2]) & (pts[:, 1] >= box[1])
               & (pts[:, 1] <= box[3]) & (pts[:, 2] >= reg["zmin"] - 10.0)
               & (pts[:, 2] <= reg["zmax"] + 10.0))

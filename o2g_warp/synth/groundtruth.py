@@ -78,6 +78,32 @@ def faces_in_box(vertices: np.ndarray, faces: np.ndarray, box: tuple[float, floa
     return np.nonzero(ok)[0]
 
 
+def closing_cap(vertices: np.ndarray, faces: np.ndarray, tol_m: float = 0.01) -> np.ndarray:
+    """Mask of the faces of a closed solid's bottom cap.
+
+    A reconstructed 2.5D city is closed underneath by a flat, downward-facing cap at the
+    floor of its grid. No camera sees it and the ground truth holds no point on it, so the
+    evaluations sample reconstructions without it. The cap is every face that faces
+    straight down and lies within ``tol_m`` of the mesh's lowest vertex; the underside of
+    anything above the floor (a bridge deck, an overhang) is kept.
+
+    Args:
+        vertices: (V, 3) positions (metres).
+        faces: (F, 3) vertex indices, counter-clockwise seen from outside.
+        tol_m: Height tolerance above the lowest vertex (metres).
+
+    Returns:
+        (F,) bool, True on the cap.
+    """
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    if len(f) == 0:
+        return np.zeros(0, bool)
+    n, _ = face_normals_areas(v, f)
+    floor = float(v[:, 2].min())
+    return (n[:, 2] < -0.999) & (v[f][..., 2].max(1) <= floor + tol_m)
+
+
 @dataclass
 class SurfaceSample:
     """Exterior surface points of a mesh.

@@ -55,6 +55,17 @@ class RestorerConfig:
         exporter: ONNX exporter path (``dynamo`` or ``legacy``).
         opset: ONNX opset.
         install: Copy the exported model onto the shipped ``o2g_warp/models/restorer.onnx``.
+        pipeline_cities: Training cities run through the chain itself (MVS, geometry, base
+            texture) for pairs of base-textured renders and ground-truth renders of the
+            texture stage's pseudo views (:mod:`o2g_warp.restorer.pipeline_pairs`); 0 = the
+            hand-made degradations only.
+        pipeline_heldout_cities: Further pipeline cities kept for evaluation.
+        pipeline_seed_base: Seed of the first pipeline city (>= 10 000, apart from the
+            benchmark scenes and from the hand-made pairs' cities).
+        pipeline_preset: Preset of the pipeline cities' chain.
+        pipeline_sets: Extra ``STAGE.KEY=VALUE`` overrides of that chain.
+        pipeline_fraction: Share of each batch drawn from the pipeline pairs (the rest from
+            the hand-made ones, which stay as augmentation).
     """
 
     seed_base: int = 10_000
@@ -95,8 +106,25 @@ class RestorerConfig:
     exporter: str = "dynamo"
     opset: int = 18
     install: bool = False
+    pipeline_cities: int = 0
+    pipeline_heldout_cities: int = 1
+    pipeline_seed_base: int = 10_100
+    pipeline_preset: str = "demo"
+    pipeline_sets: tuple[str, ...] = ()
+    pipeline_fraction: float = 0.5
 
     def __post_init__(self) -> None:
+        if self.pipeline_cities < 0 or self.pipeline_heldout_cities < 0:
+            raise ValueError("pipeline_cities and pipeline_heldout_cities must be >= 0")
+        if not 0.0 <= self.pipeline_fraction <= 1.0:
+            raise ValueError(f"pipeline_fraction must lie in [0, 1], got "
+                             f"{self.pipeline_fraction}")
+        if self.pipeline_cities and self.pipeline_seed_base < 10_000:
+            raise ValueError("pipeline_seed_base must be >= 10000 (benchmark scenes use lower "
+                             "seeds)")
+        bad = [s for s in self.pipeline_sets if "=" not in s or "." not in s.split("=")[0]]
+        if bad:
+            raise ValueError(f"pipeline_sets entries must read STAGE.KEY=VALUE, got {bad}")
         if self.n_cities < 1 or self.views_per_city < 1 or self.n_heldout_cities < 0:
             raise ValueError("n_cities and views_per_city must be >= 1, n_heldout_cities >= 0")
         if self.width < 16 or self.height < 16:

@@ -304,7 +304,8 @@ def to_tensor(u8: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(u8)).permute(0, 3, 1, 2).float() / 255.0
 
 
-def random_crops(pairs: PairSet, cfg: RestorerConfig, gen: torch.Generator
+def random_crops(pairs: PairSet, cfg: RestorerConfig, gen: torch.Generator,
+                 count: int | None = None, degrade_inputs: bool = True
                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """One training batch: random crops (with flips) degraded on the fly.
 
@@ -312,16 +313,20 @@ def random_crops(pairs: PairSet, cfg: RestorerConfig, gen: torch.Generator
         pairs: Training pairs.
         cfg: ``batch_size``, ``crop`` and degradation ranges.
         gen: Random generator.
+        count: Crops to draw (default ``cfg.batch_size``).
+        degrade_inputs: Degrade the sources (hand-made pairs); False for sources that are
+            degraded already (pipeline pairs).
 
     Returns:
         inputs, targets: (B, 3, crop, crop) float32 in [0, 1].
     """
     n, h, w, _ = pairs.target.shape
     s = cfg.crop
-    idx = torch.randint(0, n, (cfg.batch_size,), generator=gen).numpy()
-    ys = torch.randint(0, h - s + 1, (cfg.batch_size,), generator=gen).numpy()
-    xs = torch.randint(0, w - s + 1, (cfg.batch_size,), generator=gen).numpy()
-    flip = (torch.rand(cfg.batch_size, generator=gen) < 0.5).numpy()
+    b = cfg.batch_size if count is None else count
+    idx = torch.randint(0, n, (b,), generator=gen).numpy()
+    ys = torch.randint(0, h - s + 1, (b,), generator=gen).numpy()
+    xs = torch.randint(0, w - s + 1, (b,), generator=gen).numpy()
+    flip = (torch.rand(b, generator=gen) < 0.5).numpy()
     tg, sr, fc = [], [], []
     for i, y, x, f in zip(idx, ys, xs, flip, strict=True):
         sl = (i, slice(y, y + s), slice(x, x + s))
@@ -334,6 +339,8 @@ def random_crops(pairs: PairSet, cfg: RestorerConfig, gen: torch.Generator
     target = to_tensor(np.stack(tg))
     source = to_tensor(np.stack(sr))
     facade = torch.from_numpy(np.stack(fc).astype(np.float32))[:, None]
+    if not degrade_inputs:
+        return source, target
     return degrade(source, facade, cfg, gen), target
 
 

@@ -33,6 +33,7 @@ from o2g_warp.restorer.data import (
     iter_city_caches,
     random_crops,
     render_city_pairs,
+    to_tensor,
 )
 from o2g_warp.restorer.model import NetSpec, RestorerNet, build_model, count_parameters
 from o2g_warp.workspace import Workspace
@@ -197,21 +198,38 @@ def lr_at(step: int, cfg: RestorerConfig, elapsed_frac: float = 0.0) -> float:
     return cfg.lr * (0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * t)))
 
 
+def _batch(cfg: RestorerConfig, train: PairSet, real: PairSet | None, gen: torch.Generator
+           ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Crops of hand-made pairs (degraded now) and, when given, of pipeline pairs."""
+    n_real = round(cfg.pipeline_fraction * cfg.batch_size) if real is not None else 0
+    x, t = random_crops(train, cfg, gen, count=cfg.batch_size - n_real)
+    if n_real:
+        xr, tr = random_crops(real, cfg, gen, count=n_real, degrade_inputs=False)
+        x, t = torch.cat([x, xr]), torch.cat([t, tr])
+    return x, t
+
+
 def train_model(cfg: RestorerConfig, train: PairSet, held: PairSet, ws: Workspace,
-                quiet: bool = False, clock: Callable[[], float] = time.perf_counter
+                quiet: bool = False, clock: Callable[[], float] = time.perf_counter,
+                real_train: PairSet | None = None, real_held: PairSet | None = None
                 ) -> tuple[RestorerNet, History, dict[str, torch.Tensor]]:
     """Train (or resume) the network.
 
     Args:
         cfg: Stage config.
-        train: Training pairs.
+        train: Training pairs (hand-made degradations).
         held: Held-out pairs.
         ws: Run workspace (checkpoint).
         quiet: No progress bar.
         clock: Seconds clock (for the budget).
+        real_train: Pipeline pairs (:mod:`o2g_warp.restorer.pipeline_pairs`), a
+            ``cfg.pipeline_fraction`` share of every batch.
+        real_held: Held-out pipeline pairs, evaluated beside ``held`` (``real_*`` keys of
+            the evaluations).
 
     Returns:
-        model (eval mode), history, and the held-out tensors ``inputs``/``targets``.
+        model (eval mode), history, and the held-out tensors ``inputs``/``targets`` (and
+        ``real_inputs``/``real_targets`` with pipeline pairs).
     """
     torch.set_num_threads(cfg.train_threads)
     model = build_model(net_spec(cfg), seed=cfg.seed)
@@ -219,10 +237,26 @@ def train_model(cfg: RestorerConfig, train: PairSet, held: PairSet, ws: Workspac
     gen = torch.Generator().manual_seed(cfg.seed)
     hist = load_checkpoint(ws.restorer_checkpoint, model, opt, gen, cfg) or History()
     h_in, h_tg = heldout_inputs(held, cfg)
+    held_sets = {"inputs": h_in, "targets": h_tg}
+    if real_held is not None:
+        held_sets.update(real_inputs=to_tensor(real_held.source),
+                         real_targets=to_tensor(real_held.target))
+
+    def eval_all() -> dict[str, float]:
+        m = evaluate(model, h_in, h_tg)
+        if real_held is not None:
+            r = evaluate(model, held_sets["real_inputs"], held_sets["real_targets"])
+            m.update(real_psnr=r["psnr"], real_ssim=r["ssim"])
+        return m
+
     if not hist.evals:
         base = image_metrics(h_in, h_tg)
-        hist.evals.append({"step": 0, **evaluate(model, h_in, h_tg),
-                           "input_psnr": base["psnr"], "input_ssim": base["ssim"]})
+        first = {"step": 0, **eval_all(), "input_psnr": base["psnr"],
+                 "input_ssim": base["ssim"]}
+        if real_held is not None:
+            rb = image_metrics(held_sets["real_inputs"], held_sets["real_targets"])
+            first.update(real_input_psnr=rb["psnr"], real_input_ssim=rb["ssim"])
+        hist.evals.append(first)
     budget = cfg.time_budget_min * 60.0 if cfg.time_budget_min > 0 else math.inf
     start = clock() - hist.train_s
     bar = logs.progress(total=cfg.steps, initial=hist.step, desc="train restorer", unit="step",
@@ -232,7 +266,7 @@ def train_model(cfg: RestorerConfig, train: PairSet, held: PairSet, ws: Workspac
         model.train()
         for g in opt.param_groups:
             g["lr"] = lr_at(hist.step, cfg, (clock() - start) / budget)
-        x, t = random_crops(train, cfg, gen)
+        x, t = _batch(cfg, train, real_train, gen)
         loss = restoration_loss(model(x), t, cfg)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -242,7 +276,7 @@ def train_model(cfg: RestorerConfig, train: PairSet, held: PairSet, ws: Workspac
         hist.loss.append((hist.step, loss.item()))
         bar.update(1)
         if hist.step % cfg.eval_every == 0 or hist.step == cfg.steps:
-            m = evaluate(model, h_in, h_tg)
+            m = eval_all()
             hist.evals.append({"step": hist.step, **m})
             bar.set_postfix(loss=f"{loss.item():.4f}", psnr=f"{m['psnr']:.2f}")
         if clock() - last_save > 60.0:
@@ -252,9 +286,9 @@ def train_model(cfg: RestorerConfig, train: PairSet, held: PairSet, ws: Workspac
     bar.close()
     hist.train_s = clock() - start
     if hist.evals[-1]["step"] != hist.step:
-        hist.evals.append({"step": hist.step, **evaluate(model, h_in, h_tg)})
+        hist.evals.append({"step": hist.step, **eval_all()})
     save_checkpoint(ws.restorer_checkpoint, model, opt, gen, hist, cfg)
-    return model.eval(), hist, {"inputs": h_in, "targets": h_tg}
+    return model.eval(), hist, held_sets
 
 
 # Pictures ----------------------------------------------------------------------------------
@@ -282,6 +316,13 @@ def plot_history(hist: History, path: Path) -> None:
     a2.plot([e["step"] for e in ev], [e["psnr"] for e in ev], "o-", ms=3, label="restored")
     if "input_psnr" in ev[0]:
         a2.axhline(ev[0]["input_psnr"], color="gray", ls="--", label="input (degraded)")
+    real = [e for e in ev if "real_psnr" in e]
+    if real:
+        a2.plot([e["step"] for e in real], [e["real_psnr"] for e in real], "s-", ms=3,
+                label="restored, pipeline pairs")
+    if "real_input_psnr" in ev[0]:
+        a2.axhline(ev[0]["real_input_psnr"], color="tab:orange", ls=":",
+                   label="input, pipeline pairs")
     a2.set_xlabel("step")
     a2.set_ylabel("PSNR vs target (dB)")
     a2.set_title("held-out cities")
@@ -350,10 +391,14 @@ def run_training(cfg: RestorerConfig, ws: Workspace, quiet: bool = False,
         return on_step(name) if on_step is not None else contextlib.nullcontext()
 
     t_all = time.perf_counter()
+    from o2g_warp.restorer.pipeline_pairs import manifest_path, prepare_pipeline_pairs
+
     with step("data"):
         train, held = prepare_data(cfg, ws, quiet)
+        real_train, real_held = prepare_pipeline_pairs(cfg, ws.restorer_data_dir, quiet)
     with step("train"):
-        model, hist, ho = train_model(cfg, train, held, ws, quiet)
+        model, hist, ho = train_model(cfg, train, held, ws, quiet, real_train=real_train,
+                                      real_held=real_held)
     spec = net_spec(cfg)
     with step("export"):
         export_onnx(model, ws.restorer_onnx, exporter=cfg.exporter, opset=cfg.opset,  # type: ignore[arg-type]
@@ -369,14 +414,29 @@ def run_training(cfg: RestorerConfig, ws: Workspace, quiet: bool = False,
         plot_history(hist, ws.restorer_loss_png)
         samples_picture(ho["inputs"].permute(0, 2, 3, 1).numpy(), restored,
                         ho["targets"].permute(0, 2, 3, 1).numpy(), ws.restorer_samples_png)
+        pipeline: dict[str, Any] | None = None
+        if "real_inputs" in ho:
+            m_real, restored_real, _ = onnx_metrics(ws.restorer_onnx, ho["real_inputs"],
+                                                    ho["real_targets"])
+            base_real = image_metrics(ho["real_inputs"], ho["real_targets"])
+            samples_picture(ho["real_inputs"].permute(0, 2, 3, 1).numpy(), restored_real,
+                            ho["real_targets"].permute(0, 2, 3, 1).numpy(),
+                            ws.restorer_samples_png.with_name("samples_pipeline.png"))
+            pipeline = {"n_views": len(ho["real_inputs"]),
+                        "input_psnr": base_real["psnr"], "input_ssim": base_real["ssim"],
+                        "restored_psnr": m_real["psnr"], "restored_ssim": m_real["ssim"],
+                        "manifest": str(manifest_path(ws.restorer_data_dir))}
     train_seeds, held_seeds = city_seeds(cfg)
     h, w = train.target.shape[1:3]
     metrics: dict[str, Any] = {
         "heldout": {"n_views": len(held), "input_psnr": base["psnr"],
                     "input_ssim": base["ssim"], "restored_psnr": m_onnx["psnr"],
                     "restored_ssim": m_onnx["ssim"]},
+        "heldout_pipeline": pipeline,
         "torch_vs_onnx_max_abs": max_diff,
         "data": {"train_pairs": len(train), "heldout_pairs": len(held),
+                 "pipeline_train_pairs": len(real_train) if real_train is not None else 0,
+                 "pipeline_heldout_pairs": len(real_held) if real_held is not None else 0,
                  "train_city_seeds": train_seeds, "heldout_city_seeds": held_seeds,
                  "image_size": [int(w), int(h)]},
         "model": {"parameters": count_parameters(model), "spec": dataclasses.asdict(spec),
@@ -396,10 +456,37 @@ def run_training(cfg: RestorerConfig, ws: Workspace, quiet: bool = False,
         with atomic_path(DEFAULT_MODEL) as tmp:
             shutil.copyfile(ws.restorer_onnx, tmp)
         write_text(DEFAULT_MODEL.with_name("MODEL_CARD.md"), model_card(cfg, metrics))
-        for src in (ws.restorer_loss_png, ws.restorer_samples_png):
+        extra = ws.restorer_samples_png.with_name("samples_pipeline.png")
+        for src in (ws.restorer_loss_png, ws.restorer_samples_png,
+                    *([extra] if extra.is_file() and pipeline is not None else [])):
             with atomic_path(DEFAULT_MODEL.with_name(f"restorer_{src.name}")) as tmp:
                 shutil.copyfile(src, tmp)
     return metrics
+
+
+def _pipeline_card(cfg: RestorerConfig, m: dict[str, Any]) -> str:
+    """The model card's part on pipeline pairs ('' without them)."""
+    p = m.get("heldout_pipeline")
+    if not p:
+        return ""
+    d = m["data"]
+    return f"""
+## Pipeline pairs
+Besides the hand-made pairs, {d['pipeline_train_pairs']} training pairs from
+{cfg.pipeline_cities} cities (seeds from {cfg.pipeline_seed_base}) run through the chain
+itself (preset `{cfg.pipeline_preset}`: MVS, geometry, base texture): the base-textured mesh
+rendered from the texture stage's pseudo drone poses, paired with the ground-truth render of
+the same pose; {cfg.pipeline_fraction:g} of every batch. Data set manifest:
+`{Path(p['manifest']).name}`.
+
+Held-out pipeline city ({p['n_views']} pseudo views, through onnxruntime; pictures in
+`samples_pipeline.png`):
+
+| | PSNR (dB) | SSIM |
+|---|---|---|
+| base-textured render vs truth | {p['input_psnr']:.2f} | {p['input_ssim']:.4f} |
+| restored vs truth | {p['restored_psnr']:.2f} | {p['restored_ssim']:.4f} |
+"""
 
 
 def model_card(cfg: RestorerConfig, m: dict[str, Any]) -> str:
@@ -456,6 +543,7 @@ of {tr['crop']} px, horizontal flips. Intended budget: about 45 min on two cores
 | input (degraded) vs target | {ho['input_psnr']:.2f} | {ho['input_ssim']:.4f} |
 | restored vs target | {ho['restored_psnr']:.2f} | {ho['restored_ssim']:.4f} |
 
+{_pipeline_card(cfg, m)}
 torch vs onnxruntime max abs difference on these views: {m['torch_vs_onnx_max_abs']:.2e}.
 onnxruntime speed (2 threads, whole image): {m['onnx_s_per_megapixel_2threads']:.2f} s per
 megapixel. Produced by `o2g train-restorer` on {m['finished']}.

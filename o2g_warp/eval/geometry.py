@@ -1,12 +1,13 @@
 """Geometry metrics of the eval stage: mesh samples against the GT points, and the DSM.
 
 Points: samples drawn uniformly by area on the mesh inside the evaluation box (from
-``gt/scene.json``; z within 10 m of its range, which drops the closed solids' bottom caps)
-against ``gt/points.ply``: Chamfer (metres and normalised units), precision / recall / F1 at
-``EvalConfig.d_tau`` normalised units and at metric thresholds. Normalisation: the
-evaluation box mapped to [-1, 1] by its longest horizontal half side (``scale_m`` metres per
-unit), so the F1 threshold is ``d_tau * scale_m`` metres. :func:`point_metrics` is this
-protocol for any mesh (the ablation table of ``o2g geometry --baselines`` uses it too).
+``gt/scene.json``; without the closed solid's bottom cap, ``synth.groundtruth.closing_cap``,
+and z within 10 m of the box's range) against ``gt/points.ply``: Chamfer (metres and
+normalised units), precision / recall / F1 at ``EvalConfig.d_tau`` normalised units and at
+metric thresholds. Normalisation: the evaluation box mapped to [-1, 1] by its longest
+horizontal half side (``scale_m`` metres per unit), so the F1 threshold is
+``d_tau * scale_m`` metres. :func:`point_metrics` is this protocol for any mesh (the
+ablation table of ``o2g geometry --baselines`` uses it too).
 DSM: the mesh rasterised top-down (ray cast) on the GT DSM grid, registered by a horizontal
 shift search and a median vertical offset, water masked; with the GT's material and object
 rasters, the errors per surface class and the building footprints (:func:`dsm_breakdown`).
@@ -91,7 +92,12 @@ def point_metrics(ws: Workspace, vertices: np.ndarray, faces: np.ndarray, cfg: E
         InputError: No face or no sampled point inside the evaluation box.
     """
     from o2g_warp.pointcloud import read_points
-    from o2g_warp.synth.groundtruth import face_normals_areas, faces_in_box, sample_surface
+    from o2g_warp.synth.groundtruth import (
+        closing_cap,
+        face_normals_areas,
+        faces_in_box,
+        sample_surface,
+    )
 
     reg = meta["eval_region"]
     box = (reg["xmin"], reg["ymin"], reg["xmax"], reg["ymax"])
@@ -100,6 +106,7 @@ def point_metrics(ws: Workspace, vertices: np.ndarray, faces: np.ndarray, cfg: E
     v, f = vertices, faces
     rng = np.random.default_rng(cfg.seed)
     sub = faces_in_box(v, f, box)
+    sub = sub[~closing_cap(v, f[sub])]
     if len(sub) == 0:
         raise InputError(source, f"mesh has no faces inside the evaluation box {box}")
     _, area = face_normals_areas(v, f[sub])

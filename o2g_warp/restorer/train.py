@@ -204,7 +204,7 @@ def _batch(cfg: RestorerConfig, train: PairSet, real: PairSet | None, gen: torch
     """Crops of hand-made pairs (degraded now) and, when given, of pipeline pairs."""
     n_real = round(cfg.pipeline_fraction * cfg.batch_size) if real is not None else 0
     x, t = random_crops(train, cfg, gen, count=cfg.batch_size - n_real)
-    if n_real:
+    if n_real and real is not None:  # n_real is 0 without pipeline pairs
         xr, tr = random_crops(real, cfg, gen, count=n_real, degrade_inputs=False)
         x, t = torch.cat([x, xr]), torch.cat([t, tr])
     return x, t

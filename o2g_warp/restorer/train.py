@@ -476,7 +476,7 @@ the same pose; {cfg.pipeline_fraction:g} of every batch. Data set manifest:
 `{Path(p['manifest']).name}`.
 
 Held-out pipeline city ({p['n_views']} pseudo views, through onnxruntime; pictures in
-`samples_pipeline.png`):
+`samples_pipeline.png`, shipped as `restorer_samples_pipeline.png`: input | restored | truth):
 
 | | PSNR (dB) | SSIM |
 |---|---|---|

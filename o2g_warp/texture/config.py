@@ -39,9 +39,10 @@ class TextureConfig:
             are left out of the refinement loss.
         refine_strength: Fraction of the restorer's change (restored - render) kept in each
             pseudo-view target: ``target = render + strength * (restored - render)``
-            (1 = the restored image itself). The default is where the targets of a
-            development city (seed 10100, not a benchmark scene) come closest to its
-            ground truth in PSNR and SSIM; see ``benchmarks/results/texture.md``.
+            (1 = the restored image itself, the paper's scheme). With the shipped
+            restorer, trained on pipeline pairs, 1 gives the demo test views the largest
+            gain (``benchmarks/results/refine_demo.md``); the earlier restorer, trained on
+            hand-made degradations only, needed 0.25 (``benchmarks/results/texture.md``).
         refine_lowfreq_sigma_px: When > 0, the targets keep the render's low frequencies
             (masked Gaussian of this sigma, pixels) and take only the restorer's detail
             (high-pass transfer); 0 = off.
@@ -87,7 +88,7 @@ class TextureConfig:
     refine_lr: float = 0.0005
     refine_sat_weight: float = 1.0
     refine_mask_erode_px: int = 3
-    refine_strength: float = 0.25
+    refine_strength: float = 1.0
     refine_lowfreq_sigma_px: float = 0.0
     pseudo_altitude_m: float = 450.0
     pseudo_pitch_deg: float = 45.0

@@ -1,0 +1,117 @@
+"""In-pipeline gain of a restorer: the texture stage's refinement, base vs refined test views.
+
+For every (model, strength) pair the texture stage runs again on a copy of a workspace whose
+geometry is done (``--set restorer_model=M --set refine_strength=S``), then the eval stage;
+the table gives the base and refined PSNR / SSIM on the held-out views (per altitude on
+synthetic scenes, the held-out satellite views on real ones) and the gain. All rows come
+from one run, so they share the machine's load.
+
+    python benchmarks/bench_refine.py --ws ws-demo --preset demo \\
+        --model o2g_warp/models/restorer.onnx --model NEW.onnx --strength 0.25 --strength 1 \\
+        --out benchmarks/results/refine_demo.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+KEEP = ("images", "sparse", "gt", "mvs", "geometry", "geo.json", "views.json", "synth",
+        "cameras")
+
+
+def _o2g(*args: str) -> float:
+    t = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "o2g_warp.cli", *args], check=True)
+    return time.perf_counter() - t
+
+
+def _copy(src: Path, dst: Path) -> None:
+    shutil.rmtree(dst, ignore_errors=True)
+    dst.mkdir(parents=True)
+    for name in KEEP:
+        p = src / name
+        if p.is_dir():
+            shutil.copytree(p, dst / name)
+        elif p.is_file():
+            shutil.copy2(p, dst / name)
+
+
+def _scores(block: dict[str, Any]) -> dict[str, tuple[float, float, float]]:
+    """(PSNR, SSIM, GMSD) per altitude, or over the held-out views of a real scene."""
+    by = block.get("by_altitude")
+    if by:
+        return {k: (v["mean_psnr"], v["mean_ssim"], v["mean_gmsd"])
+                for k, v in sorted(by.items())}
+    return {"held-out": (block["mean_psnr"], block["mean_ssim"], block["mean_gmsd"])}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ws", required=True, type=Path, help="workspace with geometry done")
+    ap.add_argument("--preset", default="demo")
+    ap.add_argument("--model", action="append", required=True, help="restorer ONNX file")
+    ap.add_argument("--strength", action="append", type=float, required=True)
+    ap.add_argument("--out", required=True, type=Path, help="Markdown results file")
+    a = ap.parse_args()
+    load0 = os.getloadavg()
+    rows = []
+    base: dict[str, tuple[float, float, float]] | None = None
+    for mi, model in enumerate(a.model):
+        for s in a.strength:
+            w = Path(f"{a.ws}-refine{mi}-{s:g}")
+            _copy(a.ws, w)
+            t = _o2g("texture", "-w", str(w), "--preset", a.preset, "--force", "-q",
+                     "--set", f"restorer_model={Path(model).resolve()}",
+                     "--set", f"refine_strength={s}")
+            _o2g("eval", "-w", str(w), "--preset", a.preset, "--force", "-q")
+            img = json.loads((w / "eval" / "metrics.json").read_text())["images"]
+            base = _scores(img["base"])
+            rows.append({"model": model, "strength": s, "refined": _scores(img["refined"]),
+                         "base": base, "texture_s": round(t, 1)})
+    assert base is not None
+    keys = list(base)
+    head = ["restorer", "strength", *[f"{k} PSNR / SSIM / GMSD" for k in keys],
+            *[f"gain {k} dB / SSIM / GMSD" for k in keys], "texture stage (s)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines.append("| (base, no refinement) | | " + " | ".join(
+        f"{base[k][0]:.2f} / {base[k][1]:.3f} / {base[k][2]:.4f}" for k in keys) + " |"
+        + " |" * len(keys) + " |")
+    for r in rows:
+        ref, b = r["refined"], r["base"]
+        lines.append("| " + " | ".join([
+            Path(r["model"]).name, f"{r['strength']:g}",
+            *[f"{ref[k][0]:.2f} / {ref[k][1]:.3f} / {ref[k][2]:.4f}" for k in keys],
+            *[f"{ref[k][0] - b[k][0]:+.2f} / {ref[k][1] - b[k][1]:+.3f} / "
+              f"{ref[k][2] - b[k][2]:+.4f}" for k in keys],
+            f"{r['texture_s']:.0f}"]) + " |")
+    load1 = os.getloadavg()
+    with open("/proc/meminfo") as f:
+        mem = int(f.readline().split()[1]) / 2**20
+    cmd = " ".join(["python", "benchmarks/bench_refine.py", "--ws", str(a.ws), "--preset",
+                    a.preset, *[f"--model {m}" for m in a.model],
+                    *[f"--strength {s:g}" for s in a.strength], "--out", str(a.out)])
+    md = [f"# In-pipeline restorer gain, preset `{a.preset}`", "", f"Command: `{cmd}`  ",
+          f"Machine: {os.cpu_count()} cores, {mem:.0f} GiB, "
+          f"{platform.processor() or platform.machine()}, no GPU; load average "
+          f"{load0[0]:.2f} at the start, {load1[0]:.2f} at the end  ",
+          f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}", "",
+          "Test-view scores over the pixels that show the reconstruction area (o2g eval); "
+          "GMSD is lower for closer gradients (the perceptual proxy); the base texture is "
+          "the same in every row.", "", *lines, ""]
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text("\n".join(md))
+    a.out.with_suffix(".json").write_text(json.dumps(rows, indent=2))
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()

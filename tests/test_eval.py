@@ -73,6 +73,39 @@ def test_gt_mesh_as_reconstruction(ws: Workspace):
     assert (ws.eval_figures_dir / "dsm.png").is_file()
 
 
+def test_restorer_picture_shows_base_restored_refined_truth(ws: Workspace, tmp_path):
+    """The report's restorer picture: per view, the base render, the texture stage's
+    restorer on it, the refined render and the truth, side by side."""
+    from o2g_warp.atomic import write_json
+    from o2g_warp.eval.figures import restorer_views
+
+    rng = np.random.default_rng(1)
+    gt = [np.clip(rng.random((48, 64, 3)) * 0.2 + 0.4, 0, 1) for _ in range(2)]
+    base = [np.clip(g + rng.normal(0, 0.05, g.shape), 0, 1) for g in gt]
+    refined = [np.clip(g + rng.normal(0, 0.02, g.shape), 0, 1) for g in gt]
+    shown = {"base": [(f"v{k}.png", gt[k], base[k]) for k in range(2)],
+             "refined": [(f"v{k}.png", gt[k], refined[k]) for k in range(2)]}
+    manifest = ws.manifest("texture")
+    had = manifest.read_bytes() if manifest.is_file() else None
+    try:
+        write_json(manifest, {"config": {"restorer_model": "", "restorer_tile": 0}})
+        figs = restorer_views(ws, shown)
+    finally:
+        if had is None:
+            manifest.unlink()
+        else:
+            manifest.write_bytes(had)
+    assert figs == [(figs[0][0], "figures/views_restorer.png")]
+    sheet = read_image(ws.eval_figures_dir / "views_restorer.png")
+    assert sheet.shape[:2] == (2 * (48 + 4), 4 * 64)
+    row = sheet[:48]
+    panels = [row[:, 64 * i:64 * (i + 1)] for i in range(4)]
+    assert np.abs(panels[0] - base[0]).max() < 2 / 255
+    assert np.abs(panels[3] - gt[0]).max() < 2 / 255
+    assert np.abs(panels[1] - panels[0]).mean() > 1e-3  # the restorer changed the render
+    assert restorer_views(ws, {"base": shown["base"]}) == []  # nothing refined: no picture
+
+
 def test_eval_stage_cli_exact_mesh(ws: Workspace):
     shutil.copy(ws.gt_mesh, ws.geometry_mesh)
     rc = cli_main(["eval", "-w", str(ws.root), "--preset", "test", "-q", "--force"])

@@ -92,6 +92,45 @@ def figures(ws: Workspace, geo_arrays: dict[str, Any] | None,
     return figs
 
 
+def restorer_views(ws: Workspace, shown: dict[str, list[tuple[str, np.ndarray, np.ndarray]]]
+                   ) -> list[tuple[str, str]]:
+    """What the restorer adds, per shown test view: base | restored base | refined | truth.
+
+    The restored base is the texture stage's restorer (the model and tiling of its manifest)
+    applied to the base-texture render of the test view: what the network makes of such a
+    render, the kind of image the refinement pulls the texture towards. Written as
+    ``figures/views_restorer.png``.
+
+    Args:
+        ws: The workspace (its texture manifest names the restorer).
+        shown: As in :func:`figures`; needs the ``base`` and ``refined`` variants.
+
+    Returns:
+        ``(title, path)`` of the picture, or nothing without both variants or a texture
+        manifest.
+    """
+    import json
+
+    from o2g_warp.restorer.runtime import Restorer
+
+    base = {n: (ref, img) for n, ref, img in shown.get("base", [])}
+    rows = [(n, base[n][1], img, ref) for n, ref, img in shown.get("refined", []) if n in base]
+    if not rows or not ws.manifest("texture").is_file():
+        return []
+    tex = json.loads(ws.manifest("texture").read_text(encoding="utf-8")).get("config", {})
+    model = Restorer(tex.get("restorer_model") or None, tile=int(tex.get("restorer_tile", 0)),
+                     threads=2)
+    restored = [model.restore(b[None].astype(np.float32))[0] for _, b, _, _ in rows]
+    tiles = [np.concatenate([b, r, f, t], axis=1)
+             for (_, b, f, t), r in zip(rows, restored, strict=True)]
+    width = max(x.shape[1] for x in tiles)
+    sheet = np.concatenate([np.pad(x, ((0, 4), (0, width - x.shape[1]), (0, 0)),
+                                   constant_values=1.0) for x in tiles])
+    atomic.save_image(ws.eval_figures_dir / "views_restorer.png", np.clip(sheet, 0.0, 1.0))
+    return [("What the restorer adds, per test view: base texture | the restorer on it | "
+             "refined texture | ground truth", "figures/views_restorer.png")]
+
+
 def overview_pictures(ws: Workspace) -> list[tuple[str, str]]:
     """Copy the stages' overview pictures beside the report (so it travels as one folder)."""
     import shutil

@@ -16,7 +16,7 @@ from o2g_warp import atomic
 from o2g_warp.errors import InputError
 from o2g_warp.eval.config import EvalConfig
 from o2g_warp.eval.depth import depth_metrics
-from o2g_warp.eval.figures import figures, overview_pictures
+from o2g_warp.eval.figures import figures, overview_pictures, restorer_views
 from o2g_warp.eval.geometry import geometry_metrics, load_meta
 from o2g_warp.eval.images import image_metrics
 from o2g_warp.eval.report import markdown_report, markdown_to_html
@@ -58,7 +58,8 @@ def evaluate(ws: Workspace, cfg: EvalConfig) -> dict[str, Any]:
                                     "(o2g cameras with a test split)")
     res["images"], shown = image_metrics(ws, cfg)
     res["pipeline"] = pipeline_summary(ws)
-    figs = figures(ws, geo_arrays, shown) + overview_pictures(ws)
+    figs = (figures(ws, geo_arrays, shown) + restorer_views(ws, shown)
+            + overview_pictures(ws))
     atomic.write_json(ws.eval_metrics, _finite(res))
     md = markdown_report(res, figs)
     atomic.write_text(ws.eval_report_md, md)

@@ -41,22 +41,33 @@ def _fmt(x: Any, nd: int = 3) -> str:
     return "n/a" if x is None else f"{x:.{nd}f}"
 
 
-def _o2g(*args: str) -> float:
+def o2g(*args: str) -> float:
+    """Run one ``o2g`` command in a subprocess; its wall time (seconds)."""
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "o2g_warp.cli", *args], check=True)
     return time.perf_counter() - t0
 
 
-def _copy(src: Path, dst: Path) -> None:
+def copy_workspace(src: Path, dst: Path, names: tuple[str, ...] = COPY) -> None:
+    """A fresh ``dst`` holding copies of the entries ``names`` of workspace ``src``."""
     if dst.exists():
         shutil.rmtree(dst)
     dst.mkdir(parents=True)
-    for name in COPY:
+    for name in names:
         p = src / name
         if p.is_dir():
             shutil.copytree(p, dst / name)
         elif p.is_file():
             shutil.copy2(p, dst / name)
+
+
+def machine(load0: tuple[float, float, float]) -> str:
+    """Cores, memory, CPU and the load average at the start (``load0``) and now."""
+    with open("/proc/meminfo") as f:
+        mem = int(f.readline().split()[1]) / 2**20
+    return (f"{os.cpu_count()} cores, {mem:.0f} GiB, "
+            f"{platform.processor() or platform.machine()}, no GPU; load average "
+            f"{load0[0]:.2f} at the start, {os.getloadavg()[0]:.2f} at the end")
 
 
 def _row(name: str, ws: Workspace, wall: float | None) -> dict[str, Any]:
@@ -74,9 +85,9 @@ def _row(name: str, ws: Workspace, wall: float | None) -> dict[str, Any]:
 
 
 def _geometry_eval(ws: Path, preset: str, sets: list[str]) -> float:
-    t = _o2g("geometry", "-w", str(ws), "--preset", preset, "--force",
+    t = o2g("geometry", "-w", str(ws), "--preset", preset, "--force",
              *[x for s in sets for x in ("--set", s)])
-    return t + _o2g("eval", "-w", str(ws), "--preset", preset, "--force")
+    return t + o2g("eval", "-w", str(ws), "--preset", preset, "--force")
 
 
 def main() -> None:
@@ -92,20 +103,20 @@ def main() -> None:
     a = ap.parse_args()
     load0 = os.getloadavg()
     ws = Workspace(a.out)
-    t_run = _o2g("run", "--out", str(ws.root), "--preset", a.preset,
+    t_run = o2g("run", "--out", str(ws.root), "--preset", a.preset,
                  *[x for o in a.overrides for x in ("--set", o)])
     geo_sets = [o.split(".", 1)[1] for o in a.overrides if o.startswith("geometry.")]
     rows = [_row("MVS cloud", ws, t_run)]
     if not a.no_gt:
         g = Path(f"{ws.root}-gtcloud")
-        _copy(ws.root, g)
-        _o2g("mvs", "-w", str(g), "--preset", a.preset, "--force", "--points",
+        copy_workspace(ws.root, g)
+        o2g("mvs", "-w", str(g), "--preset", a.preset, "--force", "--points",
              str(Workspace(g).gt_points))
         rows.append(_row("GT cloud", Workspace(g), _geometry_eval(g, a.preset, geo_sets)))
     for k, spec in enumerate(a.variant):
         name, _, keys = spec.partition("=")
         v = Path(f"{ws.root}-variant{k}")
-        _copy(ws.root, v)
+        copy_workspace(ws.root, v)
         rows.append(_row(name, Workspace(v),
                          _geometry_eval(v, a.preset, geo_sets + keys.split(","))))
     taus = list(rows[0]["f1"])
@@ -127,19 +138,14 @@ def main() -> None:
         cls_lines.append(f"| {r['name']} | " + " | ".join(
             f"{_fmt(r['classes'][c]['mae'], 2)} ({_fmt(r['classes'][c]['share_abs'], 2)})"
             for c in classes) + " |")
-    load1 = os.getloadavg()
-    with open("/proc/meminfo") as f:
-        mem = int(f.readline().split()[1]) / 2**20
-    machine = (f"{os.cpu_count()} cores, {mem:.0f} GiB, "
-               f"{platform.processor() or platform.machine()}, no GPU; load average "
-               f"{load0[0]:.2f} at the start, {load1[0]:.2f} at the end")
+    host = machine(load0)
     cmdline = " ".join(["python", "benchmarks/bench_buildings.py", "--out", str(a.out),
                         "--preset", a.preset, *[f"--set {o}" for o in a.overrides],
                         *[f'--variant "{v}"' for v in a.variant],
                         *(["--no-gt"] if a.no_gt else []),
                         *([f"--tag {a.tag}"] if a.tag else [])])
     md = [f"# Building geometry error budget, preset `{a.preset}`", "",
-          f"Command: `{cmdline}`  ", f"Machine: {machine}  ",
+          f"Command: `{cmdline}`  ", f"Machine: {host}  ",
           f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}", "",
           "DSM against the GT DSM after registration (o2g eval); F1 and Chamfer of mesh "
           "samples against the GT points; a building is found when its footprint IoU "
@@ -152,7 +158,7 @@ def main() -> None:
     stem = f"buildings_{a.preset}" + (f"_{a.tag}" if a.tag else "")
     (RESULTS / f"{stem}.md").write_text("\n".join(md))
     (RESULTS / f"{stem}.json").write_text(json.dumps(
-        {"command": cmdline, "machine": machine, "date": time.strftime("%Y-%m-%d %H:%M UTC"),
+        {"command": cmdline, "machine": host, "date": time.strftime("%Y-%m-%d %H:%M UTC"),
          "rows": rows}, indent=2))
     print("\n".join(md))
 

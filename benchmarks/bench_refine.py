@@ -16,33 +16,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import shutil
-import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
+from bench_buildings import copy_workspace, machine, o2g
+
 KEEP = ("images", "sparse", "gt", "mvs", "geometry", "geo.json", "views.json", "synth",
         "cameras")
-
-
-def _o2g(*args: str) -> float:
-    t = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "o2g_warp.cli", *args], check=True)
-    return time.perf_counter() - t
-
-
-def _copy(src: Path, dst: Path) -> None:
-    shutil.rmtree(dst, ignore_errors=True)
-    dst.mkdir(parents=True)
-    for name in KEEP:
-        p = src / name
-        if p.is_dir():
-            shutil.copytree(p, dst / name)
-        elif p.is_file():
-            shutil.copy2(p, dst / name)
+"""What a texture-and-eval copy of a workspace needs."""
 
 
 def _scores(block: dict[str, Any]) -> dict[str, tuple[float, float, float]]:
@@ -68,11 +50,11 @@ def main() -> None:
     for mi, model in enumerate(a.model):
         for s in a.strength:
             w = Path(f"{a.ws}-refine{mi}-{s:g}")
-            _copy(a.ws, w)
-            t = _o2g("texture", "-w", str(w), "--preset", a.preset, "--force", "-q",
+            copy_workspace(a.ws, w, KEEP)
+            t = o2g("texture", "-w", str(w), "--preset", a.preset, "--force", "-q",
                      "--set", f"restorer_model={Path(model).resolve()}",
                      "--set", f"refine_strength={s}")
-            _o2g("eval", "-w", str(w), "--preset", a.preset, "--force", "-q")
+            o2g("eval", "-w", str(w), "--preset", a.preset, "--force", "-q")
             img = json.loads((w / "eval" / "metrics.json").read_text())["images"]
             base = _scores(img["base"])
             rows.append({"model": model, "strength": s, "refined": _scores(img["refined"]),
@@ -93,16 +75,11 @@ def main() -> None:
             *[f"{ref[k][0] - b[k][0]:+.2f} / {ref[k][1] - b[k][1]:+.3f} / "
               f"{ref[k][2] - b[k][2]:+.4f}" for k in keys],
             f"{r['texture_s']:.0f}"]) + " |")
-    load1 = os.getloadavg()
-    with open("/proc/meminfo") as f:
-        mem = int(f.readline().split()[1]) / 2**20
     cmd = " ".join(["python", "benchmarks/bench_refine.py", "--ws", str(a.ws), "--preset",
                     a.preset, *[f"--model {m}" for m in a.model],
                     *[f"--strength {s:g}" for s in a.strength], "--out", str(a.out)])
     md = [f"# In-pipeline restorer gain, preset `{a.preset}`", "", f"Command: `{cmd}`  ",
-          f"Machine: {os.cpu_count()} cores, {mem:.0f} GiB, "
-          f"{platform.processor() or platform.machine()}, no GPU; load average "
-          f"{load0[0]:.2f} at the start, {load1[0]:.2f} at the end  ",
+          f"Machine: {machine(load0)}  ",
           f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}", "",
           "Test-view scores over the pixels that show the reconstruction area (o2g eval); "
           "GMSD is lower for closer gradients (the perceptual proxy); the base texture is "

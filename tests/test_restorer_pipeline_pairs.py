@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from o2g_warp.manifest import file_digest
 from o2g_warp.restorer import pipeline_pairs as pp
 from o2g_warp.restorer.config import RestorerConfig
 from o2g_warp.restorer.data import PairSet
@@ -64,7 +65,7 @@ def test_manifest_names_every_file_and_a_rerun_reuses_the_cache(data_dir, monkey
     assert man["overrides"] == ["texture.refine_iterations=0"]
     (city,) = man["cities"]
     f = d / city["file"]
-    assert city["pairs"] == len(train) and city["sha256"] == pp._sha256(f)
+    assert city["pairs"] == len(train) and city["sha256"] == file_digest(f)
 
     def no_chain(*a, **k):
         raise AssertionError("the chain ran again")
@@ -108,3 +109,20 @@ def test_batches_mix_pipeline_crops_undegraded(data_dir):
         RestorerConfig(pipeline_fraction=1.5)
     with pytest.raises(ValueError, match=r"STAGE\.KEY=VALUE"):
         RestorerConfig(pipeline_sets=("steps=3",))
+
+
+def test_render_pairs_names_what_is_missing_or_unreadable(tmp_path):
+    from o2g_warp.errors import InputError
+
+    ws = Workspace(tmp_path / "city")
+    with pytest.raises(InputError, match="run the chain") as e:
+        pp.render_pairs(ws)
+    assert str(ws.texture_base_image) in str(e.value)
+    for p in (ws.texture_base_image, ws.geometry_atlas):
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(b"")
+    ws.manifest("synth").parent.mkdir(parents=True, exist_ok=True)
+    ws.manifest("synth").write_text("{ not json")
+    with pytest.raises(InputError, match="unreadable") as e:
+        pp.render_pairs(ws)
+    assert str(ws.manifest("synth")) in str(e.value)

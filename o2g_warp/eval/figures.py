@@ -109,15 +109,15 @@ def restorer_views(ws: Workspace, shown: dict[str, list[tuple[str, np.ndarray, n
         ``(title, path)`` of the picture, or nothing without both variants or a texture
         manifest.
     """
-    import json
-
+    from o2g_warp.manifest import read_manifest
     from o2g_warp.restorer.runtime import Restorer
 
     base = {n: (ref, img) for n, ref, img in shown.get("base", [])}
     rows = [(n, base[n][1], img, ref) for n, ref, img in shown.get("refined", []) if n in base]
-    if not rows or not ws.manifest("texture").is_file():
+    manifest = read_manifest(ws.manifest("texture")) if rows else None
+    if manifest is None:
         return []
-    tex = json.loads(ws.manifest("texture").read_text(encoding="utf-8")).get("config", {})
+    tex = manifest.get("config", {})
     model = Restorer(tex.get("restorer_model") or None, tile=int(tex.get("restorer_tile", 0)),
                      threads=2)
     restored = [model.restore(b[None].astype(np.float32))[0] for _, b, _, _ in rows]

@@ -28,6 +28,7 @@ import numpy as np
 
 from o2g_warp.atomic import write_json
 from o2g_warp.errors import InputError
+from o2g_warp.manifest import file_digest, read_manifest
 from o2g_warp.restorer.config import RestorerConfig
 from o2g_warp.restorer.data import PairSet, facade_mask
 from o2g_warp.workspace import Workspace
@@ -127,14 +128,19 @@ def render_pairs(ws: Workspace, threads: int = 2,
     from o2g_warp.texture.pipeline import pseudo_cameras
     from o2g_warp.texture.refine import render_views
 
-    for p in (ws.texture_base_image, ws.geometry_atlas, ws.manifest("synth"),
-              ws.manifest("texture")):
+    for p in (ws.texture_base_image, ws.geometry_atlas):
         if not p.is_file():
             raise InputError(p, "missing: run the chain through the texture stage first")
-    synth = json.loads(ws.manifest("synth").read_text(encoding="utf-8"))["config"]
-    tex_cfg = cfgmod.from_mapping(cfgmod.section_class("texture"),
-                                  json.loads(ws.manifest("texture").read_text(
-                                      encoding="utf-8"))["config"], "texture manifest")
+    configs = {}
+    for stage in ("synth", "texture"):
+        m = read_manifest(ws.manifest(stage))
+        if m is None or not isinstance(m.get("config"), dict):
+            raise InputError(ws.manifest(stage), "missing or unreadable: run the chain "
+                                                 "through the texture stage first")
+        configs[stage] = m["config"]
+    synth = configs["synth"]
+    tex_cfg = cfgmod.from_mapping(cfgmod.section_class("texture"), configs["texture"],
+                                  "texture manifest")
     atlas = paint.load_atlas(ws.geometry_atlas)
     aoi = GeoFrame.load(ws.geo_json).aoi if ws.geo_json.is_file() else None
     cams = pseudo_cameras(atlas, tex_cfg, aoi)
@@ -158,14 +164,6 @@ def render_pairs(ws: Workspace, threads: int = 2,
                    np.full(n, int(synth["seed"]), np.int64))
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def prepare_pipeline_pairs(cfg: RestorerConfig, data_dir: Path, quiet: bool = False
                            ) -> tuple[PairSet | None, PairSet | None]:
     """Run (or reuse) every pipeline city and its pairs; write the data set's manifest.
@@ -184,6 +182,7 @@ def prepare_pipeline_pairs(cfg: RestorerConfig, data_dir: Path, quiet: bool = Fa
     if not train_seeds:
         return None, None
     cities: list[dict[str, Any]] = []
+    loaded: dict[int, PairSet] = {}
     for seed in train_seeds + held_seeds:
         path = cache_path(data_dir, seed, cfg)
         if not path.is_file():
@@ -192,16 +191,13 @@ def prepare_pipeline_pairs(cfg: RestorerConfig, data_dir: Path, quiet: bool = Fa
                 print(f"o2g train-restorer: pipeline city {seed}: chain "
                       f"({', '.join(CHAIN)}) in {root}", flush=True)
             run_city_chain(root, seed, cfg, quiet=True)
-            ws = Workspace(root)
-            n_views = None
-            bar = logs.progress(total=n_views, desc=f"pipeline pairs {seed}", unit="view",
-                                enabled=not quiet)
-            pairs = render_pairs(ws, cfg.render_threads, progress=bar.update)
+            bar = logs.progress(desc=f"pipeline pairs {seed}", unit="view", enabled=not quiet)
+            pairs = render_pairs(Workspace(root), cfg.render_threads, progress=bar.update)
             bar.close()
             pairs.save(path)
-        ps = PairSet.load(path)
+        ps = loaded[seed] = PairSet.load(path)
         cities.append({"seed": seed, "split": "train" if seed in train_seeds else "heldout",
-                       "file": path.name, "sha256": _sha256(path), "pairs": len(ps),
+                       "file": path.name, "sha256": file_digest(path), "pairs": len(ps),
                        "size": [int(ps.target.shape[2]), int(ps.target.shape[1])]})
     write_json(manifest_path(data_dir), {
         "dataset": "o2g-warp restorer pipeline pairs", "version": DATASET_VERSION,
@@ -212,9 +208,5 @@ def prepare_pipeline_pairs(cfg: RestorerConfig, data_dir: Path, quiet: bool = Fa
         "overrides": chain_overrides(cfg, 0)[1:], "settings_key": settings_key(cfg),
         "cities": cities})
 
-    def load(seeds: list[int]) -> PairSet | None:
-        if not seeds:
-            return None
-        return PairSet.concat([PairSet.load(cache_path(data_dir, s, cfg)) for s in seeds])
-
-    return load(train_seeds), load(held_seeds)
+    held = PairSet.concat([loaded[s] for s in held_seeds]) if held_seeds else None
+    return PairSet.concat([loaded[s] for s in train_seeds]), held

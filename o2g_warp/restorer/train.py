@@ -202,9 +202,11 @@ def lr_at(step: int, cfg: RestorerConfig, elapsed_frac: float = 0.0) -> float:
 def _batch(cfg: RestorerConfig, train: PairSet, real: PairSet | None, gen: torch.Generator
            ) -> tuple[torch.Tensor, torch.Tensor]:
     """Crops of hand-made pairs (degraded now) and, when given, of pipeline pairs."""
-    n_real = round(cfg.pipeline_fraction * cfg.batch_size) if real is not None else 0
+    if real is None:
+        return random_crops(train, cfg, gen)
+    n_real = round(cfg.pipeline_fraction * cfg.batch_size)
     x, t = random_crops(train, cfg, gen, count=cfg.batch_size - n_real)
-    if n_real and real is not None:  # n_real is 0 without pipeline pairs
+    if n_real:
         xr, tr = random_crops(real, cfg, gen, count=n_real, degrade_inputs=False)
         x, t = torch.cat([x, xr]), torch.cat([t, tr])
     return x, t

@@ -5,7 +5,9 @@ The MVS row is the workspace as ``o2g run`` leaves it; the GT row runs the same 
 settings on ``gt/points.ply`` (``o2g mvs --points``) in a copy of the workspace, so the
 difference between the two rows is the share of the error that lies in the cloud. Each
 ``--variant NAME=KEY=VALUE[,KEY=VALUE]`` adds a row: the geometry stage re-run on the MVS
-cloud in a copy with those geometry settings changed (an ablation of one piece).
+cloud in a copy with those geometry settings changed (an ablation of one piece); each
+``--mvs-variant NAME=KEY=VALUE[,KEY=VALUE]`` re-fuses the workspace's depth maps in a copy
+with those ``[mvs]`` settings changed (``o2g mvs --depths``), then runs geometry and eval.
 
 Run:
     python benchmarks/bench_buildings.py --out ws-demo --preset demo
@@ -98,6 +100,8 @@ def main() -> None:
                     metavar="STAGE.KEY=VALUE", help="passed to o2g run")
     ap.add_argument("--variant", action="append", default=[], metavar="NAME=K=V[,K=V]",
                     help="an ablation row: geometry re-run on the MVS cloud with these keys")
+    ap.add_argument("--mvs-variant", action="append", default=[], metavar="NAME=K=V[,K=V]",
+                    help="a row: the depth maps re-fused with these mvs keys, then geometry")
     ap.add_argument("--no-gt", action="store_true", help="leave out the GT-cloud row")
     ap.add_argument("--tag", default="", help="suffix of the results file names")
     a = ap.parse_args()
@@ -119,6 +123,16 @@ def main() -> None:
         copy_workspace(ws.root, v)
         rows.append(_row(name, Workspace(v),
                          _geometry_eval(v, a.preset, geo_sets + keys.split(","))))
+    for k, spec in enumerate(a.mvs_variant):
+        name, _, keys = spec.partition("=")
+        v = Path(f"{ws.root}-mvsvariant{k}")
+        copy_workspace(ws.root, v)
+        shutil.copytree(ws.mvs_depth_dir, v / "depth-in", dirs_exist_ok=True)
+        mvs_sets = [o.split(".", 1)[1] for o in a.overrides if o.startswith("mvs.")]
+        t = o2g("mvs", "-w", str(v), "--preset", a.preset, "--force", "--depths",
+                 str(v / "depth-in"), *[x for s in mvs_sets + keys.split(",")
+                                        for x in ("--set", s)])
+        rows.append(_row(name, Workspace(v), t + _geometry_eval(v, a.preset, geo_sets)))
     taus = list(rows[0]["f1"])
     head = ["cloud / variant", "DSM MAE (m)", "RMSE (m)", "median (m)", "within 1 m",
             *[f"F1 @{t}" for t in taus], "Chamfer (m)", "buildings IoU >= 0.7",
@@ -142,6 +156,7 @@ def main() -> None:
     cmdline = " ".join(["python", "benchmarks/bench_buildings.py", "--out", str(a.out),
                         "--preset", a.preset, *[f"--set {o}" for o in a.overrides],
                         *[f'--variant "{v}"' for v in a.variant],
+                        *[f'--mvs-variant "{v}"' for v in a.mvs_variant],
                         *(["--no-gt"] if a.no_gt else []),
                         *([f"--tag {a.tag}"] if a.tag else [])])
     md = [f"# Building geometry error budget, preset `{a.preset}`", "",

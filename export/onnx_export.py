@@ -50,17 +50,23 @@ def _quiet() -> Iterator[None]:
 
 def export_onnx(model: torch.nn.Module, path: str | os.PathLike[str], *,
                 exporter: Exporter = "dynamo", opset: int = 18, align: int = 1,
-                metadata: Mapping[str, object] | None = None) -> Path:
-    """Export an image-to-image model to one self-contained ONNX file, atomically.
+                metadata: Mapping[str, object] | None = None, channels: int = 3,
+                names: tuple[str, str] = (INPUT_NAME, OUTPUT_NAME),
+                contract: str = CONTRACT) -> Path:
+    """Export a grid-to-grid model to one self-contained ONNX file, atomically.
 
     Args:
-        model: Module mapping (N, 3, H, W) float32 to the same shape; any H, W.
+        model: Module mapping (N, channels, H, W) float32 to (N, K, H, W); any H, W (the
+            restorer: K = channels = 3).
         path: Target ``.onnx`` path.
         exporter: ``"dynamo"`` or ``"legacy"``.
         opset: ONNX opset version (>= 17).
         align: Tile offsets the model is shift-equivariant for (``2 ** levels`` of a U-Net),
             stored as ``o2g.align``.
         metadata: Extra properties (values are JSON-encoded unless strings).
+        channels: Input channels of the example the graph is traced with.
+        names: Input and output names.
+        contract: The ``o2g.contract`` text.
 
     Returns:
         The written path.
@@ -75,7 +81,8 @@ def export_onnx(model: torch.nn.Module, path: str | os.PathLike[str], *,
     target = Path(path)
     was_training = model.training
     model.eval()
-    example = torch.rand(1, 3, 64 + 3, 64 + 5, generator=torch.Generator().manual_seed(0))
+    input_name, output_name = names
+    example = torch.rand(1, channels, 64 + 3, 64 + 5, generator=torch.Generator().manual_seed(0))
     try:
         with atomic_path(target) as tmp, _quiet(), torch.no_grad():
             if exporter == "dynamo":
@@ -84,18 +91,18 @@ def export_onnx(model: torch.nn.Module, path: str | os.PathLike[str], *,
                         3: torch.export.Dim("width", min=2)}
                 prog = torch.onnx.export(
                     model, (example,), None, dynamo=True, external_data=False,
-                    input_names=[INPUT_NAME], output_names=[OUTPUT_NAME],
+                    input_names=[input_name], output_names=[output_name],
                     dynamic_shapes=(dims,), opset_version=opset, optimize=True)
                 assert prog is not None
                 proto = prog.model_proto
             else:
                 axes = {0: "batch", 2: "height", 3: "width"}
                 torch.onnx.export(
-                    model, (example,), str(tmp), dynamo=False, input_names=[INPUT_NAME],
-                    output_names=[OUTPUT_NAME], opset_version=opset,
-                    dynamic_axes={INPUT_NAME: axes, OUTPUT_NAME: axes})
+                    model, (example,), str(tmp), dynamo=False, input_names=[input_name],
+                    output_names=[output_name], opset_version=opset,
+                    dynamic_axes={input_name: axes, output_name: axes})
                 proto = onnx.load(str(tmp))
-            props = {"o2g.contract": CONTRACT, "o2g.align": str(int(align)),
+            props = {"o2g.contract": contract, "o2g.align": str(int(align)),
                      "o2g.exporter": exporter}
             for k, v in (metadata or {}).items():
                 props[k] = v if isinstance(v, str) else json.dumps(v)

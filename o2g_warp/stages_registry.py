@@ -65,6 +65,9 @@ COMMANDS: tuple[Command, ...] = (
     Command("train-restorer", "train_restorer",
             "train the single-step restorer, export to ONNX",
             "o2g_warp.restorer.config:RestorerConfig"),
+    Command("train-dsmnet", "train_dsmnet",
+            "train the height refiner of the MVS DSM, export to ONNX",
+            "o2g_warp.dsmnet.config:DSMNetConfig"),
     Command("run", "run", "all stages in order on one workspace"),
     Command("config", "config", "list a stage's config keys with value, default and meaning"),
 )

@@ -240,6 +240,11 @@ class Workspace:
         return self.root / "mvs" / "points.ply"
 
     @property
+    def mvs_points_fused(self) -> Path:
+        """The fused cloud before the learned DSM refinement (``mvs.dsm_refine``)."""
+        return self.root / "mvs" / "points_fused.ply"
+
+    @property
     def mvs_depth_dir(self) -> Path:
         """Per-view depth maps (``<image stem>.npz``: depth, confidence)."""
         return self.root / "mvs" / "depth"

@@ -320,3 +320,40 @@ def test_sweep_resumes_view_by_view(ws, monkeypatch):
     scene.images[1] = scene.images[1] * 0.5
     with pytest.raises(AssertionError, match="swept again"):
         pipeline.sweep_views(scene, nb, cfg, progress=False, resume_dir=part)
+
+
+def test_dsm_refinement_replaces_the_cloud_by_its_grid_and_keeps_the_fused_one(ws, tmp_path):
+    import torch
+
+    from o2g_warp.dsmnet.model import HeightNetSpec, build_model
+    from o2g_warp.dsmnet.train import export_model
+
+    model = build_model(HeightNetSpec(width=4, enc_blocks=(1,), mid_blocks=1, dec_blocks=(1,)))
+    with torch.no_grad():
+        model.ending.bias.add_(0.1)  # the refiner lifts every cell by 1 m (0.1 x 10 m)
+    onnx = export_model(model, tmp_path / "lift.onnx", {"o2g.cell_m": "0.5"})
+    sets = ["--set", "dsm_refine=true", "--set", f"dsm_refine_model={onnx}"]
+    assert cli(["mvs", "-w", str(ws.root), "--preset", "test", "-q"]) == 0
+    fused = read_points(ws.mvs_points)
+    assert not ws.mvs_points_fused.exists()
+    assert cli(["mvs", "-w", str(ws.root), "--preset", "test", "-q", *sets]) == 0
+    grid = read_points(ws.mvs_points)
+    kept = read_points(ws.mvs_points_fused)
+    np.testing.assert_allclose(np.sort(kept.xyz[:, 2]), np.sort(fused.xyz[:, 2]))
+    assert len(grid) == 60 * 60  # one point per 0.5 m cell of the 30 m aoi
+    assert grid.rgb is not None and grid.normals is not None
+    # Every refined cell is its fused DSM cell (highest point, nearest where empty) + 1 m.
+    assert np.median(plane_err(grid.xyz) - 1.0) == pytest.approx(0.0, abs=0.25)
+    man = json.loads(ws.manifest("mvs").read_text())
+    assert man["extra"]["dsm_refine"]["cells"] == 3600
+    assert man["extra"]["dsm_refine"]["mean_change_m"] == pytest.approx(1.0, abs=1e-3)
+    assert "dsm refine" in man["steps_s"]
+    assert cli(["mvs", "-w", str(ws.root), "--preset", "test", "-q", "--force"]) == 0
+    assert not ws.mvs_points_fused.exists()  # the refinement off again: no stale copy
+
+
+def test_dsm_refinement_with_a_missing_model_names_the_file(ws, tmp_path, capsys):
+    missing = tmp_path / "none.onnx"
+    assert cli(["mvs", "-w", str(ws.root), "--preset", "test", "-q", "--set",
+                "dsm_refine=true", "--set", f"dsm_refine_model={missing}"]) != 0
+    assert str(missing) in capsys.readouterr().err

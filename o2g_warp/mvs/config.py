@@ -104,6 +104,14 @@ class MVSConfig:
         outlier_std: Drop points whose mean neighbour distance exceeds mean + this * std.
         normal_k: Neighbours for PCA normals.
         dsm_cell_m: DSM picture cell size (metres; 0 = median GSD).
+        dsm_refine: Learned DSM refinement after fusion (:mod:`o2g_warp.dsmnet`): the fused
+            cloud is binned, a network trained on synthetic cities corrects its DSM (roofs
+            matched at the ground's height, fattening beside walls, holes), and the stage's
+            ``points.ply`` holds one point per cell of the result; the fused cloud is kept
+            as ``points_fused.ply``. Not applied to an external cloud (``--points``).
+        dsm_refine_model: ONNX file of the refiner ("" = the shipped model).
+        dsm_refine_cell_m: Cell size of the refined DSM (metres; the shipped model was
+            trained at 0.5 m).
         min_points: A fused cloud with fewer points is an error, not a result.
         min_external_overlap: External input: smallest fraction of points inside the
             cameras' footprint.
@@ -172,6 +180,9 @@ class MVSConfig:
     outlier_std: float = 2.5
     normal_k: int = 12
     dsm_cell_m: float = 0.0
+    dsm_refine: bool = False
+    dsm_refine_model: str = ""
+    dsm_refine_cell_m: float = 0.5
     min_points: int = 100
     min_external_overlap: float = 0.5
     threads: int = 2
@@ -214,6 +225,8 @@ class MVSConfig:
             raise ValueError("best_k must be >= 0")
         if self.threads < 1:
             raise ValueError("threads must be >= 1")
+        if self.dsm_refine_cell_m <= 0:
+            raise ValueError(f"dsm_refine_cell_m must be > 0, got {self.dsm_refine_cell_m}")
         if not self.min_angle_deg < self.max_angle_deg:
             raise ValueError("min_angle_deg must be below max_angle_deg")
 

@@ -56,11 +56,13 @@ class MVSResult:
         cloud: The fused cloud.
         depth_maps: Per-view depth maps (empty for an external cloud).
         stats: Counts, plane settings and neighbour choices for the manifest.
+        fused: The fused cloud before the learned DSM refinement (None without it).
     """
 
     cloud: PointCloud
     depth_maps: list[DepthMap] = field(default_factory=list)
     stats: dict[str, Any] = field(default_factory=dict)
+    fused: PointCloud | None = None
 
 
 def _describe_pairs(scene: MVSScene, scores: dict[int, list[PairScore]]) -> str:
@@ -238,12 +240,43 @@ def write_outputs(ws: Workspace, result: MVSResult, scene: MVSScene, cfg: MVSCon
                                     K=c.K, R=c.R, t=c.t, size=np.array([c.width, c.height]),
                                     **_depth_arrays(dm))  # type: ignore[arg-type]
     write_ply(ws.mvs_points, result.cloud)
+    if result.fused is not None:
+        write_ply(ws.mvs_points_fused, result.fused)
+    else:
+        ws.mvs_points_fused.unlink(missing_ok=True)
     cell = cfg.dsm_cell_m if cfg.dsm_cell_m > 0 else scene.gsd_m()
     dsm, ortho = rasterize_dsm(result.cloud.xyz, scene.geo.aoi, cell, result.cloud.rgb)
     result.stats["dsm_cell_m"] = cell
     result.stats["dsm_fill"] = float(np.isfinite(dsm).mean())
+    what = "refined DSM of the fused MVS cloud" if result.fused is not None else "fused MVS cloud"
     save_dsm_png(ws.mvs_dsm_png, dsm, scene.geo.aoi, ortho,
-                 title=f"{ws.root.name}: fused MVS cloud, {len(result.cloud)} points")
+                 title=f"{ws.root.name}: {what}, {len(result.cloud)} points")
+
+
+def refine_fused(cloud: PointCloud, maps: list[DepthMap],
+                 aoi: tuple[float, float, float, float], cfg: MVSConfig
+                 ) -> tuple[PointCloud, dict[str, Any]]:
+    """The learned DSM refinement of a fused cloud (``cfg.dsm_refine``), as a grid cloud.
+
+    Args:
+        cloud: The fused cloud.
+        maps: The depth maps it was fused from (their points are binned one view at a time).
+        aoi: Area of the refined grid (metres).
+        cfg: Stage config.
+
+    Returns:
+        One point per cell of ``cfg.dsm_refine_cell_m`` over ``aoi``, and manifest figures.
+    """
+    from o2g_warp.dsmnet.runtime import HeightRefiner, refine_cloud
+
+    refiner = HeightRefiner(cfg.dsm_refine_model or None, threads=cfg.threads)
+    trained = refiner.metadata.get("o2g.cell_m")
+    if trained is not None and abs(float(trained) - cfg.dsm_refine_cell_m) > 1e-6:
+        _log.warning("o2g mvs: warning: the height refiner %s was trained at %s m cells, "
+                     "used at %g m", refiner.model_path, trained, cfg.dsm_refine_cell_m)
+    views = (dm.points().reshape(-1, 3) for dm in maps)
+    grid_pc, _, rstats = refine_cloud(cloud, views, aoi, cfg.dsm_refine_cell_m, refiner)
+    return grid_pc, rstats
 
 
 def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None = None,
@@ -318,6 +351,11 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
                                  max_conflict_ratio=cfg.max_conflict_ratio,
                                  keep_unchecked=cfg.keep_unchecked)
         stats.update(fstats)
+    fused = None
+    if cfg.dsm_refine and points is None and len(cloud) >= cfg.min_points:
+        with timer("dsm refine"):
+            fused = cloud
+            cloud, stats["dsm_refine"] = refine_fused(cloud, maps, scene.geo.aoi, cfg)
     if len(cloud) < cfg.min_points and points is not None:
         raise InputError(points, f"{len(cloud)} points are left after dropping those outside "
                                  f"every image and the outliers (< min_points "
@@ -329,7 +367,7 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
                          "geo.json may miss the scene, or the images may be untextured")
     stats["points"] = len(cloud)
     stats["warnings"] = scene.warnings
-    result = MVSResult(cloud, maps, stats)
+    result = MVSResult(cloud, maps, stats, fused)
     if write:
         with timer("write"):
             write_outputs(ws, result, scene, cfg)

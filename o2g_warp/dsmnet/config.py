@@ -1,0 +1,76 @@
+"""Configuration of ``o2g train-dsmnet`` (training cities, network shape, optimisation)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class DSMNetConfig:
+    """Settings of ``o2g train-dsmnet``.
+
+    Training cities are synthetic scenes (seed ``seed_base + i``; seeds from 20 000 are used
+    by no benchmark scene, test or other training set) run through ``o2g synth`` and
+    ``o2g mvs`` of ``preset`` with the refinement off; the last ``heldout_cities`` are only
+    evaluated.
+
+    Attributes:
+        cities: Training cities.
+        heldout_cities: Further cities for the held-out error (not trained on).
+        seed_base: Seed of the first city.
+        preset: Preset of the cities' synth and mvs runs.
+        city_sets: Extra ``--set`` overrides of those runs.
+        width: Network channels at the first level (doubles per level).
+        enc_blocks: Blocks per encoder level.
+        mid_blocks: Blocks at the coarsest level.
+        dec_blocks: Blocks per decoder level.
+        steps: Optimiser steps.
+        batch: Crops per step.
+        crop: Crop side (cells of 0.5 m).
+        lr: Peak learning rate.
+        weight_decay: AdamW weight decay.
+        time_budget_min: Stop training after this many minutes (0 = no limit).
+        eval_every: Steps between held-out evaluations and checkpoints.
+        seed: Seed of the weights and the crops.
+        threads: Torch threads.
+        install: Replace the shipped model (``o2g_warp/models/dsmnet.onnx``) and its card.
+    """
+
+    cities: int = 9
+    heldout_cities: int = 2
+    seed_base: int = 20_000
+    preset: str = "demo"
+    city_sets: list[str] = field(default_factory=list)
+    width: int = 16
+    enc_blocks: list[int] = field(default_factory=lambda: [1, 1, 2, 2])
+    mid_blocks: int = 2
+    dec_blocks: list[int] = field(default_factory=lambda: [1, 1, 1, 1])
+    steps: int = 6000
+    batch: int = 8
+    crop: int = 128
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    time_budget_min: float = 0.0
+    eval_every: int = 250
+    seed: int = 0
+    threads: int = 2
+    install: bool = False
+
+    def __post_init__(self) -> None:
+        if self.cities < 1 or self.heldout_cities < 0:
+            raise ValueError("cities must be >= 1 and heldout_cities >= 0")
+        if self.seed_base < 20_000:
+            raise ValueError("seed_base must be >= 20000 (lower seeds belong to benchmark "
+                             "scenes, tests and the restorer's training cities)")
+        if self.steps < 1 or self.batch < 1 or self.eval_every < 1 or self.threads < 1:
+            raise ValueError("steps, batch, eval_every and threads must be >= 1")
+        if self.crop < 32 or self.crop % 32:
+            raise ValueError(f"crop must be a multiple of 32, >= 32, got {self.crop}")
+        if self.lr <= 0 or self.weight_decay < 0 or self.time_budget_min < 0:
+            raise ValueError("lr must be > 0, weight_decay and time_budget_min >= 0")
+
+    def seeds(self) -> tuple[list[int], list[int]]:
+        """Seeds of the training and held-out cities."""
+        train = [self.seed_base + i for i in range(self.cities)]
+        held = [self.seed_base + self.cities + i for i in range(self.heldout_cities)]
+        return train, held

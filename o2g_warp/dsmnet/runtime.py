@@ -1,0 +1,167 @@
+"""Run the height refiner with onnxruntime on the CPU and turn its DSM into a cloud.
+
+:class:`HeightRefiner` opens an ONNX model with the refiner's contract (one float32 input
+(N, C, H, W) of :data:`o2g_warp.dsmnet.features.CHANNELS`, one output (N, 1, H, W)), checks
+it, and evaluates a feature grid of any size in overlapping tiles blended as the restorer's
+(:func:`o2g_warp.restorer.runtime.blend_weights`), so that a city of any area runs in
+bounded memory. :func:`refine_cloud` bins a fused cloud, refines its DSM and returns one
+point per cell at the refined height, with the colour of the cell's highest point and a
+normal from the height gradient.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from o2g_warp.dsmnet.features import CHANNELS, CloudFeatures, GridSpec, cloud_features
+from o2g_warp.errors import InputError
+from o2g_warp.pointcloud import PointCloud
+from o2g_warp.restorer.runtime import blend_weights, tile_grid
+
+DEFAULT_MODEL: Path = Path(__file__).resolve().parents[1] / "models" / "dsmnet.onnx"
+"""The shipped refiner (see ``o2g_warp/models/DSMNET_CARD.md``)."""
+
+
+class HeightRefiner:
+    """An onnxruntime CPU session for a height refiner.
+
+    Args:
+        model_path: ONNX file; ``None`` = :data:`DEFAULT_MODEL`.
+        tile: Tile side (cells) of grids larger than that.
+        overlap: Overlap of neighbouring tiles (cells).
+        threads: onnxruntime intra-op threads.
+
+    Raises:
+        InputError: A missing or unloadable file, or a model that breaks the contract.
+        ValueError: Bad tile, overlap or threads.
+    """
+
+    def __init__(self, model_path: str | Path | None = None, tile: int = 512,
+                 overlap: int = 96, threads: int = 2) -> None:
+        import onnxruntime as ort
+
+        if tile < 1 or overlap < 0 or overlap >= tile or threads < 1:
+            raise ValueError(f"need tile >= 1, 0 <= overlap < tile and threads >= 1, got "
+                             f"tile={tile}, overlap={overlap}, threads={threads}")
+        self.model_path = Path(DEFAULT_MODEL if model_path is None else model_path)
+        self.tile, self.overlap = tile, overlap
+        if not self.model_path.is_file():
+            raise InputError(self.model_path, "height refiner model not found (the shipped "
+                                              "one is rebuilt by benchmarks/train_dsmnet.py)")
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads
+        so.inter_op_num_threads = 1
+        so.log_severity_level = 3
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        try:
+            self.session = ort.InferenceSession(str(self.model_path), so,
+                                                providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own pybind exception types
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise InputError(self.model_path, f"not a loadable ONNX model ({first[:300]})") from e
+        ins, outs = self.session.get_inputs(), self.session.get_outputs()
+        if len(ins) != 1 or len(outs) != 1:
+            raise InputError(self.model_path, f"height refiner contract: expected 1 input and "
+                                              f"1 output, got {len(ins)} and {len(outs)}")
+        self.input_name = ins[0].name
+        shape = ins[0].shape
+        if len(shape) != 4 or (isinstance(shape[1], int) and shape[1] != len(CHANNELS)):
+            raise InputError(self.model_path, f"height refiner contract: input shape {shape}, "
+                                              f"expected (N, {len(CHANNELS)}, H, W)")
+        meta = dict(self.session.get_modelmeta().custom_metadata_map)
+        if meta.get("o2g.channels", ",".join(CHANNELS)) != ",".join(CHANNELS):
+            raise InputError(self.model_path, f"height refiner contract: channels "
+                                              f"{meta['o2g.channels']!r}, expected "
+                                              f"{','.join(CHANNELS)!r}")
+        self.align = max(1, int(meta.get("o2g.align", "16")))
+        self.metadata = meta
+
+    def _run(self, x: np.ndarray) -> np.ndarray:
+        """(C, h, w) -> (h, w), padding h and w up to the alignment."""
+        c, h, w = x.shape
+        a = self.align
+        ph, pw = -(-h // a) * a, -(-w // a) * a
+        xp = np.pad(x, ((0, 0), (0, ph - h), (0, pw - w)), mode="edge")
+        y = self.session.run(None, {self.input_name: xp[None].astype(np.float32)})[0]
+        y = np.asarray(y)
+        if y.shape != (1, 1, ph, pw) or not np.all(np.isfinite(y)):
+            raise InputError(self.model_path, f"height refiner returned {y.shape} (finite: "
+                                              f"{bool(np.all(np.isfinite(y)))}) for input "
+                                              f"{(1, c, ph, pw)}")
+        return y[0, 0, :h, :w]
+
+    def predict(self, x: np.ndarray) -> np.ndarray:
+        """Normalised heights of a (C, rows, cols) feature grid, (rows, cols) float64."""
+        _, rows, cols = x.shape
+        gr = tile_grid(rows, self.tile, self.overlap, self.align)
+        gc = tile_grid(cols, self.tile, self.overlap, self.align)
+        if len(gr.starts) == 1 and len(gc.starts) == 1:
+            return self._run(x).astype(np.float64)
+        acc = np.zeros((rows, cols))
+        wsum = np.zeros((rows, cols))
+        for i, r0 in enumerate(gr.starts):
+            for j, c0 in enumerate(gc.starts):
+                tile = x[:, r0:r0 + gr.size, c0:c0 + gc.size]
+                y = self._run(tile)
+                h, w = y.shape
+                wr = blend_weights(gr.size, self.overlap, i == 0, i == len(gr.starts) - 1)[:h]
+                wc = blend_weights(gc.size, self.overlap, j == 0, j == len(gc.starts) - 1)[:w]
+                wt = wr[:, None] * wc[None, :]
+                acc[r0:r0 + h, c0:c0 + w] += wt * y
+                wsum[r0:r0 + h, c0:c0 + w] += wt
+        return acc / wsum
+
+    def refine(self, features: CloudFeatures) -> np.ndarray:
+        """Refined heights (metres) on the features' grid, (rows, cols) float64."""
+        return features.to_heights(self.predict(features.x))
+
+
+def grid_cloud(features: CloudFeatures, heights: np.ndarray) -> PointCloud:
+    """One point per cell at ``heights``, coloured by the cell's highest point.
+
+    Args:
+        features: The binned cloud (grid and colours).
+        heights: (rows, cols) metres.
+
+    Returns:
+        A cloud of rows * cols points with colours and upward-facing normals from the
+        height gradient.
+    """
+    g = features.grid
+    x, y = features.grid.centres()
+    xyz = np.stack([x.ravel(), y.ravel(), heights.ravel()], axis=1)
+    dz_dr, dz_dc = np.gradient(heights, g.cell_m)
+    n = np.stack([-dz_dc, dz_dr, np.ones_like(heights)], axis=-1)  # rows run southwards
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    return PointCloud(xyz, features.colours, n.reshape(-1, 3).astype(np.float32))
+
+
+def refine_cloud(cloud: PointCloud, views: Iterable[np.ndarray] | None,
+                 aoi: tuple[float, float, float, float], cell_m: float,
+                 refiner: HeightRefiner) -> tuple[PointCloud, CloudFeatures, dict[str, Any]]:
+    """Bin a fused cloud over ``aoi``, refine its DSM and return it as a grid cloud.
+
+    Args:
+        cloud: The fused cloud.
+        views: Per-view points of the depth maps before fusion (see
+            :func:`o2g_warp.dsmnet.features.cloud_features`).
+        aoi: (xmin, ymin, xmax, ymax) of the grid (metres).
+        cell_m: Cell size (metres).
+        refiner: The network.
+
+    Returns:
+        The grid cloud, the features, and figures for the manifest (cells, filled share,
+        mean absolute change from the binned DSM over filled cells, metres).
+    """
+    feats = cloud_features(cloud.xyz, cloud.rgb, GridSpec.over(aoi, cell_m), views)
+    z = refiner.refine(feats)
+    change = np.abs(z - feats.base)[feats.filled]
+    stats = {"cells": int(z.size), "cell_m": float(cell_m),
+             "filled": float(feats.filled.mean()),
+             "mean_change_m": float(change.mean()) if change.size else 0.0,
+             "model": str(refiner.model_path.name)}
+    return grid_cloud(feats, z), feats, stats

@@ -4,6 +4,7 @@ Reads the COLMAP model, the training images and geo.json of a workspace; writes 
 depth maps (mvs/depth/<stem>.npz), the fused cloud with colours and normals
 (mvs/points.ply) and a DSM picture (mvs/dsm.png). --points FILE (PLY/LAS/LAZ) or
 --depths DIR (<image stem>.npz with 'depth' in metres) replace our own matching.
+--scheduler ADDRESS sweeps the views on a Dask cluster, one task per view.
 """
 
 from __future__ import annotations
@@ -21,6 +22,10 @@ _log = logs.get("mvs")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Common options plus the external-input door."""
     stage_common.add_common(parser)
+    parser.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                        help="sweep the views on the Dask cluster at ADDRESS "
+                             "(tcp://host:8786), one task per view (same as --set "
+                             "engine=dask --set scheduler=ADDRESS)")
     src = parser.add_mutually_exclusive_group()
     src.add_argument("--points", type=Path, default=None, metavar="FILE",
                      help="external point cloud (PLY/LAS/LAZ, scene ENU metres) to use")
@@ -33,7 +38,13 @@ def main(args: argparse.Namespace) -> int:
     from o2g_warp.mvs.pipeline import MVSResult, run_mvs
 
     ws = Workspace(args.workspace)
+    if args.scheduler:
+        args.overrides = [*args.overrides, "engine=dask", f"scheduler={args.scheduler}"]
     cfg = stage_common.resolve_config(args, "mvs")
+    if cfg.engine == "dask" and cfg.scheduler:
+        from o2g_warp.engine.dask_engine import check_scheduler
+
+        check_scheduler(cfg.scheduler)
     inputs = [ws.sparse_dir, ws.images_dir, ws.geo_json, ws.views_json]
     if args.points is not None:
         inputs.append(args.points)

@@ -290,6 +290,7 @@ def test_sweep_resumes_view_by_view(ws, monkeypatch):
 
     from o2g_warp import config as cfgmod
     from o2g_warp.mvs import pipeline
+    from o2g_warp.mvs.planesweep import PlaneSweep
     from o2g_warp.mvs.scene import load_scene
 
     cfg = cfgmod.resolve("mvs", "test", None, [])
@@ -303,7 +304,7 @@ def test_sweep_resumes_view_by_view(ws, monkeypatch):
     def swept_again(*_args, **_kwargs):
         raise AssertionError("swept again")
 
-    monkeypatch.setattr(pipeline.PlaneSweep, "run", swept_again)
+    monkeypatch.setattr(PlaneSweep, "run", swept_again)
     maps2, refs2, info = pipeline.sweep_views(scene, nb, cfg, progress=False, resume_dir=part)
     assert refs2 == refs1 and all(v["resumed"] for v in info.values())
     for a, b in zip(maps1, maps2, strict=True):

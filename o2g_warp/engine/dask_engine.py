@@ -1,7 +1,9 @@
 """Run tile tasks on Dask distributed: a local cluster (one single-threaded worker process
-per core) or an existing scheduler (``--scheduler tcp://host:8786``).
+per core) or an existing scheduler (``--scheduler tcp://host:8786``); or, without Dask, in a
+local process pool or in this process.
 
-A worker lost mid-tile has its task rescheduled by Dask on another worker; tiles that fail
+A worker lost mid-tile has its task rescheduled by Dask on another worker (the process pool
+is restarted and its unfinished tasks submitted again); tiles that fail
 for a reason in their input are reported by id while the rest finish and are kept. The
 local cluster's scheduler, dashboard and workers listen on 127.0.0.1 only.
 """
@@ -16,6 +18,7 @@ import socket
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 from o2g_warp import logs
 from o2g_warp.engine.tasks import TileResult, TileTask, format_failure, run_tile
@@ -43,11 +46,13 @@ class EngineConfig:
     """How tiles are run.
 
     Attributes:
-        engine: "dask" (local cluster or ``scheduler``) or "inline" (this process, in order;
-            for debugging and reference runs).
+        engine: "dask" (local cluster or ``scheduler``), "process" (a local pool of
+            ``workers`` processes) or "inline" (this process, in order; for debugging and
+            reference runs).
         scheduler: Address of an existing Dask scheduler; empty starts a local cluster.
-        workers: Worker processes of the local cluster (one thread each).
-        retries: Extra attempts per tile after an unexpected error.
+        workers: Worker processes of the local cluster or pool (one thread each).
+        retries: Extra attempts per tile after an unexpected error (or, in the process
+            pool, after a worker process died while the tile was pending or running).
         warmup: ``"module:function"`` each worker calls once at start (e.g. to compile
             Warp kernels), or empty.
     """
@@ -142,8 +147,52 @@ def client_for(cfg: EngineConfig) -> Iterator[object]:
             cluster.close()
 
 
+def _warm_process(name: str) -> None:
+    if name:
+        _warm(name)
+
+
+def _run_pool(tasks: Sequence[TileTask], cfg: EngineConfig, results: dict[str, TileResult],
+              bar: Any) -> None:
+    """Run tasks in a pool of ``cfg.workers`` spawned processes. A worker that dies breaks
+    the pool: the tasks not finished then are submitted again to a fresh pool, each at most
+    ``cfg.retries`` more times (a finished one is skipped by its ``task.json``).
+    """
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
+    from multiprocessing import get_context
+
+    tries = {t.tile_id: 0 for t in tasks}
+    todo = list(tasks)
+    while todo:
+        again: list[TileTask] = []
+        with ProcessPoolExecutor(max_workers=max(1, min(cfg.workers, len(todo))),
+                                 mp_context=get_context("spawn"), initializer=_warm_process,
+                                 initargs=(cfg.warmup,)) as pool:
+            futures = {pool.submit(run_tile, t): t for t in todo}
+            for fut in as_completed(futures):
+                t = futures[fut]
+                try:
+                    results[t.tile_id] = fut.result()
+                except Exception as e:  # the tile's own error, or its worker died
+                    tries[t.tile_id] += 1
+                    if tries[t.tile_id] <= cfg.retries:
+                        again.append(t)
+                        continue
+                    why = ("its worker process died" if isinstance(e, BrokenProcessPool)
+                           else None)
+                    results[t.tile_id] = TileResult(
+                        t.tile_id, "failed",
+                        error=f"tile {t.tile_id}: {why}" if why else format_failure(e, t))
+                bar.update()
+        if again:
+            _log.warning(f"{len(again)} tile(s) are run again after a worker error")
+        todo = again
+
+
 def run_tiles(tasks: Sequence[TileTask], cfg: EngineConfig | None = None,
-              desc: str = "tiles", raise_on_failure: bool = True) -> list[TileResult]:
+              desc: str = "tiles", raise_on_failure: bool = True, progress: bool = True,
+              unit: str = "tile") -> list[TileResult]:
     """Run tile tasks and return their results in the order given.
 
     Args:
@@ -151,6 +200,8 @@ def run_tiles(tasks: Sequence[TileTask], cfg: EngineConfig | None = None,
         cfg: Engine settings (default: local Dask cluster with two workers).
         desc: Label of the progress bar.
         raise_on_failure: Raise :class:`TileFailures` after all tiles ended if any failed.
+        progress: Show the progress bar (unless ``O2G_NO_PROGRESS=1``).
+        unit: Unit of the progress bar.
 
     Returns:
         One result per task.
@@ -160,8 +211,9 @@ def run_tiles(tasks: Sequence[TileTask], cfg: EngineConfig | None = None,
     if len(set(ids)) != len(ids):
         raise ValueError("tile ids must be unique")
     results: dict[str, TileResult] = {}
-    bar = logs.progress(total=len(tasks), desc=desc, unit="tile",
-               enabled=bool(tasks) and os.environ.get("O2G_NO_PROGRESS") != "1")
+    bar = logs.progress(total=len(tasks), desc=desc, unit=unit,
+                        enabled=progress and bool(tasks)
+                        and os.environ.get("O2G_NO_PROGRESS") != "1")
     if cfg.engine == "inline":
         if cfg.warmup:
             _warm(cfg.warmup)
@@ -182,8 +234,10 @@ def run_tiles(tasks: Sequence[TileTask], cfg: EngineConfig | None = None,
                     results[t.tile_id] = TileResult(t.tile_id, "failed",
                                                     error=format_failure(e, t))
                 bar.update()
+    elif cfg.engine == "process":
+        _run_pool(tasks, cfg, results, bar)
     else:
-        raise ValueError(f"unknown engine {cfg.engine!r} (dask or inline)")
+        raise ValueError(f"unknown engine {cfg.engine!r} (dask, process or inline)")
     bar.close()
     ordered = [results[i] for i in ids]
     if raise_on_failure and any(r.status == "failed" for r in ordered):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 
 @dataclass
@@ -107,7 +108,16 @@ class MVSConfig:
         min_points: A fused cloud with fewer points is an error, not a result.
         min_external_overlap: External input: smallest fraction of points inside the
             cameras' footprint.
-        threads: Reference views processed at once (each launch runs on one core).
+        threads: Reference views processed at once with engine "threads" (each launch runs
+            on one core).
+        engine: How reference views are swept: "threads" (this process, ``threads`` views
+            at a time), or one engine task per view (:mod:`o2g_warp.mvs.tasks`): "dask" (a
+            local Dask cluster of ``workers`` single-threaded processes, or the cluster at
+            ``scheduler``), "process" (a pool of ``workers`` processes) or "inline" (this
+            process, one after another). The depth maps are the same on every path.
+        workers: Worker processes of engine "dask" (local cluster) and "process".
+        scheduler: Address of a running Dask scheduler (``tcp://host:8786``) to join
+            instead of starting a local cluster; with engine "dask" only.
     """
 
     image_scale: float = 1.0
@@ -175,6 +185,9 @@ class MVSConfig:
     min_points: int = 100
     min_external_overlap: float = 0.5
     threads: int = 2
+    engine: Literal["threads", "dask", "process", "inline"] = "threads"
+    workers: int = 2
+    scheduler: str = ""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.image_scale <= 4.0:
@@ -212,8 +225,8 @@ class MVSConfig:
             raise ValueError("num_planes must be 0 (automatic) or >= 2")
         if self.best_k < 0:
             raise ValueError("best_k must be >= 0")
-        if self.threads < 1:
-            raise ValueError("threads must be >= 1")
+        if self.threads < 1 or self.workers < 1:
+            raise ValueError("threads and workers must be >= 1")
         if not self.min_angle_deg < self.max_angle_deg:
             raise ValueError("min_angle_deg must be below max_angle_deg")
 

@@ -1,17 +1,17 @@
 """The MVS stage as a library call: views -> depth maps -> fused cloud -> files.
 
 ``run_mvs(ws, cfg)`` selects neighbours, sweeps each reference view (two at a time in
-threads: a Warp CPU launch runs on one core and releases the GIL), fuses the depth maps
+threads: a Warp CPU launch runs on one core and releases the GIL; or one engine task per
+view, :mod:`o2g_warp.mvs.tasks`, as ``engine`` says), fuses the depth maps
 and writes ``ws.mvs_depth_dir``, ``ws.mvs_points`` and ``ws.mvs_dsm_png``. An external
 cloud (``points``) or external depth maps (``depths``) replace the sweep.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 import shutil
+import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,10 +20,8 @@ from typing import Any
 import numpy as np
 import warp as wp
 
-from o2g_warp import config as cfgmod
 from o2g_warp import logs, warp_util
-from o2g_warp.atomic import atomic_dir, load_keyed_npz, save_npz
-from o2g_warp.cameras import PinholeCamera
+from o2g_warp.atomic import atomic_dir
 from o2g_warp.errors import InputError
 from o2g_warp.kernels import stereo as stereo_kernels
 from o2g_warp.manifest import StepTimer, no_timer
@@ -31,17 +29,19 @@ from o2g_warp.mvs import external
 from o2g_warp.mvs.config import MVSConfig
 from o2g_warp.mvs.fusion import fuse, pca_normals, statistical_outliers
 from o2g_warp.mvs.pictures import rasterize_dsm, save_dsm_png
-from o2g_warp.mvs.planesweep import (
-    DepthMap,
-    PlaneSweep,
-    auto_planes,
-    refine_depth,
-    to_gray,
-    with_heights,
-)
+from o2g_warp.mvs.planesweep import DepthMap
 from o2g_warp.mvs.scene import MVSScene, load_scene, resize
-from o2g_warp.mvs.segments import fit_segment_planes
 from o2g_warp.mvs.selection import PairScore, select_neighbours
+from o2g_warp.mvs.tasks import (
+    depth_arrays,
+    load_view,
+    save_view,
+    scene_views,
+    sweep_view,
+    sweep_views_engine,
+    view_digest,
+    view_key,
+)
 from o2g_warp.pointcloud import PointCloud, write_ply
 from o2g_warp.workspace import Workspace
 
@@ -90,54 +90,12 @@ def neighbours_or_fail(ws: Workspace, scene: MVSScene, cfg: MVSConfig
     return neighbours, scores
 
 
-def _digest(a: np.ndarray) -> str:
-    return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
-
-
-def _view_key(cfg: MVSConfig, scene: MVSScene, i: int, nbrs: list[int],
-              digests: list[str]) -> str:
-    """Key of one view's sweep: everything its depth map depends on (not ``threads``)."""
-    conf = {k: v for k, v in cfgmod.to_dict(cfg).items() if k != "threads"}
-    views = [i, *nbrs]
-    blob = {"config": conf, "views": [scene.names[j] for j in views],
-            "images": [digests[j] for j in views],
-            "cameras": [scene.cameras[j].to_dict() for j in views],
-            "z_range": list(scene.geo.z_range)}
-    return hashlib.sha256(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()
-
-
-def _depth_arrays(dm: DepthMap) -> dict[str, np.ndarray]:
-    """The per-pixel arrays of a depth map as saved in its ``.npz``."""
-    arrays = {"depth": dm.depth, "height": dm.height, "confidence": dm.confidence,
-              "views": dm.views}
-    if dm.planar is not None:
-        arrays["planar"] = dm.planar
-    return arrays
-
-
-def _save_partial(folder: Path, dm: DepthMap, key: str, info: dict[str, Any]) -> None:
-    save_npz(folder / f"{Path(dm.name).stem}.npz", key=np.array(key),
-             info=np.array(json.dumps(info, default=float)),
-             camera=np.array(json.dumps(dm.camera.to_dict())), **_depth_arrays(dm))
-
-
-def _load_partial(folder: Path, name: str, key: str) -> tuple[DepthMap, dict[str, Any]] | None:
-    z = load_keyed_npz(folder / f"{Path(name).stem}.npz", key)
-    if z is None:
-        return None
-    try:
-        cam = PinholeCamera.from_dict(json.loads(str(z["camera"])))
-        dm = DepthMap(name, cam, z["depth"], z["height"], z["confidence"], z["views"],
-                      z.get("planar"))
-        return dm, json.loads(str(z["info"]))
-    except (KeyError, ValueError, InputError):
-        return None  # from an older layout: sweep the view again
-
-
 def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfig,
                 progress: bool = True, resume_dir: Path | None = None
                 ) -> tuple[list[DepthMap], list[int], dict[str, Any]]:
-    """Plane-sweep every view that has neighbours, ``cfg.threads`` views at a time.
+    """Plane-sweep every view that has neighbours (:func:`o2g_warp.mvs.tasks.sweep_view`):
+    ``cfg.threads`` views at a time in this process (``cfg.engine`` "threads"), or as one
+    engine task per view (:func:`o2g_warp.mvs.tasks.sweep_views_engine`).
 
     Args:
         scene: The loaded scene.
@@ -146,58 +104,41 @@ def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfi
         progress: Show a progress bar.
         resume_dir: When given, each finished view's depth map is saved there with a key of
             everything it depends on, and views whose saved key matches are loaded instead
-            of swept again (an interrupted run resumes view by view).
+            of swept again (an interrupted run resumes view by view). The engine keeps its
+            task inputs and outputs there (in a temporary folder when None).
 
     Returns:
         depth maps, the scene index of each, and plane settings per view.
     """
+    if cfg.engine != "threads":
+        if resume_dir is not None:
+            return sweep_views_engine(scene, neighbours, cfg, resume_dir, progress)
+        with tempfile.TemporaryDirectory(prefix="o2g-mvs-") as tmp:
+            return sweep_views_engine(scene, neighbours, cfg, Path(tmp), progress)
     warp_util.init()
     wp.load_module(stereo_kernels, device=warp_util.device())
-    grays = [to_gray(im, cfg.prefilter_sigma_px) for im in scene.images]
-    fine = [to_gray(im, cfg.prefilter_sigma_px) for im in scene.fine_images]
+    views = scene_views(scene, cfg)
     refs = [i for i in range(len(scene.cameras)) if neighbours[i]]
     planes_info: dict[str, Any] = {}
-
     digests: list[str] = []
     if resume_dir is not None:
-        digests = [_digest(g) + (_digest(fine[j]) if fine else "") for j, g in enumerate(grays)]
+        digests = [view_digest(v) for v in views]
 
     def one(i: int) -> DepthMap:
+        group = [i, *neighbours[i]]
         key = ""
         if resume_dir is not None:
-            key = _view_key(cfg, scene, i, neighbours[i], digests)
-            done = _load_partial(resume_dir, scene.names[i], key)
+            key = view_key(cfg, [views[j] for j in group], [digests[j] for j in group],
+                           scene.geo.z_range)
+            done = load_view(resume_dir, scene.names[i], key)
             if done is not None:
                 planes_info[scene.names[i]] = {**done[1], "resumed": True}
                 return done[0]
-        dm = _sweep_one(i)
-        if resume_dir is not None:
-            _save_partial(resume_dir, dm, key, planes_info[scene.names[i]])
-        return dm
-
-    def _sweep_one(i: int) -> DepthMap:
-        srcs = [(scene.cameras[j], grays[j]) for j in neighbours[i]]
-        planes = auto_planes(scene.cameras[i], [c for c, _ in srcs], scene.geo.z_range, cfg)
-        info: dict[str, Any] = {"z0": planes.z0, "dz": planes.dz, "n": planes.n,
-                                "neighbours": [scene.names[j] for j in neighbours[i]]}
-        sweep = PlaneSweep(scene.cameras[i], grays[i], cfg)
-        dm = sweep.run(srcs, planes, scene.names[i])
-        info["strips"] = len(sweep.strips)
-        if cfg.refine and fine:
-            fsrcs = [(scene.fine_cameras[j], fine[j]) for j in neighbours[i]]
-            dm = refine_depth(dm, planes.dz, scene.fine_cameras[i], fine[i], fsrcs, cfg)
-        if cfg.segment_planes:
-            gray = fine[i] if cfg.refine and fine else grays[i]
-            fit = fit_segment_planes(dm.height, gray, edge=cfg.segment_edge,
-                                     min_size=cfg.segment_min_px,
-                                     min_valid=cfg.segment_min_valid, tol_m=cfg.segment_tol_m,
-                                     min_inliers=cfg.segment_min_inliers,
-                                     border_px=cfg.segment_border_px)
-            filled = fit.planar & ~np.isfinite(dm.height)
-            info.update(segments=fit.segments, planes_fitted=fit.fitted,
-                        planar_px=int(fit.planar.sum()), filled_px=int(filled.sum()))
-            dm = with_heights(dm, fit.height, planar=filled)
+        dm, info = sweep_view(views[i], [views[j] for j in neighbours[i]], scene.geo.z_range,
+                              cfg)
         planes_info[scene.names[i]] = info
+        if resume_dir is not None:
+            save_view(resume_dir, dm, key, info)
         return dm
 
     with ThreadPoolExecutor(max_workers=cfg.threads) as pool:
@@ -236,7 +177,7 @@ def write_outputs(ws: Workspace, result: MVSResult, scene: MVSScene, cfg: MVSCon
                 c = dm.camera
                 np.savez_compressed(tmp / f"{Path(dm.name).stem}.npz",
                                     K=c.K, R=c.R, t=c.t, size=np.array([c.width, c.height]),
-                                    **_depth_arrays(dm))  # type: ignore[arg-type]
+                                    **depth_arrays(dm))  # type: ignore[arg-type]
     write_ply(ws.mvs_points, result.cloud)
     cell = cfg.dsm_cell_m if cfg.dsm_cell_m > 0 else scene.gsd_m()
     dsm, ortho = rasterize_dsm(result.cloud.xyz, scene.geo.aoi, cell, result.cloud.rgb)

@@ -1,0 +1,367 @@
+"""MVS reference views as engine tasks: one view's sweep as a pure function, its key and its
+saved depth map, and the sweep of all views as tasks of :mod:`o2g_warp.engine`.
+
+:func:`sweep_view` is the per-view work of every path that ``[mvs] engine`` chooses:
+"threads" runs it in this process, ``threads`` views at a time
+(:func:`o2g_warp.mvs.pipeline.sweep_views`); "dask", "process" and "inline" run
+:func:`view_task` once per reference view on the engine (:func:`sweep_views_engine`). A view
+task's inputs are the grey images (``.npy``) and cameras (``.json``) of the reference and
+its neighbours, stored under their content digest in ``<work>/inputs/``; its output folder
+``<work>/views/<stem>/`` holds the view's depth map ``<stem>.npz`` (:func:`save_view`) and
+the engine's ``task.json`` marker, so a finished view is skipped on a re-run and a view
+lost with its worker is swept again elsewhere with the same result.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from o2g_warp import config as cfgmod
+from o2g_warp import urls
+from o2g_warp.atomic import load_keyed_npz, save_npz
+from o2g_warp.cameras import PinholeCamera
+from o2g_warp.engine.dask_engine import EngineConfig, run_tiles
+from o2g_warp.engine.tasks import TileResult, TileTask, put_input
+from o2g_warp.errors import InputError, O2GError
+from o2g_warp.mvs.config import MVSConfig
+from o2g_warp.mvs.planesweep import (
+    DepthMap,
+    PlaneSweep,
+    auto_planes,
+    refine_depth,
+    to_gray,
+    with_heights,
+)
+from o2g_warp.mvs.scene import MVSScene
+from o2g_warp.mvs.segments import fit_segment_planes
+
+ENGINE_KEYS = ("threads", "engine", "workers", "scheduler")
+"""Config keys that choose how views run, not what they compute (not part of a view's key)."""
+
+TASK = "o2g_warp.mvs.tasks:view_task"
+WARMUP = "o2g_warp.mvs.tasks:warm_worker"
+
+
+@dataclass(frozen=True)
+class ViewImages:
+    """One view as the sweep reads it.
+
+    Attributes:
+        name: Image name.
+        camera: Camera at the matched resolution.
+        gray: (H, W) float32 grey image at the matched resolution (prefiltered).
+        fine_camera: Camera at the refinement resolution (None without refinement).
+        fine_gray: (Hf, Wf) float32 grey image at the refinement resolution, or None.
+    """
+
+    name: str
+    camera: PinholeCamera
+    gray: np.ndarray
+    fine_camera: PinholeCamera | None = None
+    fine_gray: np.ndarray | None = None
+
+
+class ViewFailures(O2GError):
+    """Some reference views failed; the others finished and were kept.
+
+    Attributes:
+        results: Every view task's result, failed ones included (``tile_id`` is the view's
+            image stem).
+    """
+
+    def __init__(self, results: Sequence[TileResult], names: dict[str, str]) -> None:
+        self.results = list(results)
+        bad = [r for r in results if r.status == "failed"]
+        reasons = [f"view {names[r.tile_id]}: "
+                   + r.error.removeprefix(f"tile {r.tile_id}: ") for r in bad]
+        kept = (f" ({len(results) - len(bad)} finished and are kept; a re-run skips them)"
+                if len(bad) < len(results) else "")
+        super().__init__(f"{len(bad)} of {len(results)} views failed in the sweep{kept}: "
+                         + "; ".join(reasons))
+
+
+def scene_views(scene: MVSScene, cfg: MVSConfig) -> list[ViewImages]:
+    """Every view of the scene with its grey images (``cfg.prefilter_sigma_px`` applied)."""
+    fine = [to_gray(im, cfg.prefilter_sigma_px) for im in scene.fine_images]
+    return [ViewImages(cam.name, cam, to_gray(im, cfg.prefilter_sigma_px),
+                       scene.fine_cameras[j] if fine else None, fine[j] if fine else None)
+            for j, (cam, im) in enumerate(zip(scene.cameras, scene.images, strict=True))]
+
+
+def sweep_view(ref: ViewImages, srcs: Sequence[ViewImages], z_range: tuple[float, float],
+               cfg: MVSConfig) -> tuple[DepthMap, dict[str, Any]]:
+    """Plane-sweep one reference view against its neighbours (then refine and fill planes as
+    ``cfg`` says). Pure: the result depends only on the arguments.
+
+    Args:
+        ref: The reference view.
+        srcs: Its neighbours.
+        z_range: (zmin, zmax) of the scene (metres).
+        cfg: Stage config.
+
+    Returns:
+        The depth map (at the refinement resolution with ``cfg.refine``) and its plane
+        settings and counts for the manifest.
+    """
+    pairs = [(s.camera, s.gray) for s in srcs]
+    planes = auto_planes(ref.camera, [c for c, _ in pairs], z_range, cfg)
+    info: dict[str, Any] = {"z0": planes.z0, "dz": planes.dz, "n": planes.n,
+                            "neighbours": [s.name for s in srcs]}
+    sweep = PlaneSweep(ref.camera, ref.gray, cfg)
+    dm = sweep.run(pairs, planes, ref.name)
+    info["strips"] = len(sweep.strips)
+    fine = cfg.refine and ref.fine_gray is not None
+    if fine:
+        fsrcs = [(s.fine_camera, s.fine_gray) for s in srcs]
+        dm = refine_depth(dm, planes.dz, ref.fine_camera, ref.fine_gray, fsrcs,  # type: ignore[arg-type]
+                          cfg)
+    if cfg.segment_planes:
+        gray = ref.fine_gray if fine else ref.gray
+        fit = fit_segment_planes(dm.height, gray, edge=cfg.segment_edge,  # type: ignore[arg-type]
+                                 min_size=cfg.segment_min_px,
+                                 min_valid=cfg.segment_min_valid, tol_m=cfg.segment_tol_m,
+                                 min_inliers=cfg.segment_min_inliers,
+                                 border_px=cfg.segment_border_px)
+        filled = fit.planar & ~np.isfinite(dm.height)
+        info.update(segments=fit.segments, planes_fitted=fit.fitted,
+                    planar_px=int(fit.planar.sum()), filled_px=int(filled.sum()))
+        dm = with_heights(dm, fit.height, planar=filled)
+    return dm, info
+
+
+def _digest(a: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
+
+
+def view_digest(v: ViewImages) -> str:
+    """Digest of a view's grey images (both resolutions)."""
+    return _digest(v.gray) + (_digest(v.fine_gray) if v.fine_gray is not None else "")
+
+
+def sweep_config(cfg: MVSConfig) -> dict[str, Any]:
+    """The config a view is swept with, without the keys of :data:`ENGINE_KEYS`."""
+    return {k: v for k, v in cfgmod.to_dict(cfg).items() if k not in ENGINE_KEYS}
+
+
+def view_key(cfg: MVSConfig, views: Sequence[ViewImages], digests: Sequence[str],
+             z_range: tuple[float, float]) -> str:
+    """Key of one view's sweep: everything its depth map depends on (not how it is run).
+
+    Args:
+        cfg: Stage config.
+        views: The reference view, then its neighbours.
+        digests: :func:`view_digest` of each of ``views``.
+        z_range: The scene's (zmin, zmax) (metres).
+
+    Returns:
+        Hex SHA-256.
+    """
+    blob = {"config": sweep_config(cfg), "views": [v.name for v in views],
+            "images": list(digests), "cameras": [v.camera.to_dict() for v in views],
+            "z_range": list(z_range)}
+    return hashlib.sha256(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def depth_arrays(dm: DepthMap) -> dict[str, np.ndarray]:
+    """The per-pixel arrays of a depth map as saved in its ``.npz``."""
+    arrays = {"depth": dm.depth, "height": dm.height, "confidence": dm.confidence,
+              "views": dm.views}
+    if dm.planar is not None:
+        arrays["planar"] = dm.planar
+    return arrays
+
+
+def save_view(folder: Path, dm: DepthMap, key: str, info: dict[str, Any]) -> None:
+    """Write a swept view as ``<folder>/<stem>.npz`` (atomically) with its key and info."""
+    save_npz(folder / f"{Path(dm.name).stem}.npz", key=np.array(key),
+             info=np.array(json.dumps(info, default=float)),
+             camera=np.array(json.dumps(dm.camera.to_dict())), **depth_arrays(dm))
+
+
+def load_view(folder: Path, name: str, key: str) -> tuple[DepthMap, dict[str, Any]] | None:
+    """A view saved by :func:`save_view` with this key, or None (missing, other key, or an
+    older layout: then the view is swept again).
+    """
+    z = load_keyed_npz(folder / f"{Path(name).stem}.npz", key)
+    if z is None:
+        return None
+    try:
+        cam = PinholeCamera.from_dict(json.loads(str(z["camera"])))
+        dm = DepthMap(name, cam, z["depth"], z["height"], z["confidence"], z["views"],
+                      z.get("planar"))
+        return dm, json.loads(str(z["info"]))
+    except (KeyError, ValueError, InputError):
+        return None
+
+
+# Engine tasks -----------------------------------------------------------------------------
+
+
+def warm_worker() -> None:
+    """Load the stereo kernels once per worker process (not once per view)."""
+    import warp as wp
+
+    from o2g_warp import warp_util
+    from o2g_warp.kernels import stereo
+
+    wp.load_module(stereo, device=warp_util.init())
+
+
+def _read_view(inputs: dict[str, Path], role: str) -> ViewImages:
+    """The view ``role`` ("ref", "src0", ...) of a task from its input files."""
+    meta_path = inputs[f"{role}_view"]
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+        cam = PinholeCamera.from_dict(meta["camera"], str(meta_path))
+        fine_cam = (PinholeCamera.from_dict(meta["fine_camera"], str(meta_path))
+                    if meta.get("fine_camera") else None)
+        name = str(meta["name"])
+    except (OSError, KeyError, TypeError, json.JSONDecodeError) as e:
+        raise InputError(meta_path, f"not a view description: {e}") from e
+
+    def gray(key: str, c: PinholeCamera) -> np.ndarray:
+        p = inputs[key]
+        try:
+            a = np.load(p, allow_pickle=False)
+        except (OSError, ValueError) as e:
+            raise InputError(p, f"grey image of view {name} unreadable: {e}") from e
+        if a.shape != (c.height, c.width) or a.dtype != np.float32:
+            raise InputError(p, f"grey image of view {name} is {a.dtype} {a.shape}, its "
+                                f"camera says float32 ({c.height}, {c.width})")
+        return a
+
+    fine = gray(f"{role}_fine", fine_cam) if fine_cam is not None else None
+    return ViewImages(name, cam, gray(f"{role}_gray", cam), fine_cam, fine)
+
+
+def view_task(inputs: dict[str, Path], params: dict[str, Any], out_dir: Path) -> dict:
+    """Engine task: sweep one reference view and write its depth map.
+
+    Args:
+        inputs: ``ref_view`` / ``src<k>_view`` (JSON: name, camera, fine camera) and
+            ``ref_gray`` / ``src<k>_gray`` ((H, W) float32 ``.npy``), plus ``*_fine``
+            ((Hf, Wf) float32 ``.npy``) with refinement, for ``k < params["sources"]``.
+        params: ``config`` (:func:`sweep_config`), ``z_range`` (metres), ``sources`` (number
+            of neighbours) and ``key`` (:func:`view_key`, saved with the depth map).
+        out_dir: Fresh output folder; receives ``<stem>.npz`` (:func:`save_view`).
+
+    Returns:
+        The view's plane settings and counts (as :func:`sweep_view`).
+    """
+    cfg = cfgmod.from_mapping(MVSConfig, params["config"], "mvs")
+    ref = _read_view(inputs, "ref")
+    srcs = [_read_view(inputs, f"src{k}") for k in range(int(params["sources"]))]
+    warm_worker()  # cheap once loaded; an inline engine has no worker start
+    z0, z1 = params["z_range"]
+    dm, info = sweep_view(ref, srcs, (float(z0), float(z1)), cfg)
+    save_view(out_dir, dm, str(params["key"]), info)
+    return json.loads(json.dumps(info, default=float))  # type: ignore[no-any-return]
+
+
+def engine_config(cfg: MVSConfig) -> EngineConfig:
+    """Engine settings of the view tasks (``engine``, ``workers``, ``scheduler``)."""
+    return EngineConfig(engine=cfg.engine, scheduler=cfg.scheduler, workers=cfg.workers,
+                        warmup=WARMUP)
+
+
+def _store_view(v: ViewImages, tmp: Path, store: str) -> dict[str, str]:
+    """Input URLs (``view``, ``gray``, ``fine``) of one view, stored by content digest."""
+    stem = Path(v.name).stem
+    meta = {"name": v.name, "camera": v.camera.to_dict(),
+            "fine_camera": v.fine_camera.to_dict() if v.fine_camera is not None else None}
+    (tmp / f"{stem}.json").write_text(json.dumps(meta, sort_keys=True), encoding="utf-8")
+    np.save(tmp / f"{stem}_gray.npy", v.gray)
+    out = {"view": put_input(tmp / f"{stem}.json", store),
+           "gray": put_input(tmp / f"{stem}_gray.npy", store)}
+    if v.fine_gray is not None:
+        np.save(tmp / f"{stem}_fine.npy", v.fine_gray)
+        out["fine"] = put_input(tmp / f"{stem}_fine.npy", store)
+    return out
+
+
+def view_tasks(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfig,
+               work_dir: Path) -> tuple[list[TileTask], list[int], list[str]]:
+    """One engine task per reference view (a view with neighbours), inputs stored.
+
+    Args:
+        scene: The loaded scene.
+        neighbours: Neighbour indices per view.
+        cfg: Stage config.
+        work_dir: Folder of the inputs (``inputs/``) and the outputs (``views/<stem>/``).
+
+    Returns:
+        The tasks, the scene index of each and each one's :func:`view_key`.
+    """
+    views = scene_views(scene, cfg)
+    refs = [i for i in range(len(views)) if neighbours[i]]
+    used = sorted({j for i in refs for j in [i, *neighbours[i]]})
+    digests = {j: view_digest(views[j]) for j in used}
+    work_dir.mkdir(parents=True, exist_ok=True)
+    store = urls.path_to_url((work_dir / "inputs").resolve())
+    with tempfile.TemporaryDirectory(dir=work_dir, prefix="staging-") as tmp:
+        stored = {j: _store_view(views[j], Path(tmp), store) for j in used}
+    z_range = (float(scene.geo.z_range[0]), float(scene.geo.z_range[1]))
+    config = sweep_config(cfg)
+    tasks, keys = [], []
+    for i in refs:
+        group = [i, *neighbours[i]]
+        key = view_key(cfg, [views[j] for j in group], [digests[j] for j in group], z_range)
+        inputs = {}
+        for role, j in zip(["ref", *(f"src{k}" for k in range(len(group) - 1))], group,
+                           strict=True):
+            inputs.update({f"{role}_{kind}": url for kind, url in stored[j].items()})
+        params = {"config": config, "z_range": list(z_range), "sources": len(group) - 1,
+                  "key": key}
+        out = urls.path_to_url((work_dir / "views" / Path(scene.names[i]).stem).resolve())
+        tasks.append(TileTask(Path(scene.names[i]).stem, TASK, inputs, params, out))
+        keys.append(key)
+    return tasks, refs, keys
+
+
+def sweep_views_engine(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfig,
+                       work_dir: Path, progress: bool = True
+                       ) -> tuple[list[DepthMap], list[int], dict[str, Any]]:
+    """Plane-sweep every view that has neighbours as engine tasks (``cfg.engine``).
+
+    Args:
+        scene: The loaded scene.
+        neighbours: Neighbour indices per view.
+        cfg: Stage config (``engine`` "dask", "process" or "inline").
+        work_dir: Task inputs and outputs (on a filesystem every worker mounts at the same
+            path when the cluster is remote); finished views found there are not swept
+            again.
+        progress: Show a progress bar.
+
+    Returns:
+        Depth maps, the scene index of each, and plane settings per view (``resumed`` for
+        views finished by an earlier run), as :func:`o2g_warp.mvs.pipeline.sweep_views`.
+
+    Raises:
+        ViewFailures: Some views failed (named, with the reason); the others are kept.
+    """
+    tasks, refs, keys = view_tasks(scene, neighbours, cfg, work_dir)
+    names = {t.tile_id: scene.names[i] for t, i in zip(tasks, refs, strict=True)}
+    results = run_tiles(tasks, engine_config(cfg), desc="o2g mvs: sweep",
+                        raise_on_failure=False, progress=progress, unit="view")
+    if any(r.status == "failed" for r in results):
+        raise ViewFailures(results, names)
+    maps: list[DepthMap] = []
+    planes_info: dict[str, Any] = {}
+    for t, i, key, r in zip(tasks, refs, keys, results, strict=True):
+        folder = work_dir / "views" / t.tile_id
+        done = load_view(folder, scene.names[i], key)
+        if done is None:
+            raise InputError(folder / f"{t.tile_id}.npz", f"depth map of view {scene.names[i]} "
+                             "missing or from other inputs after its task finished")
+        maps.append(done[0])
+        planes_info[scene.names[i]] = ({**done[1], "resumed": True} if r.status == "skipped"
+                                       else done[1])
+    return maps, refs, planes_info

@@ -247,8 +247,9 @@ class Workspace:
     @property
     def mvs_partial_dir(self) -> Path:
         """Depth maps of the views an unfinished run has swept (``<image stem>.npz`` with a
-        key of config, neighbours and image content), so that an interrupted stage resumes
-        view by view; removed when the stage has written its outputs.
+        key of config, neighbours and image content; with an engine, ``inputs/`` and
+        ``views/<stem>/`` of the view tasks), so that an interrupted stage resumes view by
+        view; removed when the stage has written its outputs.
         """
         return self.root / "mvs" / "partial"
 

@@ -208,7 +208,7 @@ def test_worker_killed_mid_view_on_a_real_cluster(tmp_path) -> None:
             while time.time() < end and not killed:
                 busy = [w for w, keys in client.processing().items() if keys]
                 if busy:
-                    time.sleep(0.4)  # into the view, past loading
+                    time.sleep(0.25)  # into the view, past loading its inputs
                     running = client.processing().get(busy[0], ())
                     if running:
                         victims.extend(running)

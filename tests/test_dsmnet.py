@@ -218,6 +218,7 @@ def test_training_lowers_the_error_and_resumes_bit_for_bit(tmp_path: Path) -> No
         train(pairs, held, s, SMALL, ckpt, progress=False, on_eval=interrupt)
     assert ckpt.is_file()
     resumed = train(pairs, held, s, SMALL, ckpt, progress=False)
+    assert resumed.resumed_at == 3 and straight.resumed_at == 0
     assert resumed.steps_done == 6 and len(resumed.history) == 2
     for a, b in zip(straight.model.state_dict().values(),
                     resumed.model.state_dict().values(), strict=True):
@@ -229,4 +230,19 @@ def test_a_broken_checkpoint_restarts_training(tmp_path: Path) -> None:
     ckpt.write_bytes(b"garbage")
     res = train([_toy_pair(0)], [], TrainSettings(steps=2, batch=1, crop=16, eval_every=2,
                                                   threads=1), SMALL, ckpt, progress=False)
-    assert res.steps_done == 2 and ckpt.is_file()
+    assert res.steps_done == 2 and res.resumed_at == 0 and ckpt.is_file()
+
+
+def test_shipped_model_keeps_the_contract_and_lifts_a_lost_roof() -> None:
+    from o2g_warp.dsmnet.runtime import DEFAULT_MODEL
+
+    refiner = HeightRefiner(DEFAULT_MODEL, threads=1)
+    assert refiner.metadata["o2g.cell_m"] == "0.5"
+    assert refiner.metadata["o2g.channels"] == ",".join(CHANNELS)
+    pair = _toy_pair(5)
+    out = refiner.predict(pair.x)
+    assert out.shape == pair.target.shape and np.all(np.isfinite(out))
+    lost = np.zeros_like(pair.valid)
+    lost[14:26, 16:30] = True
+    # The 8 m roof the cloud lost (its points at the ground) is raised, not left at 0 m.
+    assert HEIGHT_SCALE_M * (out[lost] - pair.x[0][lost]).mean() > 1.0

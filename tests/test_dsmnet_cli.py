@@ -9,10 +9,10 @@ import pytest
 
 from o2g_warp import config as cfgmod
 from o2g_warp.cli import main
-from o2g_warp.errors import ConfigError
 from o2g_warp.dsmnet.data import load_pair
 from o2g_warp.dsmnet.run import city_workspace
 from o2g_warp.dsmnet.runtime import HeightRefiner
+from o2g_warp.errors import ConfigError
 
 
 def test_train_dsmnet_runs_skips_and_resumes(tmp_path, capsys):
@@ -35,7 +35,8 @@ def test_train_dsmnet_runs_skips_and_resumes(tmp_path, capsys):
     assert main(["train-dsmnet", "-w", str(root), "--preset", "test", "-q", "--set",
                  "steps=6"]) == 0
     m = json.loads((out / "metrics.json").read_text())
-    assert m["training"]["steps"] == 6 and [h["step"] for h in m["history"]] == [2, 4, 6]
+    assert m["training"]["steps"] == 6 and m["training"]["resumed_at"] == 4
+    assert [h["step"] for h in m["history"]] == [2, 4, 6]
 
 
 def test_train_dsmnet_refuses_benchmark_seeds():

@@ -29,6 +29,7 @@ class DSMNetConfig:
         crop: Crop side (cells of 0.5 m).
         lr: Peak learning rate.
         weight_decay: AdamW weight decay.
+        grad_clip: Largest gradient norm of a step (0 = no clipping).
         time_budget_min: Stop training after this many minutes (0 = no limit).
         eval_every: Steps between held-out evaluations and checkpoints.
         seed: Seed of the weights and the crops.
@@ -48,8 +49,9 @@ class DSMNetConfig:
     steps: int = 6000
     batch: int = 8
     crop: int = 128
-    lr: float = 2e-3
+    lr: float = 1e-3
     weight_decay: float = 1e-4
+    grad_clip: float = 1.0
     time_budget_min: float = 0.0
     eval_every: int = 250
     seed: int = 0
@@ -66,8 +68,8 @@ class DSMNetConfig:
             raise ValueError("steps, batch, eval_every and threads must be >= 1")
         if self.crop < 32 or self.crop % 32:
             raise ValueError(f"crop must be a multiple of 32, >= 32, got {self.crop}")
-        if self.lr <= 0 or self.weight_decay < 0 or self.time_budget_min < 0:
-            raise ValueError("lr must be > 0, weight_decay and time_budget_min >= 0")
+        if self.lr <= 0 or min(self.weight_decay, self.time_budget_min, self.grad_clip) < 0:
+            raise ValueError("lr must be > 0, weight_decay, grad_clip and time_budget_min >= 0")
 
     def seeds(self) -> tuple[list[int], list[int]]:
         """Seeds of the training and held-out cities."""

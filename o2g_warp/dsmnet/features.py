@@ -4,12 +4,12 @@ A cloud is binned onto a north-up grid (row 0 at ``ymax``, column 0 at ``xmin``,
 :func:`o2g_warp.mvs.pictures.rasterize_dsm`). Per cell: the highest, lowest and mean point
 height, the point count and the colour of the highest point; and from the per-view depth
 maps before fusion, each binned on its own, the median, lowest and highest of the views'
-heights and the share of views that hold one (where views disagree, which fusion hides). Empty cells take the values of
-their nearest filled cell and are flagged, so the network sees a continuous field. Heights
-enter relative to a smooth local ground surface (a low percentile over a few tens of metres)
-and divided by :data:`HEIGHT_SCALE_M`, so that the same network serves scenes at any
-altitude; colours are standardised per scene, so that real radiometry and synthetic
-renders look alike to it.
+heights and the share of views that hold one (where views disagree, which fusion hides).
+Empty cells take the values of their nearest filled cell and are flagged, so the network
+sees a continuous field. Heights enter relative to a smooth local ground surface (a low
+percentile over a few tens of metres) and divided by :data:`HEIGHT_SCALE_M`, so that the
+same network serves scenes at any altitude; colours are standardised per scene, so that
+real radiometry and synthetic renders look alike to it.
 """
 
 from __future__ import annotations
@@ -135,11 +135,11 @@ def ground_surface(z: np.ndarray, cell_m: float) -> np.ndarray:
         (rows, cols) float64 heights (metres).
     """
     rows, cols = z.shape
-    b = max(1, int(round(GROUND_BLOCK_M / cell_m)))
+    b = max(1, round(GROUND_BLOCK_M / cell_m))
     pr, pc = -(-rows // b) * b, -(-cols // b) * b
     zp = np.pad(z, ((0, pr - rows), (0, pc - cols)), mode="edge")
     blocks = zp.reshape(pr // b, b, pc // b, b).min(axis=(1, 3))
-    win = max(1, int(round(GROUND_WINDOW_M / (b * cell_m)))) | 1
+    win = max(1, round(GROUND_WINDOW_M / (b * cell_m))) | 1
     low = ndimage.percentile_filter(blocks, GROUND_PERCENTILE, size=win, mode="nearest")
     low = ndimage.gaussian_filter(low, sigma=win / 4.0, mode="nearest")
     up = np.repeat(np.repeat(low, b, axis=0), b, axis=1)[:rows, :cols]

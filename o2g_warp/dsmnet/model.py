@@ -6,8 +6,8 @@ output: (B, 1, H, W) float32 heights above the local ground in units of
 point channel (channel 0), so that an untrained network returns its input DSM. The first
 layer folds 2 x 2 cells into channels and the last unfolds them (pixel unshuffle and
 shuffle), so the blocks run at half the grid's resolution at a quarter of the cost while
-the output keeps every cell. Every operation is local, so tiled inference matches whole-grid inference away from tile borders;
-any H, W is accepted.
+the output keeps every cell. Every operation is local, so tiled inference matches
+whole-grid inference away from tile borders; any H, W is accepted.
 """
 
 from __future__ import annotations

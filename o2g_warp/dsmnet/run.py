@@ -152,7 +152,8 @@ MVS cloud binned on 0.5 m cells; `o2g mvs` runs it after fusion with `mvs.dsm_re
   held out: seeds {', '.join(map(str, held_seeds)) or 'none'}. No benchmark scene is among
   them (benchmark and test scenes use seeds below 10 000).
 - **Training**: {t['steps']} steps of {cfg.batch} crops of {cfg.crop}^2 cells with random
-  quarter turns and flips, L1 loss, AdamW at {cfg.lr:g}; {t['seconds'] / 60:.1f} min on
+  quarter turns and flips, L1 loss, AdamW at {cfg.lr:g} (cosine decay, gradient norm
+  clipped at {cfg.grad_clip:g}); {t['seconds'] / 60:.1f} min on
   {cfg.threads} threads.
 - **Held-out cities**: height MAE {h['input_mae_m']:.2f} m (fused cloud) ->
   {h['refined_mae_m']:.2f} m (refined).
@@ -189,7 +190,8 @@ def run_training(cfg: DSMNetConfig, root: Path, quiet: bool = False,
         pairs = [load_pair(city_workspace(root, s)) for s in train_seeds]
         held = [load_pair(city_workspace(root, s)) for s in held_seeds]
     settings = TrainSettings(steps=cfg.steps, batch=cfg.batch, crop=cfg.crop, lr=cfg.lr,
-                             weight_decay=cfg.weight_decay, seed=cfg.seed,
+                             weight_decay=cfg.weight_decay, grad_clip=cfg.grad_clip,
+                             seed=cfg.seed,
                              time_budget_s=60.0 * cfg.time_budget_min,
                              eval_every=cfg.eval_every, threads=cfg.threads)
     t0 = time.perf_counter()
@@ -203,7 +205,7 @@ def run_training(cfg: DSMNetConfig, root: Path, quiet: bool = False,
         "parameters": sum(p.numel() for p in res.model.parameters()),
         "channels": list(CHANNELS),
         "spec": dataclasses.asdict(res.model.spec),
-        "training": {"steps": res.steps_done,
+        "training": {"steps": res.steps_done, "resumed_at": res.resumed_at,
                      "seconds": res.history[-1]["seconds"] if res.history else 0.0,
                      "seconds_this_run": time.perf_counter() - t0,
                      "train_seeds": train_seeds},

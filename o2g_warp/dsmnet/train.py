@@ -39,6 +39,8 @@ class TrainSettings:
         crop: Crop side (cells).
         lr: Peak learning rate (AdamW, cosine decay after a short warm-up).
         weight_decay: AdamW weight decay.
+        grad_clip: Largest gradient norm of a step (0 = no clipping); keeps a step on a
+            crop with a far outlier from throwing the weights off.
         seed: Seed of the weights and the crops.
         time_budget_s: Stop after this many seconds of training (0 = no limit).
         eval_every: Steps between held-out evaluations and checkpoints.
@@ -48,8 +50,9 @@ class TrainSettings:
     steps: int = 3000
     batch: int = 8
     crop: int = 128
-    lr: float = 2e-3
+    lr: float = 1e-3
     weight_decay: float = 1e-4
+    grad_clip: float = 1.0
     seed: int = 0
     time_budget_s: float = 0.0
     eval_every: int = 250
@@ -65,11 +68,13 @@ class TrainResult:
         history: One entry per evaluation: step, seconds, train loss, held-out MAE (metres)
             of the network and of its input DSM.
         steps_done: Optimiser steps taken in total (a resumed run counts earlier ones).
+        resumed_at: The step a checkpoint was resumed from (0 = trained from scratch).
     """
 
     model: HeightNet
     history: list[dict[str, float]] = field(default_factory=list)
     steps_done: int = 0
+    resumed_at: int = 0
 
 
 def heldout_mae(model: HeightNet, pairs: list[Pair]) -> tuple[float, float]:
@@ -96,7 +101,7 @@ def _lr_at(step: int, s: TrainSettings) -> float:
     if step < warm:
         return s.lr * (step + 1) / warm
     t = (step - warm) / max(1, s.steps - warm)
-    return s.lr * 0.5 * (1.0 + np.cos(np.pi * min(t, 1.0)))
+    return float(s.lr * 0.5 * (1.0 + np.cos(np.pi * min(t, 1.0))))
 
 
 def save_checkpoint(path: Path, model: HeightNet, opt: torch.optim.Optimizer, step: int,
@@ -178,6 +183,8 @@ def train(pairs: list[Pair], heldout: list[Pair], settings: TrainSettings,
         loss = (torch.abs(out - t) * v).sum() / v.sum().clamp_min(1.0)
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        if settings.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), settings.grad_clip)
         opt.step()
         losses.append(float(loss.detach()))
         last = step + 1 == settings.steps
@@ -200,7 +207,7 @@ def train(pairs: list[Pair], heldout: list[Pair], settings: TrainSettings,
                       step + 1)
             break
     done = step + 1 if settings.steps > start else start
-    return TrainResult(model.eval(), history, done)
+    return TrainResult(model.eval(), history, done, start)
 
 
 INPUT_NAME, OUTPUT_NAME = "features", "height"

@@ -84,6 +84,7 @@ class HeightNet(nn.Module):
             c = skip_c
         self.ending = nn.Conv2d(w, 4, 3, padding=1)
         self.unfold = nn.PixelShuffle(2)
+        assert self.ending.bias is not None
         nn.init.zeros_(self.ending.weight)
         nn.init.zeros_(self.ending.bias)
 

@@ -21,6 +21,7 @@ from o2g_warp.cameras import PinholeCamera
 from o2g_warp.dsmnet.features import HEIGHT_SCALE_M, CloudFeatures, GridSpec, cloud_features
 from o2g_warp.errors import InputError
 from o2g_warp.manifest import file_digest
+from o2g_warp.mvs.planesweep import pixel_points
 from o2g_warp.pointcloud import read_points
 
 PAIR_FILE = "dsmnet_pair.npz"
@@ -83,9 +84,7 @@ def depth_folder_points(folder: Path) -> Iterator[np.ndarray]:
                 cam = PinholeCamera(d["K"], d["R"], d["t"], depth.shape[1], depth.shape[0])
             except ValueError as e:
                 raise InputError(f, f"depth map camera: {e}") from None
-        h, w = depth.shape
-        uv = np.stack(np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5), axis=-1)
-        yield cam.unproject(uv, np.where(depth > 0, depth, np.nan)).reshape(-1, 3)
+        yield pixel_points(cam, depth).reshape(-1, 3)
 
 
 def make_pair(features: CloudFeatures, dsm: np.ndarray, valid: np.ndarray, name: str) -> Pair:

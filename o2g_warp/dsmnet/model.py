@@ -19,7 +19,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from o2g_warp.dsmnet.features import CHANNELS
-from o2g_warp.restorer.model import NAFBlock
+from o2g_warp.restorer.model import NAFUNet
 
 
 @dataclass(frozen=True)
@@ -53,7 +53,7 @@ class HeightNetSpec:
         return 2 ** (len(self.enc_blocks) + 1)
 
 
-class HeightNet(nn.Module):
+class HeightNet(NAFUNet):
     """Residual U-Net over feature grids.
 
     Args:
@@ -66,22 +66,7 @@ class HeightNet(nn.Module):
         w = spec.width
         self.fold = nn.PixelUnshuffle(2)
         self.intro = nn.Conv2d(4 * spec.in_channels, w, 3, padding=1)
-        self.encoders = nn.ModuleList()
-        self.downs = nn.ModuleList()
-        chans: list[int] = []
-        c = w
-        for n in spec.enc_blocks:
-            self.encoders.append(nn.Sequential(*[NAFBlock(c) for _ in range(n)]))
-            chans.append(c)
-            self.downs.append(nn.Conv2d(c, 2 * c, 3, stride=2, padding=1))
-            c *= 2
-        self.middle = nn.Sequential(*[NAFBlock(c) for _ in range(spec.mid_blocks)])
-        self.ups = nn.ModuleList()
-        self.decoders = nn.ModuleList()
-        for n, skip_c in zip(reversed(spec.dec_blocks), reversed(chans), strict=True):
-            self.ups.append(nn.Conv2d(c, skip_c, 1))
-            self.decoders.append(nn.Sequential(*[NAFBlock(skip_c) for _ in range(n)]))
-            c = skip_c
+        self._build_levels(w, spec.enc_blocks, spec.mid_blocks, spec.dec_blocks)
         self.ending = nn.Conv2d(w, 4, 3, padding=1)
         self.unfold = nn.PixelShuffle(2)
         assert self.ending.bias is not None
@@ -92,16 +77,7 @@ class HeightNet(nn.Module):
         """(B, C, H, W) features -> (B, 1, H, W) normalised heights."""
         rows, cols = x.shape[-2:]
         xp = F.pad(x, (0, cols % 2, 0, rows % 2), mode="replicate")
-        h = self.intro(self.fold(xp))
-        skips: list[torch.Tensor] = []
-        for enc, down in zip(self.encoders, self.downs, strict=True):
-            h = enc(h)
-            skips.append(h)
-            h = down(h)
-        h = self.middle(h)
-        for up, dec, skip in zip(self.ups, self.decoders, reversed(skips), strict=True):
-            h = F.interpolate(up(h), size=skip.shape[-2:], mode="bilinear", align_corners=False)
-            h = dec(h + skip)
+        h = self._levels(self.intro(self.fold(xp)))
         return x[:, :1] + self.unfold(self.ending(h))[..., :rows, :cols]
 
 

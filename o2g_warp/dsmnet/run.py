@@ -27,7 +27,7 @@ from o2g_warp.dsmnet.config import DSMNetConfig
 from o2g_warp.dsmnet.data import Pair, load_pair
 from o2g_warp.dsmnet.features import HEIGHT_SCALE_M
 from o2g_warp.dsmnet.model import HeightNetSpec
-from o2g_warp.dsmnet.train import TrainSettings, export_model, heldout_mae, train
+from o2g_warp.dsmnet.train import TrainSettings, export_model, train
 from o2g_warp.errors import InputError
 from o2g_warp.manifest import StepTimer, no_timer
 
@@ -198,7 +198,10 @@ def run_training(cfg: DSMNetConfig, root: Path, quiet: bool = False,
     with timer("train"):
         res = train(pairs, held, settings, spec_of(cfg), out / "checkpoint.pt",
                     progress=not quiet)
-    net_mae, in_mae = heldout_mae(res.model, held) if held else (float("nan"),) * 2
+    # Training ends with an evaluation of the final weights (or resumed one that had it).
+    last = res.history[-1] if res.history else {}
+    net_mae = last.get("heldout_mae_m", float("nan"))
+    in_mae = last.get("heldout_input_mae_m", float("nan"))
     from o2g_warp.dsmnet.features import CHANNELS
 
     metrics: dict[str, Any] = {

@@ -20,7 +20,7 @@ import numpy as np
 from o2g_warp.dsmnet.features import CHANNELS, CloudFeatures, GridSpec, cloud_features
 from o2g_warp.errors import InputError
 from o2g_warp.pointcloud import PointCloud
-from o2g_warp.restorer.runtime import blend_weights, tile_grid
+from o2g_warp.restorer.runtime import blend_weights, cpu_session, tile_grid
 
 DEFAULT_MODEL: Path = Path(__file__).resolve().parents[1] / "models" / "dsmnet.onnx"
 """The shipped refiner (see ``o2g_warp/models/DSMNET_CARD.md``)."""
@@ -42,8 +42,6 @@ class HeightRefiner:
 
     def __init__(self, model_path: str | Path | None = None, tile: int = 512,
                  overlap: int = 96, threads: int = 2) -> None:
-        import onnxruntime as ort
-
         if tile < 1 or overlap < 0 or overlap >= tile or threads < 1:
             raise ValueError(f"need tile >= 1, 0 <= overlap < tile and threads >= 1, got "
                              f"tile={tile}, overlap={overlap}, threads={threads}")
@@ -52,17 +50,7 @@ class HeightRefiner:
         if not self.model_path.is_file():
             raise InputError(self.model_path, "height refiner model not found (the shipped "
                                               "one is rebuilt by benchmarks/train_dsmnet.py)")
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = threads
-        so.inter_op_num_threads = 1
-        so.log_severity_level = 3
-        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        try:
-            self.session = ort.InferenceSession(str(self.model_path), so,
-                                                providers=["CPUExecutionProvider"])
-        except Exception as e:  # onnxruntime raises its own pybind exception types
-            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            raise InputError(self.model_path, f"not a loadable ONNX model ({first[:300]})") from e
+        self.session = cpu_session(self.model_path, threads)
         ins, outs = self.session.get_inputs(), self.session.get_outputs()
         if len(ins) != 1 or len(outs) != 1:
             raise InputError(self.model_path, f"height refiner contract: expected 1 input and "

@@ -103,10 +103,22 @@ class DepthMap:
 
     def points(self) -> np.ndarray:
         """(H, W, 3) float64 world points of every pixel (NaN where invalid)."""
-        h, w = self.depth.shape
-        uv = np.stack(np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5), axis=-1)
-        d = np.where(self.depth > 0, self.depth, np.nan)
-        return self.camera.unproject(uv, d)
+        return pixel_points(self.camera, self.depth)
+
+
+def pixel_points(camera: PinholeCamera, depth: np.ndarray) -> np.ndarray:
+    """World points of every pixel centre of a depth map.
+
+    Args:
+        camera: The camera of the map.
+        depth: (H, W) camera z (metres); 0 or less where invalid.
+
+    Returns:
+        (H, W, 3) float64 points, NaN where invalid.
+    """
+    h, w = depth.shape
+    uv = np.stack(np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5), axis=-1)
+    return camera.unproject(uv, np.where(depth > 0, depth, np.nan))
 
 
 def to_gray(rgb: np.ndarray, sigma_px: float = 0.0) -> np.ndarray:

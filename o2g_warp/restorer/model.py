@@ -122,7 +122,55 @@ class NAFBlock(nn.Module):
         return x + self.gamma * y
 
 
-class RestorerNet(nn.Module):
+class NAFUNet(nn.Module):
+    """The encoder, middle and decoder levels of a U-Net of :class:`NAFBlock` s.
+
+    Subclasses add their own first and last layers and call :meth:`_build_levels` in their
+    constructor and :meth:`_levels` in their forward pass (the levels are attributes of the
+    subclass, so their parameter names do not depend on this split).
+    """
+
+    encoders: nn.ModuleList
+    downs: nn.ModuleList
+    middle: nn.Sequential
+    ups: nn.ModuleList
+    decoders: nn.ModuleList
+
+    def _build_levels(self, width: int, enc_blocks: Sequence[int], mid_blocks: int,
+                      dec_blocks: Sequence[int], expand: int = 2) -> None:
+        """Levels from ``width`` channels at full resolution, doubling per stride-2 level."""
+        self.encoders = nn.ModuleList()
+        self.downs = nn.ModuleList()
+        chans: list[int] = []
+        c = width
+        for n in enc_blocks:
+            self.encoders.append(nn.Sequential(*[NAFBlock(c, expand) for _ in range(n)]))
+            chans.append(c)
+            self.downs.append(nn.Conv2d(c, 2 * c, 3, stride=2, padding=1))
+            c *= 2
+        self.middle = nn.Sequential(*[NAFBlock(c, expand) for _ in range(mid_blocks)])
+        self.ups = nn.ModuleList()
+        self.decoders = nn.ModuleList()
+        for n, skip_c in zip(reversed(dec_blocks), reversed(chans), strict=True):
+            self.ups.append(nn.Conv2d(c, skip_c, 1))
+            self.decoders.append(nn.Sequential(*[NAFBlock(skip_c, expand) for _ in range(n)]))
+            c = skip_c
+
+    def _levels(self, h: torch.Tensor) -> torch.Tensor:
+        """(B, width, H, W) -> (B, width, H, W) through every level and skip connection."""
+        skips: list[torch.Tensor] = []
+        for enc, down in zip(self.encoders, self.downs, strict=True):
+            h = enc(h)
+            skips.append(h)
+            h = down(h)
+        h = self.middle(h)
+        for up, dec, skip in zip(self.ups, self.decoders, reversed(skips), strict=True):
+            h = F.interpolate(up(h), size=skip.shape[-2:], mode="bilinear", align_corners=False)
+            h = dec(h + skip)
+        return h
+
+
+class RestorerNet(NAFUNet):
     """Residual U-Net of :class:`NAFBlock` levels.
 
     Args:
@@ -136,38 +184,12 @@ class RestorerNet(nn.Module):
         self.spec = spec = spec or NetSpec()
         w = spec.width
         self.intro = nn.Conv2d(3, w, 3, padding=1)
-        self.encoders = nn.ModuleList()
-        self.downs = nn.ModuleList()
-        chans: list[int] = []
-        c = w
-        for n in spec.enc_blocks:
-            self.encoders.append(nn.Sequential(*[NAFBlock(c, spec.expand) for _ in range(n)]))
-            chans.append(c)
-            self.downs.append(nn.Conv2d(c, 2 * c, 3, stride=2, padding=1))
-            c *= 2
-        self.middle = nn.Sequential(*[NAFBlock(c, spec.expand) for _ in range(spec.mid_blocks)])
-        self.ups = nn.ModuleList()
-        self.decoders = nn.ModuleList()
-        for n, skip_c in zip(reversed(spec.dec_blocks), reversed(chans), strict=True):
-            self.ups.append(nn.Conv2d(c, skip_c, 1))
-            self.decoders.append(nn.Sequential(*[NAFBlock(skip_c, spec.expand)
-                                                 for _ in range(n)]))
-            c = skip_c
+        self._build_levels(w, spec.enc_blocks, spec.mid_blocks, spec.dec_blocks, spec.expand)
         self.ending = nn.Conv2d(w, 3, 3, padding=1)
 
     def residual(self, x: torch.Tensor) -> torch.Tensor:
         """The predicted correction f(x), (B, 3, H, W), unbounded."""
-        h = self.intro(x)
-        skips: list[torch.Tensor] = []
-        for enc, down in zip(self.encoders, self.downs, strict=True):
-            h = enc(h)
-            skips.append(h)
-            h = down(h)
-        h = self.middle(h)
-        for up, dec, skip in zip(self.ups, self.decoders, reversed(skips), strict=True):
-            h = F.interpolate(up(h), size=skip.shape[-2:], mode="bilinear", align_corners=False)
-            h = dec(h + skip)
-        return self.ending(h)
+        return self.ending(self._levels(self.intro(x)))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Restore a batch.

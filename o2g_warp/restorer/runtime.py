@@ -17,10 +17,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from o2g_warp.errors import InputError
+
+if TYPE_CHECKING:
+    from onnxruntime import InferenceSession
 
 DEFAULT_MODEL: Path = Path(__file__).resolve().parents[1] / "models" / "restorer.onnx"
 """The shipped restorer (see ``o2g_warp/models/MODEL_CARD.md``)."""
@@ -100,6 +104,30 @@ def blend_weights(size: int, overlap: int, first: bool, last: bool) -> np.ndarra
     return np.maximum(w, 1e-6)
 
 
+def cpu_session(model_path: Path, threads: int) -> InferenceSession:
+    """An onnxruntime CPU session that runs ops one after another on ``threads`` threads.
+
+    Raises:
+        InputError: The file is not a loadable ONNX model (names it and the first line of
+            onnxruntime's message).
+    """
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.log_severity_level = 3
+    # No busy-waiting between ops: the pipeline shares the cores with Warp launches.
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    try:
+        return ort.InferenceSession(str(model_path), so, providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime raises its own pybind exception types
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise InputError(model_path, f"not a loadable ONNX model ({first[:300]})") from e
+
+
 class Restorer:
     """An onnxruntime CPU session for a restorer model.
 
@@ -117,8 +145,6 @@ class Restorer:
 
     def __init__(self, model_path: str | Path | None = None, tile: int = 512,
                  overlap: int = 32, threads: int = 2, batch: int = 4) -> None:
-        import onnxruntime as ort
-
         if tile < 0 or overlap < 0 or (tile and overlap >= tile):
             raise ValueError(f"need 0 <= overlap < tile, got tile={tile}, overlap={overlap}")
         if threads < 1 or batch < 1:
@@ -129,20 +155,7 @@ class Restorer:
             hint = (" (the shipped model; run `o2g train-restorer` to rebuild it)"
                     if self.model_path == DEFAULT_MODEL else "")
             raise InputError(self.model_path, f"restorer model file not found{hint}")
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = threads
-        so.inter_op_num_threads = 1
-        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        so.log_severity_level = 3
-        # No busy-waiting between ops: the pipeline shares the cores with Warp launches.
-        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        try:
-            self.session = ort.InferenceSession(str(self.model_path), so,
-                                                providers=["CPUExecutionProvider"])
-        except Exception as e:  # onnxruntime raises its own pybind exception types
-            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            raise InputError(self.model_path, f"not a loadable ONNX model ({first[:300]})") from e
+        self.session = cpu_session(self.model_path, threads)
         try:
             self._check_contract()
             meta = self.session.get_modelmeta().custom_metadata_map

@@ -1,6 +1,6 @@
 """Run tile tasks on Dask distributed: a local cluster (one single-threaded worker process
 per core) or an existing scheduler (``--scheduler tcp://host:8786``); or, without Dask, in a
-local process pool or in this process.
+local process pool, in a pool of threads of this process or in this process.
 
 A worker lost mid-tile has its task rescheduled by Dask on another worker (the process pool
 is restarted and its unfinished tasks submitted again); tiles that fail
@@ -47,8 +47,10 @@ class EngineConfig:
 
     Attributes:
         engine: "dask" (local cluster or ``scheduler``), "process" (a local pool of
-            ``workers`` processes) or "inline" (this process, in order; for debugging and
-            reference runs).
+            ``workers`` processes), "threads" (``workers`` threads of this process, for
+            tasks whose heavy parts release the GIL: Warp launches, NumPy, SciPy trees) or
+            "inline" (this process, in order; for debugging and reference runs). In this
+            process (threads, inline) an unexpected error is not retried: it propagates.
         scheduler: Address of an existing Dask scheduler; empty starts a local cluster.
         workers: Worker processes of the local cluster or pool (one thread each).
         retries: Extra attempts per tile after an unexpected error (or, in the process
@@ -234,10 +236,20 @@ def run_tiles(tasks: Sequence[TileTask], cfg: EngineConfig | None = None,
                     results[t.tile_id] = TileResult(t.tile_id, "failed",
                                                     error=format_failure(e, t))
                 bar.update()
+    elif cfg.engine == "threads":
+        from concurrent.futures import ThreadPoolExecutor, as_completed
+
+        if cfg.warmup:
+            _warm(cfg.warmup)
+        with ThreadPoolExecutor(max_workers=max(1, cfg.workers)) as pool:
+            for fut in as_completed([pool.submit(run_tile, t) for t in tasks]):
+                r = fut.result()
+                results[r.tile_id] = r
+                bar.update()
     elif cfg.engine == "process":
         _run_pool(tasks, cfg, results, bar)
     else:
-        raise ValueError(f"unknown engine {cfg.engine!r} (dask, process or inline)")
+        raise ValueError(f"unknown engine {cfg.engine!r} (dask, process, threads or inline)")
     bar.close()
     ordered = [results[i] for i in ids]
     if raise_on_failure and any(r.status == "failed" for r in ordered):

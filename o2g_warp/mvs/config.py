@@ -104,6 +104,14 @@ class MVSConfig:
         outlier_k: Statistical outlier removal: neighbours per point (0 = off).
         outlier_std: Drop points whose mean neighbour distance exceeds mean + this * std.
         normal_k: Neighbours for PCA normals.
+        fusion_tile_m: Fuse in square tiles of this edge over the AOI (metres; 0 = the
+            whole scene at once): each view's consistent points, then each tile's voxel
+            merge, outlier test and normals are engine tasks (``engine``) that hold only
+            the points of one view or of one tile and its margin
+            (:mod:`o2g_warp.mvs.tiled_fusion`). The cloud is the whole-scene one, voxels
+            whose neighbours reach beyond the margin aside (counted in the manifest).
+        fusion_margin_m: Margin each fusion tile reads around itself (metres): voxels within
+            it less one voxel are the neighbours the outlier test and the normals see.
         dsm_cell_m: DSM picture cell size (metres; 0 = median GSD).
         dsm_refine: Learned DSM refinement after fusion (:mod:`o2g_warp.dsmnet`): the fused
             cloud is binned, a network trained on synthetic cities corrects its DSM (roofs
@@ -189,6 +197,8 @@ class MVSConfig:
     outlier_k: int = 16
     outlier_std: float = 2.5
     normal_k: int = 12
+    fusion_tile_m: float = 0.0
+    fusion_margin_m: float = 4.0
     dsm_cell_m: float = 0.0
     dsm_refine: bool = False
     dsm_refine_model: str = ""
@@ -230,6 +240,13 @@ class MVSConfig:
                              f"got {self.refine_edge_down_margin}")
         if self.free_space_m < 0 or self.max_conflict_ratio < 0:
             raise ValueError("free_space_m and max_conflict_ratio must be >= 0")
+        if self.fusion_tile_m < 0 or self.fusion_margin_m < 0:
+            raise ValueError("fusion_tile_m and fusion_margin_m must be >= 0, got "
+                             f"{self.fusion_tile_m} and {self.fusion_margin_m}")
+        if 0 < self.fusion_tile_m <= self.fusion_margin_m / 8:
+            raise ValueError(f"fusion_tile_m {self.fusion_tile_m} is tiny beside "
+                             f"fusion_margin_m {self.fusion_margin_m}: each tile would read "
+                             "hundreds of times its own area")
         if self.max_volume_mb < 0 or self.strip_overlap < 0:
             raise ValueError("max_volume_mb and strip_overlap must be >= 0")
         if self.num_planes < 0 or self.num_planes == 1:

@@ -109,9 +109,63 @@ def visibility(ref: DepthMap, others: Sequence[DepthMap], free_space_m: float
     return conflicts.numpy().astype(np.int32), seen.numpy().astype(np.int32)
 
 
+def voxel_index(xyz: np.ndarray, origin: np.ndarray, voxel_m: float) -> np.ndarray:
+    """Integer voxel coordinates of points on the grid with a corner at ``origin``.
+
+    Args:
+        xyz: (N, 3) float64 points (metres).
+        origin: (3,) float64 grid corner (metres).
+        voxel_m: Voxel edge (metres), > 0.
+
+    Returns:
+        (N, 3) int64 ``floor((xyz - origin) / voxel_m)``.
+    """
+    return np.floor((xyz - origin) / voxel_m).astype(np.int64)
+
+
+def merge_voxels(xyz: np.ndarray, rgb: np.ndarray, keys: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Average the points (and colours) of each voxel, voxels in lexicographic order.
+
+    Each voxel's sums run over its points in the order given, so the same points in the
+    same order give the same bits wherever they are merged.
+
+    Args:
+        xyz: (N, 3) float64 points (metres), N >= 1.
+        rgb: (N, C) float colours.
+        keys: (N, 3) int64 voxel coordinates (:func:`voxel_index`).
+
+    Returns:
+        xyz (M, 3) float64, rgb (M, C) float64, support (M,) int points per voxel and the
+        (M, 3) int64 voxel coordinates, sorted by (x, y, z) coordinate.
+    """
+    lo = keys.min(axis=0)
+    rel = keys - lo if lo.any() else keys
+    # One int64 per voxel, x major: the same voxels in the same (lexicographic) order as a
+    # row-wise unique of the (N, 3) keys, with a fraction of its memory and time.
+    span = rel.max(axis=0) + 1
+    if float(span[0]) * float(span[1]) * float(span[2]) < 2.0**62:
+        flat = (rel[:, 0] * span[1] + rel[:, 1]) * span[2] + rel[:, 2]
+        del rel
+        uniq, inv, cnt = np.unique(flat, return_inverse=True, return_counts=True)
+        del flat
+        out_keys = np.stack([uniq // (span[1] * span[2]), (uniq // span[2]) % span[1],
+                             uniq % span[2]], 1) + lo
+    else:
+        out_keys, inv, cnt = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    m = len(cnt)
+    out_xyz = np.stack([np.bincount(inv, weights=xyz[:, c], minlength=m) for c in range(3)], 1)
+    out_rgb = np.stack([np.bincount(inv, weights=rgb[:, c], minlength=m)
+                        for c in range(rgb.shape[1])], 1)
+    return out_xyz / cnt[:, None], out_rgb / cnt[:, None], cnt, out_keys
+
+
 def voxel_merge(xyz: np.ndarray, rgb: np.ndarray, voxel_m: float
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Average points (and colours) that fall into the same voxel.
+
+    The grid has a corner at the smallest coordinates of the points.
 
     Args:
         xyz: (N, 3) float64 points (metres).
@@ -123,22 +177,25 @@ def voxel_merge(xyz: np.ndarray, rgb: np.ndarray, voxel_m: float
     """
     if voxel_m <= 0 or len(xyz) == 0:
         return xyz, np.asarray(rgb, np.float64), np.ones(len(xyz), np.int64)
-    keys = np.floor((xyz - xyz.min(axis=0)) / voxel_m).astype(np.int64)
-    # One int64 per voxel, x major: the same voxels in the same (lexicographic) order as a
-    # row-wise unique of the (N, 3) keys, with a fraction of its memory and time.
-    span = keys.max(axis=0) + 1
-    if float(span[0]) * float(span[1]) * float(span[2]) < 2.0**62:
-        flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
-        del keys
-        _, inv, cnt = np.unique(flat, return_inverse=True, return_counts=True)
-    else:
-        _, inv, cnt = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.ravel()
-    m = len(cnt)
-    out_xyz = np.stack([np.bincount(inv, weights=xyz[:, c], minlength=m) for c in range(3)], 1)
-    out_rgb = np.stack([np.bincount(inv, weights=rgb[:, c], minlength=m)
-                        for c in range(rgb.shape[1])], 1)
-    return out_xyz / cnt[:, None], out_rgb / cnt[:, None], cnt
+    out_xyz, out_rgb, cnt, _ = merge_voxels(xyz, rgb, voxel_index(xyz, xyz.min(axis=0),
+                                                                   voxel_m))
+    return out_xyz, out_rgb, cnt
+
+
+def neighbour_distances(tree: cKDTree, query: np.ndarray, k: int) -> np.ndarray:
+    """Distances from each query point to its ``k + 1`` nearest points of a tree (the query
+    points themselves among them, at distance 0).
+
+    Args:
+        tree: Tree of the (N, 3) points searched.
+        query: (M, 3) points, each also a point of the tree.
+        k: Neighbours besides the point itself.
+
+    Returns:
+        (M, k + 1) float64 distances (metres), ascending; ``inf`` past the tree's N points.
+    """
+    dist, _ = tree.query(query, k=k + 1, workers=2)
+    return np.asarray(dist, np.float64).reshape(len(query), k + 1)
 
 
 def statistical_outliers(xyz: np.ndarray, k: int, std_ratio: float) -> np.ndarray:
@@ -155,9 +212,37 @@ def statistical_outliers(xyz: np.ndarray, k: int, std_ratio: float) -> np.ndarra
     n = len(xyz)
     if k <= 0 or n <= k + 1:
         return np.ones(n, bool)
-    dist, _ = cKDTree(xyz).query(xyz, k=k + 1, workers=2)
-    md = dist[:, 1:].mean(axis=1)
+    md = neighbour_distances(cKDTree(xyz), xyz, k)[:, 1:].mean(axis=1)
     return md <= md.mean() + std_ratio * md.std()
+
+
+def normals_at(tree: cKDTree, xyz: np.ndarray, query: np.ndarray, k: int
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Unit PCA normals at query points from their k nearest points of a tree.
+
+    Args:
+        tree: Tree of ``xyz``.
+        xyz: (N, 3) points searched, N >= k.
+        query: (M, 3) points to compute normals at.
+        k: Neighbourhood size (including the point, when it is one of ``xyz``), >= 2.
+
+    Returns:
+        normals: (M, 3) float32 with non-negative z (facing the sky).
+        reach: (M,) float64 distance to the k-th neighbour (metres).
+    """
+    out = np.zeros((len(query), 3), np.float32)
+    reach = np.zeros(len(query))
+    for s in range(0, len(query), 200_000):
+        chunk = query[s:s + 200_000]
+        dist, idx = tree.query(chunk, k=k, workers=2)
+        nb = xyz[idx] - xyz[idx].mean(axis=1, keepdims=True)
+        cov = np.einsum("nki,nkj->nij", nb, nb)
+        _, vecs = np.linalg.eigh(cov)
+        nrm = vecs[:, :, 0]
+        nrm *= np.where(nrm[:, 2:3] < 0, -1.0, 1.0)
+        out[s:s + len(chunk)] = nrm
+        reach[s:s + len(chunk)] = dist[:, -1]
+    return out, reach
 
 
 def pca_normals(xyz: np.ndarray, k: int) -> np.ndarray:
@@ -171,22 +256,59 @@ def pca_normals(xyz: np.ndarray, k: int) -> np.ndarray:
         (N, 3) float32 normals with non-negative z (facing the sky).
     """
     n = len(xyz)
-    out = np.zeros((n, 3), np.float32)
-    out[:, 2] = 1.0
     if n < 3:
+        out = np.zeros((n, 3), np.float32)
+        out[:, 2] = 1.0
         return out
-    k = min(k, n)
-    tree = cKDTree(xyz)
-    for s in range(0, n, 200_000):
-        chunk = xyz[s:s + 200_000]
-        _, idx = tree.query(chunk, k=k, workers=2)
-        nb = xyz[idx] - xyz[idx].mean(axis=1, keepdims=True)
-        cov = np.einsum("nki,nkj->nij", nb, nb)
-        _, vecs = np.linalg.eigh(cov)
-        nrm = vecs[:, :, 0]
-        nrm *= np.where(nrm[:, 2:3] < 0, -1.0, 1.0)
-        out[s:s + len(chunk)] = nrm
-    return out
+    return normals_at(cKDTree(xyz), xyz, xyz, min(k, n))[0]
+
+
+def view_points(ref: DepthMap, others: Sequence[DepthMap], colour: np.ndarray, *,
+                min_consistent: int, max_reproj_px: float, max_depth_m: float,
+                fill_min_consistent: int = 0, free_space_m: float = 0.0,
+                max_conflict_ratio: float = 0.5, keep_unchecked: bool = False
+                ) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
+    """Step 1 of fusion for one reference view: the points its neighbours confirm.
+
+    Args:
+        ref: The reference depth map.
+        others: The depth maps it is checked against.
+        colour: (H, W, 3) float RGB of the reference view at the depth map's size.
+        min_consistent: Agreeing maps a pixel needs (0 = keep every valid pixel).
+        max_reproj_px: Consistency reprojection bound (pixels).
+        max_depth_m: Consistency depth bound (metres).
+        fill_min_consistent: Agreeing maps a plane-filled pixel needs (0 = as the others).
+        free_space_m: Free-space margin (metres; 0 = no free-space check).
+        max_conflict_ratio: Conflicting maps allowed per agreeing map.
+        keep_unchecked: Keep pixels no other map can check.
+        See :func:`fuse` for the details.
+
+    Returns:
+        xyz: (N, 3) float64 kept points (metres), in pixel (row-major) order.
+        rgb: (N, 3) float32 their colours.
+        stats: ``valid``, ``consistent`` (and ``planar_kept`` with plane fills) pixels.
+    """
+    valid = ref.depth > 0
+    if min_consistent > 0:
+        n, mean = consistency(ref, others, max_reproj_px, max_depth_m)
+        need = np.full(valid.shape, min_consistent, np.int32)
+        if fill_min_consistent > 0 and ref.planar is not None:
+            need[ref.planar] = fill_min_consistent
+        keep = valid & (n >= need)
+        if free_space_m > 0 or keep_unchecked:
+            clash, seen = visibility(ref, others, free_space_m)
+            if free_space_m > 0:
+                keep &= clash <= max_conflict_ratio * n
+            if keep_unchecked:
+                keep |= valid & (seen == 0)
+    else:
+        mean, keep = ref.points(), valid
+    keep &= np.all(np.isfinite(mean), axis=-1)
+    stats = {"valid": int(valid.sum()), "consistent": int(keep.sum())}
+    if ref.planar is not None:
+        stats["planar_kept"] = int((keep & ref.planar).sum())
+    # float32 is the images' own precision; the merge sums in float64.
+    return mean[keep], np.asarray(colour, np.float32)[keep], stats
 
 
 def fuse(depth_maps: Sequence[DepthMap], colours: Sequence[np.ndarray],
@@ -228,29 +350,14 @@ def fuse(depth_maps: Sequence[DepthMap], colours: Sequence[np.ndarray],
     cols: list[np.ndarray] = []
     per_view: dict[str, dict[str, int]] = {}
     for i, dm in enumerate(depth_maps):
-        valid = dm.depth > 0
         others = [depth_maps[j] for j in neighbours.get(i, []) if j != i]
-        if min_consistent > 0:
-            n, mean = consistency(dm, others, max_reproj_px, max_depth_m)
-            need = np.full(valid.shape, min_consistent, np.int32)
-            if fill_min_consistent > 0 and dm.planar is not None:
-                need[dm.planar] = fill_min_consistent
-            keep = valid & (n >= need)
-            if free_space_m > 0 or keep_unchecked:
-                clash, seen = visibility(dm, others, free_space_m)
-                if free_space_m > 0:
-                    keep &= clash <= max_conflict_ratio * n
-                if keep_unchecked:
-                    keep |= valid & (seen == 0)
-        else:
-            mean, keep = dm.points(), valid
-        keep &= np.all(np.isfinite(mean), axis=-1)
-        per_view[dm.name] = {"valid": int(valid.sum()), "consistent": int(keep.sum())}
-        if dm.planar is not None:
-            per_view[dm.name]["planar_kept"] = int((keep & dm.planar).sum())
-        pts.append(mean[keep])
-        # float32 is the images' own precision; the merge sums in float64.
-        cols.append(np.asarray(colours[i], np.float32)[keep])
+        xyz_i, rgb_i, per_view[dm.name] = view_points(
+            dm, others, colours[i], min_consistent=min_consistent,
+            max_reproj_px=max_reproj_px, max_depth_m=max_depth_m,
+            fill_min_consistent=fill_min_consistent, free_space_m=free_space_m,
+            max_conflict_ratio=max_conflict_ratio, keep_unchecked=keep_unchecked)
+        pts.append(xyz_i)
+        cols.append(rgb_i)
     xyz = np.concatenate(pts) if pts else np.zeros((0, 3))
     rgb = np.concatenate(cols) if cols else np.zeros((0, 3), np.float32)
     del pts, cols

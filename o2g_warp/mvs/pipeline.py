@@ -2,7 +2,8 @@
 
 ``run_mvs(ws, cfg)`` selects neighbours, sweeps each reference view (two at a time in
 threads: a Warp CPU launch runs on one core and releases the GIL; or one engine task per
-view, :mod:`o2g_warp.mvs.tasks`, as ``engine`` says), fuses the depth maps
+view, :mod:`o2g_warp.mvs.tasks`, as ``engine`` says), fuses the depth maps (the whole
+scene at once, or in tiles of the AOI as engine tasks: :mod:`o2g_warp.mvs.tiled_fusion`)
 and writes ``ws.mvs_depth_dir``, ``ws.mvs_points`` and ``ws.mvs_dsm_png``. An external
 cloud (``points``) or external depth maps (``depths``) replace the sweep.
 """
@@ -34,6 +35,7 @@ from o2g_warp.mvs.scene import MVSScene, load_scene, resize
 from o2g_warp.mvs.selection import PairScore, select_neighbours
 from o2g_warp.mvs.tasks import (
     depth_arrays,
+    fusion_engine_config,
     load_view,
     save_view,
     scene_views,
@@ -42,6 +44,7 @@ from o2g_warp.mvs.tasks import (
     view_digest,
     view_key,
 )
+from o2g_warp.mvs.tiled_fusion import fuse_tiled
 from o2g_warp.pointcloud import PointCloud, write_ply
 from o2g_warp.workspace import Workspace
 
@@ -220,6 +223,34 @@ def refine_fused(cloud: PointCloud, maps: list[DepthMap],
     return grid_pc, rstats
 
 
+def fuse_in_tiles(maps: list[DepthMap], colours: list[np.ndarray],
+                  neighbours: dict[int, list[int]], options: dict[str, Any], cfg: MVSConfig,
+                  resume_dir: Path | None, progress: bool = True
+                  ) -> tuple[PointCloud, dict[str, object]]:
+    """Tiled fusion (:func:`o2g_warp.mvs.tiled_fusion.fuse_tiled`) of ``cfg.fusion_tile_m``
+    tiles on the stage's engine.
+
+    Args:
+        maps: The depth maps.
+        colours: (H, W, 3) float RGB of each map's view at the map's size.
+        neighbours: Index -> indices of the maps each is checked against.
+        options: Keywords of :func:`o2g_warp.mvs.fusion.fuse`.
+        cfg: Stage config.
+        resume_dir: The stage's resume folder: the tasks work in its ``fusion/`` and a
+            re-run skips the finished ones; None works in a temporary folder.
+        progress: Show progress bars.
+
+    Returns:
+        The cloud and its statistics, as :func:`o2g_warp.mvs.fusion.fuse`.
+    """
+    kw = dict(options, tile_m=cfg.fusion_tile_m, margin_m=cfg.fusion_margin_m,
+              engine=fusion_engine_config(cfg), progress=progress)
+    if resume_dir is not None:
+        return fuse_tiled(maps, colours, neighbours, work_dir=resume_dir / "fusion", **kw)
+    with tempfile.TemporaryDirectory(prefix="o2g-fusion-") as tmp:
+        return fuse_tiled(maps, colours, neighbours, work_dir=Path(tmp), **kw)
+
+
 def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None = None,
             depths: str | os.PathLike[str] | None = None, progress: bool = True,
             write: bool = True,
@@ -280,17 +311,21 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
         if len(maps) < 2 and min_consistent > 0:
             _log.warning("o2g mvs: warning: one depth map only; geometric consistency skipped")
             min_consistent = 0
+        options = dict(min_consistent=min_consistent, max_reproj_px=cfg.max_reproj_px,
+                       max_depth_m=cfg.max_depth_m, voxel_m=_voxel(cfg, scene),
+                       outlier_k=cfg.outlier_k, outlier_std=cfg.outlier_std,
+                       normal_k=cfg.normal_k, aoi=scene.geo.aoi,
+                       fill_min_consistent=cfg.fill_min_consistent,
+                       free_space_m=cfg.free_space_m,
+                       max_conflict_ratio=cfg.max_conflict_ratio,
+                       keep_unchecked=cfg.keep_unchecked)
+        nb = _consistency_neighbours(refs, neighbours, cfg.consistency_all)
         with timer("fusion"):
-            cloud, fstats = fuse(maps, colours, _consistency_neighbours(refs, neighbours,
-                                                                    cfg.consistency_all),
-                                 min_consistent=min_consistent, max_reproj_px=cfg.max_reproj_px,
-                                 max_depth_m=cfg.max_depth_m, voxel_m=_voxel(cfg, scene),
-                                 outlier_k=cfg.outlier_k, outlier_std=cfg.outlier_std,
-                                 normal_k=cfg.normal_k, aoi=scene.geo.aoi,
-                                 fill_min_consistent=cfg.fill_min_consistent,
-                                 free_space_m=cfg.free_space_m,
-                                 max_conflict_ratio=cfg.max_conflict_ratio,
-                                 keep_unchecked=cfg.keep_unchecked)
+            if cfg.fusion_tile_m > 0:
+                cloud, fstats = fuse_in_tiles(maps, colours, nb, options, cfg,
+                                              ws.mvs_partial_dir if write else None, progress)
+            else:
+                cloud, fstats = fuse(maps, colours, nb, **options)  # type: ignore[arg-type]
         stats.update(fstats)
     fused = None
     if cfg.dsm_refine and points is None and len(cloud) >= cfg.min_points:

@@ -272,6 +272,16 @@ def engine_config(cfg: MVSConfig) -> EngineConfig:
                         warmup=WARMUP)
 
 
+def fusion_engine_config(cfg: MVSConfig) -> EngineConfig:
+    """Engine settings of the tiled fusion's tasks (:mod:`o2g_warp.mvs.tiled_fusion`): as
+    :func:`engine_config`, and with engine "threads" ``threads`` tasks at a time in this
+    process.
+    """
+    if cfg.engine == "threads":
+        return EngineConfig(engine="threads", workers=cfg.threads, warmup=WARMUP)
+    return engine_config(cfg)
+
+
 def _store_view(v: ViewImages, tmp: Path, store: str) -> dict[str, str]:
     """Input URLs (``view``, ``gray``, ``fine``) of one view, stored by content digest."""
     stem = Path(v.name).stem

@@ -1,7 +1,7 @@
 """Fusion in tiles of the area of interest: the cloud of :func:`o2g_warp.mvs.fusion.fuse`
 without any process holding every depth map's points (``[mvs] fusion_tile_m`` > 0).
 
-Each step but the reductions and the last is a set of engine tasks (:mod:`o2g_warp.engine`,
+Steps 1, 3, 4 and 6 are sets of engine tasks (:mod:`o2g_warp.engine`,
 ``[mvs] engine``) with an output folder under the work folder and the engine's
 ``task.json`` marker, so a finished view or tile is skipped on a re-run:
 
@@ -11,27 +11,32 @@ Each step but the reductions and the last is a set of engine tasks (:mod:`o2g_wa
    grid (:data:`BUCKETS_PER_TILE` per tile edge, :func:`write_buckets`), so that a tile
    reads only the buckets near it.
 2. Reduce: the smallest coordinates of all views' points are the corner of the voxel grid,
-   as in the whole-scene merge (:func:`o2g_warp.mvs.fusion.voxel_merge`).
-3. ``merge/<tile>/`` (:func:`merge_task`): a tile reads the points of the voxels that lie in
-   it or within ``margin_m`` of it, merges them (every voxel whole, its points in the
-   whole-scene order) and computes, for the voxels it owns, the mean distance to the
-   ``outlier_k`` nearest voxels. A voxel is owned by the tile its lower (x, y) corner lies
-   in: by exactly one.
-4. Reduce: the tiles' counts, means and sums of squared deviations of those distances give
+   as in the whole-scene merge (:func:`o2g_warp.mvs.fusion.voxel_merge`). A voxel is owned
+   by the tile its lower (x, y) corner lies in: by exactly one.
+3. ``merge/<tile>/`` (:func:`merge_task`): a tile reads the points of the voxels it owns
+   (buckets of its area plus one voxel) and merges them, every voxel whole and its points
+   in the whole-scene order.
+4. ``distance/<tile>/`` (:func:`distance_task`): the mean distance of each owned voxel to
+   its ``outlier_k`` nearest voxels, among the merged voxels within ``margin_m`` of the
+   tile; a voxel whose k-th neighbour may lie beyond is searched again out to that
+   neighbour, within the tiles around (:func:`_knn`).
+5. Reduce: the tiles' counts, means and sums of squared deviations of those distances give
    the global mean and standard deviation (the pairwise update of Chan, Golub and LeVeque),
    and so the outlier threshold.
-5. ``normals/<tile>/`` (:func:`normals_task`): a tile reads its own and its neighbours'
-   merged voxels within the margin, drops the outliers and computes the PCA normals of the
-   voxels it owns from the rest.
-6. The tiles' voxels, concatenated and sorted by voxel: the whole-scene cloud's order.
+6. ``normals/<tile>/`` (:func:`normals_task`): the tile's voxels below the threshold, with
+   PCA normals from the kept voxels around them (searched as in step 4).
+7. The tiles' voxels, concatenated and sorted by voxel: the whole-scene cloud's order.
 
-A tile holds the points of its area plus the margin, never those of the scene.
+A task holds the points of one view, or of one tile's voxels, or the merged voxels of a
+tile and its margin (of the tiles around it for the few voxels searched again); the last
+step holds the fused cloud.
 
 Equality with the whole-scene fusion: the voxel merge gives the same bits (the same points
 summed in the same order per voxel). A voxel's neighbour distances and normal are the same
 bits as long as its neighbours lie within what its tile reads (the margin less one voxel,
-more away from the tile's border, unbounded beyond the data); voxels whose k-th neighbour is
-farther are counted (``margin_short`` in the statistics) and may differ. The outlier
+more away from the tile's border, unbounded beyond the data, the tiles around after a
+second search); voxels whose k-th neighbour is farther still (strays: at least a tile
+away) are counted (``margin_short`` in the statistics) and may differ. The outlier
 threshold adds the tiles' sums instead of NumPy's pairwise sum over all voxels: it can
 differ in the last bits (about 1e-16 relative), so a voxel whose mean distance lies within
 that of the threshold may be kept on one path and dropped on the other.
@@ -491,11 +496,11 @@ def _knn(grid: FusionGrid, inputs: dict[str, Path], names: Sequence[str], ix: in
     first = most = len(got["keys"])
     del got
     if len(far):
-        # The k-th neighbour found bounds the true ones: search again out to it, as far
-        # as the tiles around reach.
+        # The k-th neighbour found bounds the true ones: search again out to it (voxel
+        # corners up to a voxel below), as far as the tiles around reach.
         ring = grid.ring(ix, iy)[1]
         p, d = own["xyz"][far, :2], np.minimum(kth[far], 1e30)[:, None]
-        want = (*np.min(p - d, axis=0), *np.max(p + d, axis=0))
+        want = (*(np.min(p - d, axis=0) - grid.voxel_m), *np.max(p + d, axis=0))
         wide = (max(ring[0], min(box[0], want[0])), max(ring[1], min(box[1], want[1])),
                 min(ring[2], max(box[2], want[2])), min(ring[3], max(box[3], want[3])))
         more = gather(wide)

@@ -150,15 +150,46 @@ def _normalise(obj: Any) -> Any:
     return json.loads(json.dumps(obj, default=str))
 
 
+def _fill_new_defaults(recorded: Any, current: Any, defaults: Any) -> Any:
+    """``recorded`` with each key it lacks and ``current`` holds at its default added.
+
+    A setting added to the software after a run, left at its default, changes nothing that
+    run did; such keys must not make the run look out of date.
+    """
+    if not (isinstance(recorded, dict) and isinstance(current, dict)
+            and isinstance(defaults, dict)):
+        return recorded
+    out = dict(recorded)
+    for k, v in current.items():
+        if k not in out:
+            if k in defaults and defaults[k] == v:
+                out[k] = v
+        else:
+            out[k] = _fill_new_defaults(out[k], v, defaults.get(k))
+    return out
+
+
 def up_to_date(path: Path, config: dict[str, Any], inputs: dict[str, str],
-               outputs: Iterable[Path] = ()) -> bool:
+               outputs: Iterable[Path] = (), defaults: dict[str, Any] | None = None) -> bool:
     """Whether the manifest at ``path`` records a finished run with the same config and
     inputs, and its outputs remain.
+
+    Args:
+        path: The manifest.
+        config: The config of the run about to start.
+        inputs: Digests of its inputs.
+        outputs: Files that must still exist.
+        defaults: The config's default values (same layout): a key the recorded run lacks
+            counts as recorded when its value is the default (a setting added since).
     """
     m = read_manifest(path)
     if m is None:
         return False
-    if m.get("config") != _normalise(config) or m.get("inputs") != _normalise(inputs):
+    current = _normalise(config)
+    recorded = m.get("config")
+    if defaults is not None:
+        recorded = _fill_new_defaults(recorded, current, _normalise(defaults))
+    if recorded != current or m.get("inputs") != _normalise(inputs):
         return False
     return all(Path(o).exists() for o in outputs)
 

@@ -72,6 +72,16 @@ def manifest_config(cfg: Any, also: dict[str, Any] | None = None) -> dict[str, A
     return {**cfgmod.to_dict(cfg), **{k: cfgmod.to_dict(v) for k, v in (also or {}).items()}}
 
 
+def _default_config(cfg: Any, also: dict[str, Any] | None) -> dict[str, Any] | None:
+    """:func:`manifest_config` of the same config types at their defaults (None if a type
+    cannot be built without arguments).
+    """
+    try:
+        return manifest_config(type(cfg)(), {k: type(v)() for k, v in (also or {}).items()})
+    except (TypeError, ValueError):
+        return None
+
+
 def should_skip(ws: Workspace, stage: str, cfg: Any, inputs: Iterable[Path],
                 outputs: Iterable[Path], force: bool, also: dict[str, Any] | None = None
                 ) -> bool:
@@ -81,7 +91,8 @@ def should_skip(ws: Workspace, stage: str, cfg: Any, inputs: Iterable[Path],
     if force:
         return False
     digests = manifest.digest_inputs(list(inputs), ws.root)
-    if manifest.up_to_date(ws.manifest(stage), manifest_config(cfg, also), digests, outputs):
+    if manifest.up_to_date(ws.manifest(stage), manifest_config(cfg, also), digests, outputs,
+                           defaults=_default_config(cfg, also)):
         logs.get(stage).info(f"o2g {stage}: up to date (inputs and config unchanged); "
                              "--force to re-run", extra=logs.SUMMARY)
         return True

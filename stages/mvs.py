@@ -50,6 +50,11 @@ def main(args: argparse.Namespace) -> int:
         inputs.append(args.points)
     if args.depths is not None:
         inputs.append(args.depths)
+    if cfg.dsm_refine and args.points is None:
+        from o2g_warp.dsmnet.runtime import DEFAULT_MODEL
+
+        # A new model at the same path (an upgrade, train-dsmnet's install) re-runs the stage.
+        inputs.append(Path(cfg.dsm_refine_model or DEFAULT_MODEL))
     outputs = [ws.mvs_points, ws.mvs_dsm_png]
 
     def work(rec: StageRecord) -> MVSResult:

@@ -23,6 +23,7 @@ from o2g_warp.dsmnet.model import HeightNetSpec, build_model
 from o2g_warp.dsmnet.runtime import HeightRefiner, grid_cloud
 from o2g_warp.dsmnet.train import TrainSettings, export_model, train
 from o2g_warp.errors import InputError
+from o2g_warp.pointcloud import PointCloud
 
 SMALL = HeightNetSpec(width=4, enc_blocks=(1, 1), mid_blocks=1, dec_blocks=(1, 1))
 
@@ -64,7 +65,9 @@ def test_features_match_a_loop_reference() -> None:
     np.testing.assert_allclose(f.x[2][filled], ((zmean - g) / HEIGHT_SCALE_M)[filled],
                                atol=1e-6)
     np.testing.assert_allclose(f.x[3], filled.astype(np.float32))
-    np.testing.assert_allclose(f.x[4], np.log1p(count) / 3.0, atol=1e-6)
+    med = np.median(count[filled])
+    np.testing.assert_allclose(f.x[4][filled], np.log(count[filled] / med) / 3.0, atol=1e-6)
+    np.testing.assert_allclose(f.x[4][~filled], -1.0)
     assert f.colours is not None
     np.testing.assert_array_equal(f.colours.reshape(5, 6, 3)[filled],
                                   np.round(top[filled] * 255).astype(np.uint8))
@@ -81,6 +84,104 @@ def test_features_match_a_loop_reference() -> None:
                    for a, b in zip(fr[nearest], fc[nearest], strict=True))
 
 
+def test_view_channels_match_a_loop_reference_and_ignore_the_view_count() -> None:
+    rng = np.random.default_rng(4)
+    xyz, rgb = _cloud(rng)
+    grid = GridSpec.over((0.0, 0.0, 6.0, 5.0), 1.0)
+    views = []
+    for _ in range(5):
+        v = np.column_stack([rng.uniform(0, 6, 60), rng.uniform(0, 5, 60), rng.normal(3, 2, 60)])
+        v[:3] = np.nan  # invalid depth samples
+        views.append(v)
+    f = cloud_features(xyz, rgb, grid, iter(views))
+    idx = {c: i for i, c in enumerate(CHANNELS)}
+    seen = np.zeros((5, 6), bool)
+    for r in range(5):
+        for c in range(6):
+            tops = []
+            for v in views:
+                ok = np.all(np.isfinite(v), axis=1)
+                inside = ok & ((v[:, 0] >= c) & (v[:, 0] < c + 1)
+                               & (v[:, 1] <= 5 - r) & (v[:, 1] > 4 - r))
+                if inside.any():
+                    tops.append(v[inside, 2].max())
+            if not tops:
+                continue
+            seen[r, c] = True
+            g = f.ground[r, c]
+            for name, q in (("view_median", 50), ("view_q25", 25), ("view_q75", 75)):
+                assert f.x[idx[name], r, c] == pytest.approx(
+                    (np.percentile(tops, q, method="averaged_inverted_cdf") - g)
+                    / HEIGHT_SCALE_M, abs=1e-5)
+            assert f.x[idx["view_share"], r, c] == pytest.approx(len(tops) / len(views))
+    assert seen.sum() > 20
+    # Twice the views (each seen twice) or twice the points: the same input.
+    f2 = cloud_features(np.repeat(xyz, 2, axis=0), np.repeat(rgb, 2, axis=0), grid,
+                        iter(views + views))
+    np.testing.assert_allclose(f2.x, f.x, atol=1e-5)
+
+
+def test_clamp_keeps_cells_the_views_agree_on_and_frees_the_rest() -> None:
+    from o2g_warp.dsmnet.runtime import clamp_to_views
+
+    grid = GridSpec.over((0.0, 0.0, 4.0, 1.0), 1.0)  # 4 cells in a row
+    xyz = np.array([[0.5, 0.5, 10.0], [1.5, 0.5, 10.0], [2.5, 0.5, 10.0]])
+    views = []
+    for k in range(6):
+        v = [[0.5, 0.5, 10.0 + 0.1 * k]]  # cell 0: all six views, 10.0-10.5 m
+        if k < 1:
+            v.append([1.5, 0.5, 12.0])  # cell 1: one view of six
+        v.append([2.5, 0.5, 8.0 + k])  # cell 2: all six, 8-13 m
+        views.append(np.array(v))
+    f = cloud_features(xyz, None, grid, iter(views))
+    z = np.full((1, 4), 20.0)  # the network lifts every cell to 20 m
+    out, moved = clamp_to_views(z, f, 0.5, 0.34)
+    q75_0 = np.percentile([10.0 + 0.1 * k for k in range(6)], 75,
+                          method="averaged_inverted_cdf")
+    assert out[0, 0] == pytest.approx(q75_0 + 0.5, abs=1e-4)
+    assert out[0, 1] == 20.0  # too few views: free
+    assert out[0, 2] == pytest.approx(np.percentile(8.0 + np.arange(6), 75,
+                                                    method="averaged_inverted_cdf") + 0.5,
+                                      abs=1e-4)
+    assert out[0, 3] == 20.0  # empty cell: free
+    assert moved.tolist() == [[True, False, True, False]]
+    low, _ = clamp_to_views(np.zeros((1, 4)), f, 0.5, 0.34)
+    assert low[0, 0] == pytest.approx(np.percentile([10.0 + 0.1 * k for k in range(6)], 25,
+                                                    method="averaged_inverted_cdf") - 0.5,
+                                      abs=1e-4)
+    same, none = clamp_to_views(z, f, -1.0, 0.34)
+    assert np.array_equal(same, z) and not none.any()
+
+
+def test_edit_cloud_drops_points_above_adds_cells_below_and_keeps_walls() -> None:
+    from o2g_warp.dsmnet.runtime import edit_cloud
+
+    grid = GridSpec.over((0.0, 0.0, 5.0, 3.0), 1.0)  # 3 rows of 5 cells; the cloud in row 1
+    heights = np.full((3, 5), 8.0)  # the refined DSM: an 8 m roof east of a ground column
+    heights[:, 0] = 0.0
+    xyz = np.array([[2.5, 1.5, 8.0],    # on the roof: kept
+                    [2.6, 1.5, 3.0],    # under the roof's middle: dropped
+                    [1.2, 1.5, 4.0],    # on the wall above the ground column: kept
+                    [3.5, 1.5, 12.0],   # above the roof: dropped
+                    [0.5, 1.5, 0.1]])   # the ground: kept
+    rgb = np.arange(15, dtype=np.uint8).reshape(5, 3)
+    normals = np.tile(np.array([0, 0, 1], np.float32), (5, 1))
+    f = cloud_features(xyz, rgb, grid)
+    out, counts = edit_cloud(PointCloud(xyz, rgb, normals), f, heights, 0.5)
+    # Added: the 10 empty cells of rows 0 and 2, the wall cell (its top is missing), the
+    # cell whose only point went and the empty east cell.
+    assert counts == {"dropped": 2, "added": 13}
+    np.testing.assert_array_equal(out.xyz[:3], xyz[[0, 2, 4]])
+    np.testing.assert_array_equal(out.rgb[:3], rgb[[0, 2, 4]])
+    added = out.xyz[3:]
+    cells = {(round(x - 0.5), round(2.5 - y)) for x, y in added[:, :2]}
+    assert (1, 1) in cells and (3, 1) in cells and (4, 1) in cells
+    assert (2, 1) not in cells and (0, 1) not in cells
+    g = grid.cells(added[:, :2])[0]
+    np.testing.assert_allclose(added[:, 2], heights.ravel()[g])
+    assert out.normals is not None and out.normals.shape == (16, 3)
+
+
 def test_features_refuse_a_cloud_off_the_grid() -> None:
     with pytest.raises(ValueError, match="no point"):
         cloud_features(np.array([[100.0, 100.0, 0.0]]), None, GridSpec.over((0, 0, 4, 4), 1))
@@ -92,11 +193,15 @@ def test_ground_surface_ignores_buildings() -> None:
     z[120:150, 100:130] += 9.0
     g = ground_surface(z, 0.5)
     np.testing.assert_allclose(g, 12.0, atol=1e-6)
-    # A 2 % slope (a steep street) is followed, a little low (a low percentile), by the same
-    # offset everywhere away from the borders.
-    slope = 12.0 + 0.01 * np.arange(200)[None, :] * np.ones((200, 1))
-    off = (ground_surface(slope, 0.5) - slope)[:, 50:-50]
-    assert -0.5 < off.min() and off.max() < 0.0 and np.ptp(off) < 0.1
+    # A 90 m x 80 m hall, as large as the largest roofs of JAX_068, is not taken for ground.
+    big = np.full((400, 400), 12.0)
+    big[120:300, 110:270] += 15.0
+    np.testing.assert_allclose(ground_surface(big, 0.5), 12.0, atol=1e-6)
+    # A 2 % slope (a steep street) is followed, a little low (a low percentile over the
+    # window), by the same offset everywhere a window's width from the borders.
+    slope = 12.0 + 0.01 * np.arange(600)[None, :] * np.ones((600, 1))
+    off = (ground_surface(slope, 0.5) - slope)[:, 150:-150]
+    assert -1.0 < off.min() and off.max() < 0.0 and np.ptp(off) < 0.1
 
 
 def test_untrained_net_returns_its_input_dsm() -> None:

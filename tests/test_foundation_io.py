@@ -139,6 +139,43 @@ def test_manifest_skip_logic(tmp_path) -> None:
     assert not manifest.up_to_date(path, {"a": 1}, manifest.digest_inputs([inp], tmp_path))
     m = manifest.read_manifest(path)
     assert m is not None and "work" in m["steps_s"] and m["versions"]["warp-lang"]
+    # A setting added since the run, at its default, keeps the run up to date (also in a
+    # nested section); a value other than its default does not.
+    inp.write_text("x")
+    d = manifest.digest_inputs([inp], tmp_path)
+    defaults = {"a": 0, "new": 1.0, "sec": {"b": 0, "added": "z"}}
+    assert not manifest.up_to_date(path, {"a": 1, "new": 1.0}, d)
+    assert manifest.up_to_date(path, {"a": 1, "new": 1.0}, d, defaults=defaults)
+    assert not manifest.up_to_date(path, {"a": 1, "new": 2.0}, d, defaults=defaults)
+    assert not manifest.up_to_date(path, {"a": 2, "new": 1.0}, d, defaults=defaults)
+
+
+def test_a_new_default_setting_keeps_a_finished_stage_up_to_date(tmp_path) -> None:
+    from dataclasses import dataclass
+
+    from o2g_warp.stage_common import should_skip
+    from o2g_warp.workspace import Workspace
+
+    @dataclass
+    class Old:
+        a: int = 1
+
+    @dataclass
+    class New:
+        a: int = 1
+        added: float = 0.5
+
+    ws = Workspace(tmp_path / "ws")
+    ws.root.mkdir()
+    inp = ws.root / "in.txt"
+    inp.write_text("x")
+    out = ws.root / "out.txt"
+    out.write_text("y")
+    rec = manifest.begin("mvs", ws.manifest("mvs"), dict(a=1), [inp], ws.root)
+    rec.write()
+    assert should_skip(ws, "mvs", Old(), [inp], [out], force=False)
+    assert should_skip(ws, "mvs", New(), [inp], [out], force=False)
+    assert not should_skip(ws, "mvs", New(added=2.0), [inp], [out], force=False)
 
 
 def test_atomic_outputs_get_default_permissions(tmp_path) -> None:

@@ -333,7 +333,8 @@ def test_dsm_refinement_replaces_the_cloud_by_its_grid_and_keeps_the_fused_one(w
     with torch.no_grad():
         model.ending.bias.add_(0.1)  # the refiner lifts every cell by 1 m (0.1 x 10 m)
     onnx = export_model(model, tmp_path / "lift.onnx", {"o2g.cell_m": "0.5"})
-    sets = ["--set", "dsm_refine=true", "--set", f"dsm_refine_model={onnx}"]
+    sets = ["--set", "dsm_refine=true", "--set", f"dsm_refine_model={onnx}",
+            "--set", "dsm_refine_band_m=-1"]
     assert cli(["mvs", "-w", str(ws.root), "--preset", "test", "-q"]) == 0
     fused = read_points(ws.mvs_points)
     assert not ws.mvs_points_fused.exists()
@@ -349,6 +350,19 @@ def test_dsm_refinement_replaces_the_cloud_by_its_grid_and_keeps_the_fused_one(w
     assert man["extra"]["dsm_refine"]["cells"] == 3600
     assert man["extra"]["dsm_refine"]["mean_change_m"] == pytest.approx(1.0, abs=1e-3)
     assert "dsm refine" in man["steps_s"]
+    # Another model at the same path: the stage runs again (the model is an input).
+    with torch.no_grad():
+        model.ending.bias.add_(0.1)
+    export_model(model, onnx, {"o2g.cell_m": "0.5"})
+    assert cli(["mvs", "-w", str(ws.root), "--preset", "test", "-q", *sets]) == 0
+    man = json.loads(ws.manifest("mvs").read_text())
+    assert man["extra"]["dsm_refine"]["mean_change_m"] == pytest.approx(2.0, abs=1e-3)
+    # With the clamp, cells that most views see stay within their heights' band.
+    assert cli(["mvs", "-w", str(ws.root), "--preset", "test", "-q", *sets[:4],
+                "--set", "dsm_refine_band_m=0.25", "--set", "dsm_refine_band_share=0.5"]) == 0
+    man = json.loads(ws.manifest("mvs").read_text())
+    assert 0.2 < man["extra"]["dsm_refine"]["clamped"] <= 1.0
+    assert man["extra"]["dsm_refine"]["mean_change_m"] < 1.5
     assert cli(["mvs", "-w", str(ws.root), "--preset", "test", "-q", "--force"]) == 0
     assert not ws.mvs_points_fused.exists()  # the refinement off again: no stale copy
 

@@ -35,6 +35,32 @@ def test_city_is_deterministic_and_lods_share_layout():
     assert not np.array_equal(c.vertices[:100], a.vertices[:100]) or c.num_faces != a.num_faces
 
 
+def _footprints(city) -> np.ndarray:
+    """Roof-plan area (m^2) of each building: its faces' extent in x times y."""
+    out = []
+    for b in city.buildings:
+        v = city.vertices[city.faces[city.face_object == b["id"]]].reshape(-1, 3)
+        out.append(np.ptp(v[:, 0]) * np.ptp(v[:, 1]))
+    return np.array(out)
+
+
+def test_block_and_lot_scale_grow_the_buildings_and_keep_the_default_layout():
+    a = generate_city(20002, 240.0)
+    same = generate_city(20002, 240.0, block_scale=1.0, lot_scale=1.0)
+    assert np.array_equal(a.vertices, same.vertices) and a.buildings == same.buildings
+    big = generate_city(20002, 240.0, block_scale=2.0, lot_scale=3.0)
+    fa, fb = _footprints(a), _footprints(big)
+    assert len(fb) < len(fa)
+    assert np.median(fb) > 3.0 * np.median(fa)
+    assert np.sqrt(fb.max()) > 60.0  # a hall of 60 m and more, as in real downtowns
+    with pytest.raises(ValueError, match="block_scale"):
+        generate_city(0, 240.0, block_scale=0.0)
+    with pytest.raises(ValueError, match="lot_scale"):
+        generate_city(0, 240.0, lot_scale=-1.0)
+    with pytest.raises(ValueError, match="block_scale"):
+        SynthConfig(block_scale=-1.0)
+
+
 def test_city_has_variety_and_non_25d_structures():
     city = generate_city(0, 240.0)
     shapes = {b["shape"] for b in city.buildings}

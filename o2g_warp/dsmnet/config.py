@@ -4,6 +4,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+_FOUR_HEADINGS = 'synth.sat_headings=["north","east","south","west"]'
+
+CAPTURES: tuple[str, ...] = (
+    "",
+    f"{_FOUR_HEADINGS};synth.sun_jitter_deg=15;synth.gain_jitter=0.12",
+    f"synth.block_scale=2;synth.lot_scale=3;{_FOUR_HEADINGS}",
+)
+"""The training cities' captures: the preset's (8 views of the demo); 16 views from four
+headings with a stronger spread of sun and colour between dates; 16 views of a city of
+large blocks and buildings (35-100 m, as the halls and towers of JAX_068)."""
+
 
 @dataclass
 class DSMNetConfig:
@@ -19,7 +30,11 @@ class DSMNetConfig:
         heldout_cities: Further cities for the held-out error (not trained on).
         seed_base: Seed of the first city.
         preset: Preset of the cities' synth and mvs runs.
-        city_sets: Extra ``--set`` overrides of those runs.
+        city_sets: Extra ``--set`` overrides of every city's runs.
+        city_variants: Captures the cities cycle through: city ``i`` (training, then
+            held-out) takes entry ``i % len(city_variants)``, a ``;``-separated list of
+            ``--set`` overrides ("" = the preset's capture), so that the network meets more
+            than one view count, sun and radiometry.
         width: Network channels at the first level (doubles per level).
         enc_blocks: Blocks per encoder level.
         mid_blocks: Blocks at the coarsest level.
@@ -37,18 +52,19 @@ class DSMNetConfig:
         install: Replace the shipped model (``o2g_warp/models/dsmnet.onnx``) and its card.
     """
 
-    cities: int = 9
-    heldout_cities: int = 2
+    cities: int = 12
+    heldout_cities: int = 3
     seed_base: int = 20_000
     preset: str = "demo"
     city_sets: list[str] = field(default_factory=list)
+    city_variants: list[str] = field(default_factory=lambda: list(CAPTURES))
     width: int = 16
     enc_blocks: list[int] = field(default_factory=lambda: [1, 1, 2, 2])
     mid_blocks: int = 2
     dec_blocks: list[int] = field(default_factory=lambda: [1, 1, 1, 1])
-    steps: int = 6000
-    batch: int = 8
-    crop: int = 128
+    steps: int = 5000
+    batch: int = 2
+    crop: int = 256
     lr: float = 1e-3
     weight_decay: float = 1e-4
     grad_clip: float = 1.0
@@ -70,6 +86,18 @@ class DSMNetConfig:
             raise ValueError(f"crop must be a multiple of 32, >= 32, got {self.crop}")
         if self.lr <= 0 or min(self.weight_decay, self.time_budget_min, self.grad_clip) < 0:
             raise ValueError("lr must be > 0, weight_decay, grad_clip and time_budget_min >= 0")
+        for v in self.city_variants:
+            bad = [o for o in v.split(";") if o.strip() and "=" not in o]
+            if bad:
+                raise ValueError(f"city_variants entry {v!r}: {bad[0]!r} is not KEY=VALUE")
+
+    def city_overrides(self, seed: int) -> list[str]:
+        """The ``--set`` overrides of city ``seed`` (shared ones, then its variant's)."""
+        sets = list(self.city_sets)
+        if self.city_variants:
+            variant = self.city_variants[(seed - self.seed_base) % len(self.city_variants)]
+            sets += [v.strip() for v in variant.split(";") if v.strip()]
+        return sets
 
     def seeds(self) -> tuple[list[int], list[int]]:
         """Seeds of the training and held-out cities."""

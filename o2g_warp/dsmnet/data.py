@@ -25,7 +25,7 @@ from o2g_warp.mvs.planesweep import pixel_points
 from o2g_warp.pointcloud import read_points
 
 PAIR_FILE = "dsmnet_pair.npz"
-FEATURES_VERSION = 2
+FEATURES_VERSION = 3
 """Bumped whenever the features change, so cached pairs are binned again."""
 
 

@@ -2,14 +2,17 @@
 
 A cloud is binned onto a north-up grid (row 0 at ``ymax``, column 0 at ``xmin``, as
 :func:`o2g_warp.mvs.pictures.rasterize_dsm`). Per cell: the highest, lowest and mean point
-height, the point count and the colour of the highest point; and from the per-view depth
-maps before fusion, each binned on its own, the median, lowest and highest of the views'
-heights and the share of views that hold one (where views disagree, which fusion hides).
-Empty cells take the values of their nearest filled cell and are flagged, so the network
-sees a continuous field. Heights enter relative to a smooth local ground surface (a low
-percentile over a few tens of metres) and divided by :data:`HEIGHT_SCALE_M`, so that the
-same network serves scenes at any altitude; colours are standardised per scene, so that
-real radiometry and synthetic renders look alike to it.
+height, the point count relative to the scene's median and the colour of the highest point;
+and from the per-view depth maps before fusion, each binned on its own, the quartiles and
+median of the views' heights and the share of views that hold one (where views disagree,
+which fusion hides). Empty cells take the values of their nearest filled cell and are
+flagged, so the network sees a continuous field.
+
+Every channel is meant to read the same for a capture of 8 views or of 20, at any altitude
+and radiometry: heights enter relative to a smooth local ground surface (a low percentile
+over a window wider than a large building) and divided by :data:`HEIGHT_SCALE_M`; the
+views enter by quartiles rather than extremes (the lowest of 17 views lies further below a
+roof than the lowest of 8); counts and colours are standardised per scene.
 """
 
 from __future__ import annotations
@@ -24,14 +27,14 @@ from scipy import ndimage
 HEIGHT_SCALE_M = 10.0
 """Metres per unit of the normalised heights."""
 
-CHANNELS = ("z_max", "z_min", "z_mean", "filled", "log_count", "red", "green", "blue",
-            "view_median", "view_min", "view_max", "view_share")
+CHANNELS = ("z_max", "z_min", "z_mean", "filled", "log_count_rel", "red", "green", "blue",
+            "view_median", "view_q25", "view_q75", "view_share")
 """Input channels, in order."""
 
 GROUND_BLOCK_M = 4.0
 """Block size (metres) of the ground surface's block minima."""
 
-GROUND_WINDOW_M = 48.0
+GROUND_WINDOW_M = 128.0
 """Window (metres) of the ground surface's percentile filter."""
 
 GROUND_PERCENTILE = 20.0
@@ -146,6 +149,21 @@ def ground_surface(z: np.ndarray, cell_m: float) -> np.ndarray:
     return ndimage.gaussian_filter(up, sigma=b / 2.0, mode="nearest")
 
 
+def relative_log_count(count: np.ndarray, filled: np.ndarray) -> np.ndarray:
+    """Point counts as ``log(count / median count of the filled cells) / 3``, -1 where empty.
+
+    Args:
+        count: (rows, cols) points per cell.
+        filled: (rows, cols) bool, ``count > 0``.
+
+    Returns:
+        (rows, cols) float64.
+    """
+    med = float(np.median(count[filled])) if filled.any() else 1.0
+    rel = np.log(np.maximum(count, 1.0) / max(med, 1.0)) / 3.0
+    return np.where(filled, rel, -1.0)
+
+
 def view_heights(views: Iterable[np.ndarray], grid: GridSpec) -> np.ndarray:
     """Highest point per cell of each view's points.
 
@@ -225,8 +243,10 @@ def cloud_features(xyz: np.ndarray, rgb: np.ndarray | None, grid: GridSpec,
         any_seen = nseen > 0
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN cells: filled below
-            vstats = np.stack([np.nanmedian(vh, axis=0), np.nanmin(vh, axis=0),
-                               np.nanmax(vh, axis=0)], axis=-1).astype(np.float64)
+            # Quantiles of the empirical distribution: the same for every view seen twice.
+            q = np.nanpercentile(vh, [50.0, 25.0, 75.0], axis=0,
+                                 method="averaged_inverted_cdf")
+            vstats = np.moveaxis(q, 0, -1).astype(np.float64)
         vstats = _nearest_fill(np.where(any_seen[..., None], vstats, 0.0), any_seen) \
             if any_seen.any() else np.repeat(base[..., None], 3, axis=-1)
         share = nseen / len(vh)
@@ -235,7 +255,7 @@ def cloud_features(xyz: np.ndarray, rgb: np.ndarray | None, grid: GridSpec,
         share = np.zeros(shape)
     x = np.stack([(stack[..., 0] - ground) * s, (stack[..., 1] - ground) * s,
                   (stack[..., 2] - ground) * s, filled2.astype(np.float64),
-                  np.log1p(count.reshape(shape)) / 3.0,
+                  relative_log_count(count.reshape(shape), filled2),
                   stack[..., 3], stack[..., 4], stack[..., 5],
                   (vstats[..., 0] - ground) * s, (vstats[..., 1] - ground) * s,
                   (vstats[..., 2] - ground) * s, share]).astype(np.float32)

@@ -52,7 +52,7 @@ def prepare_city(ws: Path, seed: int, cfg: DSMNetConfig, quiet: bool = True) -> 
     cmd = [sys.executable, "-m", "o2g_warp.cli", "run", "--out", str(ws), "--preset",
            cfg.preset, "--only", "synth,mvs", "--set", f"synth.seed={seed}",
            "--set", "mvs.dsm_refine=false"]
-    for s in cfg.city_sets:
+    for s in cfg.city_overrides(seed):
         cmd += ["--set", s]
     if quiet:
         cmd.append("--quiet")
@@ -132,6 +132,16 @@ def curve_picture(history: list[dict[str, float]], path: Path) -> None:
     plt.close(fig)
 
 
+def _captures(cfg: DSMNetConfig) -> str:
+    """The card's list of the cities' captures (empty without variants)."""
+    if not cfg.city_variants:
+        return ""
+    lines = [f"\n  City i takes capture i mod {len(cfg.city_variants)}:"]
+    for k, v in enumerate(cfg.city_variants):
+        lines.append(f"  {k}. `{v}`" if v.strip() else f"  {k}. the preset's own")
+    return "\n".join(lines)
+
+
 def model_card(cfg: DSMNetConfig, m: dict[str, Any]) -> str:
     """The model card (Markdown) of a run."""
     t, h = m["training"], m["heldout"]
@@ -150,7 +160,7 @@ MVS cloud binned on 0.5 m cells; `o2g mvs` runs it after fusion with `mvs.dsm_re
 - **Training data**: {len(train_seeds)} synthetic cities (seeds {train_seeds[0]}-{train_seeds[-1]},
   preset `{cfg.preset}`), their own MVS clouds and depth maps against their true DSMs;
   held out: seeds {', '.join(map(str, held_seeds)) or 'none'}. No benchmark scene is among
-  them (benchmark and test scenes use seeds below 10 000).
+  them (benchmark and test scenes use seeds below 10 000).{_captures(cfg)}
 - **Training**: {t['steps']} steps of {cfg.batch} crops of {cfg.crop}^2 cells with random
   quarter turns and flips, L1 loss, AdamW at {cfg.lr:g} (cosine decay, gradient norm
   clipped at {cfg.grad_clip:g}); {t['seconds'] / 60:.1f} min on

@@ -4,9 +4,10 @@
 (N, C, H, W) of :data:`o2g_warp.dsmnet.features.CHANNELS`, one output (N, 1, H, W)), checks
 it, and evaluates a feature grid of any size in overlapping tiles blended as the restorer's
 (:func:`o2g_warp.restorer.runtime.blend_weights`), so that a city of any area runs in
-bounded memory. :func:`refine_cloud` bins a fused cloud, refines its DSM and returns one
-point per cell at the refined height, with the colour of the cell's highest point and a
-normal from the height gradient.
+bounded memory. :func:`refine_cloud` bins a fused cloud, refines its DSM, keeps it near
+what many views agree on (:func:`clamp_to_views`) and returns one point per cell at the
+refined height, with the colour of the cell's highest point and a normal from the height
+gradient.
 """
 
 from __future__ import annotations
@@ -16,8 +17,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy import ndimage
 
-from o2g_warp.dsmnet.features import CHANNELS, CloudFeatures, GridSpec, cloud_features
+from o2g_warp.dsmnet.features import (
+    CHANNELS,
+    HEIGHT_SCALE_M,
+    CloudFeatures,
+    GridSpec,
+    cloud_features,
+)
 from o2g_warp.errors import InputError
 from o2g_warp.pointcloud import PointCloud
 from o2g_warp.restorer.runtime import blend_weights, cpu_session, tile_grid
@@ -128,9 +136,87 @@ def grid_cloud(features: CloudFeatures, heights: np.ndarray) -> PointCloud:
     return PointCloud(xyz, features.colours, n.reshape(-1, 3).astype(np.float32))
 
 
+def clamp_to_views(z: np.ndarray, features: CloudFeatures, band_m: float,
+                   min_share: float) -> tuple[np.ndarray, np.ndarray]:
+    """Keep refined heights near what the views agree on.
+
+    Where the fused cloud fills a cell and at least ``min_share`` of the views' depth maps
+    hold a height there, the refined height is clipped to the views' interquartile range
+    widened by ``band_m`` on each side. The network, trained on synthetic cities, then
+    corrects what the views leave open (holes, cells few views see, cells where they
+    disagree) but cannot move a surface that many views put at one height.
+
+    Args:
+        z: (rows, cols) refined heights (metres).
+        features: The features ``z`` was predicted from.
+        band_m: Margin around the interquartile range (metres); < 0 = no clamp.
+        min_share: Share of the views a cell needs to be clamped, in [0, 1].
+
+    Returns:
+        The clamped heights and the (rows, cols) mask of the cells that moved.
+    """
+    if band_m < 0:
+        return z, np.zeros(z.shape, bool)
+    i = {c: k for k, c in enumerate(CHANNELS)}
+    x, g = features.x, features.ground
+    lo = g + HEIGHT_SCALE_M * x[i["view_q25"]].astype(np.float64) - band_m
+    hi = g + HEIGHT_SCALE_M * x[i["view_q75"]].astype(np.float64) + band_m
+    held = features.filled & (x[i["view_share"]] >= min_share) & (x[i["view_share"]] > 0)
+    out = np.where(held, np.clip(z, lo, hi), z)
+    return out, out != z
+
+
+def edit_cloud(cloud: PointCloud, features: CloudFeatures, heights: np.ndarray,
+               tol_m: float) -> tuple[PointCloud, dict[str, int]]:
+    """The fused cloud corrected by a refined DSM instead of replaced by it.
+
+    Fused points more than ``tol_m`` above the refined height of their cell go (roof
+    heights carried over the ground beside a wall, floaters), and so do those more than
+    ``tol_m`` below the lowest refined height of the cell and its 8 neighbours (points under
+    a roof, which no wall explains); a point at the refined height is added to each cell
+    whose highest remaining point lies more than ``tol_m`` below it or that holds none
+    (roofs the sweep put too low, holes). Everything else stays as MVS measured it: walls,
+    the sub-cell detail of roofs and ground, colours and normals.
+
+    Args:
+        cloud: The fused cloud (with normals; its colours are kept where present).
+        features: The binned cloud ``heights`` was predicted from.
+        heights: (rows, cols) refined heights (metres).
+        tol_m: Tolerance (metres).
+
+    Returns:
+        The edited cloud and counts (points dropped, points added).
+    """
+    g = features.grid
+    flat, inside = g.cells(cloud.xyz[:, :2])
+    idx = np.flatnonzero(inside)
+    top = heights.ravel()
+    low = ndimage.minimum_filter(heights, size=3, mode="nearest").ravel()
+    z = cloud.xyz[idx, 2]
+    keep = np.ones(len(cloud), bool)
+    keep[idx[(z > top[flat] + tol_m) | (z < low[flat] - tol_m)]] = False
+    kept_flat = flat[keep[idx]]
+    zmax = np.full(g.rows * g.cols, -np.inf)
+    np.maximum.at(zmax, kept_flat, cloud.xyz[idx[keep[idx]], 2])
+    add = np.flatnonzero(zmax < top - tol_m)
+    grid = grid_cloud(features, heights)
+    sub = keep.nonzero()[0]
+    xyz = np.concatenate([cloud.xyz[sub], grid.xyz[add]])
+    rgb = None
+    if cloud.rgb is not None and grid.rgb is not None:
+        rgb = np.concatenate([cloud.rgb[sub], grid.rgb[add]])
+    normals = None
+    if cloud.normals is not None and grid.normals is not None:
+        normals = np.concatenate([cloud.normals[sub], grid.normals[add]]).astype(np.float32)
+    return PointCloud(xyz, rgb, normals), {"dropped": int((~keep).sum()),
+                                           "added": int(add.size)}
+
+
 def refine_cloud(cloud: PointCloud, views: Iterable[np.ndarray] | None,
                  aoi: tuple[float, float, float, float], cell_m: float,
-                 refiner: HeightRefiner) -> tuple[PointCloud, CloudFeatures, dict[str, Any]]:
+                 refiner: HeightRefiner, band_m: float = -1.0, min_share: float = 0.0,
+                 edit_tol_m: float = -1.0
+                 ) -> tuple[PointCloud, CloudFeatures, dict[str, Any]]:
     """Bin a fused cloud over ``aoi``, refine its DSM and return it as a grid cloud.
 
     Args:
@@ -140,16 +226,26 @@ def refine_cloud(cloud: PointCloud, views: Iterable[np.ndarray] | None,
         aoi: (xmin, ymin, xmax, ymax) of the grid (metres).
         cell_m: Cell size (metres).
         refiner: The network.
+        band_m: :func:`clamp_to_views` margin (metres; < 0 = no clamp).
+        min_share: :func:`clamp_to_views` share of views.
+        edit_tol_m: >= 0: return the fused cloud edited by the refined DSM with this
+            tolerance (:func:`edit_cloud`) instead of one point per cell.
 
     Returns:
-        The grid cloud, the features, and figures for the manifest (cells, filled share,
-        mean absolute change from the binned DSM over filled cells, metres).
+        The refined cloud, the features, and figures for the manifest (cells, filled share,
+        mean absolute change from the binned DSM over filled cells, metres, the share
+        of cells the clamp moved, and with ``edit_tol_m`` the points dropped and added).
     """
     feats = cloud_features(cloud.xyz, cloud.rgb, GridSpec.over(aoi, cell_m), views)
-    z = refiner.refine(feats)
+    z, clamped = clamp_to_views(refiner.refine(feats), feats, band_m, min_share)
     change = np.abs(z - feats.base)[feats.filled]
     stats = {"cells": int(z.size), "cell_m": float(cell_m),
              "filled": float(feats.filled.mean()),
              "mean_change_m": float(change.mean()) if change.size else 0.0,
+             "clamped": float(clamped.mean()),
              "model": str(refiner.model_path.name)}
+    if edit_tol_m >= 0:
+        edited, counts = edit_cloud(cloud, feats, z, edit_tol_m)
+        stats.update(counts)
+        return edited, feats, stats
     return grid_cloud(feats, z), feats, stats

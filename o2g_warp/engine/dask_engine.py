@@ -237,12 +237,13 @@ def run_tiles(tasks: Sequence[TileTask], cfg: EngineConfig | None = None,
                                                     error=format_failure(e, t))
                 bar.update()
     elif cfg.engine == "threads":
-        from concurrent.futures import ThreadPoolExecutor, as_completed
+        from concurrent.futures import ThreadPoolExecutor
+        from concurrent.futures import as_completed as finished
 
         if cfg.warmup:
             _warm(cfg.warmup)
         with ThreadPoolExecutor(max_workers=max(1, cfg.workers)) as pool:
-            for fut in as_completed([pool.submit(run_tile, t) for t in tasks]):
+            for fut in finished([pool.submit(run_tile, t) for t in tasks]):
                 r = fut.result()
                 results[r.tile_id] = r
                 bar.update()

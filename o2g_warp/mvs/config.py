@@ -121,6 +121,18 @@ class MVSConfig:
         dsm_refine_model: ONNX file of the refiner ("" = the shipped model).
         dsm_refine_cell_m: Cell size of the refined DSM (metres; the shipped model was
             trained at 0.5 m).
+        dsm_refine_band_m: Where at least ``dsm_refine_band_share`` of the views' depth
+            maps hold a height in a cell, the refined height stays within their
+            interquartile range widened by this much (metres; < 0, the default = no clamp,
+            :func:`o2g_warp.dsmnet.runtime.clamp_to_views`): the network fills and corrects
+            what the views leave open, not what many of them agree on. 0.5 halves the
+            refiner's loss on JAX_068 and gives back a sixth of its gain on the synthetic
+            cities (``benchmarks/results/buildings.md``).
+        dsm_refine_band_share: Share of the views a cell needs for that clamp, in [0, 1].
+        dsm_refine_edit_m: < 0: the refined cloud is one point per cell of the refined
+            DSM. >= 0: the fused cloud edited by it with this tolerance (metres): points
+            above the refined surface dropped, cells below it given a point at its height,
+            walls and the rest kept (:func:`o2g_warp.dsmnet.runtime.edit_cloud`).
         min_points: A fused cloud with fewer points is an error, not a result.
         min_external_overlap: External input: smallest fraction of points inside the
             cameras' footprint.
@@ -203,6 +215,9 @@ class MVSConfig:
     dsm_refine: bool = False
     dsm_refine_model: str = ""
     dsm_refine_cell_m: float = 0.5
+    dsm_refine_band_m: float = -1.0
+    dsm_refine_band_share: float = 0.34
+    dsm_refine_edit_m: float = -1.0
     min_points: int = 100
     min_external_overlap: float = 0.5
     threads: int = 2
@@ -255,6 +270,9 @@ class MVSConfig:
             raise ValueError("best_k must be >= 0")
         if self.threads < 1 or self.workers < 1:
             raise ValueError("threads and workers must be >= 1")
+        if not 0.0 <= self.dsm_refine_band_share <= 1.0:
+            raise ValueError(f"dsm_refine_band_share must be in [0, 1], got "
+                             f"{self.dsm_refine_band_share}")
         if self.dsm_refine_cell_m <= 0:
             raise ValueError(f"dsm_refine_cell_m must be > 0, got {self.dsm_refine_cell_m}")
         if not self.min_angle_deg < self.max_angle_deg:

@@ -219,7 +219,9 @@ def refine_fused(cloud: PointCloud, maps: list[DepthMap],
         _log.warning("o2g mvs: warning: the height refiner %s was trained at %s m cells, "
                      "used at %g m", refiner.model_path, trained, cfg.dsm_refine_cell_m)
     views = (dm.points().reshape(-1, 3) for dm in maps)
-    grid_pc, _, rstats = refine_cloud(cloud, views, aoi, cfg.dsm_refine_cell_m, refiner)
+    grid_pc, _, rstats = refine_cloud(cloud, views, aoi, cfg.dsm_refine_cell_m, refiner,
+                                      cfg.dsm_refine_band_m, cfg.dsm_refine_band_share,
+                                      cfg.dsm_refine_edit_m)
     return grid_pc, rstats
 
 
@@ -243,8 +245,8 @@ def fuse_in_tiles(maps: list[DepthMap], colours: list[np.ndarray],
     Returns:
         The cloud and its statistics, as :func:`o2g_warp.mvs.fusion.fuse`.
     """
-    kw = dict(options, tile_m=cfg.fusion_tile_m, margin_m=cfg.fusion_margin_m,
-              engine=fusion_engine_config(cfg), progress=progress)
+    kw: dict[str, Any] = dict(options, tile_m=cfg.fusion_tile_m, margin_m=cfg.fusion_margin_m,
+                              engine=fusion_engine_config(cfg), progress=progress)
     if resume_dir is not None:
         return fuse_tiled(maps, colours, neighbours, work_dir=resume_dir / "fusion", **kw)
     with tempfile.TemporaryDirectory(prefix="o2g-fusion-") as tmp:

@@ -298,12 +298,15 @@ SHAPES = ("rect", "L", "U", "courtyard", "tower", "round", "angled", "gable", "h
 _SHAPE_P = np.array([0.2, 0.12, 0.08, 0.07, 0.1, 0.06, 0.08, 0.13, 0.12, 0.04])
 
 
-def _axis_intervals(rng: np.random.Generator, extent: float) -> list[tuple[str, float, float]]:
+def _axis_intervals(rng: np.random.Generator, extent: float, block_scale: float = 1.0
+                    ) -> list[tuple[str, float, float]]:
     """Intervals along one axis: ("road"|"sidewalk"|"block", start, end), covering
-    [-extent/2, extent/2], starting and ending with a road.
+    [-extent/2, extent/2], starting and ending with a road; block lengths are drawn from a
+    range that grows with the extent, times ``block_scale``.
     """
     block_lo, block_hi = ((14.0, 24.0) if extent < 150 else (30.0, 55.0) if extent < 400
                           else (40.0, 85.0))
+    block_lo, block_hi = block_lo * block_scale, block_hi * block_scale
     lengths: list[tuple[str, float]] = []
     total = 0.0
     while True:
@@ -493,13 +496,14 @@ class _Layout:
     plaza_obj: dict[tuple[int, int], int]
 
 
-def _plan_layout(b: _Builder, rng: np.random.Generator, E: float) -> _Layout:
+def _plan_layout(b: _Builder, rng: np.random.Generator, E: float, block_scale: float = 1.0
+                 ) -> _Layout:
     """Draw the street grid, the canal and each block's kind, and create the ground, road
     and plaza objects (in this order: object ids depend on it).
     """
     ground = b.new_object("ground", (0.3, 0.3, 0.3))
-    ax = _axis_intervals(rng, E)
-    ay = _axis_intervals(rng, E)
+    ax = _axis_intervals(rng, E, block_scale)
+    ay = _axis_intervals(rng, E, block_scale)
     blocks_x = [k for k, iv in enumerate(ax) if iv[0] == "block"]
     blocks_y = [k for k, iv in enumerate(ay) if iv[0] == "block"]
     canal_col = (blocks_x[int(rng.integers(1, len(blocks_x) - 1))]
@@ -599,7 +603,8 @@ def _add_non_25d(b: _Builder, rng: np.random.Generator, lay: _Layout) -> list[in
 
 
 def _add_blocks(b: _Builder, rng: np.random.Generator, lay: _Layout, full: bool,
-                spheres: dict[int, Any], non_25d: list[int]) -> list[dict[str, Any]]:
+                spheres: dict[int, Any], non_25d: list[int], lot_scale: float = 1.0
+                ) -> list[dict[str, Any]]:
     """Trees of the parks, and the lots of the built blocks: a building each (the first one
     not left empty overhangs) or, on an empty or too small lot, trees.
 
@@ -624,8 +629,8 @@ def _add_blocks(b: _Builder, rng: np.random.Generator, lay: _Layout, full: bool,
             for k in range(n):
                 _add_tree(b, pts[k, 0], pts[k, 1], rad[k], th[k], int(tint[k]), full, spheres)
             continue
-        lot = float(rng.uniform(11.0, 18.0) if E < 150 else rng.uniform(16.0, 28.0) if E < 400
-                    else rng.uniform(22.0, 40.0))
+        lot = lot_scale * float(rng.uniform(11.0, 18.0) if E < 150 else
+                                rng.uniform(16.0, 28.0) if E < 400 else rng.uniform(22.0, 40.0))
         nlx = max(1, round((x1 - x0) / lot))
         nly = max(1, round((y1 - y0) / lot))
         for lx in range(nlx):
@@ -684,7 +689,8 @@ def _add_street_trees(b: _Builder, rng: np.random.Generator, lay: _Layout, full:
             _add_tree(b, float(x), 0.5 * (y0 + y1), 1.8, 2.5, 1, full, spheres)
 
 
-def generate_city(seed: int, extent_m: float, lod: Lod = "full") -> City:
+def generate_city(seed: int, extent_m: float, lod: Lod = "full", block_scale: float = 1.0,
+                  lot_scale: float = 1.0) -> City:
     """Generate a procedural city.
 
     Its parts, in the order they draw from the seed's generator (which fixes the layout):
@@ -696,26 +702,33 @@ def generate_city(seed: int, extent_m: float, lod: Lod = "full") -> City:
         seed: Layout seed; the same seed gives the same layout at both levels of detail.
         extent_m: Side of the square city (metres), centred on the origin; >= 40.
         lod: "full" or "reduced" (simplified geometry, box-filtered textures).
+        block_scale: Factor on the drawn block sizes (between streets).
+        lot_scale: Factor on the drawn lot sizes (one building each). Both at 1 keep the
+            layout of every seed as it was; ``block_scale=2, lot_scale=3`` gives the large
+            blocks and buildings (35-100 m) of a downtown or an industrial area.
 
     Returns:
         The city mesh with ids and material coordinates.
 
     Raises:
-        ValueError: Unknown ``lod`` or a city smaller than 40 m.
+        ValueError: Unknown ``lod``, a city smaller than 40 m or a scale <= 0.
     """
     if lod not in ("full", "reduced"):
         raise ValueError(f"lod must be 'full' or 'reduced', got {lod!r}")
+    if not (block_scale > 0 and lot_scale > 0):
+        raise ValueError(f"block_scale and lot_scale must be > 0, got {block_scale}, "
+                         f"{lot_scale}")
     if extent_m < 40:
         raise ValueError(f"extent_m {extent_m} too small (need >= 40 m)")
     full = lod == "full"
     rng = np.random.default_rng(seed)
     b = _Builder()
     E = float(extent_m)
-    lay = _plan_layout(b, rng, E)
+    lay = _plan_layout(b, rng, E, block_scale)
     _add_ground(b, lay)
     non_25d = _add_non_25d(b, rng, lay)
     spheres: dict[int, Any] = {}
-    buildings = _add_blocks(b, rng, lay, full, spheres, non_25d)
+    buildings = _add_blocks(b, rng, lay, full, spheres, non_25d, lot_scale)
     _add_street_trees(b, rng, lay, full, spheres)
     return b.build(seed=int(seed), extent_m=E, lod=lod, texture_detail=1.0 if full else 0.0,
                    buildings=buildings, non_25d=non_25d)

@@ -18,6 +18,9 @@ class SynthConfig:
     Attributes:
         seed: City layout seed (same seed, same city at both levels of detail).
         extent_m: Side of the square city, centred on the origin.
+        block_scale: Factor on the city's block sizes (1: the blocks the extent gives).
+        lot_scale: Factor on its lot sizes, one building each (1: the lots the extent gives;
+            with ``block_scale = 2``, 3 gives buildings of 35-100 m).
         lod: Level of detail rendered into the workspace ("full" or "reduced").
         aoi_half_m: Half side of the reconstruction area written to ``geo.json``.
         sat_altitude_m: Satellite camera height above the ground (z = 0).
@@ -61,6 +64,8 @@ class SynthConfig:
 
     seed: int = 0
     extent_m: float = 240.0
+    block_scale: float = 1.0
+    lot_scale: float = 1.0
     lod: Literal["full", "reduced"] = "full"
     aoi_half_m: float = 110.0
     sat_altitude_m: float = 625.0
@@ -98,8 +103,10 @@ class SynthConfig:
     threads: int = 2
 
     def __post_init__(self) -> None:
-        if self.extent_m <= 0 or self.sat_altitude_m <= 0 or self.sat_gsd_m <= 0:
-            raise ValueError("extent_m, sat_altitude_m and sat_gsd_m must be positive")
+        if min(self.extent_m, self.block_scale, self.lot_scale, self.sat_altitude_m,
+               self.sat_gsd_m) <= 0:
+            raise ValueError("extent_m, block_scale, lot_scale, sat_altitude_m and sat_gsd_m "
+                             "must be positive")
         if min(self.sat_width, self.sat_height, self.test_width, self.test_height) <= 0:
             raise ValueError("image sizes must be positive")
         bad = [h for h in self.sat_headings if h not in HEADINGS]

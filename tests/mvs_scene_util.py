@@ -89,6 +89,21 @@ def satellite_rig(n_side: int = 2, size: int = 96, gsd: float = 0.5, altitude: f
                                   name=f"view_{i:02d}.png") for i, e in enumerate(eyes)]
 
 
+PLANE = (0.1, -0.05, 3.0)
+"""``z = a x + b y + c`` of the small plane rig (:func:`plane_rig`)."""
+
+
+def plane_rig(size: int = 64) -> tuple[list[PinholeCamera], list[np.ndarray]]:
+    """Four ``size`` x ``size`` views of :data:`PLANE` (a nadir reference and three side
+    views 90 m away, 32 m across at any size), each with its own gain.
+    """
+    cams = satellite_rig(3, size, gsd=0.5 * 64 / size, altitude=500.0, baseline=90.0)
+    tex = Texture(seed=3, cell_m=0.9)
+    imgs = [render_plane(c, tex, *PLANE, gain=g) for c, g in zip(cams, (1, 0.8, 1.1, 0.9),
+                                                                   strict=True)]
+    return cams, imgs
+
+
 TILTED_PLANE = (0.12, -0.06, 4.0)
 """``z = a x + b y + c`` of the crafted tilted-plane scene."""
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mvs_scene_util import Texture, make_workspace, render_plane, satellite_rig
+from mvs_scene_util import make_workspace, plane_rig
 
 from o2g_warp import config as cfgmod
 from o2g_warp.cli import main as cli
@@ -29,20 +29,10 @@ from o2g_warp.mvs.scene import load_scene
 from o2g_warp.urls import url_to_fs
 from o2g_warp.workspace import Workspace
 
-PLANE = (0.1, -0.05, 3.0)
-
-
-def _rig(size: int = 64) -> tuple[list, list]:
-    cams = satellite_rig(3, size, gsd=0.5 * 64 / size, altitude=500.0, baseline=90.0)
-    tex = Texture(seed=3, cell_m=0.9)
-    imgs = [render_plane(c, tex, *PLANE, gain=g) for c, g in zip(cams, (1, 0.8, 1.1, 0.9),
-                                                                   strict=True)]
-    return cams, imgs
-
 
 @pytest.fixture(scope="module")
 def rig():
-    return _rig()
+    return plane_rig()
 
 
 def _cfg(*overrides: str):
@@ -185,7 +175,7 @@ SLOW = ("max_planes=192", "px_per_plane=0.15", "sgm_paths=8")
 def test_worker_killed_mid_view_on_a_real_cluster(tmp_path) -> None:
     from distributed import Client
 
-    cams, imgs = _rig(160)
+    cams, imgs = plane_rig(160)
     port = _free_port()
     addr = f"tcp://127.0.0.1:{port}"
     procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler",
@@ -248,7 +238,7 @@ def test_worker_killed_mid_view_on_a_real_cluster(tmp_path) -> None:
 
 
 def test_process_pool_survives_a_killed_worker(tmp_path) -> None:
-    cams, imgs = _rig(160)
+    cams, imgs = plane_rig(160)
     ws = make_workspace(tmp_path / "ws", cams, imgs)
     cfg = _cfg("engine=process", *SLOW)
     scene, nb = _scene(ws, cfg)

@@ -6,7 +6,12 @@ import json
 
 import numpy as np
 import pytest
-from mvs_scene_util import Texture, intersect_plane, make_workspace, render_plane, satellite_rig
+from mvs_scene_util import (
+    PLANE,
+    intersect_plane,
+    make_workspace,
+    plane_rig,
+)
 
 from o2g_warp.cli import main as cli
 from o2g_warp.errors import InputError
@@ -15,16 +20,10 @@ from o2g_warp.mvs.pipeline import run_mvs
 from o2g_warp.pointcloud import PointCloud, read_points, write_ply
 from o2g_warp.views import ViewMeta
 
-PLANE = (0.1, -0.05, 3.0)
-
 
 @pytest.fixture(scope="module")
 def rig():
-    cams = satellite_rig(3, 64, gsd=0.5, altitude=500.0, baseline=90.0)
-    tex = Texture(seed=3, cell_m=0.9)
-    imgs = [render_plane(c, tex, *PLANE, gain=g) for c, g in zip(cams, (1, 0.8, 1.1, 0.9),
-                                                                   strict=True)]
-    return cams, imgs
+    return plane_rig()
 
 
 @pytest.fixture

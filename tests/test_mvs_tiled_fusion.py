@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mvs_scene_util import Texture, make_workspace, render_plane, satellite_rig
+from mvs_scene_util import make_workspace, plane_rig
 
 from o2g_warp import config as cfgmod
 from o2g_warp.errors import InputError
@@ -20,17 +20,12 @@ from o2g_warp.mvs.fusion import fuse, view_points, voxel_index
 from o2g_warp.mvs.pipeline import MVSResult, run_mvs
 from o2g_warp.mvs.tiled_fusion import FusionFailures, FusionGrid, fuse_tiled
 
-PLANE = (0.1, -0.05, 3.0)
 AOI = (-15.0, -15.0, 15.0, 15.0)
 
 
 @pytest.fixture(scope="module")
 def rig():
-    cams = satellite_rig(3, 64, gsd=0.5, altitude=500.0, baseline=90.0)
-    tex = Texture(seed=3, cell_m=0.9)
-    imgs = [render_plane(c, tex, *PLANE, gain=g) for c, g in zip(cams, (1, 0.8, 1.1, 0.9),
-                                                                   strict=True)]
-    return cams, imgs
+    return plane_rig()
 
 
 def _cfg(*overrides: str) -> MVSConfig:

@@ -21,7 +21,7 @@ import socket
 import tempfile
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -216,3 +216,25 @@ def format_failure(exc: BaseException, task: TileTask) -> str:
     """One-line description of a tile that raised after all retries."""
     last = traceback.format_exception_only(type(exc), exc)[-1].strip()
     return f"tile {task.tile_id}: {last}"
+
+
+def failures_message(results: Sequence[TileResult], what: str, where: str,
+                     names: dict[str, str]) -> str:
+    """What failed among ``results``, in one message naming each failed task.
+
+    Args:
+        results: Every task's result, failed ones included.
+        what: What one task is ("view", "tile").
+        where: The step they failed in ("the sweep").
+        names: Task id -> the name to report (the id itself where missing).
+
+    Returns:
+        ``"<n> of <m> <what>s failed in <where> (<k> finished and are kept; a re-run skips
+        them): <what> <name>: <error>; ..."``.
+    """
+    bad = [r for r in results if r.status == "failed"]
+    reasons = [f"{what} {names.get(r.tile_id, r.tile_id)}: "
+               + r.error.removeprefix(f"tile {r.tile_id}: ") for r in bad]
+    kept = (f" ({len(results) - len(bad)} finished and are kept; a re-run skips them)"
+            if len(bad) < len(results) else "")
+    return f"{len(bad)} of {len(results)} {what}s failed in {where}{kept}: " + "; ".join(reasons)

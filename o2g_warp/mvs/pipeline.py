@@ -313,21 +313,19 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
         if len(maps) < 2 and min_consistent > 0:
             _log.warning("o2g mvs: warning: one depth map only; geometric consistency skipped")
             min_consistent = 0
-        options = dict(min_consistent=min_consistent, max_reproj_px=cfg.max_reproj_px,
-                       max_depth_m=cfg.max_depth_m, voxel_m=_voxel(cfg, scene),
-                       outlier_k=cfg.outlier_k, outlier_std=cfg.outlier_std,
-                       normal_k=cfg.normal_k, aoi=scene.geo.aoi,
-                       fill_min_consistent=cfg.fill_min_consistent,
-                       free_space_m=cfg.free_space_m,
-                       max_conflict_ratio=cfg.max_conflict_ratio,
-                       keep_unchecked=cfg.keep_unchecked)
+        options: dict[str, Any] = dict(
+            min_consistent=min_consistent, max_reproj_px=cfg.max_reproj_px,
+            max_depth_m=cfg.max_depth_m, voxel_m=_voxel(cfg, scene), outlier_k=cfg.outlier_k,
+            outlier_std=cfg.outlier_std, normal_k=cfg.normal_k, aoi=scene.geo.aoi,
+            fill_min_consistent=cfg.fill_min_consistent, free_space_m=cfg.free_space_m,
+            max_conflict_ratio=cfg.max_conflict_ratio, keep_unchecked=cfg.keep_unchecked)
         nb = _consistency_neighbours(refs, neighbours, cfg.consistency_all)
         with timer("fusion"):
             if cfg.fusion_tile_m > 0:
                 cloud, fstats = fuse_in_tiles(maps, colours, nb, options, cfg,
                                               ws.mvs_partial_dir if write else None, progress)
             else:
-                cloud, fstats = fuse(maps, colours, nb, **options)  # type: ignore[arg-type]
+                cloud, fstats = fuse(maps, colours, nb, **options)
         stats.update(fstats)
     fused = None
     if cfg.dsm_refine and points is None and len(cloud) >= cfg.min_points:

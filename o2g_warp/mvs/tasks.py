@@ -29,7 +29,7 @@ from o2g_warp import urls
 from o2g_warp.atomic import load_keyed_npz, save_npz
 from o2g_warp.cameras import PinholeCamera
 from o2g_warp.engine.dask_engine import EngineConfig, run_tiles
-from o2g_warp.engine.tasks import TileResult, TileTask, put_input
+from o2g_warp.engine.tasks import TileResult, TileTask, failures_message, put_input
 from o2g_warp.errors import InputError, O2GError
 from o2g_warp.mvs.config import MVSConfig
 from o2g_warp.mvs.planesweep import (
@@ -79,13 +79,7 @@ class ViewFailures(O2GError):
 
     def __init__(self, results: Sequence[TileResult], names: dict[str, str]) -> None:
         self.results = list(results)
-        bad = [r for r in results if r.status == "failed"]
-        reasons = [f"view {names[r.tile_id]}: "
-                   + r.error.removeprefix(f"tile {r.tile_id}: ") for r in bad]
-        kept = (f" ({len(results) - len(bad)} finished and are kept; a re-run skips them)"
-                if len(bad) < len(results) else "")
-        super().__init__(f"{len(bad)} of {len(results)} views failed in the sweep{kept}: "
-                         + "; ".join(reasons))
+        super().__init__(failures_message(results, "view", "the sweep", names))
 
 
 def scene_views(scene: MVSScene, cfg: MVSConfig) -> list[ViewImages]:

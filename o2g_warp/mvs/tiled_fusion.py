@@ -59,7 +59,7 @@ from scipy.spatial import cKDTree
 from o2g_warp import logs, urls
 from o2g_warp.cameras import PinholeCamera
 from o2g_warp.engine.dask_engine import EngineConfig, run_tiles
-from o2g_warp.engine.tasks import TileResult, TileTask, put_input
+from o2g_warp.engine.tasks import TileResult, TileTask, failures_message, put_input
 from o2g_warp.errors import InputError, O2GError
 from o2g_warp.mvs.fusion import (
     merge_voxels,
@@ -102,13 +102,7 @@ class FusionFailures(O2GError):
     def __init__(self, results: Sequence[TileResult], what: str, names: dict[str, str],
                  step: str) -> None:
         self.results = list(results)
-        bad = [r for r in results if r.status == "failed"]
-        reasons = [f"{what} {names.get(r.tile_id, r.tile_id)}: "
-                   + r.error.removeprefix(f"tile {r.tile_id}: ") for r in bad]
-        kept = (f" ({len(results) - len(bad)} finished and are kept; a re-run skips them)"
-                if len(bad) < len(results) else "")
-        super().__init__(f"{len(bad)} of {len(results)} {what}s failed in the tiled fusion "
-                         f"({step}){kept}: " + "; ".join(reasons))
+        super().__init__(failures_message(results, what, f"the tiled fusion ({step})", names))
 
 
 # Grid -------------------------------------------------------------------------------------

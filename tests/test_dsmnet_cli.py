@@ -42,3 +42,20 @@ def test_train_dsmnet_runs_skips_and_resumes(tmp_path, capsys):
 def test_train_dsmnet_refuses_benchmark_seeds():
     with pytest.raises(ConfigError, match="seed_base"):
         cfgmod.resolve("train-dsmnet", "test", overrides=["seed_base=0"])
+
+
+def test_train_dsmnet_city_variants_cycle_and_refuse_bad_entries():
+    cfg = cfgmod.resolve("train-dsmnet", "demo", overrides=[])
+    first = cfg.seed_base
+    assert cfg.city_overrides(first) == []  # the preset's own capture
+    assert "synth.lot_scale=3" in cfg.city_overrides(first + 2)
+    assert cfg.city_overrides(first + 3) == cfg.city_overrides(first)
+    with pytest.raises(ConfigError, match="not KEY=VALUE"):
+        cfgmod.resolve("train-dsmnet", "test", overrides=['city_variants=["synth.seed"]'])
+
+
+def test_refiner_clamp_share_and_city_scales_refuse_bad_values():
+    with pytest.raises(ConfigError, match="dsm_refine_band_share"):
+        cfgmod.resolve("mvs", "test", overrides=["dsm_refine_band_share=1.5"])
+    with pytest.raises(ConfigError, match="lot_scale"):
+        cfgmod.resolve("synth", "test", overrides=["lot_scale=0"])

@@ -9,11 +9,15 @@ from one run, so they share the machine's load.
     python benchmarks/bench_refine.py --ws ws-demo --preset demo \\
         --model o2g_warp/models/restorer.onnx --model NEW.onnx --strength 0.25 --strength 1 \\
         --out benchmarks/results/refine_demo.md
+
+``--variant "NAME=key=value,key=value"`` adds rows with further texture settings (each variant
+runs with every model and strength); ``--set key=value`` applies to every row.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import time
@@ -43,41 +47,56 @@ def main() -> None:
     ap.add_argument("--model", action="append", required=True, help="restorer ONNX file")
     ap.add_argument("--strength", action="append", type=float, required=True)
     ap.add_argument("--out", required=True, type=Path, help="Markdown results file")
+    ap.add_argument("--set", action="append", default=[], dest="sets",
+                    help="texture KEY=VALUE for every row")
+    ap.add_argument("--variant", action="append", default=[],
+                    help="NAME=KEY=VALUE[,KEY=VALUE]: extra rows with these texture settings")
     a = ap.parse_args()
+    variants: list[tuple[str, list[str]]] = [("", [])]
+    for v in a.variant:
+        name, sep, kvs = v.partition("=")
+        if not sep or not name or any("=" not in kv for kv in kvs.split(",")):
+            ap.error(f"--variant {v!r}: expected NAME=KEY=VALUE[,KEY=VALUE]")
+        variants.append((name, kvs.split(",")))
     load0 = os.getloadavg()
     rows = []
     base: dict[str, tuple[float, float, float]] | None = None
-    for mi, model in enumerate(a.model):
-        for s in a.strength:
-            w = Path(f"{a.ws}-refine{mi}-{s:g}")
-            copy_workspace(a.ws, w, KEEP)
-            t = o2g("texture", "-w", str(w), "--preset", a.preset, "--force", "-q",
-                     "--set", f"restorer_model={Path(model).resolve()}",
-                     "--set", f"refine_strength={s}")
-            o2g("eval", "-w", str(w), "--preset", a.preset, "--force", "-q")
-            img = json.loads((w / "eval" / "metrics.json").read_text())["images"]
-            base = _scores(img["base"])
-            rows.append({"model": model, "strength": s, "refined": _scores(img["refined"]),
-                         "base": base, "texture_s": round(t, 1)})
+    for (mi, model), s, (vi, (vname, vsets)) in itertools.product(
+            enumerate(a.model), a.strength, enumerate(variants)):
+        w = Path(f"{a.ws}-refine{mi}-{s:g}" + (f"-v{vi}" if vi else ""))
+        copy_workspace(a.ws, w, KEEP)
+        extra = [x for kv in [*a.sets, *vsets] for x in ("--set", kv)]
+        t = o2g("texture", "-w", str(w), "--preset", a.preset, "--force", "-q",
+                "--set", f"restorer_model={Path(model).resolve()}",
+                "--set", f"refine_strength={s}", *extra)
+        o2g("eval", "-w", str(w), "--preset", a.preset, "--force", "-q")
+        img = json.loads((w / "eval" / "metrics.json").read_text())["images"]
+        base = _scores(img["base"])
+        rows.append({"model": model, "strength": s, "variant": vname, "sets": vsets,
+                     "refined": _scores(img["refined"]), "base": base,
+                     "texture_s": round(t, 1)})
     assert base is not None
     keys = list(base)
-    head = ["restorer", "strength", *[f"{k} PSNR / SSIM / GMSD" for k in keys],
+    head = ["restorer", "strength", "variant", *[f"{k} PSNR / SSIM / GMSD" for k in keys],
             *[f"gain {k} dB / SSIM / GMSD" for k in keys], "texture stage (s)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    lines.append("| (base, no refinement) | | " + " | ".join(
+    lines.append("| (base, no refinement) | | | " + " | ".join(
         f"{base[k][0]:.2f} / {base[k][1]:.3f} / {base[k][2]:.4f}" for k in keys) + " |"
         + " |" * len(keys) + " |")
     for r in rows:
         ref, b = r["refined"], r["base"]
         lines.append("| " + " | ".join([
             Path(r["model"]).name, f"{r['strength']:g}",
+            f"{r['variant']} ({', '.join(r['sets'])})" if r["variant"] else "",
             *[f"{ref[k][0]:.2f} / {ref[k][1]:.3f} / {ref[k][2]:.4f}" for k in keys],
             *[f"{ref[k][0] - b[k][0]:+.2f} / {ref[k][1] - b[k][1]:+.3f} / "
               f"{ref[k][2] - b[k][2]:+.4f}" for k in keys],
             f"{r['texture_s']:.0f}"]) + " |")
     cmd = " ".join(["python", "benchmarks/bench_refine.py", "--ws", str(a.ws), "--preset",
                     a.preset, *[f"--model {m}" for m in a.model],
-                    *[f"--strength {s:g}" for s in a.strength], "--out", str(a.out)])
+                    *[f"--strength {s:g}" for s in a.strength],
+                    *[f"--set {kv}" for kv in a.sets],
+                    *[f'--variant "{v}"' for v in a.variant], "--out", str(a.out)])
     md = [f"# In-pipeline restorer gain, preset `{a.preset}`", "", f"Command: `{cmd}`  ",
           f"Machine: {machine(load0)}  ",
           f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}", "",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -126,3 +127,38 @@ def test_render_pairs_names_what_is_missing_or_unreadable(tmp_path):
     with pytest.raises(InputError, match="unreadable") as e:
         pp.render_pairs(ws)
     assert str(ws.manifest("synth")) in str(e.value)
+
+
+def test_the_truth_is_rendered_from_the_city_the_chain_built(data_dir, tmp_path, monkeypatch):
+    """Scales and style of the city's synth run reach the ground-truth render."""
+    import shutil
+
+    from o2g_warp.synth import city as city_mod
+
+    d, _ = data_dir
+    root = tmp_path / "ws"
+    shutil.copytree(pp.city_workspace(d, 10_100), root)
+    ws = Workspace(root)
+    man = json.loads(ws.manifest("synth").read_text())
+    man["config"].update(block_scale=2.0, lot_scale=3.0, style="traditional")
+    ws.manifest("synth").write_text(json.dumps(man))
+    seen: dict[str, tuple] = {}
+
+    def record(*args, **kwargs):
+        seen["args"] = args
+        raise RuntimeError("recorded")
+
+    monkeypatch.setattr(city_mod, "generate_city", record)
+    with pytest.raises(RuntimeError, match="recorded"):
+        pp.render_pairs(ws, threads=1)
+    assert seen["args"] == (10_100, man["config"]["extent_m"], "full", 2.0, 3.0, "traditional")
+
+
+def test_a_style_family_is_its_own_data_set():
+    styled = dataclasses.replace(CFG, style="modern")
+    assert "synth.style=modern" in pp.chain_overrides(styled, 10_100)
+    assert "synth.style=modern" not in " ".join(pp.chain_overrides(CFG, 10_100))
+    assert pp.settings_key(styled) != pp.settings_key(CFG)
+    assert pp.city_workspace(Path("d"), 1, "modern") != pp.city_workspace(Path("d"), 1)
+    with pytest.raises(ValueError, match="style"):
+        RestorerConfig(style="gothic")

@@ -61,6 +61,38 @@ def test_block_and_lot_scale_grow_the_buildings_and_keep_the_default_layout():
         SynthConfig(block_scale=-1.0)
 
 
+def _facade_family(city, ids: list[int]) -> set[int]:
+    """Index of the FACADE_COLORS entry each building's colour is a tint (0.9-1.1) of."""
+    out = set()
+    for i in ids:
+        ratio = city.object_color[i][None, :] / M.FACADE_COLORS
+        ok = np.all((ratio > 0.89) & (ratio < 1.11), axis=1)
+        assert ok.sum() >= 1
+        out.add(int(np.argmax(ok)))
+    return out
+
+
+def test_style_families_keep_the_layout_and_use_only_their_shapes_and_colours():
+    from o2g_warp.synth.city import STYLES
+
+    a = generate_city(3, 240.0)
+    assert generate_city(3, 240.0, style="all").buildings == a.buildings
+    cities = {s: generate_city(3, 240.0, style=s) for s in STYLES}
+    for name, c in cities.items():
+        shapes, facades = STYLES[name]
+        assert {b["shape"] for b in c.buildings} <= set(shapes)
+        assert len({b["shape"] for b in c.buildings}) >= 2
+        assert _facade_family(c, [b["id"] for b in c.buildings]) <= set(facades)
+        # Same lots: the style changes what stands on a lot, not where the lots are.
+        assert [b["center"] for b in c.buildings] == [b["center"] for b in a.buildings]
+    assert not set(STYLES["modern"][0]) & set(STYLES["traditional"][0])
+    assert not set(STYLES["modern"][1]) & set(STYLES["traditional"][1])
+    with pytest.raises(ValueError, match="style"):
+        generate_city(0, 240.0, style="gothic")
+    with pytest.raises(ValueError, match="style"):
+        SynthConfig(style="gothic")
+
+
 def test_city_has_variety_and_non_25d_structures():
     city = generate_city(0, 240.0)
     shapes = {b["shape"] for b in city.buildings}

@@ -18,6 +18,10 @@ class RestorerConfig:
         n_cities: Cities rendered for training.
         n_heldout_cities: Further cities (after the training ones) kept for evaluation.
         views_per_city: Oblique views rendered per city.
+        style: Building style family of every training city, hand-made and pipeline ones
+            (``"all"``, or a family of ``o2g_warp.synth.city.STYLES``: a restorer trained on
+            ``"modern"`` never sees the ``"traditional"`` roofs and walls, the held-out
+            style check of ``benchmarks/results/refine_demo.md``).
         extent_m: Side of each synthetic city (metres).
         altitude_m: Camera height range (metres) at the paper's scale (400-600 m).
         reference_extent_m: City size the paper's altitudes refer to; altitudes are scaled
@@ -72,6 +76,7 @@ class RestorerConfig:
     n_cities: int = 6
     n_heldout_cities: int = 1
     views_per_city: int = 8
+    style: str = "all"
     extent_m: float = 200.0
     altitude_m: tuple[float, float] = (400.0, 600.0)
     reference_extent_m: float = 1000.0
@@ -127,6 +132,9 @@ class RestorerConfig:
             raise ValueError(f"pipeline_sets entries must read STAGE.KEY=VALUE, got {bad}")
         if self.n_cities < 1 or self.views_per_city < 1 or self.n_heldout_cities < 0:
             raise ValueError("n_cities and views_per_city must be >= 1, n_heldout_cities >= 0")
+        if self.style not in ("all", "modern", "traditional"):
+            raise ValueError(f"style must be 'all', 'modern' or 'traditional', got "
+                             f"{self.style!r}")
         if self.width < 16 or self.height < 16:
             raise ValueError(f"render size {self.width}x{self.height} is below 16 pixels")
         if self.crop < 16 or self.crop > min(self.width, self.height):

@@ -129,8 +129,8 @@ def render_city_pairs(cfg: RestorerConfig, city_seed: int,
     from o2g_warp.synth.city import generate_city
     from o2g_warp.synth.render import Renderer
 
-    full = Renderer(generate_city(city_seed, cfg.extent_m, lod="full"))
-    reduced = Renderer(generate_city(city_seed, cfg.extent_m, lod="reduced"))
+    full = Renderer(generate_city(city_seed, cfg.extent_m, lod="full", style=cfg.style))
+    reduced = Renderer(generate_city(city_seed, cfg.extent_m, lod="reduced", style=cfg.style))
     tgt, src, fac = [], [], []
     for cam in oblique_cameras(cfg, city_seed):
         hi = full.render(cam, threads=cfg.render_threads)
@@ -368,8 +368,11 @@ def city_seeds(cfg: RestorerConfig) -> tuple[list[int], list[int]]:
 
 def render_key(cfg: RestorerConfig) -> str:
     """Short digest of the config fields that shape the renders (part of cache names)."""
-    fields = (cfg.extent_m, cfg.altitude_m, cfg.reference_extent_m, cfg.pitch_deg, cfg.fov_deg,
-              cfg.width, cfg.height, cfg.views_per_city)
+    fields: tuple[object, ...] = (cfg.extent_m, cfg.altitude_m, cfg.reference_extent_m,
+                                  cfg.pitch_deg, cfg.fov_deg, cfg.width, cfg.height,
+                                  cfg.views_per_city)
+    if cfg.style != "all":  # the caches of every earlier run keep their names
+        fields = (*fields, cfg.style)
     return hashlib.sha1(json.dumps([list(f) if isinstance(f, tuple) else f for f in fields]
                                    ).encode()).hexdigest()[:10]
 

@@ -50,19 +50,24 @@ def pipeline_seeds(cfg: RestorerConfig) -> tuple[list[int], list[int]]:
 
 def chain_overrides(cfg: RestorerConfig, seed: int) -> list[str]:
     """``--set`` overrides of one city's chain run."""
-    return [f"synth.seed={seed}", "texture.refine_iterations=0", *cfg.pipeline_sets]
+    style = [f"synth.style={cfg.style}"] if cfg.style != "all" else []
+    return [f"synth.seed={seed}", "texture.refine_iterations=0", *style, *cfg.pipeline_sets]
 
 
 def settings_key(cfg: RestorerConfig) -> str:
     """Short digest of everything that shapes a city's pairs (part of the cache names)."""
-    doc = {"version": DATASET_VERSION, "preset": cfg.pipeline_preset,
-           "sets": list(cfg.pipeline_sets)}
+    doc: dict[str, Any] = {"version": DATASET_VERSION, "preset": cfg.pipeline_preset,
+                           "sets": list(cfg.pipeline_sets)}
+    if cfg.style != "all":  # the caches of every earlier run keep their names
+        doc["style"] = cfg.style
     return hashlib.sha1(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:10]
 
 
-def city_workspace(data_dir: Path, seed: int) -> Path:
-    """The scene workspace of one training city."""
-    return data_dir / "cities" / f"seed_{seed}"
+def city_workspace(data_dir: Path, seed: int, style: str = "all") -> Path:
+    """The scene workspace of one training city (of a style family other than "all": a
+    folder of its own, so that both can be kept).
+    """
+    return data_dir / "cities" / (f"seed_{seed}" if style == "all" else f"seed_{seed}_{style}")
 
 
 def cache_path(data_dir: Path, seed: int, cfg: RestorerConfig) -> Path:
@@ -148,7 +153,9 @@ def render_pairs(ws: Workspace, threads: int = 2,
                                 gain_indices=[-1] * len(cams), source=ws.geometry_atlas)
     base = read_image(ws.texture_base_image)
     renders = render_views(base, views, threads)
-    city = generate_city(int(synth["seed"]), float(synth["extent_m"]), "full")
+    city = generate_city(int(synth["seed"]), float(synth["extent_m"]), "full",
+                         float(synth.get("block_scale", 1.0)),
+                         float(synth.get("lot_scale", 1.0)), str(synth.get("style", "all")))
     truth = Renderer(city, float(synth["sun_elevation_deg"]), float(synth["sun_azimuth_deg"]))
     src, tgt, fac = [], [], []
     for view, img in zip(views, renders, strict=True):
@@ -186,7 +193,7 @@ def prepare_pipeline_pairs(cfg: RestorerConfig, data_dir: Path, quiet: bool = Fa
     for seed in train_seeds + held_seeds:
         path = cache_path(data_dir, seed, cfg)
         if not path.is_file():
-            root = city_workspace(data_dir, seed)
+            root = city_workspace(data_dir, seed, cfg.style)
             if not quiet:
                 print(f"o2g train-restorer: pipeline city {seed}: chain "
                       f"({', '.join(CHAIN)}) in {root}", flush=True)

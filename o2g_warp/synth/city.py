@@ -297,6 +297,27 @@ def _pitched_roof(b: _Builder, fr: _Frame, a: float, c: float, z: float, rise: f
 SHAPES = ("rect", "L", "U", "courtyard", "tower", "round", "angled", "gable", "hip", "overhang")
 _SHAPE_P = np.array([0.2, 0.12, 0.08, 0.07, 0.1, 0.06, 0.08, 0.13, 0.12, 0.04])
 
+STYLES: dict[str, tuple[tuple[str, ...], tuple[int, ...]]] = {
+    "modern": (("rect", "L", "U", "courtyard", "tower", "round", "angled", "overhang"),
+               (1, 2, 5, 6)),
+    "traditional": (("gable", "hip"), (0, 3, 4, 7)),
+}
+"""Style families: the building shapes and the facade colours (indices into
+``materials.FACADE_COLORS``) a city of one family is built from. ``"all"`` mixes both; a
+restorer trained on one family can be tested on a city of the other (nothing of its roofs or
+walls seen in training)."""
+
+
+def _style_draws(style: str) -> tuple[np.ndarray, tuple[int, ...] | None]:
+    """Shape probabilities and facade colour subset of a style (``None``: every colour)."""
+    if style == "all":
+        return _SHAPE_P / _SHAPE_P.sum(), None
+    if style not in STYLES:
+        raise ValueError(f"style must be 'all' or one of {sorted(STYLES)}, got {style!r}")
+    shapes, facades = STYLES[style]
+    p = np.where(np.isin(np.array(SHAPES), shapes), _SHAPE_P, 0.0)
+    return p / p.sum(), facades
+
 
 def _axis_intervals(rng: np.random.Generator, extent: float, block_scale: float = 1.0
                     ) -> list[tuple[str, float, float]]:
@@ -603,10 +624,12 @@ def _add_non_25d(b: _Builder, rng: np.random.Generator, lay: _Layout) -> list[in
 
 
 def _add_blocks(b: _Builder, rng: np.random.Generator, lay: _Layout, full: bool,
-                spheres: dict[int, Any], non_25d: list[int], lot_scale: float = 1.0
-                ) -> list[dict[str, Any]]:
+                spheres: dict[int, Any], non_25d: list[int], lot_scale: float = 1.0,
+                style: str = "all") -> list[dict[str, Any]]:
     """Trees of the parks, and the lots of the built blocks: a building each (the first one
-    not left empty overhangs) or, on an empty or too small lot, trees.
+    not left empty overhangs, unless the style has no overhangs) or, on an empty or too
+    small lot, trees. A style changes which shape and facade colour each draw picks, not
+    the number of draws, so the layout stays that of the seed.
 
     Returns:
         One record per building (id, shape, height, centre, angle); overhanging buildings
@@ -614,7 +637,8 @@ def _add_blocks(b: _Builder, rng: np.random.Generator, lay: _Layout, full: bool,
     """
     ax, ay, E = lay.ax, lay.ay, lay.extent
     buildings: list[dict[str, Any]] = []
-    forced_overhang = True
+    shape_p, facades = _style_draws(style)
+    forced_overhang = bool(shape_p[SHAPES.index("overhang")] > 0)
     for (i, j), kind in lay.block_kind.items():
         _, x0, x1 = ax[i]
         _, y0, y1 = ay[j]
@@ -640,11 +664,13 @@ def _add_blocks(b: _Builder, rng: np.random.Generator, lay: _Layout, full: bool,
                 ly0 = y0 + (y1 - y0) * ly / nly
                 ly1 = y0 + (y1 - y0) * (ly + 1) / nly
                 setback = float(rng.uniform(1.5, 3.5))
-                shape = str(rng.choice(SHAPES, p=_SHAPE_P / _SHAPE_P.sum()))
+                shape = str(rng.choice(SHAPES, p=shape_p))
                 empty = rng.uniform() < 0.08
                 if forced_overhang and not empty:
                     shape, forced_overhang = "overhang", False
                 p = _building_params(rng, shape, E)
+                if facades is not None:
+                    p["facade"] = facades[p["facade"] % len(facades)]
                 tree_n = int(rng.integers(0, 3))
                 tree_pts = rng.uniform(0, 1, size=(3, 2))
                 a = 0.5 * (lx1 - lx0) - setback
@@ -690,7 +716,7 @@ def _add_street_trees(b: _Builder, rng: np.random.Generator, lay: _Layout, full:
 
 
 def generate_city(seed: int, extent_m: float, lod: Lod = "full", block_scale: float = 1.0,
-                  lot_scale: float = 1.0) -> City:
+                  lot_scale: float = 1.0, style: str = "all") -> City:
     """Generate a procedural city.
 
     Its parts, in the order they draw from the seed's generator (which fixes the layout):
@@ -706,13 +732,16 @@ def generate_city(seed: int, extent_m: float, lod: Lod = "full", block_scale: fl
         lot_scale: Factor on the drawn lot sizes (one building each). Both at 1 keep the
             layout of every seed as it was; ``block_scale=2, lot_scale=3`` gives the large
             blocks and buildings (35-100 m) of a downtown or an industrial area.
+        style: ``"all"`` (every shape and facade colour, the layout of every seed as it
+            was) or a family of :data:`STYLES`: only its building shapes and colours.
 
     Returns:
         The city mesh with ids and material coordinates.
 
     Raises:
-        ValueError: Unknown ``lod``, a city smaller than 40 m or a scale <= 0.
+        ValueError: Unknown ``lod`` or ``style``, a city smaller than 40 m or a scale <= 0.
     """
+    _style_draws(style)
     if lod not in ("full", "reduced"):
         raise ValueError(f"lod must be 'full' or 'reduced', got {lod!r}")
     if not (block_scale > 0 and lot_scale > 0):
@@ -728,7 +757,7 @@ def generate_city(seed: int, extent_m: float, lod: Lod = "full", block_scale: fl
     _add_ground(b, lay)
     non_25d = _add_non_25d(b, rng, lay)
     spheres: dict[int, Any] = {}
-    buildings = _add_blocks(b, rng, lay, full, spheres, non_25d, lot_scale)
+    buildings = _add_blocks(b, rng, lay, full, spheres, non_25d, lot_scale, style)
     _add_street_trees(b, rng, lay, full, spheres)
     return b.build(seed=int(seed), extent_m=E, lod=lod, texture_detail=1.0 if full else 0.0,
                    buildings=buildings, non_25d=non_25d)

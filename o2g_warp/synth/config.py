@@ -21,6 +21,8 @@ class SynthConfig:
         block_scale: Factor on the city's block sizes (1: the blocks the extent gives).
         lot_scale: Factor on its lot sizes, one building each (1: the lots the extent gives;
             with ``block_scale = 2``, 3 gives buildings of 35-100 m).
+        style: Building style family: ``"all"``, or ``"modern"`` / ``"traditional"``
+            (``synth.city.STYLES``: only that family's shapes and facade colours).
         lod: Level of detail rendered into the workspace ("full" or "reduced").
         aoi_half_m: Half side of the reconstruction area written to ``geo.json``.
         sat_altitude_m: Satellite camera height above the ground (z = 0).
@@ -66,6 +68,7 @@ class SynthConfig:
     extent_m: float = 240.0
     block_scale: float = 1.0
     lot_scale: float = 1.0
+    style: str = "all"
     lod: Literal["full", "reduced"] = "full"
     aoi_half_m: float = 110.0
     sat_altitude_m: float = 625.0
@@ -107,6 +110,9 @@ class SynthConfig:
                self.sat_gsd_m) <= 0:
             raise ValueError("extent_m, block_scale, lot_scale, sat_altitude_m and sat_gsd_m "
                              "must be positive")
+        if self.style not in ("all", "modern", "traditional"):
+            raise ValueError(f"style must be 'all', 'modern' or 'traditional', got "
+                             f"{self.style!r}")
         if min(self.sat_width, self.sat_height, self.test_width, self.test_height) <= 0:
             raise ValueError("image sizes must be positive")
         bad = [h for h in self.sat_headings if h not in HEADINGS]

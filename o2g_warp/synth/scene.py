@@ -136,7 +136,7 @@ def write_workspace(preset: str | SynthConfig, out: str | os.PathLike[str],
     t0 = time.perf_counter()
     with timer("city"):
         city = generate_city(cfg.seed, cfg.extent_m, cfg.lod, cfg.block_scale,
-                             cfg.lot_scale)
+                             cfg.lot_scale, cfg.style)
         renderer = Renderer(city, cfg.sun_elevation_deg, cfg.sun_azimuth_deg)
     cams = satellite_cameras(cfg)
     suns = sun_angles(cfg, len(cams))

@@ -246,7 +246,10 @@ class Workspace:
 
     @property
     def mvs_depth_dir(self) -> Path:
-        """Per-view depth maps (``<image stem>.npz``: depth, confidence)."""
+        """Per-view depth maps (``<image stem>.npz``: K, R, t, size, depth, height,
+        confidence, views, optional planar; a swept view also its key, plane settings and
+        camera, so that a later run loads it instead of sweeping it again).
+        """
         return self.root / "mvs" / "depth"
 
     @property

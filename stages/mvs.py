@@ -4,7 +4,9 @@ Reads the COLMAP model, the training images and geo.json of a workspace; writes 
 depth maps (mvs/depth/<stem>.npz), the fused cloud with colours and normals
 (mvs/points.ply) and a DSM picture (mvs/dsm.png). --points FILE (PLY/LAS/LAZ) or
 --depths DIR (<image stem>.npz with 'depth' in metres) replace our own matching.
---scheduler ADDRESS sweeps the views on a Dask cluster, one task per view.
+--scheduler ADDRESS sweeps the views on a Dask cluster, one task per view. A re-run sweeps
+only the views whose key (sweep settings, neighbours, images, cameras) differs from that of
+their depth map in mvs/depth/; a change of fusion settings alone sweeps none.
 """
 
 from __future__ import annotations

@@ -6,6 +6,11 @@ view, :mod:`o2g_warp.mvs.tasks`, as ``engine`` says), fuses the depth maps (the 
 scene at once, or in tiles of the AOI as engine tasks: :mod:`o2g_warp.mvs.tiled_fusion`)
 and writes ``ws.mvs_depth_dir``, ``ws.mvs_points`` and ``ws.mvs_dsm_png``. An external
 cloud (``points``) or external depth maps (``depths``) replace the sweep.
+
+The depth maps in ``ws.mvs_depth_dir`` carry their view's key
+(:func:`o2g_warp.mvs.tasks.view_key`): a re-run, for instance after a change of a fusion
+setting (:data:`o2g_warp.mvs.tasks.FUSION_KEYS`), loads every view whose key matches
+instead of sweeping it again, before the folder is replaced by the new maps.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,15 +40,15 @@ from o2g_warp.mvs.planesweep import DepthMap
 from o2g_warp.mvs.scene import MVSScene, load_scene, resize
 from o2g_warp.mvs.selection import PairScore, select_neighbours
 from o2g_warp.mvs.tasks import (
+    camera_arrays,
     depth_arrays,
+    find_view,
     fusion_engine_config,
-    load_view,
     save_view,
     scene_views,
     sweep_view,
     sweep_views_engine,
-    view_digest,
-    view_key,
+    view_keys,
 )
 from o2g_warp.mvs.tiled_fusion import fuse_tiled
 from o2g_warp.pointcloud import PointCloud, write_ply
@@ -96,7 +102,8 @@ def neighbours_or_fail(ws: Workspace, scene: MVSScene, cfg: MVSConfig
 
 
 def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfig,
-                progress: bool = True, resume_dir: Path | None = None
+                progress: bool = True, resume_dir: Path | None = None,
+                reuse: Sequence[Path] = ()
                 ) -> tuple[list[DepthMap], list[int], dict[str, Any]]:
     """Plane-sweep every view that has neighbours (:func:`o2g_warp.mvs.tasks.sweep_view`):
     ``cfg.threads`` views at a time in this process (``cfg.engine`` "threads"), or as one
@@ -111,41 +118,40 @@ def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfi
             everything it depends on, and views whose saved key matches are loaded instead
             of swept again (an interrupted run resumes view by view). The engine keeps its
             task inputs and outputs there (in a temporary folder when None).
+        reuse: Further folders of keyed depth maps (:func:`o2g_warp.mvs.tasks.save_view`'s
+            layout: the stage's last ``ws.mvs_depth_dir``), only read: a view whose key
+            matches a map there is loaded, not swept.
 
     Returns:
-        depth maps, the scene index of each, and plane settings per view.
+        depth maps, the scene index of each, and plane settings per view (with the view's
+        ``key``, and ``resumed`` for a view loaded instead of swept).
     """
     if cfg.engine != "threads":
         if resume_dir is not None:
-            return sweep_views_engine(scene, neighbours, cfg, resume_dir, progress)
+            return sweep_views_engine(scene, neighbours, cfg, resume_dir, progress, reuse)
         with tempfile.TemporaryDirectory(prefix="o2g-mvs-") as tmp:
-            return sweep_views_engine(scene, neighbours, cfg, Path(tmp), progress)
-    warp_util.init()
-    wp.load_module(stereo_kernels, device=warp_util.device())
+            return sweep_views_engine(scene, neighbours, cfg, Path(tmp), progress, reuse)
     views = scene_views(scene, cfg)
-    refs = [i for i in range(len(scene.cameras)) if neighbours[i]]
+    keys = view_keys(views, neighbours, scene.geo.z_range, cfg)
+    folders = [*([resume_dir] if resume_dir is not None else []), *reuse]
     planes_info: dict[str, Any] = {}
-    digests: list[str] = []
-    if resume_dir is not None:
-        digests = [view_digest(v) for v in views]
 
     def one(i: int) -> DepthMap:
-        group = [i, *neighbours[i]]
-        key = ""
-        if resume_dir is not None:
-            key = view_key(cfg, [views[j] for j in group], [digests[j] for j in group],
-                           scene.geo.z_range)
-            done = load_view(resume_dir, scene.names[i], key)
-            if done is not None:
-                planes_info[scene.names[i]] = {**done[1], "resumed": True}
-                return done[0]
+        name = scene.names[i]
+        done = find_view(folders, name, keys[i])
+        if done is not None:
+            planes_info[name] = {**done[1], "key": keys[i], "resumed": True}
+            return done[0]
         dm, info = sweep_view(views[i], [views[j] for j in neighbours[i]], scene.geo.z_range,
                               cfg)
-        planes_info[scene.names[i]] = info
+        planes_info[name] = {**info, "key": keys[i]}
         if resume_dir is not None:
-            save_view(resume_dir, dm, key, info)
+            save_view(resume_dir, dm, keys[i], info)
         return dm
 
+    refs = list(keys)
+    warp_util.init()
+    wp.load_module(stereo_kernels, device=warp_util.device())
     with ThreadPoolExecutor(max_workers=cfg.threads) as pool:
         maps = list(logs.progress(pool.map(one, refs), total=len(refs), desc="o2g mvs: sweep",
                                   unit="view", enabled=progress))
@@ -175,14 +181,25 @@ def _voxel(cfg: MVSConfig, scene: MVSScene) -> float:
 
 
 def write_outputs(ws: Workspace, result: MVSResult, scene: MVSScene, cfg: MVSConfig) -> None:
-    """Write depth maps (folder replaced as a whole), ``points.ply`` and ``dsm.png``."""
+    """Write depth maps (folder replaced as a whole), ``points.ply`` and ``dsm.png``.
+
+    A swept depth map is written with its key, plane settings and camera
+    (:func:`o2g_warp.mvs.tasks.save_view`) so that a later run can take it up; an external
+    one (``--depths``) with its camera and per-pixel arrays only.
+    """
     if result.depth_maps:
+        planes = result.stats.get("planes", {})
         with atomic_dir(ws.mvs_depth_dir) as tmp:
             for dm in result.depth_maps:
-                c = dm.camera
-                np.savez_compressed(tmp / f"{Path(dm.name).stem}.npz",
-                                    K=c.K, R=c.R, t=c.t, size=np.array([c.width, c.height]),
-                                    **depth_arrays(dm))  # type: ignore[arg-type]
+                info = dict(planes.get(dm.name, {}))
+                key = info.pop("key", None)
+                info.pop("resumed", None)
+                if key is not None:
+                    save_view(tmp, dm, str(key), info)
+                else:
+                    arrays = {**camera_arrays(dm), **depth_arrays(dm)}
+                    path = tmp / f"{Path(dm.name).stem}.npz"
+                    np.savez_compressed(path, **arrays)  # type: ignore[arg-type]
     write_ply(ws.mvs_points, result.cloud)
     if result.fused is not None:
         write_ply(ws.mvs_points_fused, result.fused)
@@ -303,8 +320,9 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
         else:
             neighbours, _ = neighbours_or_fail(ws, scene, cfg)
             with timer("sweep"):
-                maps, refs, planes = sweep_views(scene, neighbours, cfg, progress,
-                                                 ws.mvs_partial_dir if write else None)
+                maps, refs, planes = sweep_views(
+                    scene, neighbours, cfg, progress, ws.mvs_partial_dir if write else None,
+                    reuse=[ws.mvs_depth_dir] if write else [])
             stats["planes"] = planes
         colours = [resize(scene.images[r], m.depth.shape[1], m.depth.shape[0])
                    if scene.images[r].shape[:2] != m.depth.shape else scene.images[r]

@@ -10,15 +10,25 @@ its neighbours, stored under their content digest in ``<work>/inputs/``; its out
 ``<work>/views/<stem>/`` holds the view's depth map ``<stem>.npz`` (:func:`save_view`) and
 the engine's ``task.json`` marker, so a finished view is skipped on a re-run and a view
 lost with its worker is swept again elsewhere with the same result.
+
+A view's depth map is addressed by its key (:func:`view_key`): the sweep's settings (the
+config less :data:`ENGINE_KEYS`, :data:`NEIGHBOUR_KEYS` and :data:`FUSION_KEYS`), the
+names, grey images and cameras of the view and its neighbours, and the scene's height
+range. The stage's final depth maps (``mvs/depth/<stem>.npz``) carry it too, so a re-run
+after a change of fusion settings loads every view whose key still matches instead of
+sweeping it (``reuse`` of :func:`sweep_views_engine` and
+:func:`o2g_warp.mvs.pipeline.sweep_views`).
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +55,31 @@ from o2g_warp.mvs.segments import fit_segment_planes
 
 ENGINE_KEYS = ("threads", "engine", "workers", "scheduler")
 """Config keys that choose how views run, not what they compute (not part of a view's key)."""
+
+NEIGHBOUR_KEYS = ("num_neighbours", "min_angle_deg", "max_angle_deg", "preferred_angle_deg",
+                  "min_overlap", "max_incidence_deg")
+"""Config keys of the neighbour choice (:func:`o2g_warp.mvs.selection.select_neighbours`).
+The sweep does not read them; what they choose, the neighbours' names, images and cameras
+in order, is part of a view's key, so a change that leaves a view's neighbours as they were
+keeps its depth map."""
+
+FUSION_KEYS = (
+    # geometric consistency and the free-space check (fusion.fuse, tiled_fusion)
+    "min_consistent", "fill_min_consistent", "consistency_all", "free_space_m",
+    "max_conflict_ratio", "keep_unchecked", "max_reproj_px", "max_depth_m",
+    # voxel merge, statistical outliers, normals
+    "voxel_m", "outlier_k", "outlier_std", "normal_k",
+    # tiled fusion
+    "fusion_tile_m", "fusion_margin_m",
+    # the DSM picture and the learned DSM refinement of the fused cloud
+    "dsm_cell_m", "dsm_refine", "dsm_refine_model", "dsm_refine_cell_m", "dsm_refine_band_m",
+    "dsm_refine_band_share", "dsm_refine_edit_m",
+    # checks of the stage's result and of an external cloud
+    "min_points", "min_external_overlap",
+)
+"""Config keys that only fusion, the DSM refiner and the stage's output read: a depth map
+does not depend on them (not part of a view's key; ``tests/test_mvs_reuse.py`` records the
+settings the sweep reads)."""
 
 TASK = "o2g_warp.mvs.tasks:view_task"
 WARMUP = "o2g_warp.mvs.tasks:warm_worker"
@@ -140,14 +175,36 @@ def view_digest(v: ViewImages) -> str:
     return _digest(v.gray) + (_digest(v.fine_gray) if v.fine_gray is not None else "")
 
 
+_NOT_SWEPT = frozenset((*ENGINE_KEYS, *NEIGHBOUR_KEYS, *FUSION_KEYS))
+
+
 def sweep_config(cfg: MVSConfig) -> dict[str, Any]:
-    """The config a view is swept with, without the keys of :data:`ENGINE_KEYS`."""
-    return {k: v for k, v in cfgmod.to_dict(cfg).items() if k not in ENGINE_KEYS}
+    """The config a view is swept with: without the keys of :data:`ENGINE_KEYS`,
+    :data:`NEIGHBOUR_KEYS` and :data:`FUSION_KEYS` (a task's worker takes their defaults,
+    which the sweep does not read).
+    """
+    return {k: v for k, v in cfgmod.to_dict(cfg).items() if k not in _NOT_SWEPT}
+
+
+@functools.cache
+def _sweep_software() -> dict[str, str]:
+    """Versions of the packages a depth map's numbers come from (part of its key: a stage's
+    depth maps outlive the run, an upgrade sweeps again).
+    """
+    out = {}
+    for name in ("o2g-warp", "warp-lang", "numpy", "scipy"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
 
 
 def view_key(cfg: MVSConfig, views: Sequence[ViewImages], digests: Sequence[str],
              z_range: tuple[float, float]) -> str:
-    """Key of one view's sweep: everything its depth map depends on (not how it is run).
+    """Key of one view's sweep: everything its depth map depends on (not how it is run, nor
+    the settings of neighbour choice and fusion), and the versions of the packages that
+    compute it.
 
     Args:
         cfg: Stage config.
@@ -160,8 +217,29 @@ def view_key(cfg: MVSConfig, views: Sequence[ViewImages], digests: Sequence[str]
     """
     blob = {"config": sweep_config(cfg), "views": [v.name for v in views],
             "images": list(digests), "cameras": [v.camera.to_dict() for v in views],
-            "z_range": list(z_range)}
+            "z_range": list(z_range), "software": _sweep_software()}
     return hashlib.sha256(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def view_keys(views: Sequence[ViewImages], neighbours: dict[int, list[int]],
+              z_range: tuple[float, float], cfg: MVSConfig) -> dict[int, str]:
+    """:func:`view_key` of every reference view (a view with neighbours).
+
+    Args:
+        views: Every view of the scene (:func:`scene_views`).
+        neighbours: Neighbour indices per view.
+        z_range: The scene's (zmin, zmax) (metres).
+        cfg: Stage config.
+
+    Returns:
+        Scene index -> key, in index order.
+    """
+    refs = [i for i in range(len(views)) if neighbours[i]]
+    used = sorted({j for i in refs for j in [i, *neighbours[i]]})
+    digests = {j: view_digest(views[j]) for j in used}
+    z = (float(z_range[0]), float(z_range[1]))
+    return {i: view_key(cfg, [views[j] for j in [i, *neighbours[i]]],
+                        [digests[j] for j in [i, *neighbours[i]]], z) for i in refs}
 
 
 def depth_arrays(dm: DepthMap) -> dict[str, np.ndarray]:
@@ -173,11 +251,24 @@ def depth_arrays(dm: DepthMap) -> dict[str, np.ndarray]:
     return arrays
 
 
+def camera_arrays(dm: DepthMap) -> dict[str, np.ndarray]:
+    """The camera of a depth map as the readers of ``mvs/depth/*.npz`` take it: ``K`` (3, 3),
+    ``R`` (3, 3), ``t`` (3,) (metres) and ``size`` (width, height) in pixels of the map.
+    """
+    c = dm.camera
+    return {"K": c.K, "R": c.R, "t": c.t, "size": np.array([c.width, c.height])}
+
+
 def save_view(folder: Path, dm: DepthMap, key: str, info: dict[str, Any]) -> None:
-    """Write a swept view as ``<folder>/<stem>.npz`` (atomically) with its key and info."""
+    """Write a swept view as ``<folder>/<stem>.npz`` (atomically): its key, info and camera
+    (JSON, what :func:`load_view` reads), the camera as arrays (:func:`camera_arrays`) and
+    the per-pixel arrays (:func:`depth_arrays`). The stage's final depth maps have this
+    layout too.
+    """
     save_npz(folder / f"{Path(dm.name).stem}.npz", key=np.array(key),
              info=np.array(json.dumps(info, default=float)),
-             camera=np.array(json.dumps(dm.camera.to_dict())), **depth_arrays(dm))
+             camera=np.array(json.dumps(dm.camera.to_dict())), **camera_arrays(dm),
+             **depth_arrays(dm))
 
 
 def load_view(folder: Path, name: str, key: str) -> tuple[DepthMap, dict[str, Any]] | None:
@@ -194,6 +285,16 @@ def load_view(folder: Path, name: str, key: str) -> tuple[DepthMap, dict[str, An
         return dm, json.loads(str(z["info"]))
     except (KeyError, ValueError, InputError):
         return None
+
+
+def find_view(folders: Sequence[Path], name: str, key: str
+              ) -> tuple[DepthMap, dict[str, Any]] | None:
+    """:func:`load_view` from the first of ``folders`` that holds the view with this key."""
+    for folder in folders:
+        done = load_view(folder, name, key)
+        if done is not None:
+            return done
+    return None
 
 
 # Engine tasks -----------------------------------------------------------------------------
@@ -305,33 +406,41 @@ def view_tasks(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfig
         The tasks, the scene index of each and each one's :func:`view_key`.
     """
     views = scene_views(scene, cfg)
-    refs = [i for i in range(len(views)) if neighbours[i]]
-    used = sorted({j for i in refs for j in [i, *neighbours[i]]})
-    digests = {j: view_digest(views[j]) for j in used}
+    keys = view_keys(views, neighbours, scene.geo.z_range, cfg)
+    tasks = _tasks(views, neighbours, keys, scene.geo.z_range, cfg, work_dir)
+    return tasks, list(keys), list(keys.values())
+
+
+def _tasks(views: Sequence[ViewImages], neighbours: dict[int, list[int]], keys: dict[int, str],
+           z_range: tuple[float, float], cfg: MVSConfig, work_dir: Path) -> list[TileTask]:
+    """The engine tasks of the reference views ``keys`` names (scene index -> key), with
+    the inputs of those views and their neighbours stored (none when ``keys`` is empty).
+    """
+    if not keys:
+        return []
+    used = sorted({j for i in keys for j in [i, *neighbours[i]]})
     work_dir.mkdir(parents=True, exist_ok=True)
     store = urls.path_to_url((work_dir / "inputs").resolve())
     with tempfile.TemporaryDirectory(dir=work_dir, prefix="staging-") as tmp:
         stored = {j: _store_view(views[j], Path(tmp), store) for j in used}
-    z_range = (float(scene.geo.z_range[0]), float(scene.geo.z_range[1]))
+    z = [float(z_range[0]), float(z_range[1])]
     config = sweep_config(cfg)
-    tasks, keys = [], []
-    for i in refs:
+    tasks = []
+    for i, key in keys.items():
         group = [i, *neighbours[i]]
-        key = view_key(cfg, [views[j] for j in group], [digests[j] for j in group], z_range)
         inputs = {}
         for role, j in zip(["ref", *(f"src{k}" for k in range(len(group) - 1))], group,
                            strict=True):
             inputs.update({f"{role}_{kind}": url for kind, url in stored[j].items()})
-        params = {"config": config, "z_range": list(z_range), "sources": len(group) - 1,
-                  "key": key}
-        out = urls.path_to_url((work_dir / "views" / Path(scene.names[i]).stem).resolve())
-        tasks.append(TileTask(Path(scene.names[i]).stem, TASK, inputs, params, out))
-        keys.append(key)
-    return tasks, refs, keys
+        params = {"config": config, "z_range": z, "sources": len(group) - 1, "key": key}
+        stem = Path(views[i].name).stem
+        out = urls.path_to_url((work_dir / "views" / stem).resolve())
+        tasks.append(TileTask(stem, TASK, inputs, params, out))
+    return tasks
 
 
 def sweep_views_engine(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfig,
-                       work_dir: Path, progress: bool = True
+                       work_dir: Path, progress: bool = True, reuse: Sequence[Path] = ()
                        ) -> tuple[list[DepthMap], list[int], dict[str, Any]]:
     """Plane-sweep every view that has neighbours as engine tasks (``cfg.engine``).
 
@@ -343,29 +452,40 @@ def sweep_views_engine(scene: MVSScene, neighbours: dict[int, list[int]], cfg: M
             path when the cluster is remote); finished views found there are not swept
             again.
         progress: Show a progress bar.
+        reuse: Folders of depth maps in :func:`save_view`'s layout (the stage's last
+            output); a view whose key matches a map there is loaded and no task is
+            submitted for it (no engine is started when every view matches).
 
     Returns:
-        Depth maps, the scene index of each, and plane settings per view (``resumed`` for
-        views finished by an earlier run), as :func:`o2g_warp.mvs.pipeline.sweep_views`.
+        Depth maps, the scene index of each, and plane settings per view (with its
+        ``key``; ``resumed`` for views finished by an earlier run), as
+        :func:`o2g_warp.mvs.pipeline.sweep_views`.
 
     Raises:
         ViewFailures: Some views failed (named, with the reason); the others are kept.
     """
-    tasks, refs, keys = view_tasks(scene, neighbours, cfg, work_dir)
-    names = {t.tile_id: scene.names[i] for t, i in zip(tasks, refs, strict=True)}
-    results = run_tiles(tasks, engine_config(cfg), desc="o2g mvs: sweep",
-                        raise_on_failure=False, progress=progress, unit="view")
+    views = scene_views(scene, cfg)
+    keys = view_keys(views, neighbours, scene.geo.z_range, cfg)
+    done: dict[int, tuple[DepthMap, dict[str, Any]]] = {}
+    for i, key in keys.items():
+        hit = find_view(reuse, scene.names[i], key)
+        if hit is not None:
+            done[i] = (hit[0], {**hit[1], "resumed": True})
+    todo = {i: key for i, key in keys.items() if i not in done}
+    tasks = _tasks(views, neighbours, todo, scene.geo.z_range, cfg, work_dir)
+    results: list[TileResult] = []
+    if tasks:
+        results = run_tiles(tasks, engine_config(cfg), desc="o2g mvs: sweep",
+                            raise_on_failure=False, progress=progress, unit="view")
     if any(r.status == "failed" for r in results):
-        raise ViewFailures(results, names)
-    maps: list[DepthMap] = []
-    planes_info: dict[str, Any] = {}
-    for t, i, key, r in zip(tasks, refs, keys, results, strict=True):
+        raise ViewFailures(results, {t.tile_id: scene.names[i]
+                                     for t, i in zip(tasks, todo, strict=True)})
+    for t, i, r in zip(tasks, todo, results, strict=True):
         folder = work_dir / "views" / t.tile_id
-        done = load_view(folder, scene.names[i], key)
-        if done is None:
+        got = load_view(folder, scene.names[i], todo[i])
+        if got is None:
             raise InputError(folder / f"{t.tile_id}.npz", f"depth map of view {scene.names[i]} "
                              "missing or from other inputs after its task finished")
-        maps.append(done[0])
-        planes_info[scene.names[i]] = ({**done[1], "resumed": True} if r.status == "skipped"
-                                       else done[1])
-    return maps, refs, planes_info
+        done[i] = (got[0], {**got[1], "resumed": True} if r.status == "skipped" else got[1])
+    planes_info = {scene.names[i]: {**done[i][1], "key": key} for i, key in keys.items()}
+    return [done[i][0] for i in keys], list(keys), planes_info

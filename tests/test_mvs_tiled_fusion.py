@@ -106,6 +106,37 @@ def test_stage_with_tiles_writes_the_whole_scene_cloud(rig, whole, tmp_path) -> 
     assert not ws.mvs_partial_dir.exists()  # the task folders go with the stage
 
 
+@pytest.mark.parametrize("engine", ["threads", "inline"])
+def test_stage_fuses_tiles_from_the_sweeps_files(rig, whole, tmp_path, monkeypatch,
+                                                 engine) -> None:
+    from o2g_warp.mvs.tasks import DepthFile
+
+    def whole_map_read(*_args, **_kwargs):
+        raise AssertionError("a whole depth map was read into the stage process")
+
+    monkeypatch.setattr(DepthFile, "load", whole_map_read)
+    cams, imgs = rig
+    ws = make_workspace(tmp_path / "ws", cams, imgs)
+    tiles = (f"engine={engine}", "fusion_tile_m=10", "fusion_margin_m=2")
+    res = run_mvs(ws, _cfg(*tiles), progress=False)
+    _same_cloud(whole.cloud, res.cloud)
+    assert all(isinstance(m, DepthFile) and m.path.parent == ws.mvs_depth_dir
+               for m in res.depth_maps)
+    monkeypatch.undo()
+    for got, ref in zip(res.depth_maps, whole.depth_maps, strict=True):
+        dm = got.load()
+        for k in ("depth", "height", "confidence", "views"):
+            np.testing.assert_array_equal(getattr(dm, k), getattr(ref, k), err_msg=k)
+    # A re-run with another fusion setting takes the stage's files as they are.
+    monkeypatch.setattr(DepthFile, "load", whole_map_read)
+    again = run_mvs(ws, _cfg(*tiles, "outlier_std=2.0"), progress=False)
+    assert all(v["resumed"] for v in again.stats["planes"].values())
+    ref = run_mvs(make_workspace(tmp_path / "ref", cams, imgs), _cfg("outlier_std=2.0"),
+                  progress=False, write=False)
+    _same_cloud(ref.cloud, again.cloud)
+    assert len(again.cloud) != len(res.cloud)
+
+
 def test_outlier_statistics_reduce_to_the_global_ones() -> None:
     rng = np.random.default_rng(5)
     md = rng.gamma(2.0, 0.3, 100_000) + 50.0  # an offset that plain sums of squares lose

@@ -20,7 +20,7 @@ import shutil
 import tempfile
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -36,10 +36,12 @@ from o2g_warp.mvs import external
 from o2g_warp.mvs.config import MVSConfig
 from o2g_warp.mvs.fusion import fuse, pca_normals, statistical_outliers
 from o2g_warp.mvs.pictures import rasterize_dsm, save_dsm_png
-from o2g_warp.mvs.planesweep import DepthMap
 from o2g_warp.mvs.scene import MVSScene, load_scene, resize
 from o2g_warp.mvs.selection import PairScore, select_neighbours
 from o2g_warp.mvs.tasks import (
+    AnyDepth,
+    DepthFile,
+    as_depth_map,
     camera_arrays,
     depth_arrays,
     find_view,
@@ -63,13 +65,15 @@ class MVSResult:
 
     Attributes:
         cloud: The fused cloud.
-        depth_maps: Per-view depth maps (empty for an external cloud).
+        depth_maps: Per-view depth maps (empty for an external cloud); with the tiled
+            fusion of a written run, the files in ``ws.mvs_depth_dir``
+            (:class:`o2g_warp.mvs.tasks.DepthFile`, ``load()`` reads one).
         stats: Counts, plane settings and neighbour choices for the manifest.
         fused: The fused cloud before the learned DSM refinement (None without it).
     """
 
     cloud: PointCloud
-    depth_maps: list[DepthMap] = field(default_factory=list)
+    depth_maps: list[AnyDepth] = field(default_factory=list)
     stats: dict[str, Any] = field(default_factory=dict)
     fused: PointCloud | None = None
 
@@ -103,8 +107,8 @@ def neighbours_or_fail(ws: Workspace, scene: MVSScene, cfg: MVSConfig
 
 def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfig,
                 progress: bool = True, resume_dir: Path | None = None,
-                reuse: Sequence[Path] = ()
-                ) -> tuple[list[DepthMap], list[int], dict[str, Any]]:
+                reuse: Sequence[Path] = (), as_files: bool = False
+                ) -> tuple[list[AnyDepth], list[int], dict[str, Any]]:
     """Plane-sweep every view that has neighbours (:func:`o2g_warp.mvs.tasks.sweep_view`):
     ``cfg.threads`` views at a time in this process (``cfg.engine`` "threads"), or as one
     engine task per view (:func:`o2g_warp.mvs.tasks.sweep_views_engine`).
@@ -121,14 +125,19 @@ def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfi
         reuse: Further folders of keyed depth maps (:func:`o2g_warp.mvs.tasks.save_view`'s
             layout: the stage's last ``ws.mvs_depth_dir``), only read: a view whose key
             matches a map there is loaded, not swept.
+        as_files: With ``resume_dir``: give each depth map as its saved file
+            (:class:`o2g_warp.mvs.tasks.DepthFile`, in ``resume_dir`` or ``reuse``), not
+            held in memory (for the tiled fusion, which reads one map at a time).
 
     Returns:
         depth maps, the scene index of each, and plane settings per view (with the view's
         ``key``, and ``resumed`` for a view loaded instead of swept).
     """
+    as_files = as_files and resume_dir is not None
     if cfg.engine != "threads":
         if resume_dir is not None:
-            return sweep_views_engine(scene, neighbours, cfg, resume_dir, progress, reuse)
+            return sweep_views_engine(scene, neighbours, cfg, resume_dir, progress, reuse,
+                                      as_files)
         with tempfile.TemporaryDirectory(prefix="o2g-mvs-") as tmp:
             return sweep_views_engine(scene, neighbours, cfg, Path(tmp), progress, reuse)
     views = scene_views(scene, cfg)
@@ -136,9 +145,9 @@ def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfi
     folders = [*([resume_dir] if resume_dir is not None else []), *reuse]
     planes_info: dict[str, Any] = {}
 
-    def one(i: int) -> DepthMap:
+    def one(i: int) -> AnyDepth:
         name = scene.names[i]
-        done = find_view(folders, name, keys[i])
+        done = find_view(folders, name, keys[i], as_file=as_files)
         if done is not None:
             planes_info[name] = {**done[1], "key": keys[i], "resumed": True}
             return done[0]
@@ -147,6 +156,8 @@ def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfi
         planes_info[name] = {**info, "key": keys[i]}
         if resume_dir is not None:
             save_view(resume_dir, dm, keys[i], info)
+            if as_files:
+                return DepthFile(resume_dir / f"{Path(name).stem}.npz", name, dm.camera)
         return dm
 
     refs = list(keys)
@@ -184,13 +195,17 @@ def write_outputs(ws: Workspace, result: MVSResult, scene: MVSScene, cfg: MVSCon
     """Write depth maps (folder replaced as a whole), ``points.ply`` and ``dsm.png``.
 
     A swept depth map is written with its key, plane settings and camera
-    (:func:`o2g_warp.mvs.tasks.save_view`) so that a later run can take it up; an external
-    one (``--depths``) with its camera and per-pixel arrays only.
+    (:func:`o2g_warp.mvs.tasks.save_view`) so that a later run can take it up (a map given
+    as its file is copied; ``result.depth_maps`` then names the copy); an external one
+    (``--depths``) with its camera and per-pixel arrays only.
     """
     if result.depth_maps:
         planes = result.stats.get("planes", {})
         with atomic_dir(ws.mvs_depth_dir) as tmp:
             for dm in result.depth_maps:
+                if isinstance(dm, DepthFile):
+                    shutil.copyfile(dm.path, tmp / dm.path.name)
+                    continue
                 info = dict(planes.get(dm.name, {}))
                 key = info.pop("key", None)
                 info.pop("resumed", None)
@@ -200,6 +215,8 @@ def write_outputs(ws: Workspace, result: MVSResult, scene: MVSScene, cfg: MVSCon
                     arrays = {**camera_arrays(dm), **depth_arrays(dm)}
                     path = tmp / f"{Path(dm.name).stem}.npz"
                     np.savez_compressed(path, **arrays)  # type: ignore[arg-type]
+        result.depth_maps = [replace(dm, path=ws.mvs_depth_dir / dm.path.name)
+                             if isinstance(dm, DepthFile) else dm for dm in result.depth_maps]
     write_ply(ws.mvs_points, result.cloud)
     if result.fused is not None:
         write_ply(ws.mvs_points_fused, result.fused)
@@ -214,14 +231,15 @@ def write_outputs(ws: Workspace, result: MVSResult, scene: MVSScene, cfg: MVSCon
                  title=f"{ws.root.name}: {what}, {len(result.cloud)} points")
 
 
-def refine_fused(cloud: PointCloud, maps: list[DepthMap],
+def refine_fused(cloud: PointCloud, maps: Sequence[AnyDepth],
                  aoi: tuple[float, float, float, float], cfg: MVSConfig
                  ) -> tuple[PointCloud, dict[str, Any]]:
     """The learned DSM refinement of a fused cloud (``cfg.dsm_refine``), as a grid cloud.
 
     Args:
         cloud: The fused cloud.
-        maps: The depth maps it was fused from (their points are binned one view at a time).
+        maps: The depth maps it was fused from (their points are binned one view at a time;
+            a map given as its file is read then).
         aoi: Area of the refined grid (metres).
         cfg: Stage config.
 
@@ -235,14 +253,14 @@ def refine_fused(cloud: PointCloud, maps: list[DepthMap],
     if trained is not None and abs(float(trained) - cfg.dsm_refine_cell_m) > 1e-6:
         _log.warning("o2g mvs: warning: the height refiner %s was trained at %s m cells, "
                      "used at %g m", refiner.model_path, trained, cfg.dsm_refine_cell_m)
-    views = (dm.points().reshape(-1, 3) for dm in maps)
+    views = (as_depth_map(dm).points().reshape(-1, 3) for dm in maps)
     grid_pc, _, rstats = refine_cloud(cloud, views, aoi, cfg.dsm_refine_cell_m, refiner,
                                       cfg.dsm_refine_band_m, cfg.dsm_refine_band_share,
                                       cfg.dsm_refine_edit_m)
     return grid_pc, rstats
 
 
-def fuse_in_tiles(maps: list[DepthMap], colours: list[np.ndarray],
+def fuse_in_tiles(maps: Sequence[AnyDepth], colours: list[np.ndarray],
                   neighbours: dict[int, list[int]], options: dict[str, Any], cfg: MVSConfig,
                   resume_dir: Path | None, progress: bool = True
                   ) -> tuple[PointCloud, dict[str, object]]:
@@ -250,7 +268,7 @@ def fuse_in_tiles(maps: list[DepthMap], colours: list[np.ndarray],
     tiles on the stage's engine.
 
     Args:
-        maps: The depth maps.
+        maps: The depth maps (in memory or as their files, read one at a time).
         colours: (H, W, 3) float RGB of each map's view at the map's size.
         neighbours: Index -> indices of the maps each is checked against.
         options: Keywords of :func:`o2g_warp.mvs.fusion.fuse`.
@@ -298,7 +316,7 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
         fine = cfg.refine_scale if cfg.refine and points is None and depths is None else None
         scene = load_scene(ws, cfg.image_scale, cfg.max_views, fine)
     stats: dict[str, Any] = {"views": scene.names, "gsd_m": scene.gsd_m()}
-    maps: list[DepthMap] = []
+    maps: list[AnyDepth] = []
     if points is not None:
         pc = external.load_points(points, scene.cameras, scene.images, cfg.min_external_overlap)
         keep = statistical_outliers(pc.xyz, cfg.outlier_k, cfg.outlier_std)
@@ -309,7 +327,7 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
         cloud = pc
     else:
         if depths is not None:
-            maps = external.load_depths(depths, scene.full_cameras)
+            maps = list(external.load_depths(depths, scene.full_cameras))
             by_name = {n: i for i, n in enumerate(scene.names)}
             refs = [by_name[m.name] for m in maps]
             cams = [m.camera for m in maps]
@@ -320,13 +338,14 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
         else:
             neighbours, _ = neighbours_or_fail(ws, scene, cfg)
             with timer("sweep"):
+                # Tiled fusion reads one depth map at a time: the sweep gives their files.
                 maps, refs, planes = sweep_views(
                     scene, neighbours, cfg, progress, ws.mvs_partial_dir if write else None,
-                    reuse=[ws.mvs_depth_dir] if write else [])
+                    reuse=[ws.mvs_depth_dir] if write else [], as_files=cfg.fusion_tile_m > 0)
             stats["planes"] = planes
-        colours = [resize(scene.images[r], m.depth.shape[1], m.depth.shape[0])
-                   if scene.images[r].shape[:2] != m.depth.shape else scene.images[r]
-                   for r, m in zip(refs, maps, strict=True)]
+        colours = [resize(scene.images[r], m.camera.width, m.camera.height)
+                   if scene.images[r].shape[:2] != (m.camera.height, m.camera.width)
+                   else scene.images[r] for r, m in zip(refs, maps, strict=True)]
         min_consistent = cfg.min_consistent
         if len(maps) < 2 and min_consistent > 0:
             _log.warning("o2g mvs: warning: one depth map only; geometric consistency skipped")
@@ -343,7 +362,7 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
                 cloud, fstats = fuse_in_tiles(maps, colours, nb, options, cfg,
                                               ws.mvs_partial_dir if write else None, progress)
             else:
-                cloud, fstats = fuse(maps, colours, nb, **options)
+                cloud, fstats = fuse([as_depth_map(m) for m in maps], colours, nb, **options)
         stats.update(fstats)
     fused = None
     if cfg.dsm_refine and points is None and len(cloud) >= cfg.min_points:

@@ -26,6 +26,7 @@ import functools
 import hashlib
 import json
 import tempfile
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib import metadata
@@ -287,11 +288,79 @@ def load_view(folder: Path, name: str, key: str) -> tuple[DepthMap, dict[str, An
         return None
 
 
-def find_view(folders: Sequence[Path], name: str, key: str
-              ) -> tuple[DepthMap, dict[str, Any]] | None:
-    """:func:`load_view` from the first of ``folders`` that holds the view with this key."""
+@dataclass(frozen=True)
+class DepthFile:
+    """A depth map saved by :func:`save_view`, read only where needed: the tiled fusion
+    stages one map at a time, so the stage process need not hold every view's arrays.
+
+    Attributes:
+        path: The ``.npz``.
+        name: Image name of the view.
+        camera: The map's camera (its width and height are the map's).
+    """
+
+    path: Path
+    name: str
+    camera: PinholeCamera
+
+    def arrays(self, *names: str) -> dict[str, np.ndarray]:
+        """The named arrays of the file, those it lacks left out.
+
+        Raises:
+            InputError: The file is gone or unreadable.
+        """
+        try:
+            with np.load(self.path, allow_pickle=False) as z:
+                return {n: z[n] for n in names if n in z.files}
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+            raise InputError(self.path, f"depth map of view {self.name} unreadable: {e}") from e
+
+    def load(self) -> DepthMap:
+        """The whole depth map."""
+        a = self.arrays("depth", "height", "confidence", "views", "planar")
+        missing = {"depth", "height", "confidence", "views"} - set(a)
+        if missing:
+            raise InputError(self.path, f"depth map of view {self.name} lacks "
+                                        f"{', '.join(sorted(missing))}")
+        return DepthMap(self.name, self.camera, a["depth"], a["height"], a["confidence"],
+                        a["views"], a.get("planar"))
+
+
+AnyDepth = DepthMap | DepthFile
+"""A depth map in memory or in its file."""
+
+
+def as_depth_map(m: AnyDepth) -> DepthMap:
+    """``m`` in memory (a :class:`DepthFile` is read)."""
+    return m.load() if isinstance(m, DepthFile) else m
+
+
+def peek_view(folder: Path, name: str, key: str) -> tuple[DepthFile, dict[str, Any]] | None:
+    """As :func:`load_view`, but only the key, info and camera are read: the view's file
+    and info, or None.
+    """
+    path = folder / f"{Path(name).stem}.npz"
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if str(z["key"]) != key or not {"depth", "height", "confidence",
+                                            "views"} <= set(z.files):
+                return None
+            cam = PinholeCamera.from_dict(json.loads(str(z["camera"])))
+            info = json.loads(str(z["info"]))
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, InputError):
+        return None
+    return DepthFile(path, name, cam), info
+
+
+def find_view(folders: Sequence[Path], name: str, key: str, as_file: bool = False
+              ) -> tuple[AnyDepth, dict[str, Any]] | None:
+    """:func:`load_view` (with ``as_file``: :func:`peek_view`) from the first of
+    ``folders`` that holds the view with this key.
+    """
     for folder in folders:
-        done = load_view(folder, name, key)
+        done = peek_view(folder, name, key) if as_file else load_view(folder, name, key)
         if done is not None:
             return done
     return None
@@ -440,8 +509,9 @@ def _tasks(views: Sequence[ViewImages], neighbours: dict[int, list[int]], keys: 
 
 
 def sweep_views_engine(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfig,
-                       work_dir: Path, progress: bool = True, reuse: Sequence[Path] = ()
-                       ) -> tuple[list[DepthMap], list[int], dict[str, Any]]:
+                       work_dir: Path, progress: bool = True, reuse: Sequence[Path] = (),
+                       as_files: bool = False
+                       ) -> tuple[list[AnyDepth], list[int], dict[str, Any]]:
     """Plane-sweep every view that has neighbours as engine tasks (``cfg.engine``).
 
     Args:
@@ -455,6 +525,8 @@ def sweep_views_engine(scene: MVSScene, neighbours: dict[int, list[int]], cfg: M
         reuse: Folders of depth maps in :func:`save_view`'s layout (the stage's last
             output); a view whose key matches a map there is loaded and no task is
             submitted for it (no engine is started when every view matches).
+        as_files: Give each depth map as its file (:class:`DepthFile`, in ``work_dir`` or
+            ``reuse``), not read into memory.
 
     Returns:
         Depth maps, the scene index of each, and plane settings per view (with its
@@ -466,9 +538,9 @@ def sweep_views_engine(scene: MVSScene, neighbours: dict[int, list[int]], cfg: M
     """
     views = scene_views(scene, cfg)
     keys = view_keys(views, neighbours, scene.geo.z_range, cfg)
-    done: dict[int, tuple[DepthMap, dict[str, Any]]] = {}
+    done: dict[int, tuple[AnyDepth, dict[str, Any]]] = {}
     for i, key in keys.items():
-        hit = find_view(reuse, scene.names[i], key)
+        hit = find_view(reuse, scene.names[i], key, as_file=as_files)
         if hit is not None:
             done[i] = (hit[0], {**hit[1], "resumed": True})
     todo = {i: key for i, key in keys.items() if i not in done}
@@ -482,7 +554,7 @@ def sweep_views_engine(scene: MVSScene, neighbours: dict[int, list[int]], cfg: M
                                      for t, i in zip(tasks, todo, strict=True)})
     for t, i, r in zip(tasks, todo, results, strict=True):
         folder = work_dir / "views" / t.tile_id
-        got = load_view(folder, scene.names[i], todo[i])
+        got = find_view([folder], scene.names[i], todo[i], as_file=as_files)
         if got is None:
             raise InputError(folder / f"{t.tile_id}.npz", f"depth map of view {scene.names[i]} "
                              "missing or from other inputs after its task finished")

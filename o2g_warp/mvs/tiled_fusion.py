@@ -29,7 +29,9 @@ Steps 1, 3, 4 and 6 are sets of engine tasks (:mod:`o2g_warp.engine`,
 
 A task holds the points of one view, or of one tile's voxels, or the merged voxels of a
 tile and its margin (of the tiles around it for the few voxels searched again); the last
-step holds the fused cloud.
+step holds the fused cloud. The depth maps may be given as the sweep's files
+(:class:`o2g_warp.mvs.tasks.DepthFile`, as the stage does): each is read only to store its
+view task's inputs, one at a time.
 
 Equality with the whole-scene fusion: the voxel merge gives the same bits (the same points
 summed in the same order per voxel). A voxel's neighbour distances and normal are the same
@@ -70,7 +72,7 @@ from o2g_warp.mvs.fusion import (
     voxel_index,
 )
 from o2g_warp.mvs.planesweep import DepthMap
-from o2g_warp.mvs.tasks import warm_worker
+from o2g_warp.mvs.tasks import AnyDepth, DepthFile, warm_worker
 from o2g_warp.pointcloud import PointCloud
 
 _log = logs.get("mvs")
@@ -604,30 +606,40 @@ def _run(tasks: list[TileTask], engine: EngineConfig, what: str, names: dict[str
     return results
 
 
-def _store_map(dm: DepthMap, colour: np.ndarray | None, tmp: Path, store: str
+def _store_map(dm: AnyDepth, colour: np.ndarray | None, tmp: Path, store: str
                ) -> dict[str, str]:
-    """Input URLs (``meta``, ``depth``, ``planar``, ``colour``) of one depth map."""
+    """Input URLs (``meta``, ``depth``, ``planar``, ``colour``) of one depth map (of a
+    :class:`o2g_warp.mvs.tasks.DepthFile`, its depth and plane fills are read here).
+    """
     stem = Path(dm.name).stem
     meta = {"name": dm.name, "camera": dm.camera.to_dict()}
     (tmp / f"{stem}.json").write_text(json.dumps(meta, sort_keys=True), encoding="utf-8")
+    if isinstance(dm, DepthFile):
+        got = dm.arrays("depth", "planar")
+        if "depth" not in got:
+            raise InputError(dm.path, f"depth map of view {dm.name} lacks 'depth'")
+        depth, planar = got["depth"], got.get("planar")
+    else:
+        depth, planar = dm.depth, dm.planar
     files = {"meta": tmp / f"{stem}.json", "depth": tmp / f"{stem}_depth.npy"}
-    np.save(files["depth"], np.ascontiguousarray(dm.depth, np.float64))
-    if dm.planar is not None:
+    np.save(files["depth"], np.ascontiguousarray(depth, np.float64))
+    if planar is not None:
         files["planar"] = tmp / f"{stem}_planar.npy"
-        np.save(files["planar"], np.ascontiguousarray(dm.planar, np.bool_))
+        np.save(files["planar"], np.ascontiguousarray(planar, np.bool_))
     if colour is not None:
         files["colour"] = tmp / f"{stem}_colour.npy"
         np.save(files["colour"], np.ascontiguousarray(colour, np.float32))
     return {kind: put_input(p, store) for kind, p in files.items()}
 
 
-def view_tasks(depth_maps: Sequence[DepthMap], colours: Sequence[np.ndarray],
+def view_tasks(depth_maps: Sequence[AnyDepth], colours: Sequence[np.ndarray],
                neighbours: dict[int, list[int]], options: dict[str, Any], aoi: AOI,
                bucket_m: float, work_dir: Path) -> list[TileTask]:
     """One engine task per depth map (:func:`view_task`), inputs stored by content.
 
     Args:
-        depth_maps: The depth maps, in fusion order.
+        depth_maps: The depth maps, in fusion order (in memory or as their files, read
+            one at a time).
         colours: (H, W, 3) float RGB of each map's view at the map's size.
         neighbours: Index -> indices of the maps each is checked against.
         options: Keywords of :func:`o2g_warp.mvs.fusion.view_points`.
@@ -677,7 +689,7 @@ def _combine(parts: Sequence[Sequence[float]]) -> tuple[int, float, float]:
     return n, mean, m2
 
 
-def fuse_tiled(depth_maps: Sequence[DepthMap], colours: Sequence[np.ndarray],
+def fuse_tiled(depth_maps: Sequence[AnyDepth], colours: Sequence[np.ndarray],
                neighbours: dict[int, list[int]], *, min_consistent: int,
                max_reproj_px: float, max_depth_m: float, voxel_m: float, outlier_k: int,
                outlier_std: float, normal_k: int, aoi: AOI, tile_m: float, margin_m: float,
@@ -688,7 +700,9 @@ def fuse_tiled(depth_maps: Sequence[DepthMap], colours: Sequence[np.ndarray],
     """Fuse depth maps into one cloud, tile by tile (the steps in the module's docstring).
 
     Args:
-        depth_maps: One per reference view.
+        depth_maps: One per reference view, in memory or as its file
+            (:class:`o2g_warp.mvs.tasks.DepthFile`: read one at a time to store the view
+            tasks' inputs, never all at once).
         colours: (H, W, 3) float RGB of each depth map's view, at the depth map's size.
         neighbours: Index -> indices of the depth maps to check consistency against.
         min_consistent: Agreeing maps a pixel needs.

@@ -6,6 +6,11 @@ view, :mod:`o2g_warp.mvs.tasks`, as ``engine`` says), fuses the depth maps (the 
 scene at once, or in tiles of the AOI as engine tasks: :mod:`o2g_warp.mvs.tiled_fusion`)
 and writes ``ws.mvs_depth_dir``, ``ws.mvs_points`` and ``ws.mvs_dsm_png``. An external
 cloud (``points``) or external depth maps (``depths``) replace the sweep.
+
+The depth maps in ``ws.mvs_depth_dir`` carry their view's key
+(:func:`o2g_warp.mvs.tasks.view_key`): a re-run, for instance after a change of a fusion
+setting (:data:`o2g_warp.mvs.tasks.FUSION_KEYS`), loads every view whose key matches
+instead of sweeping it again, before the folder is replaced by the new maps.
 """
 
 from __future__ import annotations
@@ -13,8 +18,9 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -30,19 +36,21 @@ from o2g_warp.mvs import external
 from o2g_warp.mvs.config import MVSConfig
 from o2g_warp.mvs.fusion import fuse, pca_normals, statistical_outliers
 from o2g_warp.mvs.pictures import rasterize_dsm, save_dsm_png
-from o2g_warp.mvs.planesweep import DepthMap
 from o2g_warp.mvs.scene import MVSScene, load_scene, resize
 from o2g_warp.mvs.selection import PairScore, select_neighbours
 from o2g_warp.mvs.tasks import (
+    AnyDepth,
+    DepthFile,
+    as_depth_map,
+    camera_arrays,
     depth_arrays,
+    find_view,
     fusion_engine_config,
-    load_view,
     save_view,
     scene_views,
     sweep_view,
     sweep_views_engine,
-    view_digest,
-    view_key,
+    view_keys,
 )
 from o2g_warp.mvs.tiled_fusion import fuse_tiled
 from o2g_warp.pointcloud import PointCloud, write_ply
@@ -57,13 +65,15 @@ class MVSResult:
 
     Attributes:
         cloud: The fused cloud.
-        depth_maps: Per-view depth maps (empty for an external cloud).
+        depth_maps: Per-view depth maps (empty for an external cloud); with the tiled
+            fusion of a written run, the files in ``ws.mvs_depth_dir``
+            (:class:`o2g_warp.mvs.tasks.DepthFile`, ``load()`` reads one).
         stats: Counts, plane settings and neighbour choices for the manifest.
         fused: The fused cloud before the learned DSM refinement (None without it).
     """
 
     cloud: PointCloud
-    depth_maps: list[DepthMap] = field(default_factory=list)
+    depth_maps: list[AnyDepth] = field(default_factory=list)
     stats: dict[str, Any] = field(default_factory=dict)
     fused: PointCloud | None = None
 
@@ -96,8 +106,9 @@ def neighbours_or_fail(ws: Workspace, scene: MVSScene, cfg: MVSConfig
 
 
 def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfig,
-                progress: bool = True, resume_dir: Path | None = None
-                ) -> tuple[list[DepthMap], list[int], dict[str, Any]]:
+                progress: bool = True, resume_dir: Path | None = None,
+                reuse: Sequence[Path] = (), as_files: bool = False
+                ) -> tuple[list[AnyDepth], list[int], dict[str, Any]]:
     """Plane-sweep every view that has neighbours (:func:`o2g_warp.mvs.tasks.sweep_view`):
     ``cfg.threads`` views at a time in this process (``cfg.engine`` "threads"), or as one
     engine task per view (:func:`o2g_warp.mvs.tasks.sweep_views_engine`).
@@ -111,41 +122,47 @@ def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfi
             everything it depends on, and views whose saved key matches are loaded instead
             of swept again (an interrupted run resumes view by view). The engine keeps its
             task inputs and outputs there (in a temporary folder when None).
+        reuse: Further folders of keyed depth maps (:func:`o2g_warp.mvs.tasks.save_view`'s
+            layout: the stage's last ``ws.mvs_depth_dir``), only read: a view whose key
+            matches a map there is loaded, not swept.
+        as_files: With ``resume_dir``: give each depth map as its saved file
+            (:class:`o2g_warp.mvs.tasks.DepthFile`, in ``resume_dir`` or ``reuse``), not
+            held in memory (for the tiled fusion, which reads one map at a time).
 
     Returns:
-        depth maps, the scene index of each, and plane settings per view.
+        depth maps, the scene index of each, and plane settings per view (with the view's
+        ``key``, and ``resumed`` for a view loaded instead of swept).
     """
+    as_files = as_files and resume_dir is not None
     if cfg.engine != "threads":
         if resume_dir is not None:
-            return sweep_views_engine(scene, neighbours, cfg, resume_dir, progress)
+            return sweep_views_engine(scene, neighbours, cfg, resume_dir, progress, reuse,
+                                      as_files)
         with tempfile.TemporaryDirectory(prefix="o2g-mvs-") as tmp:
-            return sweep_views_engine(scene, neighbours, cfg, Path(tmp), progress)
-    warp_util.init()
-    wp.load_module(stereo_kernels, device=warp_util.device())
+            return sweep_views_engine(scene, neighbours, cfg, Path(tmp), progress, reuse)
     views = scene_views(scene, cfg)
-    refs = [i for i in range(len(scene.cameras)) if neighbours[i]]
+    keys = view_keys(views, neighbours, scene.geo.z_range, cfg)
+    folders = [*([resume_dir] if resume_dir is not None else []), *reuse]
     planes_info: dict[str, Any] = {}
-    digests: list[str] = []
-    if resume_dir is not None:
-        digests = [view_digest(v) for v in views]
 
-    def one(i: int) -> DepthMap:
-        group = [i, *neighbours[i]]
-        key = ""
-        if resume_dir is not None:
-            key = view_key(cfg, [views[j] for j in group], [digests[j] for j in group],
-                           scene.geo.z_range)
-            done = load_view(resume_dir, scene.names[i], key)
-            if done is not None:
-                planes_info[scene.names[i]] = {**done[1], "resumed": True}
-                return done[0]
+    def one(i: int) -> AnyDepth:
+        name = scene.names[i]
+        done = find_view(folders, name, keys[i], as_file=as_files)
+        if done is not None:
+            planes_info[name] = {**done[1], "key": keys[i], "resumed": True}
+            return done[0]
         dm, info = sweep_view(views[i], [views[j] for j in neighbours[i]], scene.geo.z_range,
                               cfg)
-        planes_info[scene.names[i]] = info
+        planes_info[name] = {**info, "key": keys[i]}
         if resume_dir is not None:
-            save_view(resume_dir, dm, key, info)
+            save_view(resume_dir, dm, keys[i], info)
+            if as_files:
+                return DepthFile(resume_dir / f"{Path(name).stem}.npz", name, dm.camera)
         return dm
 
+    refs = list(keys)
+    warp_util.init()
+    wp.load_module(stereo_kernels, device=warp_util.device())
     with ThreadPoolExecutor(max_workers=cfg.threads) as pool:
         maps = list(logs.progress(pool.map(one, refs), total=len(refs), desc="o2g mvs: sweep",
                                   unit="view", enabled=progress))
@@ -175,14 +192,31 @@ def _voxel(cfg: MVSConfig, scene: MVSScene) -> float:
 
 
 def write_outputs(ws: Workspace, result: MVSResult, scene: MVSScene, cfg: MVSConfig) -> None:
-    """Write depth maps (folder replaced as a whole), ``points.ply`` and ``dsm.png``."""
+    """Write depth maps (folder replaced as a whole), ``points.ply`` and ``dsm.png``.
+
+    A swept depth map is written with its key, plane settings and camera
+    (:func:`o2g_warp.mvs.tasks.save_view`) so that a later run can take it up (a map given
+    as its file is copied; ``result.depth_maps`` then names the copy); an external one
+    (``--depths``) with its camera and per-pixel arrays only.
+    """
     if result.depth_maps:
+        planes = result.stats.get("planes", {})
         with atomic_dir(ws.mvs_depth_dir) as tmp:
             for dm in result.depth_maps:
-                c = dm.camera
-                np.savez_compressed(tmp / f"{Path(dm.name).stem}.npz",
-                                    K=c.K, R=c.R, t=c.t, size=np.array([c.width, c.height]),
-                                    **depth_arrays(dm))  # type: ignore[arg-type]
+                if isinstance(dm, DepthFile):
+                    shutil.copyfile(dm.path, tmp / dm.path.name)
+                    continue
+                info = dict(planes.get(dm.name, {}))
+                key = info.pop("key", None)
+                info.pop("resumed", None)
+                if key is not None:
+                    save_view(tmp, dm, str(key), info)
+                else:
+                    arrays = {**camera_arrays(dm), **depth_arrays(dm)}
+                    path = tmp / f"{Path(dm.name).stem}.npz"
+                    np.savez_compressed(path, **arrays)  # type: ignore[arg-type]
+        result.depth_maps = [replace(dm, path=ws.mvs_depth_dir / dm.path.name)
+                             if isinstance(dm, DepthFile) else dm for dm in result.depth_maps]
     write_ply(ws.mvs_points, result.cloud)
     if result.fused is not None:
         write_ply(ws.mvs_points_fused, result.fused)
@@ -197,14 +231,15 @@ def write_outputs(ws: Workspace, result: MVSResult, scene: MVSScene, cfg: MVSCon
                  title=f"{ws.root.name}: {what}, {len(result.cloud)} points")
 
 
-def refine_fused(cloud: PointCloud, maps: list[DepthMap],
+def refine_fused(cloud: PointCloud, maps: Sequence[AnyDepth],
                  aoi: tuple[float, float, float, float], cfg: MVSConfig
                  ) -> tuple[PointCloud, dict[str, Any]]:
     """The learned DSM refinement of a fused cloud (``cfg.dsm_refine``), as a grid cloud.
 
     Args:
         cloud: The fused cloud.
-        maps: The depth maps it was fused from (their points are binned one view at a time).
+        maps: The depth maps it was fused from (their points are binned one view at a time;
+            a map given as its file is read then).
         aoi: Area of the refined grid (metres).
         cfg: Stage config.
 
@@ -218,14 +253,14 @@ def refine_fused(cloud: PointCloud, maps: list[DepthMap],
     if trained is not None and abs(float(trained) - cfg.dsm_refine_cell_m) > 1e-6:
         _log.warning("o2g mvs: warning: the height refiner %s was trained at %s m cells, "
                      "used at %g m", refiner.model_path, trained, cfg.dsm_refine_cell_m)
-    views = (dm.points().reshape(-1, 3) for dm in maps)
+    views = (as_depth_map(dm).points().reshape(-1, 3) for dm in maps)
     grid_pc, _, rstats = refine_cloud(cloud, views, aoi, cfg.dsm_refine_cell_m, refiner,
                                       cfg.dsm_refine_band_m, cfg.dsm_refine_band_share,
                                       cfg.dsm_refine_edit_m)
     return grid_pc, rstats
 
 
-def fuse_in_tiles(maps: list[DepthMap], colours: list[np.ndarray],
+def fuse_in_tiles(maps: Sequence[AnyDepth], colours: list[np.ndarray],
                   neighbours: dict[int, list[int]], options: dict[str, Any], cfg: MVSConfig,
                   resume_dir: Path | None, progress: bool = True
                   ) -> tuple[PointCloud, dict[str, object]]:
@@ -233,7 +268,7 @@ def fuse_in_tiles(maps: list[DepthMap], colours: list[np.ndarray],
     tiles on the stage's engine.
 
     Args:
-        maps: The depth maps.
+        maps: The depth maps (in memory or as their files, read one at a time).
         colours: (H, W, 3) float RGB of each map's view at the map's size.
         neighbours: Index -> indices of the maps each is checked against.
         options: Keywords of :func:`o2g_warp.mvs.fusion.fuse`.
@@ -281,7 +316,7 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
         fine = cfg.refine_scale if cfg.refine and points is None and depths is None else None
         scene = load_scene(ws, cfg.image_scale, cfg.max_views, fine)
     stats: dict[str, Any] = {"views": scene.names, "gsd_m": scene.gsd_m()}
-    maps: list[DepthMap] = []
+    maps: list[AnyDepth] = []
     if points is not None:
         pc = external.load_points(points, scene.cameras, scene.images, cfg.min_external_overlap)
         keep = statistical_outliers(pc.xyz, cfg.outlier_k, cfg.outlier_std)
@@ -292,7 +327,7 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
         cloud = pc
     else:
         if depths is not None:
-            maps = external.load_depths(depths, scene.full_cameras)
+            maps = list(external.load_depths(depths, scene.full_cameras))
             by_name = {n: i for i, n in enumerate(scene.names)}
             refs = [by_name[m.name] for m in maps]
             cams = [m.camera for m in maps]
@@ -303,12 +338,14 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
         else:
             neighbours, _ = neighbours_or_fail(ws, scene, cfg)
             with timer("sweep"):
-                maps, refs, planes = sweep_views(scene, neighbours, cfg, progress,
-                                                 ws.mvs_partial_dir if write else None)
+                # Tiled fusion reads one depth map at a time: the sweep gives their files.
+                maps, refs, planes = sweep_views(
+                    scene, neighbours, cfg, progress, ws.mvs_partial_dir if write else None,
+                    reuse=[ws.mvs_depth_dir] if write else [], as_files=cfg.fusion_tile_m > 0)
             stats["planes"] = planes
-        colours = [resize(scene.images[r], m.depth.shape[1], m.depth.shape[0])
-                   if scene.images[r].shape[:2] != m.depth.shape else scene.images[r]
-                   for r, m in zip(refs, maps, strict=True)]
+        colours = [resize(scene.images[r], m.camera.width, m.camera.height)
+                   if scene.images[r].shape[:2] != (m.camera.height, m.camera.width)
+                   else scene.images[r] for r, m in zip(refs, maps, strict=True)]
         min_consistent = cfg.min_consistent
         if len(maps) < 2 and min_consistent > 0:
             _log.warning("o2g mvs: warning: one depth map only; geometric consistency skipped")
@@ -325,7 +362,7 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
                 cloud, fstats = fuse_in_tiles(maps, colours, nb, options, cfg,
                                               ws.mvs_partial_dir if write else None, progress)
             else:
-                cloud, fstats = fuse(maps, colours, nb, **options)
+                cloud, fstats = fuse([as_depth_map(m) for m in maps], colours, nb, **options)
         stats.update(fstats)
     fused = None
     if cfg.dsm_refine and points is None and len(cloud) >= cfg.min_points:

@@ -281,6 +281,22 @@ def test_threads_and_process_engines_give_the_same_cloud(inputs, tmp_path) -> No
         _same_cloud(ref, cloud)
 
 
+def test_a_worker_killed_mid_merge_is_survived(inputs, tmp_path, monkeypatch) -> None:
+    """SIGKILL of the process that merges one tile: the pool is rebuilt, the lost tiles run
+    again, and the cloud is still the whole-scene one."""
+    from o2g_warp.engine.dask_engine import EngineConfig
+
+    marker = tmp_path / "died"
+    monkeypatch.setenv("O2G_TEST_DIE_MARKER", str(marker))
+    monkeypatch.setattr(tiled_fusion, "MERGE_TASK", "fusion_worker_death:merge_or_die")
+    cfg = EngineConfig(engine="process", workers=2, warmup=tiled_fusion.WARMUP)
+    cloud, stats = _tiled(inputs, tmp_path / "run", engine=cfg)
+    assert marker.is_file() and int(marker.read_text()) > 0  # a worker was killed
+    assert len(_done(tmp_path / "run", "merge")) == stats["fusion_tiles"]["tiles"]
+    maps, cols, nb, opts = inputs
+    _same_cloud(fuse(maps, cols, nb, **opts)[0], cloud)
+
+
 def test_pipeline_passes_the_tile_settings(rig, tmp_path, monkeypatch) -> None:
     cams, imgs = rig
     ws = make_workspace(tmp_path / "ws", cams, imgs)

@@ -76,6 +76,7 @@ def main() -> None:
                      "refined": _scores(img["refined"]), "base": base,
                      "texture_s": round(t, 1)})
     assert base is not None
+    base = rows[0]["base"]
     keys = list(base)
     head = ["restorer", "strength", "variant", *[f"{k} PSNR / SSIM / GMSD" for k in keys],
             *[f"gain {k} dB / SSIM / GMSD" for k in keys], "texture stage (s)"]
@@ -87,7 +88,9 @@ def main() -> None:
         ref, b = r["refined"], r["base"]
         lines.append("| " + " | ".join([
             Path(r["model"]).name, f"{r['strength']:g}",
-            f"{r['variant']} ({', '.join(r['sets'])})" if r["variant"] else "",
+            (f"{r['variant']} ({', '.join(r['sets'])})" if r["variant"] else "")
+            + (" (own base: " + ", ".join(f"{b[k][0]:.2f} / {b[k][1]:.3f}" for k in keys) + ")"
+               if b != base else ""),
             *[f"{ref[k][0]:.2f} / {ref[k][1]:.3f} / {ref[k][2]:.4f}" for k in keys],
             *[f"{ref[k][0] - b[k][0]:+.2f} / {ref[k][1] - b[k][1]:+.3f} / "
               f"{ref[k][2] - b[k][2]:+.4f}" for k in keys],

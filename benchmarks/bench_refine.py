@@ -78,6 +78,8 @@ def main() -> None:
     assert base is not None
     base = rows[0]["base"]
     keys = list(base)
+    names = [Path(m).name for m in a.model]
+    label = {m: n if names.count(n) == 1 else m for m, n in zip(a.model, names, strict=True)}
     head = ["restorer", "strength", "variant", *[f"{k} PSNR / SSIM / GMSD" for k in keys],
             *[f"gain {k} dB / SSIM / GMSD" for k in keys], "texture stage (s)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -87,7 +89,7 @@ def main() -> None:
     for r in rows:
         ref, b = r["refined"], r["base"]
         lines.append("| " + " | ".join([
-            Path(r["model"]).name, f"{r['strength']:g}",
+            label[r["model"]], f"{r['strength']:g}",
             (f"{r['variant']} ({', '.join(r['sets'])})" if r["variant"] else "")
             + (" (own base: " + ", ".join(f"{b[k][0]:.2f} / {b[k][1]:.3f}" for k in keys) + ")"
                if b != base else ""),

@@ -33,9 +33,9 @@ class TextureConfig:
         refine_lr: Texel learning rate during refinement (a fresh Adam takes steps of about
             this size even where gradients are tiny, so it is kept well below ``lr``; the
             default was chosen on a development city, seed 10100, with the restorer of
-            hand-made pairs, see ``benchmarks/results/texture.md``; the ``demo`` preset, with
-            the restorer of pipeline pairs, takes 0.0015 and 150 steps, see
-            ``benchmarks/results/refine_demo.md``).
+            hand-made pairs, see ``benchmarks/results/texture.md``; re-measured with the
+            restorer of pipeline pairs in ``benchmarks/results/refine_demo.md``: faster rates
+            gain more on synthetic cities and lose SSIM on JAX_068).
         refine_sat_weight: Weight of the satellite loss kept during refinement.
         refine_mask_erode_px: Pseudo-view pixels within this distance of the background
             are left out of the refinement loss.

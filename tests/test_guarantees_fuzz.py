@@ -18,6 +18,10 @@ import pytest
 SECONDS_PER_READER = 1.5
 """Fuzzing time per reader in the default run (the slow run uses ten times as much)."""
 
+MIN_CASES = 9
+"""Cases every reader gets whatever the time (three of each mode), so that a loaded machine
+makes the run longer, not emptier."""
+
 READERS = ("image", "tiff", "ply", "ply_ascii", "las", "satnerf", "colmap", "colmap_images",
            "onnx", "checkpoint")
 
@@ -31,13 +35,14 @@ _CHILD = textwrap.dedent('''
     from o2g_warp.errors import InputError
 
     kind, seconds, work = sys.argv[1], float(sys.argv[2]), Path(sys.argv[3])
+    min_cases = int(sys.argv[5])
     seed_path = make_seed(kind, work)
     seed = seed_path.read_bytes()
     read_with(kind, seed_path)  # the valid seed is accepted (and the reader's imports warm)
     rng = random.Random(0)
     failures, n = [], 0
     end = time.perf_counter() + seconds
-    while time.perf_counter() < end:
+    while time.perf_counter() < end or n < min_cases:
         mode = n % 3
         if mode == 0:
             data = rng.randbytes(rng.randint(0, 600))
@@ -66,7 +71,7 @@ _CHILD = textwrap.dedent('''
 def _fuzz(kind: str, seconds: float, tmp_path: Path) -> dict:
     here = Path(__file__).parent
     proc = subprocess.run([sys.executable, "-c", _CHILD, kind, str(seconds), str(tmp_path),
-                           str(here)], capture_output=True, text=True,
+                           str(here), str(MIN_CASES)], capture_output=True, text=True,
                           timeout=seconds + 90)
     assert proc.returncode == 0, f"{kind}: the reader crashed: {proc.stderr[-1500:]}"
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -75,7 +80,7 @@ def _fuzz(kind: str, seconds: float, tmp_path: Path) -> dict:
 @pytest.mark.parametrize("kind", READERS)
 def test_fuzz_reader_gives_only_clean_errors(kind: str, tmp_path: Path) -> None:
     out = _fuzz(kind, SECONDS_PER_READER, tmp_path)
-    assert out["cases"] >= 3
+    assert out["cases"] >= MIN_CASES
     assert not out["failures"], f"{kind}: {out['failures']}"
 
 

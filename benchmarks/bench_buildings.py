@@ -72,6 +72,18 @@ def machine(load0: tuple[float, float, float]) -> str:
             f"{load0[0]:.2f} at the start, {os.getloadavg()[0]:.2f} at the end")
 
 
+def write_results(out: Path, title: str, cmd: str, load0: tuple[float, float, float],
+                  body: list[str], rows: list[dict[str, Any]]) -> None:
+    """Write a results file ``out`` (Markdown: title, command, machine, date, ``body``) and
+    ``rows`` beside it as JSON (``out`` with suffix ``.json``); print the Markdown."""
+    md = [f"# {title}", "", f"Command: `{cmd}`  ", f"Machine: {machine(load0)}  ",
+          f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}", "", *body, ""]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(md))
+    out.with_suffix(".json").write_text(json.dumps(rows, indent=2))
+    print("\n".join(md))
+
+
 def _row(name: str, ws: Workspace, wall: float | None) -> dict[str, Any]:
     m = json.loads(ws.eval_metrics.read_text())["geometry"]
     d, bd = m["dsm"], m.get("dsm_breakdown", {})

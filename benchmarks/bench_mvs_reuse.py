@@ -17,11 +17,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import time
 from pathlib import Path
 from typing import Any
 
-from bench_buildings import copy_workspace, machine, o2g
+from bench_buildings import copy_workspace, o2g, write_results
 
 from o2g_warp.pointcloud import read_points
 
@@ -77,14 +76,8 @@ def main() -> None:
     cmd = " ".join(["python", "benchmarks/bench_mvs_reuse.py", "--ws", str(a.ws), "--preset",
                     a.preset, "--key", a.key, "--values", a.values,
                     *(["--verify"] if a.verify else []), "--out", str(a.out)])
-    md = [f"# MVS re-runs after a fusion-only change, preset `{a.preset}`", "",
-          f"Command: `{cmd}`  ", f"Machine: {machine(load0)}  ",
-          f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}", "", *lines, ""]
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text("\n".join(md))
-    a.out.with_suffix(".json").write_text(json.dumps(rows, indent=2))
-    print("\n".join(md))
-
+    write_results(a.out, f"MVS re-runs after a fusion-only change, preset `{a.preset}`", cmd,
+                  load0, lines, rows)
 
 if __name__ == "__main__":
     main()

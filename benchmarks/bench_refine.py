@@ -20,11 +20,10 @@ import argparse
 import itertools
 import json
 import os
-import time
 from pathlib import Path
 from typing import Any
 
-from bench_buildings import copy_workspace, machine, o2g
+from bench_buildings import copy_workspace, o2g, write_results
 
 KEEP = ("images", "sparse", "gt", "mvs", "geometry", "geo.json", "views.json", "synth",
         "cameras")
@@ -102,17 +101,10 @@ def main() -> None:
                     *[f"--strength {s:g}" for s in a.strength],
                     *[f"--set {kv}" for kv in a.sets],
                     *[f'--variant "{v}"' for v in a.variant], "--out", str(a.out)])
-    md = [f"# In-pipeline restorer gain, preset `{a.preset}`", "", f"Command: `{cmd}`  ",
-          f"Machine: {machine(load0)}  ",
-          f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}", "",
-          "Test-view scores over the pixels that show the reconstruction area (o2g eval); "
-          "GMSD is lower for closer gradients (the perceptual proxy); the base texture is "
-          "the same in every row.", "", *lines, ""]
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text("\n".join(md))
-    a.out.with_suffix(".json").write_text(json.dumps(rows, indent=2))
-    print("\n".join(md))
-
+    write_results(a.out, f"In-pipeline restorer gain, preset `{a.preset}`", cmd, load0,
+                  ["Test-view scores over the pixels that show the reconstruction area (o2g "
+                   "eval); GMSD is lower for closer gradients (the perceptual proxy); the base "
+                   "texture is the same in every row.", "", *lines], rows)
 
 if __name__ == "__main__":
     main()

@@ -74,6 +74,9 @@ def _facade_family(city, ids: list[int]) -> set[int]:
 
 def test_style_families_keep_the_layout_and_use_only_their_shapes_and_colours():
     from o2g_warp.synth.city import STYLES
+    from o2g_warp.synth.config import STYLE_NAMES
+
+    assert set(STYLE_NAMES) == {"all", *STYLES}
 
     a = generate_city(3, 240.0)
     assert generate_city(3, 240.0, style="all").buildings == a.buildings

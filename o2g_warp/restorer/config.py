@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from o2g_warp.synth.config import check_style
+
 
 @dataclass
 class RestorerConfig:
@@ -132,9 +134,7 @@ class RestorerConfig:
             raise ValueError(f"pipeline_sets entries must read STAGE.KEY=VALUE, got {bad}")
         if self.n_cities < 1 or self.views_per_city < 1 or self.n_heldout_cities < 0:
             raise ValueError("n_cities and views_per_city must be >= 1, n_heldout_cities >= 0")
-        if self.style not in ("all", "modern", "traditional"):
-            raise ValueError(f"style must be 'all', 'modern' or 'traditional', got "
-                             f"{self.style!r}")
+        check_style(self.style)
         if self.width < 16 or self.height < 16:
             raise ValueError(f"render size {self.width}x{self.height} is below 16 pixels")
         if self.crop < 16 or self.crop > min(self.width, self.height):

@@ -20,6 +20,7 @@ from typing import Any, Literal
 import numpy as np
 
 from o2g_warp.synth import materials as M
+from o2g_warp.synth.config import check_style
 
 Lod = Literal["full", "reduced"]
 
@@ -310,10 +311,9 @@ walls seen in training)."""
 
 def _style_draws(style: str) -> tuple[np.ndarray, tuple[int, ...] | None]:
     """Shape probabilities and facade colour subset of a style (``None``: every colour)."""
+    check_style(style)
     if style == "all":
         return _SHAPE_P / _SHAPE_P.sum(), None
-    if style not in STYLES:
-        raise ValueError(f"style must be 'all' or one of {sorted(STYLES)}, got {style!r}")
     shapes, facades = STYLES[style]
     p = np.where(np.isin(np.array(SHAPES), shapes), _SHAPE_P, 0.0)
     return p / p.sum(), facades
@@ -624,12 +624,14 @@ def _add_non_25d(b: _Builder, rng: np.random.Generator, lay: _Layout) -> list[in
 
 
 def _add_blocks(b: _Builder, rng: np.random.Generator, lay: _Layout, full: bool,
-                spheres: dict[int, Any], non_25d: list[int], lot_scale: float = 1.0,
-                style: str = "all") -> list[dict[str, Any]]:
+                spheres: dict[int, Any], non_25d: list[int],
+                draws: tuple[np.ndarray, tuple[int, ...] | None], lot_scale: float = 1.0
+                ) -> list[dict[str, Any]]:
     """Trees of the parks, and the lots of the built blocks: a building each (the first one
     not left empty overhangs, unless the style has no overhangs) or, on an empty or too
-    small lot, trees. A style changes which shape and facade colour each draw picks, not
-    the number of draws, so the layout stays that of the seed.
+    small lot, trees. ``draws`` (:func:`_style_draws` of the city's style) changes which
+    shape and facade colour each draw picks, not the number of draws, so the layout stays
+    that of the seed.
 
     Returns:
         One record per building (id, shape, height, centre, angle); overhanging buildings
@@ -637,7 +639,7 @@ def _add_blocks(b: _Builder, rng: np.random.Generator, lay: _Layout, full: bool,
     """
     ax, ay, E = lay.ax, lay.ay, lay.extent
     buildings: list[dict[str, Any]] = []
-    shape_p, facades = _style_draws(style)
+    shape_p, facades = draws
     forced_overhang = bool(shape_p[SHAPES.index("overhang")] > 0)
     for (i, j), kind in lay.block_kind.items():
         _, x0, x1 = ax[i]
@@ -741,7 +743,7 @@ def generate_city(seed: int, extent_m: float, lod: Lod = "full", block_scale: fl
     Raises:
         ValueError: Unknown ``lod`` or ``style``, a city smaller than 40 m or a scale <= 0.
     """
-    _style_draws(style)
+    draws = _style_draws(style)
     if lod not in ("full", "reduced"):
         raise ValueError(f"lod must be 'full' or 'reduced', got {lod!r}")
     if not (block_scale > 0 and lot_scale > 0):
@@ -757,7 +759,7 @@ def generate_city(seed: int, extent_m: float, lod: Lod = "full", block_scale: fl
     _add_ground(b, lay)
     non_25d = _add_non_25d(b, rng, lay)
     spheres: dict[int, Any] = {}
-    buildings = _add_blocks(b, rng, lay, full, spheres, non_25d, lot_scale, style)
+    buildings = _add_blocks(b, rng, lay, full, spheres, non_25d, draws, lot_scale)
     _add_street_trees(b, rng, lay, full, spheres)
     return b.build(seed=int(seed), extent_m=E, lod=lod, texture_detail=1.0 if full else 0.0,
                    buildings=buildings, non_25d=non_25d)

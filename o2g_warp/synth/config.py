@@ -10,6 +10,16 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+STYLE_NAMES = ("all", "modern", "traditional")
+"""Values of ``style``: every building style, or one family of ``o2g_warp.synth.city.STYLES``
+(the restorer's training cities take the same values)."""
+
+
+def check_style(style: str) -> None:
+    """Raise ValueError unless ``style`` is one of :data:`STYLE_NAMES`."""
+    if style not in STYLE_NAMES:
+        raise ValueError(f"style must be 'all', 'modern' or 'traditional', got {style!r}")
+
 
 @dataclass
 class SynthConfig:
@@ -110,9 +120,7 @@ class SynthConfig:
                self.sat_gsd_m) <= 0:
             raise ValueError("extent_m, block_scale, lot_scale, sat_altitude_m and sat_gsd_m "
                              "must be positive")
-        if self.style not in ("all", "modern", "traditional"):
-            raise ValueError(f"style must be 'all', 'modern' or 'traditional', got "
-                             f"{self.style!r}")
+        check_style(self.style)
         if min(self.sat_width, self.sat_height, self.test_width, self.test_height) <= 0:
             raise ValueError("image sizes must be positive")
         bad = [h for h in self.sat_headings if h not in HEADINGS]

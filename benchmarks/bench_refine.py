@@ -10,6 +10,8 @@ from one run, so they share the machine's load.
         --model o2g_warp/models/restorer.onnx --model NEW.onnx --strength 0.25 --strength 1 \\
         --out benchmarks/results/refine_demo.md
 
+``--model oracle`` refines towards the ground-truth renders of the pseudo views instead
+(synthetic workspaces; :mod:`oracle_texture`): the ceiling any restorer could reach.
 ``--variant "NAME=key=value,key=value"`` adds rows with further texture settings (each variant
 runs with every model and strength); ``--set key=value`` applies to every row.
 """
@@ -20,6 +22,9 @@ import argparse
 import itertools
 import json
 import os
+import subprocess
+import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +33,9 @@ from bench_buildings import copy_workspace, o2g, write_results
 KEEP = ("images", "sparse", "gt", "mvs", "geometry", "geo.json", "views.json", "synth",
         "cameras")
 """What a texture-and-eval copy of a workspace needs."""
+
+ORACLE = "oracle"
+"""``--model`` value of the oracle restorer (the truth of every pseudo view)."""
 
 
 def _scores(block: dict[str, Any]) -> dict[str, tuple[float, float, float]]:
@@ -43,7 +51,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ws", required=True, type=Path, help="workspace with geometry done")
     ap.add_argument("--preset", default="demo")
-    ap.add_argument("--model", action="append", required=True, help="restorer ONNX file")
+    ap.add_argument("--model", action="append", required=True,
+                    help=f"restorer ONNX file, or {ORACLE!r} (the pseudo views' truth)")
     ap.add_argument("--strength", action="append", type=float, required=True)
     ap.add_argument("--out", required=True, type=Path, help="Markdown results file")
     ap.add_argument("--set", action="append", default=[], dest="sets",
@@ -65,9 +74,16 @@ def main() -> None:
         w = Path(f"{a.ws}-refine{mi}-{s:g}" + (f"-v{vi}" if vi else ""))
         copy_workspace(a.ws, w, KEEP)
         extra = [x for kv in [*a.sets, *vsets] for x in ("--set", kv)]
-        t = o2g("texture", "-w", str(w), "--preset", a.preset, "--force", "-q",
-                "--set", f"restorer_model={Path(model).resolve()}",
-                "--set", f"refine_strength={s}", *extra)
+        if model == ORACLE:
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, str(Path(__file__).with_name("oracle_texture.py")),
+                            "texture", "-w", str(w), "--preset", a.preset, "--force", "-q",
+                            "--set", f"refine_strength={s}", *extra], check=True)
+            t = time.perf_counter() - t0
+        else:
+            t = o2g("texture", "-w", str(w), "--preset", a.preset, "--force", "-q",
+                    "--set", f"restorer_model={Path(model).resolve()}",
+                    "--set", f"refine_strength={s}", *extra)
         o2g("eval", "-w", str(w), "--preset", a.preset, "--force", "-q")
         img = json.loads((w / "eval" / "metrics.json").read_text())["images"]
         base = _scores(img["base"])

@@ -192,3 +192,44 @@ def test_masked_lowpass_ignores_empty_pixels() -> None:
     wide[:, 2:38] = True
     lr = masked_lowpass(ramp * wide[..., None], wide, 3.0)
     np.testing.assert_allclose(lr[:, 15:25], ramp[:, 15:25], atol=1e-4)
+
+
+def test_refine_ssim_weight_reaches_the_optimiser(tmp_path: Path,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    _atlas, size, _gt, cams, sat, pseudo, tex = cube_scene(4)
+    restorer = Restorer(tiny_onnx(tmp_path / "tiny.onnx", (1.0, 1.0, 1.0)), tile=0, threads=1)
+    ones, zeros = np.ones((len(cams), 3), np.float32), np.zeros((len(cams), 3), np.float32)
+    seen: list[float] = []
+    real = paint.optimise
+
+    def spy(texture: np.ndarray, views: list, settings: paint.OptimiseSettings,
+            **kwargs: object) -> paint.OptimiseResult:
+        seen.append(settings.ssim_weight)
+        return real(texture, views, settings, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(paint, "optimise", spy)
+    for weight in (-1.0, 0.0, 1.5):
+        cfg = TextureConfig(texture_size=size, refine_iterations=1, refine_steps=2,
+                            ssim_weight=0.3, refine_ssim_weight=weight)
+        refine(tex, sat, pseudo, restorer, cfg, ones, zeros, progress=False)
+    # negative: the stage's own SSIM weight
+    assert seen == [0.3, 0.0, 1.5]
+
+
+def test_oracle_restorer_hands_back_the_truth_in_order() -> None:
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    try:
+        from oracle_texture import OracleRestorer
+    finally:
+        sys.path.pop(0)
+    truths = [np.full((4, 5, 3), k / 10, np.float32) for k in range(3)]
+    oracle = OracleRestorer(truths)
+    renders = np.zeros((2, 4, 5, 3), np.float32)
+    first = oracle.restore(renders)
+    second = oracle.restore(renders)  # the third view, then round 2 starts again
+    np.testing.assert_array_equal(first, np.stack(truths[:2]))
+    np.testing.assert_array_equal(second, np.stack([truths[2], truths[0]]))
+    with pytest.raises(ValueError, match="not restored in order"):
+        oracle.restore(np.zeros((1, 3, 3, 3), np.float32))

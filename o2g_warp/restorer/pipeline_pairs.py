@@ -22,7 +22,7 @@ import subprocess
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -32,6 +32,9 @@ from o2g_warp.manifest import file_digest, read_manifest
 from o2g_warp.restorer.config import RestorerConfig
 from o2g_warp.restorer.data import PairSet, facade_mask
 from o2g_warp.workspace import Workspace
+
+if TYPE_CHECKING:
+    from o2g_warp.synth.render import Renderer
 
 DATASET_VERSION = 1
 """Version of the pair definition; bump it when what a pair means changes."""
@@ -105,6 +108,30 @@ def _u8(img: np.ndarray) -> np.ndarray:
     return (np.clip(np.nan_to_num(img), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 
+def truth_renderer(ws: Workspace) -> tuple[Renderer, int]:
+    """The ground-truth renderer of a synthetic workspace's city, and its samples per pixel.
+
+    The city is rebuilt from the synth stage's recorded settings (seed, extent, block and
+    lot scale, style) with the recorded sun, as the stage rendered its test views.
+
+    Raises:
+        InputError: No synth manifest (not a synthetic workspace, or synth has not run).
+    """
+    from o2g_warp.synth.city import generate_city
+    from o2g_warp.synth.render import Renderer
+
+    m = read_manifest(ws.manifest("synth"))
+    if m is None or not isinstance(m.get("config"), dict):
+        raise InputError(ws.manifest("synth"), "missing or unreadable: the ground truth needs "
+                                               "a synthetic scene whose synth stage has run")
+    synth = m["config"]
+    city = generate_city(int(synth["seed"]), float(synth["extent_m"]), "full",
+                         float(synth.get("block_scale", 1.0)),
+                         float(synth.get("lot_scale", 1.0)), str(synth.get("style", "all")))
+    return (Renderer(city, float(synth["sun_elevation_deg"]), float(synth["sun_azimuth_deg"])),
+            int(synth.get("test_spp", 1)))
+
+
 def render_pairs(ws: Workspace, threads: int = 2,
                  progress: Callable[[int], None] | None = None) -> PairSet:
     """Pairs of one finished city: base-textured renders and GT renders of the pseudo views.
@@ -127,8 +154,6 @@ def render_pairs(ws: Workspace, threads: int = 2,
     from o2g_warp import config as cfgmod
     from o2g_warp.geo import GeoFrame
     from o2g_warp.images import read_image
-    from o2g_warp.synth.city import generate_city
-    from o2g_warp.synth.render import Renderer
     from o2g_warp.texture import paint
     from o2g_warp.texture.pipeline import pseudo_cameras
     from o2g_warp.texture.refine import render_views
@@ -143,7 +168,6 @@ def render_pairs(ws: Workspace, threads: int = 2,
             raise InputError(ws.manifest(stage), "missing or unreadable: run the chain "
                                                  "through the texture stage first")
         configs[stage] = m["config"]
-    synth = configs["synth"]
     tex_cfg = cfgmod.from_mapping(cfgmod.section_class("texture"), configs["texture"],
                                   "texture manifest")
     atlas = paint.load_atlas(ws.geometry_atlas)
@@ -153,13 +177,11 @@ def render_pairs(ws: Workspace, threads: int = 2,
                                 gain_indices=[-1] * len(cams), source=ws.geometry_atlas)
     base = read_image(ws.texture_base_image)
     renders = render_views(base, views, threads)
-    city = generate_city(int(synth["seed"]), float(synth["extent_m"]), "full",
-                         float(synth.get("block_scale", 1.0)),
-                         float(synth.get("lot_scale", 1.0)), str(synth.get("style", "all")))
-    truth = Renderer(city, float(synth["sun_elevation_deg"]), float(synth["sun_azimuth_deg"]))
+    truth, spp = truth_renderer(ws)
+    seed = int(configs["synth"]["seed"])
     src, tgt, fac = [], [], []
     for view, img in zip(views, renders, strict=True):
-        r = truth.render(view.camera, threads=threads, spp=int(synth.get("test_spp", 1)))
+        r = truth.render(view.camera, threads=threads, spp=spp)
         seen = (view.face_id >= 0)[..., None]
         src.append(_u8(np.where(seen, img, 0.0)))
         tgt.append(_u8(np.where(seen, r.rgb, 0.0)))
@@ -168,7 +190,7 @@ def render_pairs(ws: Workspace, threads: int = 2,
             progress(1)
     n = len(src)
     return PairSet(np.stack(tgt), np.stack(src), np.stack(fac).astype(np.uint8),
-                   np.full(n, int(synth["seed"]), np.int64))
+                   np.full(n, seed, np.int64))
 
 
 def prepare_pipeline_pairs(cfg: RestorerConfig, data_dir: Path, quiet: bool = False

@@ -37,6 +37,8 @@ class TextureConfig:
             restorer of pipeline pairs in ``benchmarks/results/refine_demo.md``: faster rates
             gain more on synthetic cities and lose SSIM on JAX_068).
         refine_sat_weight: Weight of the satellite loss kept during refinement.
+        refine_ssim_weight: Weight of the ``1 - SSIM`` term during refinement (every view,
+            pseudo and satellite); negative = ``ssim_weight``.
         refine_mask_erode_px: Pseudo-view pixels within this distance of the background
             are left out of the refinement loss.
         refine_strength: Fraction of the restorer's change (restored - render) kept in each
@@ -89,6 +91,7 @@ class TextureConfig:
     refine_steps: int = 100
     refine_lr: float = 0.0005
     refine_sat_weight: float = 1.0
+    refine_ssim_weight: float = -1.0
     refine_mask_erode_px: int = 3
     refine_strength: float = 1.0
     refine_lowfreq_sigma_px: float = 0.0

@@ -393,13 +393,15 @@ class OptimiseSettings:
 
     @classmethod
     def from_config(cls, cfg: TextureConfig, steps: int, lr: float, learn_gain: bool,
-                    seed: int) -> OptimiseSettings:
+                    seed: int, ssim_weight: float | None = None) -> OptimiseSettings:
         """The settings of one phase of the stage: ``cfg``'s loss, gain and view settings
-        with the phase's own step count, texel learning rate, gain learning and seed.
+        with the phase's own step count, texel learning rate, gain learning and seed (and
+        SSIM weight, when given).
         """
         return cls(steps=steps, lr=lr, learn_gain=learn_gain, gain_lr=cfg.gain_lr,
                    gain_reg=cfg.gain_reg, views_per_step=cfg.views_per_step,
-                   mse_weight=cfg.mse_weight, ssim_weight=cfg.ssim_weight,
+                   mse_weight=cfg.mse_weight,
+                   ssim_weight=cfg.ssim_weight if ssim_weight is None else ssim_weight,
                    ssim_window=cfg.ssim_window, ssim_crop=cfg.ssim_crop, threads=cfg.threads,
                    seed=seed)
 

@@ -216,7 +216,8 @@ def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
         settings = paint.OptimiseSettings.from_config(
             cfg, cfg.refine_steps, cfg.refine_lr,
             learn_gain=cfg.gain_bias and cfg.refine_sat_weight > 0,
-            seed=cfg.seed + 1000 * (k + 1))
+            seed=cfg.seed + 1000 * (k + 1),
+            ssim_weight=cfg.refine_ssim_weight if cfg.refine_ssim_weight >= 0 else None)
         opt = paint.optimise(
             res.texture, views, settings, gains=res.gains, biases=res.biases,
             desc=f"refine {k + 1}", progress=progress,

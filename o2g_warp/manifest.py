@@ -77,12 +77,23 @@ def digest_inputs(paths: Iterable[str | os.PathLike[str]], root: Path) -> dict[s
     return out
 
 
-def peak_rss_mb() -> float:
-    """Peak resident memory of this process and its finished children (MiB)."""
+def peak_rss_split_mb() -> tuple[float, float]:
+    """Peak resident memory of this process alone, and of the largest of its finished
+    (waited-for) child processes, e.g. engine workers (MiB; 0 without children).
+
+    ``ru_maxrss`` of ``RUSAGE_CHILDREN`` is the largest single descendant's peak, not a sum.
+    """
     self_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     child_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     scale = 1.0 / 1024 if sys.platform != "darwin" else 1.0 / (1024 * 1024)
-    return max(self_kb, child_kb) * scale
+    return self_kb * scale, child_kb * scale
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process and its finished children (MiB): the larger
+    of the two figures of :func:`peak_rss_split_mb`.
+    """
+    return max(peak_rss_split_mb())
 
 
 @dataclass
@@ -121,7 +132,13 @@ class StageRecord:
             logs.get(self.stage).debug(f"o2g {self.stage}: step {name}: {seconds:.2f} s")
 
     def write(self) -> Path:
-        """Write the manifest (call after all outputs exist)."""
+        """Write the manifest (call after all outputs exist).
+
+        Its memory figures (MiB): ``peak_rss_mb``, the larger of ``peak_rss_self_mb`` (the
+        stage process alone) and ``peak_rss_children_mb`` (its largest finished child
+        process, such as an engine worker; :func:`peak_rss_split_mb`).
+        """
+        own, children = peak_rss_split_mb()
         write_json(self.path, {
             "stage": self.stage,
             "config": self.config,
@@ -129,7 +146,9 @@ class StageRecord:
             "versions": software_versions(),
             "steps_s": {k: round(v, 4) for k, v in self.steps.items()},
             "wall_s": round(time.time() - self.started, 3),
-            "peak_rss_mb": round(peak_rss_mb(), 1),
+            "peak_rss_mb": round(max(own, children), 1),
+            "peak_rss_self_mb": round(own, 1),
+            "peak_rss_children_mb": round(children, 1),
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "extra": self.extra,
         })

@@ -150,6 +150,22 @@ def test_manifest_skip_logic(tmp_path) -> None:
     assert not manifest.up_to_date(path, {"a": 2, "new": 1.0}, d, defaults=defaults)
 
 
+def test_manifest_records_the_stage_process_peak_apart_from_its_children(tmp_path) -> None:
+    import subprocess
+    import sys
+
+    # A child that touches ~200 MiB: its peak is the children's, not the stage process's.
+    subprocess.run([sys.executable, "-c", "b = bytearray(200 * 2**20); b[::4096] = b'x' * "
+                    "len(b[::4096])"], check=True)
+    path = manifest.begin("mvs", tmp_path / "manifest.json", {}, [], tmp_path).write()
+    m = manifest.read_manifest(path)
+    assert m is not None
+    own, children = m["peak_rss_self_mb"], m["peak_rss_children_mb"]
+    assert children >= 200 and own > 0
+    assert m["peak_rss_mb"] == max(own, children)
+    assert manifest.peak_rss_split_mb()[0] >= own
+
+
 def test_a_new_default_setting_keeps_a_finished_stage_up_to_date(tmp_path) -> None:
     from dataclasses import dataclass
 

@@ -73,6 +73,10 @@ def test_engine_gives_the_same_depth_maps_and_cloud(engine, rig, thread_result, 
     res = run_mvs(ws, _cfg(f"engine={engine}"), progress=False)
     _assert_same(thread_result, res)
     assert res.stats["planes"] == thread_result.stats["planes"]
+    if engine == "inline":  # in this process: the stage's own peak covers it
+        assert "sweep_workers" not in res.stats
+    else:
+        assert res.stats["sweep_workers"]["workers_peak_rss_mb"] > 0
     with np.load(ws.mvs_depth_dir / "view_01.npz") as z:
         assert z["depth"].shape == (64, 64)
     assert not ws.mvs_partial_dir.exists()  # task inputs and outputs go with the stage
@@ -127,6 +131,8 @@ def test_rerun_skips_finished_views(rig, tmp_path, monkeypatch) -> None:
 
 
 def test_failing_view_is_named_and_the_rest_kept(rig, tmp_path, monkeypatch) -> None:
+    from o2g_warp.atomic import save_image
+
     cams, imgs = rig
     ws = make_workspace(tmp_path / "ws", cams, imgs)
     cfg = _cfg("engine=inline")
@@ -136,10 +142,10 @@ def test_failing_view_is_named_and_the_rest_kept(rig, tmp_path, monkeypatch) -> 
     bad: list[Path] = []
 
     def corrupt_then_run(view_tasks, *args, **kwargs):
-        # a grey image stored for view_03 is not the size of its camera
-        url = next(t.inputs["ref_gray"] for t in view_tasks if t.tile_id == "view_03")
+        # the image stored for view_03 is not the size of its camera
+        url = next(t.inputs["ref_image"] for t in view_tasks if t.tile_id == "view_03")
         path = Path(url_to_fs(url)[1])
-        np.save(path, np.zeros((3, 5), np.float32))
+        save_image(path, np.zeros((3, 5, 3), np.float32))
         bad.append(path)
         return real_run(view_tasks, *args, **kwargs)
 
@@ -151,7 +157,7 @@ def test_failing_view_is_named_and_the_rest_kept(rig, tmp_path, monkeypatch) -> 
     assert "view_03" in users
     msg = str(e.value)
     assert f"{len(users)} of 4 views failed" in msg and "view view_03.png:" in msg
-    assert bad[0].name in msg and "its camera says float32 (64, 64)" in msg
+    assert bad[0].name in msg and "5x3 pixels but its camera says 64x64" in msg
     assert {r.tile_id for r in e.value.results if r.status == "failed"} == users
     kept = {p.parent.name for p in (work / "views").glob("*/task.json")}
     assert kept == {f"view_0{i}" for i in range(4)} - users

@@ -96,7 +96,7 @@ def test_the_sweep_reads_only_keyed_settings(rig, tmp_path):
     cfg = RecordingConfig(**{**dataclasses.asdict(_cfg()), **SWEEP_ALL_ON})
     scene = load_scene(ws, 0.75, 0, cfg.refine_scale)
     _reads.clear()
-    views = tasks.scene_views(scene, cfg)
+    views = [tasks.read_view(f, cfg.prefilter_sigma_px) for f in scene.files]
     dm, info = tasks.sweep_view(views[0], views[1:], scene.geo.z_range, cfg)
     assert dm.depth.shape == (64, 64) and np.isfinite(dm.height).mean() > 0.5
     assert info["strips"] > 1 and "planes_fitted" in info  # strips and segments ran
@@ -116,12 +116,13 @@ def test_view_key_follows_the_sweep_settings_only(rig, tmp_path):
     ws = make_workspace(tmp_path / "ws", cams, imgs)
     cfg = _cfg()
     scene = load_scene(ws, cfg.image_scale, cfg.max_views, None)
-    views = tasks.scene_views(scene, cfg)
+    views = [tasks.read_view(f, cfg.prefilter_sigma_px) for f in scene.files]
     digests = [tasks.view_digest(v) for v in views]
+    cams = [v.camera for v in views]
     z = scene.geo.z_range
 
     def key(c: MVSConfig) -> str:
-        return tasks.view_key(c, views, digests, z)
+        return tasks.view_key(c, cams, digests, z)
 
     base = key(cfg)
     for name, value in OTHER_VALUES.items():
@@ -130,7 +131,7 @@ def test_view_key_follows_the_sweep_settings_only(rig, tmp_path):
     for change in ({"ncc_radius": 3}, {"num_planes": 16}, {"min_confidence": 0.4},
                    {"refine": True}, {"segment_planes": True}):
         assert key(replace(cfg, **change)) != base, change
-    assert tasks.view_key(cfg, views[:3], digests[:3], z) != base  # other neighbours
+    assert tasks.view_key(cfg, cams[:3], digests[:3], z) != base  # other neighbours
 
 
 def _same(a: MVSResult, b: MVSResult) -> None:

@@ -317,7 +317,9 @@ def test_sweep_resumes_view_by_view(ws, monkeypatch):
     cfg2 = dataclasses.replace(cfg, ncc_radius=cfg.ncc_radius + 1)
     with pytest.raises(AssertionError, match="swept again"):
         pipeline.sweep_views(scene, nb, cfg2, progress=False, resume_dir=part)
-    scene.images[1] = scene.images[1] * 0.5
+    from o2g_warp.images import read_image, write_image
+
+    write_image(scene.files[1].path, read_image(scene.files[1].path) * 0.5)
     with pytest.raises(AssertionError, match="swept again"):
         pipeline.sweep_views(scene, nb, cfg, progress=False, resume_dir=part)
 

@@ -93,7 +93,9 @@ def load_points(path: str | os.PathLike[str], cameras: Sequence[PinholeCamera],
     Args:
         path: PLY, LAS or LAZ file in the scene's ENU frame (metres).
         cameras: Scene cameras.
-        images: Their images (for colours when the file has none).
+        images: Their images (for colours when the file has none; iterated once, so a
+            lazy sequence such as :meth:`o2g_warp.mvs.scene.MVSScene.images` reads one at
+            a time).
         min_fraction: Smallest visible fraction accepted.
 
     Returns:

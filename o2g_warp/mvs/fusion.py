@@ -322,7 +322,8 @@ def fuse(depth_maps: Sequence[DepthMap], colours: Sequence[np.ndarray],
 
     Args:
         depth_maps: One per reference view.
-        colours: (H, W, 3) float RGB of each depth map's view, at the depth map's size.
+        colours: (H, W, 3) float RGB of each depth map's view, at the depth map's size
+            (each indexed once, in order: a lazy sequence reads one view at a time).
         neighbours: Index -> indices of the depth maps to check consistency against.
         min_consistent: Agreeing maps a pixel needs.
         max_reproj_px: Consistency reprojection bound (pixels).

@@ -7,6 +7,10 @@ scene at once, or in tiles of the AOI as engine tasks: :mod:`o2g_warp.mvs.tiled_
 and writes ``ws.mvs_depth_dir``, ``ws.mvs_points`` and ``ws.mvs_dsm_png``. An external
 cloud (``points``) or external depth maps (``depths``) replace the sweep.
 
+The stage holds no view's pixels for long: a sweep reads its reference view and
+neighbours from their files (views shared by the sweeps in flight are read once), and
+fusion reads each view's colours when it takes up that view's depth map.
+
 The depth maps in ``ws.mvs_depth_dir`` carry their view's key
 (:func:`o2g_warp.mvs.tasks.view_key`): a re-run, for instance after a change of a fusion
 setting (:data:`o2g_warp.mvs.tasks.FUSION_KEYS`), loads every view whose key matches
@@ -15,10 +19,12 @@ instead of sweeping it again, before the folder is replaced by the new maps.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import tempfile
-from collections.abc import Sequence
+import threading
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -36,18 +42,20 @@ from o2g_warp.mvs import external
 from o2g_warp.mvs.config import MVSConfig
 from o2g_warp.mvs.fusion import fuse, pca_normals, statistical_outliers
 from o2g_warp.mvs.pictures import rasterize_dsm, save_dsm_png
-from o2g_warp.mvs.scene import MVSScene, load_scene, resize
+from o2g_warp.mvs.planesweep import DepthMap
+from o2g_warp.mvs.scene import LazyImages, MVSScene, load_scene
 from o2g_warp.mvs.selection import PairScore, select_neighbours
 from o2g_warp.mvs.tasks import (
     AnyDepth,
     DepthFile,
+    ViewImages,
     as_depth_map,
     camera_arrays,
     depth_arrays,
     find_view,
     fusion_engine_config,
+    read_view,
     save_view,
-    scene_views,
     sweep_view,
     sweep_views_engine,
     view_keys,
@@ -105,13 +113,70 @@ def neighbours_or_fail(ws: Workspace, scene: MVSScene, cfg: MVSConfig
     return neighbours, scores
 
 
+class SharedViews:
+    """Views read from their files for the sweeps in flight: a view is read once while
+    any sweep holds it and dropped when the last lets go, so at most the views of the
+    sweeps running at once are in memory.
+
+    Args:
+        read: Scene index -> the view (:func:`o2g_warp.mvs.tasks.read_view`).
+    """
+
+    @dataclass
+    class _Held:
+        users: int = 0
+        view: ViewImages | None = None
+        lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def __init__(self, read: Callable[[int], ViewImages]) -> None:
+        self._read = read
+        self._lock = threading.Lock()
+        self._held: dict[int, SharedViews._Held] = {}
+
+    def __len__(self) -> int:
+        """Views held now."""
+        with self._lock:
+            return len(self._held)
+
+    @contextlib.contextmanager
+    def hold(self, indices: Sequence[int]) -> Iterator[list[ViewImages]]:
+        """The views ``indices`` (distinct scene indices), read unless another sweep holds
+        them, for the duration of the block.
+
+        Raises:
+            InputError: An image is missing or unreadable.
+        """
+        with self._lock:
+            held = [self._held.setdefault(j, SharedViews._Held()) for j in indices]
+            for h in held:
+                h.users += 1
+        try:
+            views = []
+            for j, h in zip(indices, held, strict=True):
+                with h.lock:
+                    if h.view is None:
+                        h.view = self._read(j)
+                views.append(h.view)
+            yield views
+        finally:
+            with self._lock:
+                for j, h in zip(indices, held, strict=True):
+                    h.users -= 1
+                    if h.users == 0:
+                        del self._held[j]
+
+
 def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfig,
                 progress: bool = True, resume_dir: Path | None = None,
-                reuse: Sequence[Path] = (), as_files: bool = False
+                reuse: Sequence[Path] = (), as_files: bool = False,
+                usage: dict[str, Any] | None = None
                 ) -> tuple[list[AnyDepth], list[int], dict[str, Any]]:
     """Plane-sweep every view that has neighbours (:func:`o2g_warp.mvs.tasks.sweep_view`):
     ``cfg.threads`` views at a time in this process (``cfg.engine`` "threads"), or as one
-    engine task per view (:func:`o2g_warp.mvs.tasks.sweep_views_engine`).
+    engine task per view (:func:`o2g_warp.mvs.tasks.sweep_views_engine`). Every image a
+    reference view uses is read once first for the views' keys
+    (:func:`o2g_warp.mvs.tasks.view_keys`): a bad image fails the stage before any sweep;
+    each sweep then reads its views again (:class:`SharedViews`).
 
     Args:
         scene: The loaded scene.
@@ -128,6 +193,8 @@ def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfi
         as_files: With ``resume_dir``: give each depth map as its saved file
             (:class:`o2g_warp.mvs.tasks.DepthFile`, in ``resume_dir`` or ``reuse``), not
             held in memory (for the tiled fusion, which reads one map at a time).
+        usage: When given, receives the worker processes' peak memory of an engine with
+            workers (:func:`o2g_warp.mvs.tasks.worker_usage`).
 
     Returns:
         depth maps, the scene index of each, and plane settings per view (with the view's
@@ -137,13 +204,18 @@ def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfi
     if cfg.engine != "threads":
         if resume_dir is not None:
             return sweep_views_engine(scene, neighbours, cfg, resume_dir, progress, reuse,
-                                      as_files)
+                                      as_files, usage)
         with tempfile.TemporaryDirectory(prefix="o2g-mvs-") as tmp:
-            return sweep_views_engine(scene, neighbours, cfg, Path(tmp), progress, reuse)
-    views = scene_views(scene, cfg)
-    keys = view_keys(views, neighbours, scene.geo.z_range, cfg)
+            return sweep_views_engine(scene, neighbours, cfg, Path(tmp), progress, reuse,
+                                      usage=usage)
+    keys, _ = view_keys(scene, neighbours, cfg)
+    shared = SharedViews(lambda j: read_view(scene.files[j], cfg.prefilter_sigma_px))
     folders = [*([resume_dir] if resume_dir is not None else []), *reuse]
     planes_info: dict[str, Any] = {}
+
+    def swept(i: int) -> tuple[DepthMap, dict[str, Any]]:
+        with shared.hold([i, *neighbours[i]]) as (ref, *srcs):
+            return sweep_view(ref, srcs, scene.geo.z_range, cfg)
 
     def one(i: int) -> AnyDepth:
         name = scene.names[i]
@@ -151,8 +223,7 @@ def sweep_views(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfi
         if done is not None:
             planes_info[name] = {**done[1], "key": keys[i], "resumed": True}
             return done[0]
-        dm, info = sweep_view(views[i], [views[j] for j in neighbours[i]], scene.geo.z_range,
-                              cfg)
+        dm, info = swept(i)
         planes_info[name] = {**info, "key": keys[i]}
         if resume_dir is not None:
             save_view(resume_dir, dm, keys[i], info)
@@ -260,7 +331,7 @@ def refine_fused(cloud: PointCloud, maps: Sequence[AnyDepth],
     return grid_pc, rstats
 
 
-def fuse_in_tiles(maps: Sequence[AnyDepth], colours: list[np.ndarray],
+def fuse_in_tiles(maps: Sequence[AnyDepth], colours: Sequence[np.ndarray],
                   neighbours: dict[int, list[int]], options: dict[str, Any], cfg: MVSConfig,
                   resume_dir: Path | None, progress: bool = True
                   ) -> tuple[PointCloud, dict[str, object]]:
@@ -269,7 +340,8 @@ def fuse_in_tiles(maps: Sequence[AnyDepth], colours: list[np.ndarray],
 
     Args:
         maps: The depth maps (in memory or as their files, read one at a time).
-        colours: (H, W, 3) float RGB of each map's view at the map's size.
+        colours: (H, W, 3) float RGB of each map's view at the map's size (read one at a
+            time, e.g. :func:`map_colours`).
         neighbours: Index -> indices of the maps each is checked against.
         options: Keywords of :func:`o2g_warp.mvs.fusion.fuse`.
         cfg: Stage config.
@@ -286,6 +358,19 @@ def fuse_in_tiles(maps: Sequence[AnyDepth], colours: list[np.ndarray],
         return fuse_tiled(maps, colours, neighbours, work_dir=resume_dir / "fusion", **kw)
     with tempfile.TemporaryDirectory(prefix="o2g-fusion-") as tmp:
         return fuse_tiled(maps, colours, neighbours, work_dir=Path(tmp), **kw)
+
+
+def map_colours(scene: MVSScene, refs: Sequence[int], maps: Sequence[AnyDepth]
+                ) -> LazyImages:
+    """The colours fusion takes for each depth map, each read from its view's file when
+    indexed: (H, W, 3) float32 RGB of view ``refs[k]`` at the size of ``maps[k]`` (the
+    matched image, resized for a map at another resolution).
+    """
+    def colour(k: int) -> np.ndarray:
+        cam = maps[k].camera
+        return scene.colour(refs[k], cam.width, cam.height)
+
+    return LazyImages(len(maps), colour)
 
 
 def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None = None,
@@ -318,7 +403,8 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
     stats: dict[str, Any] = {"views": scene.names, "gsd_m": scene.gsd_m()}
     maps: list[AnyDepth] = []
     if points is not None:
-        pc = external.load_points(points, scene.cameras, scene.images, cfg.min_external_overlap)
+        pc = external.load_points(points, scene.cameras, scene.images(),
+                                  cfg.min_external_overlap)
         keep = statistical_outliers(pc.xyz, cfg.outlier_k, cfg.outlier_std)
         pc = pc.subset(keep)
         if pc.normals is None:
@@ -337,15 +423,17 @@ def run_mvs(ws: Workspace, cfg: MVSConfig, points: str | os.PathLike[str] | None
             stats["source"] = str(depths)
         else:
             neighbours, _ = neighbours_or_fail(ws, scene, cfg)
+            usage: dict[str, Any] = {}
             with timer("sweep"):
                 # Tiled fusion reads one depth map at a time: the sweep gives their files.
                 maps, refs, planes = sweep_views(
                     scene, neighbours, cfg, progress, ws.mvs_partial_dir if write else None,
-                    reuse=[ws.mvs_depth_dir] if write else [], as_files=cfg.fusion_tile_m > 0)
+                    reuse=[ws.mvs_depth_dir] if write else [], as_files=cfg.fusion_tile_m > 0,
+                    usage=usage)
             stats["planes"] = planes
-        colours = [resize(scene.images[r], m.camera.width, m.camera.height)
-                   if scene.images[r].shape[:2] != (m.camera.height, m.camera.width)
-                   else scene.images[r] for r, m in zip(refs, maps, strict=True)]
+            if usage:
+                stats["sweep_workers"] = usage
+        colours = map_colours(scene, refs, maps)
         min_consistent = cfg.min_consistent
         if len(maps) < 2 and min_consistent > 0:
             _log.warning("o2g mvs: warning: one depth map only; geometric consistency skipped")

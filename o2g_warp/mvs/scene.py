@@ -3,11 +3,19 @@
 Only training views take part (``views.json`` split != "test"). Each image must have the
 size its camera says; images are resized together with their cameras by
 ``MVSConfig.image_scale``.
+
+The scene holds cameras and image files, not pixels: each image's header is checked when
+the scene is loaded, and its pixels are read from the file whenever a view is needed
+(:meth:`ViewFile.read`), one view at a time, so the stage's memory does not grow with the
+number of views.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, overload
 
 import numpy as np
 
@@ -20,26 +28,141 @@ from o2g_warp.workspace import Workspace
 _log = logs.get("mvs")
 
 
+@dataclass(frozen=True)
+class ViewFile:
+    """One view's image file and the resolutions the stage reads it at (no pixels held).
+
+    Attributes:
+        path: The image file.
+        full_camera: Camera at the image's native resolution (the file must have its size).
+        camera: Camera at the matched resolution.
+        fine_camera: Camera at the refinement resolution (None without refinement).
+        scaled: The matched image is a resize of the native one (``image_scale`` != 1).
+        fine_scaled: The refinement image is a resize of the native one
+            (``refine_scale`` != 1).
+    """
+
+    path: Path
+    full_camera: PinholeCamera
+    camera: PinholeCamera
+    fine_camera: PinholeCamera | None = None
+    scaled: bool = False
+    fine_scaled: bool = False
+
+    @property
+    def name(self) -> str:
+        """Image name."""
+        return self.camera.name
+
+    def read_native(self) -> np.ndarray:
+        """(H, W, 3) float32 RGB in [0, 1] at the native resolution, read from the file.
+
+        Raises:
+            InputError: Missing, unreadable, or not the size of :attr:`full_camera`.
+        """
+        from o2g_warp.images import read_image
+
+        img = read_image(self.path)
+        cam = self.full_camera
+        if img.shape[:2] != (cam.height, cam.width):
+            raise InputError(self.path, f"image is {img.shape[1]}x{img.shape[0]} pixels but its "
+                                        f"camera says {cam.width}x{cam.height}; images and "
+                                        "cameras must match")
+        return img
+
+    def matched(self, native: np.ndarray | None = None) -> np.ndarray:
+        """(h, w, 3) float32 RGB at the matched resolution (of ``native`` when given, else
+        read from the file).
+        """
+        img = self.read_native() if native is None else native
+        return resize(img, self.camera.width, self.camera.height) if self.scaled else img
+
+    def read(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """The image at the matched resolution, (h, w, 3) float32 RGB, and at the refinement
+        resolution, (hf, wf, 3) float32 RGB or None without refinement; one file read.
+        """
+        native = self.read_native()
+        fine = None
+        if self.fine_camera is not None:
+            fc = self.fine_camera
+            fine = resize(native, fc.width, fc.height) if self.fine_scaled else native
+        return self.matched(native), fine
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready description without the path (:meth:`from_dict` takes one)."""
+        return {"full_camera": self.full_camera.to_dict(), "camera": self.camera.to_dict(),
+                "fine_camera": (self.fine_camera.to_dict() if self.fine_camera is not None
+                                else None),
+                "scaled": self.scaled, "fine_scaled": self.fine_scaled}
+
+    @staticmethod
+    def from_dict(d: dict[str, Any], path: Path, source: str | None = None) -> ViewFile:
+        """Inverse of :meth:`to_dict` for the image at ``path``; errors name ``source``.
+
+        Raises:
+            InputError: ``d`` is not such a description.
+        """
+        try:
+            fine = d["fine_camera"]
+            return ViewFile(path, PinholeCamera.from_dict(d["full_camera"], source),
+                            PinholeCamera.from_dict(d["camera"], source),
+                            PinholeCamera.from_dict(fine, source) if fine else None,
+                            bool(d["scaled"]), bool(d["fine_scaled"]))
+        except (KeyError, TypeError) as e:
+            raise InputError(source, f"not a view file description: {e}") from e
+
+
+class LazyImages(Sequence[np.ndarray]):
+    """A sequence of images each read when indexed (nothing is kept between reads).
+
+    Args:
+        n: Number of images.
+        read: Index -> image, e.g. (H, W, 3) float32 RGB.
+    """
+
+    def __init__(self, n: int, read: Callable[[int], np.ndarray]) -> None:
+        self._n = n
+        self._read = read
+
+    def __len__(self) -> int:
+        return self._n
+
+    @overload
+    def __getitem__(self, i: int) -> np.ndarray: ...
+
+    @overload
+    def __getitem__(self, i: slice) -> list[np.ndarray]: ...
+
+    def __getitem__(self, i: int | slice) -> np.ndarray | list[np.ndarray]:
+        if isinstance(i, slice):
+            return [self[k] for k in range(*i.indices(self._n))]
+        if not -self._n <= i < self._n:
+            raise IndexError(i)
+        return self._read(i % self._n)
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        return (self._read(k) for k in range(self._n))
+
+
 @dataclass
 class MVSScene:
-    """Views ready for matching.
+    """Views ready for matching: cameras and image files; pixels are read per view when
+    needed (:meth:`image`, :meth:`ViewFile.read`).
 
     Attributes:
         cameras: Cameras at the matched resolution.
-        images: (H, W, 3) float32 RGB per camera, at the matched resolution.
+        files: The image file of each camera (sizes checked when loaded).
         geo: The scene frame (aoi and z_range in ENU metres).
         full_cameras: The cameras at the images' native resolution.
         fine_cameras: Cameras at the refinement resolution (empty without refinement).
-        fine_images: (H, W, 3) float32 RGB at the refinement resolution.
         warnings: Non-fatal problems found while loading.
     """
 
     cameras: list[PinholeCamera]
-    images: list[np.ndarray]
+    files: list[ViewFile]
     geo: GeoFrame
     full_cameras: list[PinholeCamera] = field(default_factory=list)
     fine_cameras: list[PinholeCamera] = field(default_factory=list)
-    fine_images: list[np.ndarray] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
 
     @property
@@ -52,6 +175,21 @@ class MVSScene:
         z = 0.5 * (self.geo.z_range[0] + self.geo.z_range[1])
         g = [abs(c.center[2] - z) / np.sqrt(c.fx * c.fy) for c in self.cameras]
         return float(np.median(g))
+
+    def image(self, i: int) -> np.ndarray:
+        """(h, w, 3) float32 RGB of view ``i`` at the matched resolution, read now."""
+        return self.files[i].matched()
+
+    def colour(self, i: int, width: int, height: int) -> np.ndarray:
+        """(height, width, 3) float32 RGB of view ``i``: the matched image, resized when its
+        size differs (a depth map at the refinement resolution), read now.
+        """
+        img = self.image(i)
+        return resize(img, width, height) if img.shape[:2] != (height, width) else img
+
+    def images(self) -> LazyImages:
+        """Every view's :meth:`image`, each read when indexed."""
+        return LazyImages(len(self.files), self.image)
 
 
 def resize(image: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -79,23 +217,24 @@ def scene_frame(ws: Workspace, cameras: list[PinholeCamera], points: np.ndarray)
 
 def load_scene(ws: Workspace, image_scale: float = 1.0, max_views: int = 0,
                fine_scale: float | None = None) -> MVSScene:
-    """Read cameras, training images and the frame of a workspace.
+    """Read cameras, the training images' headers and the frame of a workspace (the
+    images' pixels are read when a view is used: :class:`ViewFile`).
 
     Args:
         ws: The workspace.
         image_scale: Resize factor for images and cameras.
         max_views: Keep at most this many views (0 = all), spread evenly over the names.
-        fine_scale: Also keep the images at this resize factor (refinement), if given.
+        fine_scale: Also read the images at this resize factor (refinement), if given.
 
     Returns:
         The scene.
 
     Raises:
         InputError: Missing model or image, fewer than two training views, an image whose
-            size differs from its camera.
+            header is unreadable or whose size differs from its camera.
     """
     from o2g_warp.colmap_io import read_model
-    from o2g_warp.images import read_image
+    from o2g_warp.images import image_size
     from o2g_warp.views import load_views
 
     cams, pts, _ = read_model(ws.sparse_dir)
@@ -108,24 +247,20 @@ def load_scene(ws: Workspace, image_scale: float = 1.0, max_views: int = 0,
         pick = np.linspace(0, len(train) - 1, max_views).round().astype(int)
         train = [train[i] for i in sorted(set(pick.tolist()))]
     geo = scene_frame(ws, cams, pts)
-    cameras, images, fine_cams, fine_imgs = [], [], [], []
+    cameras, files, fine_cams = [], [], []
     for cam in train:
         path = ws.images_dir / cam.name
-        img = read_image(path)
-        if img.shape[:2] != (cam.height, cam.width):
-            raise InputError(path, f"image is {img.shape[1]}x{img.shape[0]} pixels but its "
+        width, height = image_size(path)
+        if (height, width) != (cam.height, cam.width):
+            raise InputError(path, f"image is {width}x{height} pixels but its "
                                    f"camera in {ws.sparse_dir} says {cam.width}x{cam.height}; "
                                    "images and cameras must match")
+        fc = None
         if fine_scale is not None:
             fc = cam.scaled(fine_scale) if fine_scale != 1.0 else cam
             fine_cams.append(fc)
-            fine_imgs.append(resize(img, fc.width, fc.height) if fc is not cam else img)
-        if image_scale != 1.0:
-            sc = cam.scaled(image_scale)
-            img = resize(img, sc.width, sc.height)
-        else:
-            sc = cam
+        sc = cam.scaled(image_scale) if image_scale != 1.0 else cam
         cameras.append(sc)
-        images.append(img)
-    return MVSScene(cameras, images, geo, full_cameras=list(train), fine_cameras=fine_cams,
-                    fine_images=fine_imgs)
+        files.append(ViewFile(path, cam, sc, fc, scaled=image_scale != 1.0,
+                              fine_scaled=fine_scale is not None and fine_scale != 1.0))
+    return MVSScene(cameras, files, geo, full_cameras=list(train), fine_cameras=fine_cams)

@@ -4,16 +4,20 @@ saved depth map, and the sweep of all views as tasks of :mod:`o2g_warp.engine`.
 :func:`sweep_view` is the per-view work of every path that ``[mvs] engine`` chooses:
 "threads" runs it in this process, ``threads`` views at a time
 (:func:`o2g_warp.mvs.pipeline.sweep_views`); "dask", "process" and "inline" run
-:func:`view_task` once per reference view on the engine (:func:`sweep_views_engine`). A view
-task's inputs are the grey images (``.npy``) and cameras (``.json``) of the reference and
-its neighbours, stored under their content digest in ``<work>/inputs/``; its output folder
+:func:`view_task` once per reference view on the engine (:func:`sweep_views_engine`). Each
+sweep reads the images of its reference and neighbours from their files
+(:func:`read_view`), so the stage process never holds every view's pixels. A view task's
+inputs are the image files and descriptions (``.json``: cameras, resolutions, digest) of the
+reference and its neighbours, stored under their content digest in ``<work>/inputs/``; its
+output folder
 ``<work>/views/<stem>/`` holds the view's depth map ``<stem>.npz`` (:func:`save_view`) and
 the engine's ``task.json`` marker, so a finished view is skipped on a re-run and a view
 lost with its worker is swept again elsewhere with the same result.
 
 A view's depth map is addressed by its key (:func:`view_key`): the sweep's settings (the
 config less :data:`ENGINE_KEYS`, :data:`NEIGHBOUR_KEYS` and :data:`FUSION_KEYS`), the
-names, grey images and cameras of the view and its neighbours, and the scene's height
+names, grey images (:func:`view_digest`, computed one view at a time by
+:func:`view_digests`) and cameras of the view and its neighbours, and the scene's height
 range. The stage's final depth maps (``mvs/depth/<stem>.npz``) carry it too, so a re-run
 after a change of fusion settings loads every view whose key still matches instead of
 sweeping it (``reuse`` of :func:`sweep_views_engine` and
@@ -28,6 +32,7 @@ import json
 import tempfile
 import zipfile
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -51,7 +56,7 @@ from o2g_warp.mvs.planesweep import (
     to_gray,
     with_heights,
 )
-from o2g_warp.mvs.scene import MVSScene
+from o2g_warp.mvs.scene import MVSScene, ViewFile
 from o2g_warp.mvs.segments import fit_segment_planes
 
 ENGINE_KEYS = ("threads", "engine", "workers", "scheduler")
@@ -118,12 +123,23 @@ class ViewFailures(O2GError):
         super().__init__(failures_message(results, "view", "the sweep", names))
 
 
-def scene_views(scene: MVSScene, cfg: MVSConfig) -> list[ViewImages]:
-    """Every view of the scene with its grey images (``cfg.prefilter_sigma_px`` applied)."""
-    fine = [to_gray(im, cfg.prefilter_sigma_px) for im in scene.fine_images]
-    return [ViewImages(cam.name, cam, to_gray(im, cfg.prefilter_sigma_px),
-                       scene.fine_cameras[j] if fine else None, fine[j] if fine else None)
-            for j, (cam, im) in enumerate(zip(scene.cameras, scene.images, strict=True))]
+def read_view(f: ViewFile, sigma_px: float) -> ViewImages:
+    """One view with its grey images, read from its file now.
+
+    Args:
+        f: The view's image file.
+        sigma_px: Gaussian prefilter of the grey images (pixels; ``prefilter_sigma_px``).
+
+    Returns:
+        The view at the matched resolution, and at the refinement resolution when ``f``
+        has one.
+
+    Raises:
+        InputError: The image is missing, unreadable or not its camera's size.
+    """
+    rgb, fine = f.read()
+    return ViewImages(f.name, f.camera, to_gray(rgb, sigma_px), f.fine_camera,
+                      to_gray(fine, sigma_px) if fine is not None else None)
 
 
 def sweep_view(ref: ViewImages, srcs: Sequence[ViewImages], z_range: tuple[float, float],
@@ -201,7 +217,7 @@ def _sweep_software() -> dict[str, str]:
     return out
 
 
-def view_key(cfg: MVSConfig, views: Sequence[ViewImages], digests: Sequence[str],
+def view_key(cfg: MVSConfig, cameras: Sequence[PinholeCamera], digests: Sequence[str],
              z_range: tuple[float, float]) -> str:
     """Key of one view's sweep: everything its depth map depends on (not how it is run, nor
     the settings of neighbour choice and fusion), and the versions of the packages that
@@ -209,38 +225,56 @@ def view_key(cfg: MVSConfig, views: Sequence[ViewImages], digests: Sequence[str]
 
     Args:
         cfg: Stage config.
-        views: The reference view, then its neighbours.
-        digests: :func:`view_digest` of each of ``views``.
+        cameras: Cameras (at the matched resolution) of the reference view, then of its
+            neighbours; their names are the views'.
+        digests: :func:`view_digest` of each of the views.
         z_range: The scene's (zmin, zmax) (metres).
 
     Returns:
         Hex SHA-256.
     """
-    blob = {"config": sweep_config(cfg), "views": [v.name for v in views],
-            "images": list(digests), "cameras": [v.camera.to_dict() for v in views],
+    blob = {"config": sweep_config(cfg), "views": [c.name for c in cameras],
+            "images": list(digests), "cameras": [c.to_dict() for c in cameras],
             "z_range": list(z_range), "software": _sweep_software()}
     return hashlib.sha256(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def view_keys(views: Sequence[ViewImages], neighbours: dict[int, list[int]],
-              z_range: tuple[float, float], cfg: MVSConfig) -> dict[int, str]:
+def view_digests(scene: MVSScene, indices: Sequence[int], cfg: MVSConfig
+                 ) -> dict[int, str]:
+    """:func:`view_digest` of the views ``indices``, each read from its file
+    (:func:`read_view`) and dropped before the next: ``cfg.threads`` views at a time.
+
+    Raises:
+        InputError: An image is missing, unreadable or not its camera's size (before any
+            view is swept).
+    """
+    def one(j: int) -> str:
+        return view_digest(read_view(scene.files[j], cfg.prefilter_sigma_px))
+
+    with ThreadPoolExecutor(max_workers=max(1, cfg.threads)) as pool:
+        return dict(zip(indices, pool.map(one, indices), strict=True))
+
+
+def view_keys(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfig
+              ) -> tuple[dict[int, str], dict[int, str]]:
     """:func:`view_key` of every reference view (a view with neighbours).
 
     Args:
-        views: Every view of the scene (:func:`scene_views`).
+        scene: The scene (each used view's image is read once, :func:`view_digests`).
         neighbours: Neighbour indices per view.
-        z_range: The scene's (zmin, zmax) (metres).
         cfg: Stage config.
 
     Returns:
-        Scene index -> key, in index order.
+        Scene index -> key of each reference view, in index order, and scene index ->
+        :func:`view_digest` of each view a reference view uses (itself, its neighbours).
     """
-    refs = [i for i in range(len(views)) if neighbours[i]]
+    refs = [i for i in range(len(scene.cameras)) if neighbours[i]]
     used = sorted({j for i in refs for j in [i, *neighbours[i]]})
-    digests = {j: view_digest(views[j]) for j in used}
-    z = (float(z_range[0]), float(z_range[1]))
-    return {i: view_key(cfg, [views[j] for j in [i, *neighbours[i]]],
+    digests = view_digests(scene, used, cfg)
+    z = (float(scene.geo.z_range[0]), float(scene.geo.z_range[1]))
+    keys = {i: view_key(cfg, [scene.cameras[j] for j in [i, *neighbours[i]]],
                         [digests[j] for j in [i, *neighbours[i]]], z) for i in refs}
+    return keys, digests
 
 
 def depth_arrays(dm: DepthMap) -> dict[str, np.ndarray]:
@@ -379,40 +413,36 @@ def warm_worker() -> None:
     wp.load_module(stereo, device=warp_util.init())
 
 
-def _read_view(inputs: dict[str, Path], role: str) -> ViewImages:
-    """The view ``role`` ("ref", "src0", ...) of a task from its input files."""
+def _read_view(inputs: dict[str, Path], role: str, sigma_px: float) -> ViewImages:
+    """The view ``role`` ("ref", "src0", ...) of a task, read from its image file and
+    checked against the digest its key was made of.
+
+    Raises:
+        InputError: A bad description or image, or grey images other than those the stage
+            keyed (the worker's software resizes or filters differently).
+    """
     meta_path = inputs[f"{role}_view"]
     try:
         meta = json.loads(meta_path.read_text(encoding="utf-8"))
-        cam = PinholeCamera.from_dict(meta["camera"], str(meta_path))
-        fine_cam = (PinholeCamera.from_dict(meta["fine_camera"], str(meta_path))
-                    if meta.get("fine_camera") else None)
-        name = str(meta["name"])
+        name, digest = str(meta["name"]), str(meta["digest"])
+        f = ViewFile.from_dict(meta["file"], inputs[f"{role}_image"], str(meta_path))
     except (OSError, KeyError, TypeError, json.JSONDecodeError) as e:
         raise InputError(meta_path, f"not a view description: {e}") from e
-
-    def gray(key: str, c: PinholeCamera) -> np.ndarray:
-        p = inputs[key]
-        try:
-            a = np.load(p, allow_pickle=False)
-        except (OSError, ValueError) as e:
-            raise InputError(p, f"grey image of view {name} unreadable: {e}") from e
-        if a.shape != (c.height, c.width) or a.dtype != np.float32:
-            raise InputError(p, f"grey image of view {name} is {a.dtype} {a.shape}, its "
-                                f"camera says float32 ({c.height}, {c.width})")
-        return a
-
-    fine = gray(f"{role}_fine", fine_cam) if fine_cam is not None else None
-    return ViewImages(name, cam, gray(f"{role}_gray", cam), fine_cam, fine)
+    v = read_view(f, sigma_px)
+    if v.name != name or view_digest(v) != digest:
+        raise InputError(f.path, f"grey images of view {name} differ from those the stage "
+                                 "keyed it by; do the stage and the worker run the same "
+                                 "software?")
+    return v
 
 
 def view_task(inputs: dict[str, Path], params: dict[str, Any], out_dir: Path) -> dict:
     """Engine task: sweep one reference view and write its depth map.
 
     Args:
-        inputs: ``ref_view`` / ``src<k>_view`` (JSON: name, camera, fine camera) and
-            ``ref_gray`` / ``src<k>_gray`` ((H, W) float32 ``.npy``), plus ``*_fine``
-            ((Hf, Wf) float32 ``.npy``) with refinement, for ``k < params["sources"]``.
+        inputs: ``ref_view`` / ``src<k>_view`` (JSON: name, :func:`view_digest` and the
+            :meth:`o2g_warp.mvs.scene.ViewFile.to_dict` description) and ``ref_image`` /
+            ``src<k>_image`` (the image file), for ``k < params["sources"]``.
         params: ``config`` (:func:`sweep_config`), ``z_range`` (metres), ``sources`` (number
             of neighbours) and ``key`` (:func:`view_key`, saved with the depth map).
         out_dir: Fresh output folder; receives ``<stem>.npz`` (:func:`save_view`).
@@ -421,13 +451,33 @@ def view_task(inputs: dict[str, Path], params: dict[str, Any], out_dir: Path) ->
         The view's plane settings and counts (as :func:`sweep_view`).
     """
     cfg = cfgmod.from_mapping(MVSConfig, params["config"], "mvs")
-    ref = _read_view(inputs, "ref")
-    srcs = [_read_view(inputs, f"src{k}") for k in range(int(params["sources"]))]
+    ref = _read_view(inputs, "ref", cfg.prefilter_sigma_px)
+    srcs = [_read_view(inputs, f"src{k}", cfg.prefilter_sigma_px)
+            for k in range(int(params["sources"]))]
     warm_worker()  # cheap once loaded; an inline engine has no worker start
     z0, z1 = params["z_range"]
     dm, info = sweep_view(ref, srcs, (float(z0), float(z1)), cfg)
     save_view(out_dir, dm, str(params["key"]), info)
     return json.loads(json.dumps(info, default=float))  # type: ignore[no-any-return]
+
+
+def worker_usage(results: Sequence[TileResult], engine: str) -> dict[str, Any]:
+    """Peak resident memory of the worker processes that ran ``results``.
+
+    Args:
+        results: Engine results (tasks skipped as finished earlier are left out).
+        engine: The engine that ran them: "threads" and "inline" tasks run in this process,
+            whose own peak the stage's manifest records; they give no figures.
+
+    Returns:
+        ``workers_peak_rss_mb`` (MiB, the largest worker's) and ``workers`` (distinct
+        processes), or an empty dict without worker processes.
+    """
+    ran = [r for r in results if r.status != "skipped" and r.worker]
+    if engine in ("threads", "inline") or not ran:
+        return {}
+    return {"workers_peak_rss_mb": round(max(r.peak_rss_mb for r in ran), 1),
+            "workers": len({r.worker for r in ran})}
 
 
 def engine_config(cfg: MVSConfig) -> EngineConfig:
@@ -446,19 +496,15 @@ def fusion_engine_config(cfg: MVSConfig) -> EngineConfig:
     return engine_config(cfg)
 
 
-def _store_view(v: ViewImages, tmp: Path, store: str) -> dict[str, str]:
-    """Input URLs (``view``, ``gray``, ``fine``) of one view, stored by content digest."""
-    stem = Path(v.name).stem
-    meta = {"name": v.name, "camera": v.camera.to_dict(),
-            "fine_camera": v.fine_camera.to_dict() if v.fine_camera is not None else None}
+def _store_view(f: ViewFile, digest: str, tmp: Path, store: str) -> dict[str, str]:
+    """Input URLs (``view``, ``image``) of one view, stored by content digest (the image
+    file is copied as it is).
+    """
+    stem = Path(f.name).stem
+    meta = {"name": f.name, "digest": digest, "file": f.to_dict()}
     (tmp / f"{stem}.json").write_text(json.dumps(meta, sort_keys=True), encoding="utf-8")
-    np.save(tmp / f"{stem}_gray.npy", v.gray)
-    out = {"view": put_input(tmp / f"{stem}.json", store),
-           "gray": put_input(tmp / f"{stem}_gray.npy", store)}
-    if v.fine_gray is not None:
-        np.save(tmp / f"{stem}_fine.npy", v.fine_gray)
-        out["fine"] = put_input(tmp / f"{stem}_fine.npy", store)
-    return out
+    return {"view": put_input(tmp / f"{stem}.json", store),
+            "image": put_input(f.path, store)}
 
 
 def view_tasks(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfig,
@@ -474,16 +520,16 @@ def view_tasks(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfig
     Returns:
         The tasks, the scene index of each and each one's :func:`view_key`.
     """
-    views = scene_views(scene, cfg)
-    keys = view_keys(views, neighbours, scene.geo.z_range, cfg)
-    tasks = _tasks(views, neighbours, keys, scene.geo.z_range, cfg, work_dir)
+    keys, digests = view_keys(scene, neighbours, cfg)
+    tasks = _tasks(scene, neighbours, keys, digests, cfg, work_dir)
     return tasks, list(keys), list(keys.values())
 
 
-def _tasks(views: Sequence[ViewImages], neighbours: dict[int, list[int]], keys: dict[int, str],
-           z_range: tuple[float, float], cfg: MVSConfig, work_dir: Path) -> list[TileTask]:
+def _tasks(scene: MVSScene, neighbours: dict[int, list[int]], keys: dict[int, str],
+           digests: dict[int, str], cfg: MVSConfig, work_dir: Path) -> list[TileTask]:
     """The engine tasks of the reference views ``keys`` names (scene index -> key), with
-    the inputs of those views and their neighbours stored (none when ``keys`` is empty).
+    the inputs of those views and their neighbours stored (none when ``keys`` is empty;
+    ``digests``: scene index -> :func:`view_digest` of each view they use).
     """
     if not keys:
         return []
@@ -491,8 +537,9 @@ def _tasks(views: Sequence[ViewImages], neighbours: dict[int, list[int]], keys: 
     work_dir.mkdir(parents=True, exist_ok=True)
     store = urls.path_to_url((work_dir / "inputs").resolve())
     with tempfile.TemporaryDirectory(dir=work_dir, prefix="staging-") as tmp:
-        stored = {j: _store_view(views[j], Path(tmp), store) for j in used}
-    z = [float(z_range[0]), float(z_range[1])]
+        stored = {j: _store_view(scene.files[j], digests[j], Path(tmp), store)
+                  for j in used}
+    z = [float(scene.geo.z_range[0]), float(scene.geo.z_range[1])]
     config = sweep_config(cfg)
     tasks = []
     for i, key in keys.items():
@@ -502,7 +549,7 @@ def _tasks(views: Sequence[ViewImages], neighbours: dict[int, list[int]], keys: 
                            strict=True):
             inputs.update({f"{role}_{kind}": url for kind, url in stored[j].items()})
         params = {"config": config, "z_range": z, "sources": len(group) - 1, "key": key}
-        stem = Path(views[i].name).stem
+        stem = Path(scene.names[i]).stem
         out = urls.path_to_url((work_dir / "views" / stem).resolve())
         tasks.append(TileTask(stem, TASK, inputs, params, out))
     return tasks
@@ -510,7 +557,7 @@ def _tasks(views: Sequence[ViewImages], neighbours: dict[int, list[int]], keys: 
 
 def sweep_views_engine(scene: MVSScene, neighbours: dict[int, list[int]], cfg: MVSConfig,
                        work_dir: Path, progress: bool = True, reuse: Sequence[Path] = (),
-                       as_files: bool = False
+                       as_files: bool = False, usage: dict[str, Any] | None = None
                        ) -> tuple[list[AnyDepth], list[int], dict[str, Any]]:
     """Plane-sweep every view that has neighbours as engine tasks (``cfg.engine``).
 
@@ -527,6 +574,7 @@ def sweep_views_engine(scene: MVSScene, neighbours: dict[int, list[int]], cfg: M
             submitted for it (no engine is started when every view matches).
         as_files: Give each depth map as its file (:class:`DepthFile`, in ``work_dir`` or
             ``reuse``), not read into memory.
+        usage: When given, receives the tasks' resources (:func:`worker_usage`).
 
     Returns:
         Depth maps, the scene index of each, and plane settings per view (with its
@@ -536,19 +584,20 @@ def sweep_views_engine(scene: MVSScene, neighbours: dict[int, list[int]], cfg: M
     Raises:
         ViewFailures: Some views failed (named, with the reason); the others are kept.
     """
-    views = scene_views(scene, cfg)
-    keys = view_keys(views, neighbours, scene.geo.z_range, cfg)
+    keys, digests = view_keys(scene, neighbours, cfg)
     done: dict[int, tuple[AnyDepth, dict[str, Any]]] = {}
     for i, key in keys.items():
         hit = find_view(reuse, scene.names[i], key, as_file=as_files)
         if hit is not None:
             done[i] = (hit[0], {**hit[1], "resumed": True})
     todo = {i: key for i, key in keys.items() if i not in done}
-    tasks = _tasks(views, neighbours, todo, scene.geo.z_range, cfg, work_dir)
+    tasks = _tasks(scene, neighbours, todo, digests, cfg, work_dir)
     results: list[TileResult] = []
     if tasks:
         results = run_tiles(tasks, engine_config(cfg), desc="o2g mvs: sweep",
                             raise_on_failure=False, progress=progress, unit="view")
+    if usage is not None:
+        usage.update(worker_usage(results, cfg.engine))
     if any(r.status == "failed" for r in results):
         raise ViewFailures(results, {t.tile_id: scene.names[i]
                                      for t, i in zip(tasks, todo, strict=True)})

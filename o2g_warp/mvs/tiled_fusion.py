@@ -72,7 +72,7 @@ from o2g_warp.mvs.fusion import (
     voxel_index,
 )
 from o2g_warp.mvs.planesweep import DepthMap
-from o2g_warp.mvs.tasks import AnyDepth, DepthFile, warm_worker
+from o2g_warp.mvs.tasks import AnyDepth, DepthFile, warm_worker, worker_usage
 from o2g_warp.pointcloud import PointCloud
 
 _log = logs.get("mvs")
@@ -640,7 +640,8 @@ def view_tasks(depth_maps: Sequence[AnyDepth], colours: Sequence[np.ndarray],
     Args:
         depth_maps: The depth maps, in fusion order (in memory or as their files, read
             one at a time).
-        colours: (H, W, 3) float RGB of each map's view at the map's size.
+        colours: (H, W, 3) float RGB of each map's view at the map's size (each indexed
+            once, in order: a lazy sequence reads one view at a time).
         neighbours: Index -> indices of the maps each is checked against.
         options: Keywords of :func:`o2g_warp.mvs.fusion.view_points`.
         aoi: (xmin, ymin, xmax, ymax) crop (metres).
@@ -703,7 +704,8 @@ def fuse_tiled(depth_maps: Sequence[AnyDepth], colours: Sequence[np.ndarray],
         depth_maps: One per reference view, in memory or as its file
             (:class:`o2g_warp.mvs.tasks.DepthFile`: read one at a time to store the view
             tasks' inputs, never all at once).
-        colours: (H, W, 3) float RGB of each depth map's view, at the depth map's size.
+        colours: (H, W, 3) float RGB of each depth map's view, at the depth map's size
+            (each indexed once: see :func:`view_tasks`).
         neighbours: Index -> indices of the depth maps to check consistency against.
         min_consistent: Agreeing maps a pixel needs.
         max_reproj_px: Consistency reprojection bound (pixels).
@@ -846,7 +848,8 @@ def fuse_tiled(depth_maps: Sequence[AnyDepth], colours: Sequence[np.ndarray],
         margin_short_outliers=short_md, margin_short_normals=short_n,
         seconds={"views": sum(r.seconds for r in vres), "merge": sum(r.seconds for r in mres),
                  "distance": sum(r.seconds for r in dres),
-                 "normals": sum(r.seconds for r in nres)})
+                 "normals": sum(r.seconds for r in nres)},
+        **worker_usage(vres + mres + dres + nres, engine.engine))
     if short_md or short_n:
         _log.warning(f"o2g mvs: warning: {short_md + short_n} fused voxels may have "
                      "neighbours beyond the fusion tiles read (outlier test "

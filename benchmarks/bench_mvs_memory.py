@@ -46,12 +46,14 @@ KEEP = ("images", "sparse", "geo.json", "views.json")
 
 RUNNER = """
 import json, resource, sys
+import o2g_warp
 from o2g_warp.cli import main
 rc = main(sys.argv[2:])
 ru = resource.getrusage
 with open(sys.argv[1], "w") as f:
     json.dump({"rc": rc, "self_kb": ru(resource.RUSAGE_SELF).ru_maxrss,
-               "children_kb": ru(resource.RUSAGE_CHILDREN).ru_maxrss}, f)
+               "children_kb": ru(resource.RUSAGE_CHILDREN).ru_maxrss,
+               "package": o2g_warp.__file__}, f)
 sys.exit(rc)
 """
 """Runs ``o2g`` with the arguments after the report path, then writes its peak memory."""
@@ -69,9 +71,13 @@ def run_stage(code: Path, ws: Path, preset: str, sets: list[str]) -> dict[str, A
     args = ["mvs", "-w", str(ws), "--preset", preset, "--force", "-q",
             *[x for s in sets for x in ("--set", s)]]
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-c", RUNNER, str(report), *args], check=True, env=env)
+    # Run in the copy's folder: ``python -c`` puts the working folder first on sys.path.
+    subprocess.run([sys.executable, "-c", RUNNER, str(report), *args], check=True, env=env,
+                   cwd=ws.parent)
     wall = time.perf_counter() - t0
     r = json.loads(report.read_text())
+    if not Path(r["package"]).resolve().is_relative_to(code.resolve()):
+        raise SystemExit(f"{ws}: ran o2g_warp from {r['package']}, not from {code}")
     m = json.loads((ws / "mvs" / "manifest.json").read_text())
     extra = m.get("extra", {})
     return {"wall_s": round(wall, 1), "stage_peak_mb": round(r["self_kb"] / 1024, 1),

@@ -9,10 +9,9 @@ sweep reads the images of its reference and neighbours from their files
 (:func:`read_view`), so the stage process never holds every view's pixels. A view task's
 inputs are the image files and descriptions (``.json``: cameras, resolutions, digest) of the
 reference and its neighbours, stored under their content digest in ``<work>/inputs/``; its
-output folder
-``<work>/views/<stem>/`` holds the view's depth map ``<stem>.npz`` (:func:`save_view`) and
-the engine's ``task.json`` marker, so a finished view is skipped on a re-run and a view
-lost with its worker is swept again elsewhere with the same result.
+output folder ``<work>/views/<stem>/`` holds the view's depth map ``<stem>.npz``
+(:func:`save_view`) and the engine's ``task.json`` marker, so a finished view is skipped
+on a re-run and a view lost with its worker is swept again elsewhere with the same result.
 
 A view's depth map is addressed by its key (:func:`view_key`): the sweep's settings (the
 config less :data:`ENGINE_KEYS`, :data:`NEIGHBOUR_KEYS` and :data:`FUSION_KEYS`), the

@@ -163,7 +163,8 @@ def test_manifest_records_the_stage_process_peak_apart_from_its_children(tmp_pat
     own, children = m["peak_rss_self_mb"], m["peak_rss_children_mb"]
     assert children >= 200 and own > 0
     assert m["peak_rss_mb"] == max(own, children)
-    assert manifest.peak_rss_split_mb()[0] >= own
+    # the manifest rounds to 0.1 MiB; the peak only grows since
+    assert manifest.peak_rss_split_mb()[0] >= own - 0.05
 
 
 def test_a_new_default_setting_keeps_a_finished_stage_up_to_date(tmp_path) -> None:

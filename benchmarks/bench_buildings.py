@@ -43,10 +43,17 @@ def _fmt(x: Any, nd: int = 3) -> str:
     return "n/a" if x is None else f"{x:.{nd}f}"
 
 
-def o2g(*args: str) -> float:
-    """Run one ``o2g`` command in a subprocess; its wall time (seconds)."""
+def o2g(*args: str, script: Path | None = None) -> float:
+    """Run one ``o2g`` command in a subprocess; its wall time (seconds).
+
+    Args:
+        args: The command's arguments (``"texture", "-w", WS, ...``).
+        script: A Python script that takes ``o2g``'s arguments in its place (for instance
+            ``oracle_texture.py``); None runs ``o2g`` itself.
+    """
+    entry = [str(script)] if script is not None else ["-m", "o2g_warp.cli"]
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "o2g_warp.cli", *args], check=True)
+    subprocess.run([sys.executable, *entry, *args], check=True)
     return time.perf_counter() - t0
 
 

@@ -22,9 +22,6 @@ import argparse
 import itertools
 import json
 import os
-import subprocess
-import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -74,16 +71,11 @@ def main() -> None:
         w = Path(f"{a.ws}-refine{mi}-{s:g}" + (f"-v{vi}" if vi else ""))
         copy_workspace(a.ws, w, KEEP)
         extra = [x for kv in [*a.sets, *vsets] for x in ("--set", kv)]
-        if model == ORACLE:
-            t0 = time.perf_counter()
-            subprocess.run([sys.executable, str(Path(__file__).with_name("oracle_texture.py")),
-                            "texture", "-w", str(w), "--preset", a.preset, "--force", "-q",
-                            "--set", f"refine_strength={s}", *extra], check=True)
-            t = time.perf_counter() - t0
-        else:
-            t = o2g("texture", "-w", str(w), "--preset", a.preset, "--force", "-q",
-                    "--set", f"restorer_model={Path(model).resolve()}",
-                    "--set", f"refine_strength={s}", *extra)
+        oracle = model == ORACLE
+        model_set = [] if oracle else ["--set", f"restorer_model={Path(model).resolve()}"]
+        t = o2g("texture", "-w", str(w), "--preset", a.preset, "--force", "-q", *model_set,
+                "--set", f"refine_strength={s}", *extra,
+                script=Path(__file__).with_name("oracle_texture.py") if oracle else None)
         o2g("eval", "-w", str(w), "--preset", a.preset, "--force", "-q")
         img = json.loads((w / "eval" / "metrics.json").read_text())["images"]
         base = _scores(img["base"])

@@ -28,6 +28,20 @@ from o2g_warp.workspace import Workspace
 _log = logs.get("mvs")
 
 
+def check_size(path: Path, width: int, height: int, cam: PinholeCamera,
+               model: Path | None = None) -> None:
+    """Raise unless the image at ``path``, ``width`` x ``height`` pixels, has the size of
+    its camera ``cam`` (from the COLMAP model ``model``, named in the error when given).
+
+    Raises:
+        InputError: The sizes differ (naming the file).
+    """
+    if (height, width) != (cam.height, cam.width):
+        where = f" in {model}" if model is not None else ""
+        raise InputError(path, f"image is {width}x{height} pixels but its camera{where} says "
+                               f"{cam.width}x{cam.height}; images and cameras must match")
+
+
 @dataclass(frozen=True)
 class ViewFile:
     """One view's image file and the resolutions the stage reads it at (no pixels held).
@@ -63,11 +77,7 @@ class ViewFile:
         from o2g_warp.images import read_image
 
         img = read_image(self.path)
-        cam = self.full_camera
-        if img.shape[:2] != (cam.height, cam.width):
-            raise InputError(self.path, f"image is {img.shape[1]}x{img.shape[0]} pixels but its "
-                                        f"camera says {cam.width}x{cam.height}; images and "
-                                        "cameras must match")
+        check_size(self.path, img.shape[1], img.shape[0], self.full_camera)
         return img
 
     def matched(self, native: np.ndarray | None = None) -> np.ndarray:
@@ -250,11 +260,7 @@ def load_scene(ws: Workspace, image_scale: float = 1.0, max_views: int = 0,
     cameras, files, fine_cams = [], [], []
     for cam in train:
         path = ws.images_dir / cam.name
-        width, height = image_size(path)
-        if (height, width) != (cam.height, cam.width):
-            raise InputError(path, f"image is {width}x{height} pixels but its "
-                                   f"camera in {ws.sparse_dir} says {cam.width}x{cam.height}; "
-                                   "images and cameras must match")
+        check_size(path, *image_size(path), cam, ws.sparse_dir)
         fc = None
         if fine_scale is not None:
             fc = cam.scaled(fine_scale) if fine_scale != 1.0 else cam

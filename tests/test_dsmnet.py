@@ -153,6 +153,22 @@ def test_clamp_keeps_cells_the_views_agree_on_and_frees_the_rest() -> None:
     assert np.array_equal(same, z) and not none.any()
 
 
+def test_lowering_bound_caps_drops_only_of_filled_cells() -> None:
+    from o2g_warp.dsmnet.runtime import bound_lowering
+
+    grid = GridSpec.over((0.0, 0.0, 4.0, 1.0), 1.0)  # 4 cells in a row; cell 3 empty
+    xyz = np.array([[0.5, 0.5, 10.0], [0.5, 0.5, 4.0], [1.5, 0.5, 10.0], [2.5, 0.5, 10.0]])
+    f = cloud_features(xyz, None, grid)
+    z = np.array([[3.0, 9.8, 14.0, 1.0]])  # drop 7 m, drop 0.2 m, raise 4 m, empty cell
+    out, moved = bound_lowering(z, f, 0.5)
+    np.testing.assert_allclose(out, [[9.5, 9.8, 14.0, 1.0]])  # the highest point bounds
+    assert moved.tolist() == [[True, False, False, False]]
+    raise_only, _ = bound_lowering(z, f, 0.0)
+    np.testing.assert_allclose(raise_only, [[10.0, 10.0, 14.0, 1.0]])
+    same, none = bound_lowering(z, f, -1.0)
+    assert np.array_equal(same, z) and not none.any()
+
+
 def test_edit_cloud_drops_points_above_adds_cells_below_and_keeps_walls() -> None:
     from o2g_warp.dsmnet.runtime import edit_cloud
 

@@ -166,6 +166,29 @@ def clamp_to_views(z: np.ndarray, features: CloudFeatures, band_m: float,
     return out, out != z
 
 
+def bound_lowering(z: np.ndarray, features: CloudFeatures, lower_m: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Let the refiner lower a filled cell by at most ``lower_m`` below its highest point.
+
+    The network's largest moves on synthetic cities raise roofs the sweep put at the
+    ground; on real scenes its harmful ones lower roofs that many views measured
+    (``benchmarks/results/buildings.md``). This bound keeps the first and caps the second.
+
+    Args:
+        z: (rows, cols) refined heights (metres).
+        features: The features ``z`` was predicted from (``base``: the cells' highest fused
+            point, ``filled``: cells holding one).
+        lower_m: Largest lowering (metres); < 0 = no bound.
+
+    Returns:
+        The bounded heights and the (rows, cols) mask of the cells that moved.
+    """
+    if lower_m < 0:
+        return z, np.zeros(z.shape, bool)
+    out = np.where(features.filled, np.maximum(z, features.base - lower_m), z)
+    return out, out != z
+
+
 def edit_cloud(cloud: PointCloud, features: CloudFeatures, heights: np.ndarray,
                tol_m: float) -> tuple[PointCloud, dict[str, int]]:
     """The fused cloud corrected by a refined DSM instead of replaced by it.
@@ -215,7 +238,7 @@ def edit_cloud(cloud: PointCloud, features: CloudFeatures, heights: np.ndarray,
 def refine_cloud(cloud: PointCloud, views: Iterable[np.ndarray] | None,
                  aoi: tuple[float, float, float, float], cell_m: float,
                  refiner: HeightRefiner, band_m: float = -1.0, min_share: float = 0.0,
-                 edit_tol_m: float = -1.0
+                 edit_tol_m: float = -1.0, lower_m: float = -1.0
                  ) -> tuple[PointCloud, CloudFeatures, dict[str, Any]]:
     """Bin a fused cloud over ``aoi``, refine its DSM and return it as a grid cloud.
 
@@ -230,19 +253,23 @@ def refine_cloud(cloud: PointCloud, views: Iterable[np.ndarray] | None,
         min_share: :func:`clamp_to_views` share of views.
         edit_tol_m: >= 0: return the fused cloud edited by the refined DSM with this
             tolerance (:func:`edit_cloud`) instead of one point per cell.
+        lower_m: :func:`bound_lowering` bound (metres; < 0 = none), after the clamp.
 
     Returns:
         The refined cloud, the features, and figures for the manifest (cells, filled share,
         mean absolute change from the binned DSM over filled cells, metres, the share
-        of cells the clamp moved, and with ``edit_tol_m`` the points dropped and added).
+        of cells the clamp and the lowering bound moved, and with ``edit_tol_m`` the points
+        dropped and added).
     """
     feats = cloud_features(cloud.xyz, cloud.rgb, GridSpec.over(aoi, cell_m), views)
     z, clamped = clamp_to_views(refiner.refine(feats), feats, band_m, min_share)
+    z, bounded = bound_lowering(z, feats, lower_m)
     change = np.abs(z - feats.base)[feats.filled]
     stats = {"cells": int(z.size), "cell_m": float(cell_m),
              "filled": float(feats.filled.mean()),
              "mean_change_m": float(change.mean()) if change.size else 0.0,
              "clamped": float(clamped.mean()),
+             "lowering_bounded": float(bounded.mean()),
              "model": str(refiner.model_path.name)}
     if edit_tol_m >= 0:
         edited, counts = edit_cloud(cloud, feats, z, edit_tol_m)

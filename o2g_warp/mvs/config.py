@@ -25,6 +25,12 @@ class MVSConfig:
         max_planes: Upper bound of the automatic plane count.
         z_margin_m: Added below and above the scene's ``z_range`` (metres).
         ncc_radius: NCC window half size (window = 2 r + 1 pixels).
+        census_weight: Share of a census cost blended into the NCC cost of every
+            neighbour, in [0, 1) (0 = NCC alone; :func:`kernels.stereo.census_blend`):
+            every pixel of its window counts once, whatever its contrast. At 0 the census
+            keys do not enter a view's key, so depth maps swept before they existed stay
+            valid.
+        census_radius: Census window half size (pixels).
         prefilter_sigma_px: Gaussian blur of the grey images before matching (pixels; 0 =
             off). Suppresses aliased detail that differs between views.
         shift_windows: Windows per pixel of the sweep's NCC (symmetric multiple windows):
@@ -129,6 +135,10 @@ class MVSConfig:
             refiner's loss on JAX_068 and gives back a sixth of its gain on the synthetic
             cities (``benchmarks/results/buildings.md``).
         dsm_refine_band_share: Share of the views a cell needs for that clamp, in [0, 1].
+        dsm_refine_lower_m: >= 0: a cell the fused cloud fills is lowered by at most this
+            much below its highest fused point (metres; < 0, the default = no bound,
+            :func:`o2g_warp.dsmnet.runtime.bound_lowering`). Raising, hole filling and the
+            cells the cloud leaves empty are not bounded.
         dsm_refine_edit_m: < 0: the refined cloud is one point per cell of the refined
             DSM. >= 0: the fused cloud edited by it with this tolerance (metres): points
             above the refined surface dropped, cells below it given a point at its height,
@@ -161,6 +171,8 @@ class MVSConfig:
     max_planes: int = 192
     z_margin_m: float = 2.0
     ncc_radius: int = 3
+    census_weight: float = 0.0
+    census_radius: int = 3
     prefilter_sigma_px: float = 0.0
     shift_windows: int = 1
     min_std: float = 0.005
@@ -217,6 +229,7 @@ class MVSConfig:
     dsm_refine_cell_m: float = 0.5
     dsm_refine_band_m: float = -1.0
     dsm_refine_band_share: float = 0.34
+    dsm_refine_lower_m: float = -1.0
     dsm_refine_edit_m: float = -1.0
     min_points: int = 100
     min_external_overlap: float = 0.5
@@ -238,6 +251,9 @@ class MVSConfig:
             raise ValueError(f"shift_windows must be 1, 5 or 9, got {self.shift_windows}")
         if self.ncc_radius < 1 or self.refine_radius < 1:
             raise ValueError("ncc_radius and refine_radius must be >= 1")
+        if not 0.0 <= self.census_weight < 1.0 or self.census_radius < 1:
+            raise ValueError(f"census_weight must be in [0, 1) and census_radius >= 1, got "
+                             f"{self.census_weight} and {self.census_radius}")
         if not 0.0 < self.refine_scale <= 4.0:
             raise ValueError(f"refine_scale must be in (0, 4], got {self.refine_scale}")
         if self.refine_px_per_step <= 0 or self.refine_range <= 0 or self.refine_max_steps < 3:

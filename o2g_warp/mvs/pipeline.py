@@ -327,7 +327,7 @@ def refine_fused(cloud: PointCloud, maps: Sequence[AnyDepth],
     views = (as_depth_map(dm).points().reshape(-1, 3) for dm in maps)
     grid_pc, _, rstats = refine_cloud(cloud, views, aoi, cfg.dsm_refine_cell_m, refiner,
                                       cfg.dsm_refine_band_m, cfg.dsm_refine_band_share,
-                                      cfg.dsm_refine_edit_m)
+                                      cfg.dsm_refine_edit_m, cfg.dsm_refine_lower_m)
     return grid_pc, rstats
 
 

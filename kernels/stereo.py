@@ -4,8 +4,8 @@ Pipeline per reference view: warp each neighbour image onto the reference throug
 homography per height plane (:func:`warp_planes`); windowed NCC against the reference,
 box-filtered in two sliding passes whose cost does not grow with the window
 (:func:`warp_row_sums` = warp fused with ``ncc_row_sums``, then :func:`ncc_col_cost`;
-optionally the lowest cost of the shifted windows that hold the pixel,
-:func:`shifted_window_min`;
+optionally blended with a census cost, :func:`census_blend`, and the lowest cost of the
+shifted windows that hold the pixel, :func:`shifted_window_min`;
 :func:`ncc_cost` is the direct reference; :func:`warp_row_sums_surface` does the same for
 hypotheses that follow a per-pixel surface, used by the fine refinement);
 accumulation over neighbours (mean: :func:`accumulate_cost`, :func:`finalise_cost`; mean
@@ -272,6 +272,54 @@ def ncc_col_cost(rows: wp.array3d(dtype=wp.vec4), ref_mean: wp.array2d(dtype=flo
             if ir >= 0:
                 s -= wp.vec4d(rows[k, ir, j])
             acc[k, j] = s
+
+
+@wp.kernel
+def census_blend(ref: wp.array2d(dtype=float), warped: wp.array3d(dtype=float), radius: int,
+                 weight: float, cost: wp.array3d(dtype=float)):
+    """Blend a census cost into a matching cost in place: ``(1 - weight) c + weight 2 d``.
+
+    Launch dim (D, H, W). ``d`` is the Hamming distance, as a fraction of the comparisons
+    made, between the census bit strings of the reference and the warped source over the
+    (2 radius + 1)^2 window (bit: the neighbour is brighter than the centre pixel), so
+    ``2 d`` spans the NCC cost's [0, 2]. Each pixel of the window counts once however
+    strong its contrast, so a strongly textured part of the window (the ground beside a
+    roof) does not outweigh a weakly textured one as it does in NCC. Neighbours outside
+    the image or with an INVALID warped sample are left out; a cost that is NO_COST, an
+    INVALID centre sample or a window without comparisons leave the cost as it is.
+    """
+    k, i, j = wp.tid()
+    c = cost[k, i, j]
+    bc = warped[k, i, j]
+    if c < 0.0 or bc < 0.0:
+        return
+    h = ref.shape[0]
+    w = ref.shape[1]
+    rc = ref[i, j]
+    diff = float(0.0)
+    n = float(0.0)
+    for di in range(-radius, radius + 1):
+        ii = i + di
+        if ii < 0 or ii >= h:
+            continue
+        for dj in range(-radius, radius + 1):
+            jj = j + dj
+            if jj < 0 or jj >= w or (di == 0 and dj == 0):
+                continue
+            b = warped[k, ii, jj]
+            if b < 0.0:
+                continue
+            ra = int(0)
+            if ref[ii, jj] > rc:
+                ra = 1
+            ba = int(0)
+            if b > bc:
+                ba = 1
+            if ra != ba:
+                diff += 1.0
+            n += 1.0
+    if n > 0.0:
+        cost[k, i, j] = (1.0 - weight) * c + weight * 2.0 * diff / n
 
 
 @wp.kernel

@@ -159,6 +159,51 @@ def test_shifted_window_min_matches_numpy(corners):
     assert (want[1] == -1.0).all() and (want[0] >= 0).mean() > 0.9
 
 
+def census_blend_ref(ref: np.ndarray, warped: np.ndarray, cost: np.ndarray, r: int,
+                     weight: float) -> np.ndarray:
+    """Plain NumPy census blend, one pixel at a time."""
+    d, h, w = warped.shape
+    out = cost.copy()
+    for k in range(d):
+        for i in range(h):
+            for j in range(w):
+                if cost[k, i, j] < 0 or warped[k, i, j] < 0:
+                    continue
+                diff = n = 0
+                for ii in range(max(0, i - r), min(h, i + r + 1)):
+                    for jj in range(max(0, j - r), min(w, j + r + 1)):
+                        if (ii, jj) == (i, j) or warped[k, ii, jj] < 0:
+                            continue
+                        diff += (ref[ii, jj] > ref[i, j]) != (warped[k, ii, jj] > warped[k, i, j])
+                        n += 1
+                if n:
+                    out[k, i, j] = (1 - weight) * cost[k, i, j] + weight * 2.0 * diff / n
+    return out
+
+
+@pytest.mark.parametrize("radius", [1, 2])
+def test_census_blend_matches_numpy(radius):
+    rng = np.random.default_rng(5)
+    d, h, w = 3, 8, 10
+    ref = rng.random((h, w)).astype(np.float32)
+    warped = rng.random((d, h, w)).astype(np.float32)
+    warped[0] = ref  # a perfect match: Hamming distance 0
+    warped[2] = 1.0 - ref  # every comparison flipped (ties aside): distance 1
+    warped[1][rng.random((h, w)) < 0.2] = -1.0  # INVALID samples drop out of the window
+    cost = (rng.random((d, h, w)) * 2).astype(np.float32)
+    cost[rng.random((d, h, w)) < 0.1] = -1.0  # NO_COST stays
+    out = arr(cost)
+    wp.launch(K.census_blend, dim=cost.shape, inputs=[arr(ref), arr(warped), radius, 0.4, out],
+              device=DEV)
+    want = census_blend_ref(ref, warped, cost, radius, 0.4)
+    np.testing.assert_allclose(out.numpy(), want, atol=1e-6)
+    ok = cost[0] >= 0
+    np.testing.assert_allclose(out.numpy()[0][ok], 0.6 * cost[0][ok], atol=1e-6)
+    ok = cost[2] >= 0
+    np.testing.assert_allclose(out.numpy()[2][ok], 0.6 * cost[2][ok] + 0.8, atol=1e-6)
+    assert (out.numpy()[cost < 0] == -1.0).all()
+
+
 @pytest.mark.parametrize("k", [1, 2])
 def test_best_k_accumulation_matches_numpy(k):
     rng = np.random.default_rng(8)

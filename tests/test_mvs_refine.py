@@ -417,3 +417,33 @@ def test_edge_lower_candidate_must_win_by_the_margin(monkeypatch):
         np.testing.assert_array_equal(out.height, want)
     with pytest.raises(ValueError, match="refine_edge_down_margin"):
         MVSConfig(refine_edge_down_margin=-0.1)
+
+
+def test_census_cost_in_strips_matches_whole_image_and_finds_the_planes(scene):
+    """The census window may reach beyond the NCC window: the strip overlap covers it."""
+    cams, grays = scene
+    srcs = list(zip(cams[1:], grays[1:], strict=True))
+    kw = dict(sgm_paths=0, ncc_radius=3, min_confidence=0.5, census_weight=0.5,
+              census_radius=5)
+    whole = MVSConfig(max_volume_mb=0, **kw)
+    assert strip_overlap_rows(MVSConfig(strip_overlap=0, **kw)) == 5
+    assert strip_overlap_rows(MVSConfig(strip_overlap=0, **{**kw, "census_weight": 0.0})) == 3
+    planes = auto_planes(cams[0], cams[1:], (-6.0, 18.0), whole)
+    per_row = planes.n * 80 * volume_bytes_per_cell(whole)
+    strips = MVSConfig(max_volume_mb=20 * per_row / 2**20, strip_overlap=0, **kw)
+    a = PlaneSweep(cams[0], grays[0], whole).run(srcs, planes)
+    sweep = PlaneSweep(cams[0], grays[0], strips)
+    b = sweep.run(srcs, planes)
+    assert len(sweep.strips) == 8
+    # The same windows, but a strip's homographies are shifted to its first row, so its
+    # warped samples round otherwise in float32: a census bit of two nearly equal samples
+    # can flip, and the census's steps of 1/n make a few cost minima flat enough for the
+    # sub-plane fit to move by a few thousandths of a plane.
+    d = np.abs(b.height - a.height) / planes.dz
+    assert np.mean(d < 1e-4) > 0.999 and np.nanmax(d) < 0.02
+    c = np.abs(b.confidence - a.confidence)
+    assert np.mean(c < 1e-4) > 0.999 and np.nanmax(c) < 0.01
+    ncc = PlaneSweep(cams[0], grays[0], MVSConfig(max_volume_mb=0, **{**kw, "census_weight": 0.0}))
+    assert not np.allclose(ncc.run(srcs, planes).confidence, a.confidence)  # census counted
+    err = np.abs(a.height - truth(cams[0])) / planes.dz
+    assert np.isfinite(err).mean() > 0.95 and np.nanmax(err[6:-6, 6:-6]) < 0.5

@@ -32,7 +32,8 @@ OTHER_VALUES = {
     "outlier_std": 3.0, "normal_k": 8, "fusion_tile_m": 10.0, "fusion_margin_m": 2.0,
     "dsm_cell_m": 1.0, "dsm_refine": True, "dsm_refine_model": "other.onnx",
     "dsm_refine_cell_m": 1.0, "dsm_refine_band_m": 0.5, "dsm_refine_band_share": 0.5,
-    "dsm_refine_edit_m": 0.2, "min_points": 10, "min_external_overlap": 0.2,
+    "dsm_refine_lower_m": 0.5, "dsm_refine_edit_m": 0.2, "min_points": 10,
+    "min_external_overlap": 0.2,
     "num_neighbours": 3, "min_angle_deg": 1.0, "max_angle_deg": 30.0,
     "preferred_angle_deg": 10.0, "min_overlap": 0.5, "max_incidence_deg": 45.0,
 }
@@ -43,9 +44,9 @@ SWEEP_ALL_ON = dict(
     max_volume_mb=4.0, strip_overlap=4, refine=True, refine_scale=1.0, refine_edge_px=2,
     refine_edge_m=0.05, refine_edge_up_ncc=0.99, refine_edge_down_margin=0.01,
     refine_edge_passes=2, refine_keep_coarse=True, refine_sgm_paths=4, segment_planes=True,
-    segment_border_px=2, min_views_seen=2)
+    segment_border_px=2, min_views_seen=2, census_weight=0.3, census_radius=2)
 """Every switch of the sweep on (refinement with height-jump passes, segment planes, k best
-neighbours, shifted windows, row strips)."""
+neighbours, shifted windows, row strips, the census cost)."""
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +83,11 @@ def test_key_groups_are_config_fields():
     assert all(set(g) <= FIELDS for g in groups)
     assert sum(len(g) for g in groups) == len(set().union(*groups))  # disjoint, no repeats
     sweep = set(tasks.sweep_config(MVSConfig()))
-    assert sweep == FIELDS - set().union(*groups)
+    # The census keys enter a view's key only with the census on: keys of depth maps swept
+    # before it existed stay the same.
+    assert not sweep & set(tasks.CENSUS_KEYS)
+    census = set(tasks.sweep_config(MVSConfig(census_weight=0.3)))
+    assert census == sweep | set(tasks.CENSUS_KEYS) == FIELDS - set().union(*groups)
     assert {"ncc_radius", "num_planes", "refine", "segment_planes", "min_confidence",
             "image_scale", "refine_scale", "max_volume_mb"} <= sweep
     assert set(OTHER_VALUES) == set(FUSION_KEYS) | set(NEIGHBOUR_KEYS)
@@ -105,7 +110,7 @@ def test_the_sweep_reads_only_keyed_settings(rig, tmp_path):
     assert {"prefilter_sigma_px", "shift_windows", "best_k", "refine_radius",
             "refine_edge_m", "refine_edge_down_margin", "refine_edge_up_ncc",
             "refine_edge_passes", "refine_keep_coarse", "segment_border_px",
-            "max_volume_mb", "min_views_seen"} <= read
+            "max_volume_mb", "min_views_seen", "census_weight", "census_radius"} <= read
     assert not read & set(FUSION_KEYS)
     assert not read & set(NEIGHBOUR_KEYS)
     assert read <= set(tasks.sweep_config(cfg))  # whatever the sweep reads is in the key
@@ -129,8 +134,11 @@ def test_view_key_follows_the_sweep_settings_only(rig, tmp_path):
         assert key(replace(cfg, **{name: value})) == base, name
     assert key(replace(cfg, engine="inline", workers=3, threads=1)) == base
     for change in ({"ncc_radius": 3}, {"num_planes": 16}, {"min_confidence": 0.4},
-                   {"refine": True}, {"segment_planes": True}):
+                   {"refine": True}, {"segment_planes": True}, {"census_weight": 0.3}):
         assert key(replace(cfg, **change)) != base, change
+    assert key(replace(cfg, census_radius=5)) == base  # read only with the census on
+    on = replace(cfg, census_weight=0.3)
+    assert key(replace(on, census_radius=5)) != key(on)
     assert tasks.view_key(cfg, cams[:3], digests[:3], z) != base  # other neighbours
 
 

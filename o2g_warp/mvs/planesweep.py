@@ -283,9 +283,12 @@ def volume_bytes_per_cell(cfg: MVSConfig) -> int:
 
 def strip_overlap_rows(cfg: MVSConfig) -> int:
     """Rows a strip needs on each side: ``strip_overlap``, at least the NCC window (twice
-    the radius with shifted windows).
+    the radius with shifted windows, plus the census window where it is blended in).
     """
     reach = cfg.ncc_radius * (2 if cfg.shift_windows > 1 else 1)
+    if cfg.census_weight > 0:
+        reach = max(reach, cfg.census_radius + (cfg.ncc_radius if cfg.shift_windows > 1
+                                                else 0))
     return max(cfg.strip_overlap, reach)
 
 
@@ -348,8 +351,9 @@ class PlaneSweep:
     def cost_volume(self, sources: Sequence[tuple[PinholeCamera, np.ndarray]],
                     hyp: Hypotheses, rows: tuple[int, int] | None = None,
                     ) -> tuple[wp.array, wp.array]:
-        """Truncated NCC cost over neighbours: the mean, or the mean of the ``cfg.best_k``
-        lowest per hypothesis (views occluded or shadowed there drop out). With
+        """Truncated NCC cost over neighbours (with ``cfg.census_weight`` > 0 blended with
+        a census cost, :func:`kernels.stereo.census_blend`): the mean, or the mean of the
+        ``cfg.best_k`` lowest per hypothesis (views occluded or shadowed there drop out). With
         ``cfg.shift_windows`` > 1 (plane hypotheses only) each neighbour's cost is first the
         lowest of the shifted windows holding the pixel.
 
@@ -403,6 +407,10 @@ class PlaneSweep:
             wp.launch(K.ncc_col_cost, dim=shape[0],
                       inputs=[row_sums, ref_mean, ref_std, cfg.ncc_radius, cfg.min_std,
                               col_acc, cost], device=dev)
+            if cfg.census_weight > 0:
+                wp.launch(K.census_blend, dim=shape,
+                          inputs=[ref, warped, cfg.census_radius, cfg.census_weight, cost],
+                          device=dev)
             if shifted is not None:
                 wp.launch(K.shifted_window_min, dim=shape,
                           inputs=[cost, cfg.ncc_radius, int(cfg.shift_windows == 9), shifted],

@@ -78,7 +78,7 @@ FUSION_KEYS = (
     "fusion_tile_m", "fusion_margin_m",
     # the DSM picture and the learned DSM refinement of the fused cloud
     "dsm_cell_m", "dsm_refine", "dsm_refine_model", "dsm_refine_cell_m", "dsm_refine_band_m",
-    "dsm_refine_band_share", "dsm_refine_edit_m",
+    "dsm_refine_band_share", "dsm_refine_lower_m", "dsm_refine_edit_m",
     # checks of the stage's result and of an external cloud
     "min_points", "min_external_overlap",
 )
@@ -191,15 +191,23 @@ def view_digest(v: ViewImages) -> str:
     return _digest(v.gray) + (_digest(v.fine_gray) if v.fine_gray is not None else "")
 
 
+CENSUS_KEYS = ("census_weight", "census_radius")
+"""Sweep keys read only with a census cost (``census_weight`` > 0): left out of a view's
+key otherwise, so that depth maps swept before the census existed keep their keys."""
+
 _NOT_SWEPT = frozenset((*ENGINE_KEYS, *NEIGHBOUR_KEYS, *FUSION_KEYS))
 
 
 def sweep_config(cfg: MVSConfig) -> dict[str, Any]:
     """The config a view is swept with: without the keys of :data:`ENGINE_KEYS`,
     :data:`NEIGHBOUR_KEYS` and :data:`FUSION_KEYS` (a task's worker takes their defaults,
-    which the sweep does not read).
+    which the sweep does not read), nor :data:`CENSUS_KEYS` while the census is off.
     """
-    return {k: v for k, v in cfgmod.to_dict(cfg).items() if k not in _NOT_SWEPT}
+    out = {k: v for k, v in cfgmod.to_dict(cfg).items() if k not in _NOT_SWEPT}
+    if cfg.census_weight == 0:
+        for k in CENSUS_KEYS:
+            out.pop(k)
+    return out
 
 
 @functools.cache

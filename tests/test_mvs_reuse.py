@@ -44,7 +44,8 @@ SWEEP_ALL_ON = dict(
     max_volume_mb=4.0, strip_overlap=4, refine=True, refine_scale=1.0, refine_edge_px=2,
     refine_edge_m=0.05, refine_edge_up_ncc=0.99, refine_edge_down_margin=0.01,
     refine_edge_passes=2, refine_keep_coarse=True, refine_sgm_paths=4, segment_planes=True,
-    segment_border_px=2, min_views_seen=2, census_weight=0.3, census_radius=2)
+    segment_border_px=2, min_views_seen=2, census_weight=0.3, census_radius=2,
+    refine_census_weight=0.2)
 """Every switch of the sweep on (refinement with height-jump passes, segment planes, k best
 neighbours, shifted windows, row strips, the census cost)."""
 
@@ -110,7 +111,8 @@ def test_the_sweep_reads_only_keyed_settings(rig, tmp_path):
     assert {"prefilter_sigma_px", "shift_windows", "best_k", "refine_radius",
             "refine_edge_m", "refine_edge_down_margin", "refine_edge_up_ncc",
             "refine_edge_passes", "refine_keep_coarse", "segment_border_px",
-            "max_volume_mb", "min_views_seen", "census_weight", "census_radius"} <= read
+            "max_volume_mb", "min_views_seen", "census_weight", "census_radius",
+            "refine_census_weight"} <= read
     assert not read & set(FUSION_KEYS)
     assert not read & set(NEIGHBOUR_KEYS)
     assert read <= set(tasks.sweep_config(cfg))  # whatever the sweep reads is in the key
@@ -134,7 +136,8 @@ def test_view_key_follows_the_sweep_settings_only(rig, tmp_path):
         assert key(replace(cfg, **{name: value})) == base, name
     assert key(replace(cfg, engine="inline", workers=3, threads=1)) == base
     for change in ({"ncc_radius": 3}, {"num_planes": 16}, {"min_confidence": 0.4},
-                   {"refine": True}, {"segment_planes": True}, {"census_weight": 0.3}):
+                   {"refine": True}, {"segment_planes": True}, {"census_weight": 0.3},
+                   {"refine_census_weight": 0.3}):
         assert key(replace(cfg, **change)) != base, change
     assert key(replace(cfg, census_radius=5)) == base  # read only with the census on
     on = replace(cfg, census_weight=0.3)

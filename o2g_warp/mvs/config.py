@@ -25,12 +25,13 @@ class MVSConfig:
         max_planes: Upper bound of the automatic plane count.
         z_margin_m: Added below and above the scene's ``z_range`` (metres).
         ncc_radius: NCC window half size (window = 2 r + 1 pixels).
-        census_weight: Share of a census cost blended into the NCC cost of every
+        census_weight: Share of a census cost blended into the sweep's NCC cost of every
             neighbour, in [0, 1) (0 = NCC alone; :func:`kernels.stereo.census_blend`):
-            every pixel of its window counts once, whatever its contrast. At 0 the census
-            keys do not enter a view's key, so depth maps swept before they existed stay
-            valid.
+            every pixel of its window counts once, whatever its contrast. While both
+            census weights are 0 the census keys do not enter a view's key, so depth maps
+            swept before they existed stay valid.
         census_radius: Census window half size (pixels).
+        refine_census_weight: ``census_weight`` of the fine re-match (``refine``).
         prefilter_sigma_px: Gaussian blur of the grey images before matching (pixels; 0 =
             off). Suppresses aliased detail that differs between views.
         shift_windows: Windows per pixel of the sweep's NCC (symmetric multiple windows):
@@ -173,6 +174,7 @@ class MVSConfig:
     ncc_radius: int = 3
     census_weight: float = 0.0
     census_radius: int = 3
+    refine_census_weight: float = 0.0
     prefilter_sigma_px: float = 0.0
     shift_windows: int = 1
     min_std: float = 0.005
@@ -251,9 +253,11 @@ class MVSConfig:
             raise ValueError(f"shift_windows must be 1, 5 or 9, got {self.shift_windows}")
         if self.ncc_radius < 1 or self.refine_radius < 1:
             raise ValueError("ncc_radius and refine_radius must be >= 1")
-        if not 0.0 <= self.census_weight < 1.0 or self.census_radius < 1:
-            raise ValueError(f"census_weight must be in [0, 1) and census_radius >= 1, got "
-                             f"{self.census_weight} and {self.census_radius}")
+        if not (0.0 <= self.census_weight < 1.0 and 0.0 <= self.refine_census_weight < 1.0
+                and self.census_radius >= 1):
+            raise ValueError(f"census_weight and refine_census_weight must be in [0, 1) and "
+                             f"census_radius >= 1, got {self.census_weight}, "
+                             f"{self.refine_census_weight} and {self.census_radius}")
         if not 0.0 < self.refine_scale <= 4.0:
             raise ValueError(f"refine_scale must be in (0, 4], got {self.refine_scale}")
         if self.refine_px_per_step <= 0 or self.refine_range <= 0 or self.refine_max_steps < 3:

@@ -667,7 +667,8 @@ def refine_depth(coarse: DepthMap, coarse_step_m: float, camera: PinholeCamera,
     half = min(half, cfg.refine_max_steps // 2)
     hyp = Surface(base=base, z0=-half * dz, dz=dz, n=2 * half + 1)
     rcfg = replace(cfg, ncc_radius=cfg.refine_radius, sgm_paths=cfg.refine_sgm_paths,
-                   sgm_p1=cfg.refine_sgm_p1, sgm_p2=cfg.refine_sgm_p2)
+                   sgm_p1=cfg.refine_sgm_p1, sgm_p2=cfg.refine_sgm_p2,
+                   census_weight=cfg.refine_census_weight)
     matcher = PlaneSweep(camera, gray, rcfg)
     fine = matcher.run(sources, hyp, coarse.name)
     if cfg.refine_edge_px > 0:

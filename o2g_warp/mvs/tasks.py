@@ -191,9 +191,10 @@ def view_digest(v: ViewImages) -> str:
     return _digest(v.gray) + (_digest(v.fine_gray) if v.fine_gray is not None else "")
 
 
-CENSUS_KEYS = ("census_weight", "census_radius")
-"""Sweep keys read only with a census cost (``census_weight`` > 0): left out of a view's
-key otherwise, so that depth maps swept before the census existed keep their keys."""
+CENSUS_KEYS = ("census_weight", "census_radius", "refine_census_weight")
+"""Sweep keys read only with a census cost (``census_weight`` or ``refine_census_weight``
+> 0): left out of a view's key otherwise, so that depth maps swept before the census
+existed keep their keys."""
 
 _NOT_SWEPT = frozenset((*ENGINE_KEYS, *NEIGHBOUR_KEYS, *FUSION_KEYS))
 
@@ -204,7 +205,7 @@ def sweep_config(cfg: MVSConfig) -> dict[str, Any]:
     which the sweep does not read), nor :data:`CENSUS_KEYS` while the census is off.
     """
     out = {k: v for k, v in cfgmod.to_dict(cfg).items() if k not in _NOT_SWEPT}
-    if cfg.census_weight == 0:
+    if cfg.census_weight == 0 and cfg.refine_census_weight == 0:
         for k in CENSUS_KEYS:
             out.pop(k)
     return out

@@ -55,6 +55,9 @@ class RestorerConfig:
         charbonnier_eps: Epsilon of the Charbonnier loss (intensity units).
         ssim_weight: Weight of ``1 - SSIM`` in the loss.
         ssim_window: SSIM window size (pixels, odd).
+        grad_weight: Weight of the gradient term, the Charbonnier (``charbonnier_eps``)
+            distance between the per-channel Sobel derivatives of output and target
+            (:func:`o2g_warp.restorer.train.gradient_loss`); 0 = none, as the shipped model.
         train_threads: PyTorch intra-op threads for training.
         eval_every: Steps between held-out evaluations.
         seed: Seed of weight initialisation, crops and degradations.
@@ -107,6 +110,7 @@ class RestorerConfig:
     charbonnier_eps: float = 1e-3
     ssim_weight: float = 0.2
     ssim_window: int = 7
+    grad_weight: float = 0.0
     train_threads: int = 1
     eval_every: int = 250
     seed: int = 0
@@ -139,6 +143,9 @@ class RestorerConfig:
             raise ValueError(f"render size {self.width}x{self.height} is below 16 pixels")
         if self.crop < 16 or self.crop > min(self.width, self.height):
             raise ValueError(f"crop {self.crop} must lie in [16, min(width, height)]")
+        if self.ssim_weight < 0 or self.grad_weight < 0:
+            raise ValueError(f"ssim_weight and grad_weight must be >= 0, got "
+                             f"{self.ssim_weight} and {self.grad_weight}")
         if self.ssim_window < 3 or self.ssim_window % 2 == 0:
             raise ValueError(f"ssim_window must be odd and >= 3, got {self.ssim_window}")
         if self.exporter not in ("dynamo", "legacy"):

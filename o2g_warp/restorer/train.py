@@ -1,10 +1,11 @@
 """Training of the restorer on the CPU: data caching, loop, evaluation, export, model card.
 
-The loop minimises ``Charbonnier(y, t) + ssim_weight * (1 - SSIM(y, t))`` with AdamW under
-a cosine schedule, stops at ``steps`` or at the wall-clock budget, evaluates the held-out
-cities every ``eval_every`` steps and keeps a resumable checkpoint, so an interrupted run
-continues where it stopped. The result is exported to ONNX and evaluated again through
-onnxruntime (the artefact that ships), and a model card is written beside it.
+The loop minimises ``Charbonnier(y, t) + ssim_weight * (1 - SSIM(y, t)) + grad_weight *
+Charbonnier(Sobel(y), Sobel(t))`` with AdamW under a cosine schedule, stops at ``steps`` or
+at the wall-clock budget, evaluates the held-out cities every ``eval_every`` steps and keeps
+a resumable checkpoint, so an interrupted run continues where it stopped. The result is
+exported to ONNX and evaluated again through onnxruntime (the artefact that ships), and a
+model card is written beside it.
 """
 
 from __future__ import annotations
@@ -105,12 +106,78 @@ def ssim_map(pred: torch.Tensor, target: torch.Tensor, window: int) -> torch.Ten
     return kornia.metrics.ssim(pred, target, window, max_val=1.0, padding="valid")
 
 
+SOBEL_X = ((-1.0, 0.0, 1.0), (-2.0, 0.0, 2.0), (-1.0, 0.0, 1.0))
+"""Sobel kernel of the derivative along x (columns), applied by correlation and divided by
+8 in :func:`image_gradients`, so that a ramp of slope 1 per pixel gives 1."""
+
+
+def image_gradients(img: torch.Tensor) -> torch.Tensor:
+    """Sobel derivatives of every channel, over the pixels whose 3 x 3 window is inside.
+
+    Args:
+        img: (B, C, H, W) images (intensity units), H and W >= 3.
+
+    Returns:
+        (B, C, 2, H - 2, W - 2): ``[:, :, 0]`` the derivative along x (right minus left),
+        ``[:, :, 1]`` along y (down minus up), in intensity units per pixel.
+
+    Raises:
+        ValueError: ``img`` is not 4-D or smaller than 3 x 3.
+    """
+    if img.ndim != 4 or img.shape[2] < 3 or img.shape[3] < 3:
+        raise ValueError(f"image_gradients needs (B, C, H, W) with H, W >= 3, got "
+                         f"{tuple(img.shape)}")
+    b, c, h, w = img.shape
+    kx = torch.tensor(SOBEL_X, dtype=img.dtype, device=img.device) / 8.0
+    weight = torch.stack([kx, kx.T]).unsqueeze(1).repeat(c, 1, 1, 1)  # (2C, 1, 3, 3)
+    g = torch.nn.functional.conv2d(img, weight, groups=c)  # (B, 2C, H-2, W-2): x, y per channel
+    return g.view(b, c, 2, h - 2, w - 2)
+
+
+def gradient_loss(pred: torch.Tensor, target: torch.Tensor, eps: float) -> torch.Tensor:
+    """Charbonnier distance between the Sobel derivatives of ``pred`` and ``target``.
+
+    The pixel terms (Charbonnier, SSIM) let a network that is unsure where an edge lies
+    blur it: the mean of the plausible edges costs less than a sharp one in the wrong place.
+    A term on the derivatives themselves charges for the missing edge contrast directly
+    (a blurred edge loses most of its derivative however well its mean matches). Both
+    components of every channel are compared, as the SSIM term compares every channel; an
+    L1-like distance rather than a GMSD-style one, because GMSD's ratio of magnitudes has
+    no gradient where both are near zero (flat crops) and its deviation over a crop is
+    noisy with batches of 64 px crops.
+
+    Args:
+        pred: (B, C, H, W) output, intensity units (H, W >= 3).
+        target: Target of the same shape.
+        eps: Charbonnier epsilon (intensity units per pixel).
+
+    Returns:
+        Scalar: the mean over batch, channels, both directions and the (H - 2) x (W - 2)
+        inner pixels of ``sqrt(d^2 + eps^2) - eps``, ``d`` the derivative difference; zero
+        for a perfect prediction.
+    """
+    if pred.shape != target.shape:
+        raise ValueError(f"pred {tuple(pred.shape)} and target {tuple(target.shape)} differ")
+    return charbonnier(image_gradients(pred), image_gradients(target), eps)
+
+
 def restoration_loss(pred: torch.Tensor, target: torch.Tensor, cfg: RestorerConfig
                      ) -> torch.Tensor:
-    """Charbonnier + ``ssim_weight`` * (1 - SSIM)."""
+    """Charbonnier + ``ssim_weight`` * (1 - SSIM) + ``grad_weight`` * gradient term.
+
+    Args:
+        pred: (B, 3, H, W) network output in [0, 1].
+        target: (B, 3, H, W) target in [0, 1].
+        cfg: ``charbonnier_eps``, ``ssim_weight``, ``ssim_window``, ``grad_weight``.
+
+    Returns:
+        Scalar loss.
+    """
     loss = charbonnier(pred, target, cfg.charbonnier_eps)
     if cfg.ssim_weight > 0:
         loss = loss + cfg.ssim_weight * (1.0 - ssim_map(pred, target, cfg.ssim_window).mean())
+    if cfg.grad_weight > 0:
+        loss = loss + cfg.grad_weight * gradient_loss(pred, target, cfg.charbonnier_eps)
     return loss
 
 
@@ -295,8 +362,10 @@ def train_model(cfg: RestorerConfig, train: PairSet, held: PairSet, ws: Workspac
 
 
 # Pictures ----------------------------------------------------------------------------------
-def plot_history(hist: History, path: Path) -> None:
-    """Loss curve (raw and smoothed) and held-out PSNR against steps, as a PNG."""
+def plot_history(hist: History, path: Path, grad: bool = False) -> None:
+    """Loss curve (raw and smoothed) and held-out PSNR against steps, as a PNG (``grad``: the
+    loss has the gradient term).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -312,7 +381,7 @@ def plot_history(hist: History, path: Path) -> None:
             a1.plot(s[k - 1:], sm, lw=1.5, label=f"moving mean ({k})")
         a1.set_yscale("log")
     a1.set_xlabel("step")
-    a1.set_ylabel("Charbonnier + w (1 - SSIM)")
+    a1.set_ylabel("Charbonnier + w (1 - SSIM)" + (" + w' grad" if grad else ""))
     a1.legend()
     a1.set_title("training loss")
     ev = hist.evals
@@ -409,7 +478,7 @@ def run_training(cfg: RestorerConfig, ws: Workspace, quiet: bool = False,
         m_onnx, restored, s_per_mp = onnx_metrics(ws.restorer_onnx, ho["inputs"], ho["targets"])
         max_diff = float(np.abs(restored - torch_out.permute(0, 2, 3, 1).numpy()).max())
         base = image_metrics(ho["inputs"], ho["targets"])
-        plot_history(hist, ws.restorer_loss_png)
+        plot_history(hist, ws.restorer_loss_png, grad=cfg.grad_weight > 0)
         samples_picture(ho["inputs"].permute(0, 2, 3, 1).numpy(), restored,
                         ho["targets"].permute(0, 2, 3, 1).numpy(), ws.restorer_samples_png)
         pipeline: dict[str, Any] | None = None
@@ -487,6 +556,13 @@ Held-out pipeline city ({p['n_views']} pseudo views, through onnxruntime; pictur
 """
 
 
+def _grad_card(cfg: RestorerConfig) -> str:
+    """The model card's words on the gradient term ('' without it)."""
+    if cfg.grad_weight <= 0:
+        return ""
+    return f" +\n{cfg.grad_weight:g} x (Charbonnier of the per-channel Sobel derivatives)"
+
+
 def model_card(cfg: RestorerConfig, m: dict[str, Any]) -> str:
     """Markdown model card from a run's metrics."""
     ho, d, mo, tr = m["heldout"], m["data"], m["model"], m["training"]
@@ -529,8 +605,9 @@ Set size: {d['train_pairs']} training pairs, {d['heldout_pairs']} held-out pairs
 
 ## Training
 PyTorch CPU, AdamW (lr {cfg.lr:g}, cosine), Charbonnier (eps {cfg.charbonnier_eps:g}) +
-{cfg.ssim_weight:g} x (1 - SSIM, kornia, window {cfg.ssim_window}); batch {tr['batch_size']} crops
-of {tr['crop']} px, horizontal flips. Intended budget: about 45 min on two cores. This run:
+{cfg.ssim_weight:g} x (1 - SSIM, kornia, window {cfg.ssim_window}){_grad_card(cfg)};
+batch {tr['batch_size']} crops of {tr['crop']} px, horizontal flips. Intended budget: about
+45 min on two cores. This run:
 {tr['steps']} steps in {tr['train_s'] / 60:.1f} min on {tr['threads']} thread(s) (budget
 {tr['budget_min']:g} min; the machine was shared with other jobs). Final loss
 {tr['final_loss'] if tr['final_loss'] is None else round(tr['final_loss'], 5)}.

@@ -1,7 +1,8 @@
 """Tile engine benchmarks: scheduling overhead at 16 and 64 tiles (recorded durations replayed).
 
-Run: python benchmarks/bench_engine.py [--seconds S] [--workers 2]
-Writes benchmarks/results/engine_overhead.json and prints a Markdown table.
+Run: python benchmarks/bench_engine.py [--seconds S] [--workers 2] [--counts 16,64]
+       [--out benchmarks/results/engine_overhead.json]
+Writes the JSON (command, machine with load average, date, rows) and prints a Markdown table.
 Overhead = (wall - ideal) / ideal with ideal = sum(tile seconds) / workers, measured after
 the cluster is up (cluster start-up is reported separately).
 """
@@ -12,6 +13,7 @@ import argparse
 import json
 import os
 import platform
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -27,7 +29,9 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=2.0, help="replayed tile duration")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--counts", default="16,64")
+    ap.add_argument("--out", type=Path, default=RESULTS / "engine_overhead.json")
     a = ap.parse_args()
+    load0 = os.getloadavg()[0]
     os.environ["O2G_NO_PROGRESS"] = "1"
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -48,11 +52,15 @@ def main() -> None:
                              "wall_s": round(wall, 3), "ideal_s": round(ideal, 3),
                              "overhead_pct": round(100 * (wall - ideal) / ideal, 2),
                              "peak_rss_mb_per_worker": max(r.peak_rss_mb for r in res)})
-    out = {"command": "python benchmarks/bench_engine.py", "date": time.strftime("%Y-%m-%d"),
-           "machine": f"{os.cpu_count()} cores, {platform.machine()}",
+    mem_gib = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    out = {"command": "python benchmarks/bench_engine.py " + " ".join(sys.argv[1:]),
+           "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+           "machine": f"{os.cpu_count()} cores, {mem_gib:.0f} GiB, {platform.machine()}; "
+                      f"load average {load0:.2f} at the start, "
+                      f"{os.getloadavg()[0]:.2f} at the end",
            "cluster_startup_s": round(startup, 2), "rows": rows}
-    RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "engine_overhead.json").write_text(json.dumps(out, indent=2) + "\n")
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps(out, indent=2) + "\n")
     print(f"cluster start-up: {startup:.2f} s")
     print("| tiles | tile s | workers | wall s | ideal s | overhead % | peak MiB/worker |")
     print("|---|---|---|---|---|---|---|")

@@ -13,11 +13,18 @@ import os
 import shutil
 import stat
 import tempfile
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+NPY_READ_LOCK = threading.Lock()
+"""Held while a thread reads ``.npy``/``.npz`` arrays that tasks in other threads may read
+at the same time: numpy parses each array's header with ``ast.literal_eval``, and CPython
+3.11's AST constructor is not safe to run in two threads at once (it can raise
+``SystemError: AST constructor recursion depth mismatch``)."""
 
 
 def _umask() -> int:
@@ -191,7 +198,7 @@ def load_keyed_npz(path: str | os.PathLike[str], key: str) -> dict[str, np.ndarr
     if not os.path.isfile(path):
         return None
     try:
-        with np.load(path) as z:
+        with NPY_READ_LOCK, np.load(path) as z:
             if str(z["key"]) != key:
                 return None
             return {name: z[name] for name in z.files}

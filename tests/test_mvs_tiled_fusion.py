@@ -312,3 +312,27 @@ def test_pipeline_passes_the_tile_settings(rig, tmp_path, monkeypatch) -> None:
     run_mvs(ws, cfg, progress=False, write=False)
     assert seen["tile_m"] == 12.0 and seen["margin_m"] == 3.0
     assert seen["engine"].engine == "inline" and seen["aoi"] == AOI
+
+
+def test_bucket_reads_hold_the_npy_lock(tmp_path, monkeypatch) -> None:
+    """Threads engine: tasks read buckets at once, and numpy parses array headers with
+    ``ast``, which CPython 3.11 cannot run in two threads at once; every read holds the
+    lock."""
+    from o2g_warp import atomic
+    from o2g_warp.mvs import tiled_fusion as tf
+
+    path = tmp_path / "points.npz"
+    xy = np.array([[0.5, 0.5], [3.5, 0.5], [0.5, 3.5]])
+    tf.write_buckets(path, xy, (0.0, 0.0), 2.0, xyz=np.c_[xy, np.zeros(3)])
+    held: list[bool] = []
+    real = np.lib.npyio.NpzFile.__getitem__
+
+    def spy(self, key):
+        held.append(atomic.NPY_READ_LOCK.locked())
+        return real(self, key)
+
+    monkeypatch.setattr(np.lib.npyio.NpzFile, "__getitem__", spy)
+    got = tf.read_buckets(path, (0, 0, 0, 1), ("xyz",))
+    np.testing.assert_array_equal(got["xyz"][:, :2], xy[[0, 2]])
+    assert held and all(held)
+    assert not atomic.NPY_READ_LOCK.locked()

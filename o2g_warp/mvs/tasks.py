@@ -41,7 +41,7 @@ import numpy as np
 
 from o2g_warp import config as cfgmod
 from o2g_warp import urls
-from o2g_warp.atomic import load_keyed_npz, save_npz
+from o2g_warp.atomic import NPY_READ_LOCK, load_keyed_npz, save_npz
 from o2g_warp.cameras import PinholeCamera
 from o2g_warp.engine.dask_engine import EngineConfig, run_tiles
 from o2g_warp.engine.tasks import TileResult, TileTask, failures_message, put_input
@@ -352,7 +352,7 @@ class DepthFile:
             InputError: The file is gone or unreadable.
         """
         try:
-            with np.load(self.path, allow_pickle=False) as z:
+            with NPY_READ_LOCK, np.load(self.path, allow_pickle=False) as z:
                 return {n: z[n] for n in names if n in z.files}
         except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
             raise InputError(self.path, f"depth map of view {self.name} unreadable: {e}") from e
@@ -385,7 +385,7 @@ def peek_view(folder: Path, name: str, key: str) -> tuple[DepthFile, dict[str, A
     if not path.is_file():
         return None
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with NPY_READ_LOCK, np.load(path, allow_pickle=False) as z:
             if str(z["key"]) != key or not {"depth", "height", "confidence",
                                             "views"} <= set(z.files):
                 return None

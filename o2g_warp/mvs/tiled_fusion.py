@@ -59,6 +59,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from o2g_warp import logs, urls
+from o2g_warp.atomic import NPY_READ_LOCK
 from o2g_warp.cameras import PinholeCamera
 from o2g_warp.engine.dask_engine import EngineConfig, run_tiles
 from o2g_warp.engine.tasks import TileResult, TileTask, failures_message, put_input
@@ -312,7 +313,7 @@ def read_buckets(path: Path, box: tuple[int, int, int, int], names: Sequence[str
     """
     bx0, by0, bx1, by1 = box
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with NPY_READ_LOCK, np.load(path, allow_pickle=False) as z:
             ub = z["buckets"]
             sel = np.flatnonzero((ub[:, 0] >= bx0) & (ub[:, 0] <= bx1) & (ub[:, 1] >= by0)
                                  & (ub[:, 1] <= by1))
@@ -341,7 +342,8 @@ def _read_map(inputs: dict[str, Path], role: str) -> DepthMap:
     def array(key: str, dtype: type, shape: tuple[int, ...]) -> np.ndarray:
         p = inputs[key]
         try:
-            a = np.load(p, allow_pickle=False)
+            with NPY_READ_LOCK:
+                a = np.load(p, allow_pickle=False)
         except (OSError, ValueError) as e:
             raise InputError(p, f"{key} of view {name} unreadable: {e}") from e
         if a.dtype != dtype or a.shape != shape:
@@ -378,7 +380,8 @@ def view_task(inputs: dict[str, Path], params: dict[str, Any], out_dir: Path) ->
     others = [_read_map(inputs, f"nb{k}") for k in range(int(params["others"]))]
     colour_path = inputs["ref_colour"]
     try:
-        colour = np.load(colour_path, allow_pickle=False)
+        with NPY_READ_LOCK:
+            colour = np.load(colour_path, allow_pickle=False)
     except (OSError, ValueError) as e:
         raise InputError(colour_path, f"colours of view {ref.name} unreadable: {e}") from e
     if colour.shape != (*ref.depth.shape, 3):
@@ -820,7 +823,7 @@ def fuse_tiled(depth_maps: Sequence[AnyDepth], colours: Sequence[np.ndarray],
     for tid in tids:
         path = work_dir / "normals" / tid / CLOUD_NPZ
         try:
-            with np.load(path, allow_pickle=False) as z:
+            with NPY_READ_LOCK, np.load(path, allow_pickle=False) as z:
                 for name, lst in parts.items():
                     lst.append(z[name])
         except (OSError, ValueError, KeyError, zipfile.BadZipFile) as e:

@@ -18,11 +18,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
+
+from bench_buildings import machine
 
 from o2g_warp import config as cfgmod
 from o2g_warp.mvs import pipeline, tasks
@@ -56,7 +57,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=RESULTS / "census_speed.json")
     a = ap.parse_args()
     settings = [parse_setting(s) for s in (a.setting or DEFAULT_SETTINGS)]
-    load0 = os.getloadavg()[0]
+    load0 = os.getloadavg()
     ws = Workspace(a.workspace)
     cfg = cfgmod.resolve("mvs", a.preset, None, [])
     scene = load_scene(ws, cfg.image_scale, cfg.max_views,
@@ -74,15 +75,11 @@ def main() -> None:
                              scene.geo.z_range, c)
             times[name].append(round(time.perf_counter() - t, 2))
             print(f"{name}: {times[name][-1]:.1f} s", flush=True)
-    with open("/proc/meminfo") as f:
-        mem = int(f.readline().split()[1]) / 2**20
     base = min(times[settings[0][0]])
     out = {"command": "python benchmarks/bench_census.py " + " ".join(sys.argv[1:]),
            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-           "machine": f"{os.cpu_count()} cores, {mem:.0f} GiB, {platform.machine()}, no GPU; "
-                      f"load average {load0:.2f} at the start, "
-                      f"{os.getloadavg()[0]:.2f} at the end",
-           "view": scene.names[ref], "neighbours": [scene.names[j] for j in neighbours[ref]],
+           "machine": machine(load0), "view": scene.names[ref],
+           "neighbours": [scene.names[j] for j in neighbours[ref]],
            "rows": [{"setting": name, "keys": keys, "sweep_s": times[name],
                      "best_s": min(times[name]), "vs_first": round(min(times[name]) / base, 2)}
                     for name, keys in settings]}

@@ -12,11 +12,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from bench_buildings import machine
 
 from o2g_warp.engine.dask_engine import EngineConfig, client_for
 from o2g_warp.engine.tasks import TileTask, run_tile
@@ -31,7 +32,7 @@ def main() -> None:
     ap.add_argument("--counts", default="16,64")
     ap.add_argument("--out", type=Path, default=RESULTS / "engine_overhead.json")
     a = ap.parse_args()
-    load0 = os.getloadavg()[0]
+    load0 = os.getloadavg()
     os.environ["O2G_NO_PROGRESS"] = "1"
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -52,12 +53,9 @@ def main() -> None:
                              "wall_s": round(wall, 3), "ideal_s": round(ideal, 3),
                              "overhead_pct": round(100 * (wall - ideal) / ideal, 2),
                              "peak_rss_mb_per_worker": max(r.peak_rss_mb for r in res)})
-    mem_gib = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
     out = {"command": "python benchmarks/bench_engine.py " + " ".join(sys.argv[1:]),
            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-           "machine": f"{os.cpu_count()} cores, {mem_gib:.0f} GiB, {platform.machine()}; "
-                      f"load average {load0:.2f} at the start, "
-                      f"{os.getloadavg()[0]:.2f} at the end",
+           "machine": machine(load0),
            "cluster_startup_s": round(startup, 2), "rows": rows}
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(out, indent=2) + "\n")

@@ -106,13 +106,9 @@ def ssim_map(pred: torch.Tensor, target: torch.Tensor, window: int) -> torch.Ten
     return kornia.metrics.ssim(pred, target, window, max_val=1.0, padding="valid")
 
 
-SOBEL_X = ((-1.0, 0.0, 1.0), (-2.0, 0.0, 2.0), (-1.0, 0.0, 1.0))
-"""Sobel kernel of the derivative along x (columns), applied by correlation and divided by
-8 in :func:`image_gradients`, so that a ramp of slope 1 per pixel gives 1."""
-
-
 def image_gradients(img: torch.Tensor) -> torch.Tensor:
-    """Sobel derivatives of every channel, over the pixels whose 3 x 3 window is inside.
+    """Sobel derivatives of every channel (kornia's, kernel divided by 8, so that a ramp of
+    slope 1 per pixel gives 1), over the pixels whose 3 x 3 window is inside.
 
     Args:
         img: (B, C, H, W) images (intensity units), H and W >= 3.
@@ -124,14 +120,13 @@ def image_gradients(img: torch.Tensor) -> torch.Tensor:
     Raises:
         ValueError: ``img`` is not 4-D or smaller than 3 x 3.
     """
+    import kornia
+
     if img.ndim != 4 or img.shape[2] < 3 or img.shape[3] < 3:
         raise ValueError(f"image_gradients needs (B, C, H, W) with H, W >= 3, got "
                          f"{tuple(img.shape)}")
-    b, c, h, w = img.shape
-    kx = torch.tensor(SOBEL_X, dtype=img.dtype, device=img.device) / 8.0
-    weight = torch.stack([kx, kx.T]).unsqueeze(1).repeat(c, 1, 1, 1)  # (2C, 1, 3, 3)
-    g = torch.nn.functional.conv2d(img, weight, groups=c)  # (B, 2C, H-2, W-2): x, y per channel
-    return g.view(b, c, 2, h - 2, w - 2)
+    # kornia pads the border; the inner pixels are the valid correlation.
+    return kornia.filters.spatial_gradient(img, "sobel", 1, True)[..., 1:-1, 1:-1]
 
 
 def gradient_loss(pred: torch.Tensor, target: torch.Tensor, eps: float) -> torch.Tensor:

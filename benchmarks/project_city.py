@@ -5,7 +5,9 @@ preset's settings (each with the results file it comes from) and from the schedu
 overhead measured with 1,000 replayed tasks (``bench_engine.py``). A stage whose work is
 engine tasks (the MVS sweep: one task per view; the geometry stage: one task per tile)
 spreads over the workers in rounds; a stage that runs in one process (the whole-scene
-texture today) does not, and its memory grows with the area, which is stated beside it.
+texture) does not, and its memory grows with the area, which is stated beside it. A second
+table projects the texture stage in tiles (``texture.tiles``), from the whole-scene figures
+split over the tiles, times the tiled stage's measured extra cost.
 
 Run:
     python benchmarks/bench_engine.py --counts 16,1000 --seconds 0.5 \\
@@ -38,6 +40,7 @@ class StageFigure:
             on the 2-core machine).
         peak_gib: Peak resident memory of one task (or of the process per km^2).
         source: The results file and figure it is taken from.
+        phases: Sets of tasks that run one after another (each set waits for the last).
     """
 
     name: str
@@ -45,6 +48,7 @@ class StageFigure:
     task_core_s: float
     peak_gib: float
     source: str
+    phases: int = 1
 
 
 FIGURES = (
@@ -66,28 +70,54 @@ FIGURES = (
                 "of 748 s, test views and scores 976 s; 16.7-17.5 GB peak"),
 )
 
+TILED_TEXTURE_COST = 1.8
+"""Core time of the texture stage in tiles over the whole-scene stage's, measured on the
+0.19 km^2 city (texture_tiles_scale2.md; 1.08 on the 0.05 km^2 demo, texture_tiles.md)."""
+
+TEXTURE_TILES = (
+    StageFigure("texture base (one task per tile)", 4.0, TILED_TEXTURE_COST * 2 * 2583 / 4,
+                5.0,
+                "the base's 2583 s on 2 cores per km^2 as core-s, over 4 tiles of 0.25 km^2, "
+                f"times {TILED_TEXTURE_COST:g}: the tiled stage's time over the whole-scene "
+                "stage's on 0.19 km^2 (texture_tiles_scale2.md: 220 s against 121 s, 2 "
+                "threads); peak per task estimated from its arrays (a 4096^2 window with "
+                "gradient and Adam moments, crops of 32 views), not measured"),
+    StageFigure("texture refinement (2 rounds of one task per tile)", 4.0,
+                TILED_TEXTURE_COST * 2 * 748 / 4, 5.0,
+                f"a round's 748 s on 2 cores per km^2 over 4 tiles, times {TILED_TEXTURE_COST:g}, "
+                "2 rounds one after the other; the rounds' pseudo-view renders and restorer "
+                "calls, which run in the stage process, are counted here as if they spread "
+                "too", phases=2),
+    StageFigure("texture test views (one process)", 0.0, 976, 2.0,
+                "texture.md: test views and scores 976 s per km^2; the stage process holds "
+                "the base and refined atlas textures (float32 8192^2 per km^2: 1.6 GB) and "
+                "the mesh, estimated from those arrays, not measured"),
+)
+
 
 def rounds(tasks: int, workers: int) -> int:
     """Rounds of equal tasks on ``workers`` cores."""
     return math.ceil(tasks / max(workers, 1))
 
 
-def project(area_km2: float, workers: int, overhead_s: float) -> list[dict[str, float | str]]:
+def project(area_km2: float, workers: int, overhead_s: float,
+            figures: tuple[StageFigure, ...] = FIGURES) -> list[dict[str, float | str]]:
     """Per-stage projected wall (hours) and peak memory (GiB) for one area and worker count.
 
     Args:
         area_km2: City area.
         workers: Worker cores (one single-threaded worker each).
         overhead_s: Scheduler overhead per task (core-seconds), added to every task.
+        figures: The stages.
 
     Returns:
         Rows: stage, tasks, wall_h, peak_gib.
     """
     rows: list[dict[str, float | str]] = []
-    for f in FIGURES:
+    for f in figures:
         if f.tasks_per_km2 > 0:
             n = max(1, math.ceil(f.tasks_per_km2 * area_km2))
-            wall = rounds(n, workers) * (f.task_core_s + overhead_s)
+            wall = f.phases * rounds(n, workers) * (f.task_core_s + overhead_s)
             rows.append({"stage": f.name, "tasks": n, "wall_h": wall / 3600,
                          "peak_gib": f.peak_gib})
         else:
@@ -122,26 +152,32 @@ def main() -> None:
           "| stage | tasks per km^2 | core-s per task (one-process part: wall s per km^2 on "
           "the 2 cores) | peak GiB per task (one-process part: per km^2) | source |",
           "|---|---|---|---|---|"]
-    for f in FIGURES:
-        md.append(f"| {f.name} | {f.tasks_per_km2:g} | {f.task_core_s:.0f} | "
-                  f"{f.peak_gib:g} | {f.source} |")
-    md += ["", "Projected wall time (hours) per stage; a worker is one core with one "
-           "single-threaded task at a time:", "",
-           "| area (km^2) | workers | " + " | ".join(f.name for f in FIGURES)
-           + " | total (h) | largest process (GiB) |",
-           "|---|---|" + "---|" * (len(FIGURES) + 2)]
-    for area in areas:
-        for w in workers:
-            rows = project(area, w, overhead_s)
-            total = sum(float(r["wall_h"]) for r in rows)
-            peak = max(float(r["peak_gib"]) for r in rows)
-            md.append(f"| {area:g} | {w} | "
-                      + " | ".join(f"{float(r['wall_h']):.2f}" for r in rows)
-                      + f" | **{total:.1f}** | {peak:.1f} |")
-    md += ["", "Read with the table: the texture stage runs in one process over the whole "
-           "scene, so neither its time nor its memory falls with more workers, and beyond "
-           "about 1.3 km^2 it does not fit a 24 GiB machine; texture tasks per geometry tile "
-           "(not built yet) are what would make that column fall like the others.", ""]
+    tiled = FIGURES[:-1] + TEXTURE_TILES
+    for f in FIGURES + TEXTURE_TILES:
+        md.append(f"| {f.name} | {f.tasks_per_km2:g}{'' if f.phases == 1 else f' x {f.phases}'}"
+                  f" | {f.task_core_s:.0f} | {f.peak_gib:g} | {f.source} |")
+    for title, figs in (("the whole-scene texture stage (`texture.tiles = false`)", FIGURES),
+                        ("the texture stage in tiles (`texture.tiles = true`)", tiled)):
+        md += ["", f"Projected wall time (hours) per stage with {title}; a worker is one core "
+               "with one single-threaded task at a time:", "",
+               "| area (km^2) | workers | " + " | ".join(f.name for f in figs)
+               + " | total (h) | largest process (GiB) |",
+               "|---|---|" + "---|" * (len(figs) + 2)]
+        for area in areas:
+            for w in workers:
+                rows = project(area, w, overhead_s, figs)
+                total = sum(float(r["wall_h"]) for r in rows)
+                peak = max(float(r["peak_gib"]) for r in rows)
+                md.append(f"| {area:g} | {w} | "
+                          + " | ".join(f"{float(r['wall_h']):.2f}" for r in rows)
+                          + f" | **{total:.1f}** | {peak:.1f} |")
+    md += ["", "Read with the tables: the whole-scene texture stage runs in one process, so "
+           "neither its time nor its memory falls with more workers, and beyond about 1.3 km^2 "
+           "it does not fit a 24 GiB machine. In tiles its base and refinement spread over the "
+           "workers like the geometry tiles; what stays in one process is the test-view "
+           "rendering (and the pseudo-view renders with the restorer, counted with the tiles "
+           "here), and the atlas texture the stage assembles, which still grows with the "
+           "area (one texture per km^2 at the paper's density: 0.8 GB).", ""]
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text("\n".join(md))
     print("\n".join(md))

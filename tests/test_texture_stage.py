@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from texture_scene_util import city_mesh, smooth_texture, tiny_onnx, unwrap
+from texture_scene_util import city_mesh, make_test_cameras, smooth_texture, tiny_onnx, unwrap
 
 from o2g_warp import cli
 from o2g_warp.atomic import save_image, save_npz
@@ -25,20 +25,6 @@ def sat_cameras() -> list[PinholeCamera]:
         d = np.array([math.sin(math.radians(az)), math.cos(math.radians(az)), 0.0])
         eye = np.array([0, 0, 300.0]) - 300.0 * math.tan(math.radians(off)) * d
         cams.append(PinholeCamera.look_at(eye, [0, 0, 0], d, 9.0, 160, 160, f"sat_{i}.png"))
-    return cams
-
-
-def make_test_cameras() -> list[PinholeCamera]:
-    cams = []
-    for i, alt in enumerate([20.0, 20.0, 40.0]):
-        eye = np.array([-10.0 + 10 * i, -30.0, alt])
-        c = PinholeCamera.look_at(eye, [eye[0], eye[1] + alt, 0], [0, 0, 1], 50.0, 96, 64,
-                                  f"test_{int(alt)}m_{i}.png")
-        c.meta = {"altitude_m": alt}
-        cams.append(c)
-    # A view without a nominal altitude, like a held-out satellite view of a real scene.
-    cams.append(PinholeCamera.look_at([0.0, -20.0, 60.0], [0, 0, 0], [0, 0, 1], 50.0, 96, 64,
-                                      "held_out.png"))
     return cams
 
 

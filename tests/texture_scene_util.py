@@ -59,6 +59,20 @@ def orbit_cameras(dist: float, fov: float, res: int, elevations=(-40, 0, 40),
     return cams
 
 
+def make_test_cameras() -> list[PinholeCamera]:
+    cams = []
+    for i, alt in enumerate([20.0, 20.0, 40.0]):
+        eye = np.array([-10.0 + 10 * i, -30.0, alt])
+        c = PinholeCamera.look_at(eye, [eye[0], eye[1] + alt, 0], [0, 0, 1], 50.0, 96, 64,
+                                  f"test_{int(alt)}m_{i}.png")
+        c.meta = {"altitude_m": alt}
+        cams.append(c)
+    # A view without a nominal altitude, like a held-out satellite view of a real scene.
+    cams.append(PinholeCamera.look_at([0.0, -20.0, 60.0], [0, 0, 0], [0, 0, 1], 50.0, 96, 64,
+                                      "held_out.png"))
+    return cams
+
+
 def tiny_onnx(path: Path, scale: tuple[float, float, float]) -> Path:
     """A restorer-contract ONNX model: y = x * scale (per channel)."""
     x = helper.make_tensor_value_info("x", TensorProto.FLOAT, ["n", 3, "h", "w"])

@@ -65,6 +65,16 @@ class TextureConfig:
         restorer_tile: Tile size the restorer runs at (pixels).
         restorer_overlap: Overlap of restorer tiles (pixels).
         test_view_scale: Scale of the held-out test-view renders relative to their cameras.
+        tiles: Paint and refine each geometry tile's part of the atlas as its own engine
+            task, from crops of the views that see it (:mod:`o2g_warp.texture.tiled`); off:
+            one optimisation over the whole scene in this process.
+        engine: Where the tile tasks run with ``tiles``: "threads" (``threads`` tasks at a
+            time in this process), "process" (a pool of ``workers`` processes), "dask" (a
+            local cluster of ``workers`` processes, or the cluster at ``scheduler``) or
+            "inline" (this process, in order).
+        workers: Worker processes of engines "process" and "dask".
+        scheduler: Address of a running Dask scheduler (``tcp://host:8786``), engine "dask".
+        tile_pad_px: Pixels around a tile's projected bounding box in each view crop.
         threads: Worker threads (Warp launches use one core each).
         seed: Seed of the view shuffling.
         checkpoint_s: Wall seconds between saves of the optimiser state inside a phase
@@ -109,6 +119,11 @@ class TextureConfig:
     restorer_tile: int = 512
     restorer_overlap: int = 32
     test_view_scale: float = 1.0
+    tiles: bool = False
+    engine: str = "threads"
+    workers: int = 2
+    scheduler: str = ""
+    tile_pad_px: int = 16
     threads: int = 2
     seed: int = 0
     checkpoint_s: float = 600.0
@@ -131,6 +146,11 @@ class TextureConfig:
                              f"{self.refine_lowfreq_sigma_px}")
         if self.checkpoint_s < 0:
             raise ValueError(f"checkpoint_s must be >= 0, got {self.checkpoint_s}")
+        if self.engine not in ("threads", "process", "dask", "inline"):
+            raise ValueError(f"engine must be threads, process, dask or inline, got "
+                             f"{self.engine!r}")
+        if self.workers < 1 or self.tile_pad_px < 0:
+            raise ValueError("workers must be >= 1 and tile_pad_px >= 0")
         if self.test_view_scale <= 0:
             raise ValueError(f"test_view_scale must be > 0, got {self.test_view_scale}")
 

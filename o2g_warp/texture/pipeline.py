@@ -13,6 +13,7 @@ import contextlib
 import gc
 import shutil
 import time
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -42,15 +43,14 @@ def _resize(img: np.ndarray, width: int, height: int) -> np.ndarray:
     return np.stack(chans, axis=-1).astype(np.float32)
 
 
-def load_satellite_views(ws: Workspace, cfg: TextureConfig) -> tuple[list[PinholeCamera],
-                                                                     list[np.ndarray]]:
-    """Training cameras and images, downscaled to ``cfg.sat_max_side``.
+def satellite_cameras(ws: Workspace, cfg: TextureConfig) -> list[PinholeCamera]:
+    """Training cameras as painted: scaled so that the longer image side is at most
+    ``cfg.sat_max_side`` (as :func:`iter_satellite_views` scales their images).
 
     Raises:
-        InputError: Missing model or images, or no training view.
+        InputError: Missing model, or no training view.
     """
     from o2g_warp.colmap_io import read_model
-    from o2g_warp.images import read_image
     from o2g_warp.views import load_views
 
     cams, _, _ = read_model(ws.sparse_dir)
@@ -59,19 +59,48 @@ def load_satellite_views(ws: Workspace, cfg: TextureConfig) -> tuple[list[Pinhol
         cams = [c for c in cams if meta.get(c.name) is None or meta[c.name].split != "test"]
     if not cams:
         raise InputError(ws.sparse_dir, "no training cameras in the COLMAP model")
-    out_cams, imgs = [], []
+    out = []
     for c in cams:
-        img = read_image(ws.images_dir / c.name)
-        if img.shape[:2] != (c.height, c.width):
-            raise InputError(ws.images_dir / c.name, f"image is {img.shape[1]}x{img.shape[0]} "
-                                                     f"but its camera is {c.width}x{c.height}")
         f = cfg.sat_max_side / max(c.width, c.height) if cfg.sat_max_side > 0 else 1.0
-        if f < 1.0:
-            c = c.scaled(f)
+        out.append(c.scaled(f) if f < 1.0 else c)
+    return out
+
+
+def iter_satellite_views(ws: Workspace, cfg: TextureConfig
+                         ) -> Iterator[tuple[PinholeCamera, np.ndarray]]:
+    """The training views one at a time: (scaled camera, (H, W, 3) float32 image).
+
+    Raises:
+        InputError: Missing model or images, an image whose size is not its camera's, or no
+            training view.
+    """
+    from o2g_warp.colmap_io import read_model
+    from o2g_warp.images import read_image
+
+    scaled = satellite_cameras(ws, cfg)
+    full = {c.name: c for c in read_model(ws.sparse_dir)[0]}
+    for c in scaled:
+        orig = full[c.name]
+        img = read_image(ws.images_dir / c.name)
+        if img.shape[:2] != (orig.height, orig.width):
+            raise InputError(ws.images_dir / c.name, f"image is {img.shape[1]}x{img.shape[0]} "
+                                                     f"but its camera is {orig.width}x"
+                                                     f"{orig.height}")
+        if (c.width, c.height) != (orig.width, orig.height):
             img = _resize(img, c.width, c.height)
-        out_cams.append(c)
-        imgs.append(img)
-    return out_cams, imgs
+        yield c, img
+
+
+def load_satellite_views(ws: Workspace, cfg: TextureConfig) -> tuple[list[PinholeCamera],
+                                                                     list[np.ndarray]]:
+    """Training cameras and images, downscaled to ``cfg.sat_max_side``
+    (:func:`iter_satellite_views`, all held at once).
+
+    Raises:
+        InputError: Missing model or images, or no training view.
+    """
+    pairs = list(iter_satellite_views(ws, cfg))
+    return [c for c, _ in pairs], [i for _, i in pairs]
 
 
 def pseudo_cameras(atlas: paint.Atlas, cfg: TextureConfig,
@@ -244,19 +273,25 @@ class _Phases:
         return self.timer(name)
 
 
-def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
-                 timer: StepTimer) -> dict[str, Any]:
-    from o2g_warp.export.obj import write_obj
-    from o2g_warp.restorer.runtime import Restorer
+def _aoi(ws: Workspace) -> tuple[float, float, float, float] | None:
+    """The workspace's area of interest (``geo.json``), if it has one."""
+    if not ws.geo_json.is_file():
+        return None
+    from o2g_warp.geo import GeoFrame
 
-    t_start = time.perf_counter()
-    phase = _Phases(timer, 9)
-    with phase("load", "load the atlas, satellite views and restorer"):
-        atlas = paint.load_atlas(ws.geometry_atlas)
+    return GeoFrame.load(ws.geo_json).aoi
+
+
+def _whole_phases(ws: Workspace, cfg: TextureConfig, atlas: paint.Atlas, restorer: Any,
+                  progress: bool, phase: _Phases) -> tuple[paint.OptimiseResult, Any, int, int,
+                                                           float]:
+    """Base and refinement over the whole scene in this process.
+
+    Returns:
+        Base result, refinement result, satellite and pseudo views used, painted fraction.
+    """
+    with phase("rasterize_satellite", "read and rasterize the satellite views"):
         cams, imgs = load_satellite_views(ws, cfg)
-        restorer = Restorer(cfg.restorer_model or None, tile=cfg.restorer_tile,
-                            overlap=cfg.restorer_overlap, threads=cfg.threads)
-    with phase("rasterize_satellite", f"rasterize {len(cams)} satellite views"):
         sat = paint.prepare_views(atlas, cams, imgs, cfg.threads, source=ws.sparse_dir)
     with phase("backproject", f"back-project into a {cfg.texture_size}^2 texture"):
         tex0, weight = paint.backproject(atlas, sat, cfg.texture_size, cfg.backproject_power,
@@ -285,12 +320,7 @@ def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
                                         float(info.get("wall_s", 0.0)), True)
         save_image(ws.texture_base_image, base.texture)
     with phase("rasterize_pseudo", "rasterize the pseudo drone views"):
-        aoi = None
-        if ws.geo_json.is_file():
-            from o2g_warp.geo import GeoFrame
-
-            aoi = GeoFrame.load(ws.geo_json).aoi
-        pcams = pseudo_cameras(atlas, cfg, aoi)
+        pcams = pseudo_cameras(atlas, cfg, _aoi(ws))
         pseudo = paint.prepare_views(atlas, pcams, [None] * len(pcams), cfg.threads,
                                      gain_indices=[-1] * len(pcams), source=ws.geometry_atlas)
     with phase("refine", f"refine: {cfg.refine_iterations} rounds of "
@@ -303,6 +333,56 @@ def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
     painted = float((weight > 0).mean())
     del sat, pseudo, tex0, weight
     gc.collect()
+    return base, ref, n_sat, n_pseudo, painted
+
+
+def _tiled_phases(ws: Workspace, cfg: TextureConfig, atlas: paint.Atlas, restorer: Any,
+                  progress: bool, phase: _Phases
+                  ) -> tuple[paint.OptimiseResult, Any, int, int, float, dict[str, Any]]:
+    """Base and refinement tile by tile on the engine (:mod:`o2g_warp.texture.tiled`).
+
+    Returns:
+        As :func:`_whole_phases`, and the tiles' records for the summary.
+    """
+    from o2g_warp.texture import tiled
+
+    with np.load(ws.geometry_atlas) as z:
+        if "face_tile" not in z.files:
+            raise InputError(ws.geometry_atlas, "the atlas has no face_tile array, which "
+                                                "texture.tiles needs (re-run `o2g geometry`)")
+        face_tile = np.asarray(z["face_tile"], np.int32)
+    cams = satellite_cameras(ws, cfg)
+    pcams = pseudo_cameras(atlas, cfg, _aoi(ws))
+    with phase("optimise_base", f"base texture and {cfg.refine_iterations} refinement rounds "
+                                "tile by tile"):
+        res = tiled.run_tiled(atlas, face_tile, cams, lambda: iter_satellite_views(ws, cfg),
+                              pcams, restorer, cfg, ws.texture_partial_dir / "tiles",
+                              views_dir=ws.texture_views_dir, progress=progress)
+        save_image(ws.texture_base_image, res.base.texture)
+        save_image(ws.texture_image, res.refined.texture)
+    info = {"tiles": res.plans, "tasks": res.tiles}
+    return res.base, res.refined, res.satellite_views, res.pseudo_views, res.painted, info
+
+
+def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
+                 timer: StepTimer) -> dict[str, Any]:
+    from o2g_warp.export.obj import write_obj
+    from o2g_warp.restorer.runtime import Restorer
+
+    t_start = time.perf_counter()
+    phase = _Phases(timer, 5 if cfg.tiles else 9)
+    with phase("load", "load the atlas and restorer"):
+        atlas = paint.load_atlas(ws.geometry_atlas)
+        restorer = Restorer(cfg.restorer_model or None, tile=cfg.restorer_tile,
+                            overlap=cfg.restorer_overlap, threads=cfg.threads)
+    if cfg.tiles:
+        base, ref, n_sat, n_pseudo, painted, tiled_info = _tiled_phases(
+            ws, cfg, atlas, restorer, progress, phase)
+    else:
+        base, ref, n_sat, n_pseudo, painted = _whole_phases(
+            ws, cfg, atlas, restorer, progress, phase)
+        tiled_info = None
+    n_cams = len(satellite_cameras(ws, cfg))
     with phase("write_mesh", f"write {ws.texture_mesh.name}"):
         write_obj(ws.texture_mesh, ws.texture_mtl, atlas.vertices, atlas.faces, atlas.uvs,
                   ws.texture_image.name)
@@ -317,7 +397,7 @@ def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
                                                                (k + 1) * cfg.refine_steps]
                                  for k in range(cfg.refine_iterations)}})
     summary: dict[str, Any] = {
-        "satellite_views": n_sat, "satellite_views_dropped": len(cams) - n_sat,
+        "satellite_views": n_sat, "satellite_views_dropped": n_cams - n_sat,
         "pseudo_views": n_pseudo, "texture_size": cfg.texture_size,
         "texels_painted": painted,
         "base_loss": [base.losses[0], base.losses[-1]] if base.losses else [],
@@ -333,8 +413,10 @@ def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
         "test_views": {k: v for k, v in tests.items() if k != "per_view"},
         "wall_s": time.perf_counter() - t_start,
     }
+    if tiled_info is not None:
+        summary["tiled"] = tiled_info
     summary = _json_safe(summary)
     write_json(ws.texture_metrics, {**summary,
                                     "per_view": _json_safe(tests.get("per_view", []))})
-    shutil.rmtree(partial, ignore_errors=True)
+    shutil.rmtree(ws.texture_partial_dir, ignore_errors=True)
     return summary

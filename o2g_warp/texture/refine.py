@@ -10,6 +10,7 @@ restored images and targets are written for inspection.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -24,7 +25,8 @@ from o2g_warp.texture import paint
 from o2g_warp.texture.checkpoint import load_phase, phase_checkpoint, save_phase
 from o2g_warp.texture.config import TextureConfig
 
-__all__ = ["RefineResult", "RestorerLike", "make_target", "masked_lowpass", "refine"]
+__all__ = ["RefineResult", "RestorerLike", "RoundTargets", "make_target", "masked_lowpass",
+           "refine", "round_settings", "set_targets"]
 
 
 class RestorerLike(Protocol):
@@ -125,7 +127,7 @@ SHEET_ROWS = 6
 """Pseudo views shown on a round's contact sheet."""
 
 
-def _contact_sheet(path: Path, rows: Sequence[tuple[np.ndarray, ...]],
+def contact_sheet(path: Path, rows: Sequence[tuple[np.ndarray, ...]],
                    max_rows: int = SHEET_ROWS) -> None:
     """Save rows of images side by side (render | restored | target), stacked vertically.
 
@@ -139,6 +141,58 @@ def _contact_sheet(path: Path, rows: Sequence[tuple[np.ndarray, ...]],
     tiles = [np.pad(t, ((0, 4), (0, w - t.shape[1]), (0, 0)), constant_values=1.0)
              for t in tiles]
     save_image(path, np.concatenate(tiles, axis=0))
+
+
+@dataclass
+class RoundTargets:
+    """What one round's targets changed, view by view (:func:`set_targets`).
+
+    Attributes:
+        diffs: Mean |restored - render| over covered pixels, per view.
+        tdiffs: Mean |target - render|, per view.
+        rows: (render, restored, target) of the first views, for the contact sheet.
+    """
+
+    diffs: list[float] = field(default_factory=list)
+    tdiffs: list[float] = field(default_factory=list)
+    rows: list[tuple[np.ndarray, ...]] = field(default_factory=list)
+
+
+def set_targets(texture: np.ndarray, part: Sequence[paint.PaintView], restorer: RestorerLike,
+                cfg: TextureConfig, k: int, out_dir: Path | None, stats: RoundTargets) -> None:
+    """Render ``part`` with ``texture``, restore the renders and set each view's target and
+    loss mask (:func:`make_target`, the mask eroded by ``cfg.refine_mask_erode_px``);
+    renders, restored images and targets go to ``out_dir/round<k>/`` when given.
+    """
+    renders = render_views(texture, part, cfg.threads)
+    restored = restorer.restore(np.stack(renders).astype(np.float32))
+    for v, r, t in zip(part, renders, restored, strict=True):
+        m = v.mask
+        v.loss_mask = _erode(m, cfg.refine_mask_erode_px)
+        t = np.where(m[..., None], t, 0.0).astype(np.float32)
+        v.target = make_target(r, t, m, cfg.refine_strength, cfg.refine_lowfreq_sigma_px)
+        stats.diffs.append(float(np.abs(t - r)[m].mean()) if m.any() else 0.0)
+        stats.tdiffs.append(float(np.abs(v.target - r)[m].mean()) if m.any() else 0.0)
+        if len(stats.rows) < SHEET_ROWS:
+            stats.rows.append((r, t, v.target))
+        if out_dir is not None:
+            stem = Path(v.name).stem
+            save_image(out_dir / f"round{k}" / f"{stem}_render.png", r)
+            save_image(out_dir / f"round{k}" / f"{stem}_restored.png", t)
+            save_image(out_dir / f"round{k}" / f"{stem}_target.png", v.target)
+
+
+def round_settings(cfg: TextureConfig, k: int, seed_offset: int = 0,
+                   threads: int | None = None) -> paint.OptimiseSettings:
+    """Optimiser settings of refinement round ``k`` (seed ``cfg.seed + 1000 (k + 1)`` plus
+    ``seed_offset``; ``threads`` defaults to ``cfg.threads``).
+    """
+    s = paint.OptimiseSettings.from_config(
+        cfg, cfg.refine_steps, cfg.refine_lr,
+        learn_gain=cfg.gain_bias and cfg.refine_sat_weight > 0,
+        seed=cfg.seed + 1000 * (k + 1) + seed_offset,
+        ssim_weight=cfg.refine_ssim_weight if cfg.refine_ssim_weight >= 0 else None)
+    return s if threads is None else dataclasses.replace(s, threads=threads)
 
 
 def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
@@ -182,8 +236,7 @@ def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
                 res.losses.extend(done["losses"])
                 res.rounds.append({**done["info"], "resumed": True})
                 continue
-        diffs, tdiffs = [], []
-        rows: list[tuple[np.ndarray, ...]] = []
+        stats = RoundTargets()
         # A few views at a time: at paper size (196 views of 1024^2) the renders and
         # restored images of a whole round would hold several GB at once.
         chunk = 4 * max(1, cfg.threads)
@@ -191,33 +244,14 @@ def refine(texture: np.ndarray, sat_views: Sequence[paint.PaintView],
                             enabled=progress, leave=False)
         for c0 in range(0, len(pviews), chunk):
             part = pviews[c0:c0 + chunk]
-            renders = render_views(res.texture, part, cfg.threads)
-            restored = restorer.restore(np.stack(renders).astype(np.float32))
-            for v, r, t in zip(part, renders, restored, strict=True):
-                m = v.mask
-                v.loss_mask = _erode(m, cfg.refine_mask_erode_px)
-                t = np.where(m[..., None], t, 0.0).astype(np.float32)
-                v.target = make_target(r, t, m, cfg.refine_strength,
-                                       cfg.refine_lowfreq_sigma_px)
-                diffs.append(float(np.abs(t - r)[m].mean()) if m.any() else 0.0)
-                tdiffs.append(float(np.abs(v.target - r)[m].mean()) if m.any() else 0.0)
-                if len(rows) < SHEET_ROWS:
-                    rows.append((r, t, v.target))
-                if out_dir is not None:
-                    stem = Path(v.name).stem
-                    save_image(out_dir / f"round{k}" / f"{stem}_render.png", r)
-                    save_image(out_dir / f"round{k}" / f"{stem}_restored.png", t)
-                    save_image(out_dir / f"round{k}" / f"{stem}_target.png", v.target)
+            set_targets(res.texture, part, restorer, cfg, k, out_dir, stats)
             bar.update(len(part))
         bar.close()
         if out_dir is not None:
-            _contact_sheet(out_dir / f"round{k}_sheet.png", rows)
+            contact_sheet(out_dir / f"round{k}_sheet.png", stats.rows)
+        diffs, tdiffs = stats.diffs, stats.tdiffs
         views = pviews + (sviews if cfg.refine_sat_weight > 0 else [])
-        settings = paint.OptimiseSettings.from_config(
-            cfg, cfg.refine_steps, cfg.refine_lr,
-            learn_gain=cfg.gain_bias and cfg.refine_sat_weight > 0,
-            seed=cfg.seed + 1000 * (k + 1),
-            ssim_weight=cfg.refine_ssim_weight if cfg.refine_ssim_weight >= 0 else None)
+        settings = round_settings(cfg, k)
         opt = paint.optimise(
             res.texture, views, settings, gains=res.gains, biases=res.biases,
             desc=f"refine {k + 1}", progress=progress,

@@ -191,3 +191,14 @@ def image_size(path: str | os.PathLike[str]) -> tuple[int, int]:
             the machine decodes.
     """
     return open_image(Path(path), False, "pil")[1]
+
+
+def resize_box(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Box-filtered resize of an (H, W, 3) float32 image to (height, width, 3), channel by
+    channel (PIL's float mode).
+    """
+    from PIL import Image
+
+    chans = [np.asarray(Image.fromarray(np.ascontiguousarray(image[..., c], np.float32))
+                        .resize((width, height), Image.Resampling.BOX)) for c in range(3)]
+    return np.stack(chans, axis=-1).astype(np.float32)

@@ -8,14 +8,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from texture_scene_util import city_mesh, make_test_cameras, smooth_texture, tiny_onnx, unwrap
+from texture_scene_util import city_mesh, unwrap, write_texture_workspace
 
 from o2g_warp import cli
-from o2g_warp.atomic import save_image, save_npz
-from o2g_warp.cameras import PinholeCamera, save_cameras
+from o2g_warp.cameras import PinholeCamera
 from o2g_warp.colmap_io import write_model
 from o2g_warp.images import read_image
-from o2g_warp.texture.render import render_mesh
 from o2g_warp.workspace import Workspace
 
 
@@ -30,25 +28,9 @@ def sat_cameras() -> list[PinholeCamera]:
 
 @pytest.fixture(scope="module")
 def city_ws(tmp_path_factory: pytest.TempPathFactory) -> tuple[Workspace, Path]:
-    root = tmp_path_factory.mktemp("city")
-    ws = Workspace(root)
     atlas = unwrap(city_mesh())
-    gt = smooth_texture(256, seed=4, cells=32)
-    save_npz(ws.geometry_atlas, vertices=atlas.vertices, faces=atlas.faces, uvs=atlas.uvs,
-             vmapping=np.arange(len(atlas.vertices), dtype=np.int32),
-             face_tile=np.zeros(len(atlas.faces), np.int32))
-    cams = sat_cameras()
-    for k, c in enumerate(cams):
-        img, _ = render_mesh(atlas.vertices, atlas.faces, atlas.uvs, gt, c)
-        save_image(ws.images_dir / c.name, np.clip(img * (0.9 + 0.05 * k), 0, 1))
-    write_model(ws.sparse_dir, cams)
-    tcams = make_test_cameras()
-    for c in tcams:
-        save_image(ws.gt_test_images_dir / c.name,
-                   render_mesh(atlas.vertices, atlas.faces, atlas.uvs, gt, c)[0])
-    save_cameras(ws.gt_test_cameras, tcams)
-    model = tiny_onnx(root / "restorer.onnx", (1.0, 1.0, 1.0))
-    return ws, model
+    return write_texture_workspace(tmp_path_factory.mktemp("city"), atlas,
+                                   np.zeros(len(atlas.faces), np.int32), sat_cameras())
 
 
 def test_stage_runs_and_skips(city_ws, capsys: pytest.CaptureFixture[str]) -> None:

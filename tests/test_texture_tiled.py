@@ -10,16 +10,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from texture_scene_util import city_mesh, make_test_cameras, smooth_texture, tiny_onnx
+from texture_scene_util import city_mesh, smooth_texture, write_texture_workspace
 
 from o2g_warp import cli
-from o2g_warp.atomic import save_image, save_npz
-from o2g_warp.cameras import PinholeCamera, save_cameras
-from o2g_warp.colmap_io import write_model
+from o2g_warp.atomic import save_npz
+from o2g_warp.cameras import PinholeCamera
 from o2g_warp.geometry.atlas import build_atlas
 from o2g_warp.images import read_image
 from o2g_warp.texture import paint, raster, tiled
-from o2g_warp.texture.render import render_mesh
 from o2g_warp.workspace import Workspace
 
 
@@ -196,23 +194,8 @@ def test_tile_settings_keep_the_per_texel_rates() -> None:
 @pytest.fixture(scope="module")
 def quad_ws(tmp_path_factory: pytest.TempPathFactory, quad) -> tuple[Workspace, Path]:
     """A workspace of the four-tile toy city with satellite images and test views."""
-    root = tmp_path_factory.mktemp("quad")
-    ws = Workspace(root)
     atlas, ft = quad
-    gt = smooth_texture(256, seed=4, cells=32)
-    save_npz(ws.geometry_atlas, vertices=atlas.vertices, faces=atlas.faces, uvs=atlas.uvs,
-             vmapping=np.arange(len(atlas.vertices), dtype=np.int32), face_tile=ft)
-    cams = sat_cameras()
-    for k, c in enumerate(cams):
-        img, _ = render_mesh(atlas.vertices, atlas.faces, atlas.uvs, gt, c)
-        save_image(ws.images_dir / c.name, np.clip(img * (0.9 + 0.05 * k), 0, 1))
-    write_model(ws.sparse_dir, cams)
-    tcams = make_test_cameras()
-    for c in tcams:
-        save_image(ws.gt_test_images_dir / c.name,
-                   render_mesh(atlas.vertices, atlas.faces, atlas.uvs, gt, c)[0])
-    save_cameras(ws.gt_test_cameras, tcams)
-    return ws, tiny_onnx(root / "restorer.onnx", (1.0, 1.0, 1.0))
+    return write_texture_workspace(tmp_path_factory.mktemp("quad"), atlas, ft, sat_cameras())
 
 
 def _run(ws0: Workspace, model: Path, dst: Path, *sets: str) -> Workspace:

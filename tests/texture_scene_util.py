@@ -11,8 +11,12 @@ import trimesh
 import xatlas
 from onnx import TensorProto, helper
 
-from o2g_warp.cameras import PinholeCamera
+from o2g_warp.atomic import save_image, save_npz
+from o2g_warp.cameras import PinholeCamera, save_cameras
+from o2g_warp.colmap_io import write_model
 from o2g_warp.texture.paint import Atlas
+from o2g_warp.texture.render import render_mesh
+from o2g_warp.workspace import Workspace
 
 
 def unwrap(mesh: trimesh.Trimesh) -> Atlas:
@@ -85,3 +89,28 @@ def tiny_onnx(path: Path, scale: tuple[float, float, float]) -> Path:
     onnx.checker.check_model(model)
     onnx.save(model, path)
     return path
+
+
+def write_texture_workspace(root: Path, atlas: Atlas, face_tile: np.ndarray,
+                            cams: list[PinholeCamera]) -> tuple[Workspace, Path]:
+    """A texture-stage workspace over ``atlas``: the atlas (with ``face_tile``), satellite
+    images rendered from a smooth ground-truth texture with a gain per view, their COLMAP
+    model, test views with ground truth, and an identity ONNX restorer.
+
+    Returns:
+        The workspace and the restorer's path.
+    """
+    ws = Workspace(root)
+    gt = smooth_texture(256, seed=4, cells=32)
+    save_npz(ws.geometry_atlas, vertices=atlas.vertices, faces=atlas.faces, uvs=atlas.uvs,
+             vmapping=np.arange(len(atlas.vertices), dtype=np.int32), face_tile=face_tile)
+    for k, c in enumerate(cams):
+        img, _ = render_mesh(atlas.vertices, atlas.faces, atlas.uvs, gt, c)
+        save_image(ws.images_dir / c.name, np.clip(img * (0.9 + 0.05 * k), 0, 1))
+    write_model(ws.sparse_dir, cams)
+    tcams = make_test_cameras()
+    for c in tcams:
+        save_image(ws.gt_test_images_dir / c.name,
+                   render_mesh(atlas.vertices, atlas.faces, atlas.uvs, gt, c)[0])
+    save_cameras(ws.gt_test_cameras, tcams)
+    return ws, tiny_onnx(root / "restorer.onnx", (1.0, 1.0, 1.0))

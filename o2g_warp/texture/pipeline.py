@@ -15,6 +15,7 @@ import shutil
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -35,17 +36,8 @@ from o2g_warp.workspace import Workspace
 _log = logs.get("texture")
 
 
-def _resize(img: np.ndarray, width: int, height: int) -> np.ndarray:
-    from PIL import Image
-
-    chans = [np.asarray(Image.fromarray(img[..., c]).resize((width, height), Image.Resampling.BOX))
-             for c in range(3)]
-    return np.stack(chans, axis=-1).astype(np.float32)
-
-
-def satellite_cameras(ws: Workspace, cfg: TextureConfig) -> list[PinholeCamera]:
-    """Training cameras as painted: scaled so that the longer image side is at most
-    ``cfg.sat_max_side`` (as :func:`iter_satellite_views` scales their images).
+def _training_cameras(ws: Workspace) -> list[PinholeCamera]:
+    """The COLMAP model's cameras less the held-out test views, at full size.
 
     Raises:
         InputError: Missing model, or no training view.
@@ -59,35 +51,45 @@ def satellite_cameras(ws: Workspace, cfg: TextureConfig) -> list[PinholeCamera]:
         cams = [c for c in cams if meta.get(c.name) is None or meta[c.name].split != "test"]
     if not cams:
         raise InputError(ws.sparse_dir, "no training cameras in the COLMAP model")
-    out = []
-    for c in cams:
-        f = cfg.sat_max_side / max(c.width, c.height) if cfg.sat_max_side > 0 else 1.0
-        out.append(c.scaled(f) if f < 1.0 else c)
-    return out
+    return cams
+
+
+def _painted_camera(cam: PinholeCamera, cfg: TextureConfig) -> PinholeCamera:
+    """``cam`` scaled so that its longer side is at most ``cfg.sat_max_side`` pixels."""
+    f = cfg.sat_max_side / max(cam.width, cam.height) if cfg.sat_max_side > 0 else 1.0
+    return cam.scaled(f) if f < 1.0 else cam
+
+
+def satellite_cameras(ws: Workspace, cfg: TextureConfig) -> list[PinholeCamera]:
+    """Training cameras as painted: scaled so that the longer image side is at most
+    ``cfg.sat_max_side`` (as :func:`iter_satellite_views` scales their images).
+
+    Raises:
+        InputError: Missing model, or no training view.
+    """
+    return [_painted_camera(c, cfg) for c in _training_cameras(ws)]
 
 
 def iter_satellite_views(ws: Workspace, cfg: TextureConfig
                          ) -> Iterator[tuple[PinholeCamera, np.ndarray]]:
-    """The training views one at a time: (scaled camera, (H, W, 3) float32 image).
+    """The training views one at a time: (scaled camera, (H, W, 3) float32 image), in the
+    order of :func:`satellite_cameras`.
 
     Raises:
         InputError: Missing model or images, an image whose size is not its camera's, or no
             training view.
     """
-    from o2g_warp.colmap_io import read_model
-    from o2g_warp.images import read_image
+    from o2g_warp.images import read_image, resize_box
 
-    scaled = satellite_cameras(ws, cfg)
-    full = {c.name: c for c in read_model(ws.sparse_dir)[0]}
-    for c in scaled:
-        orig = full[c.name]
-        img = read_image(ws.images_dir / c.name)
+    for orig in _training_cameras(ws):
+        img = read_image(ws.images_dir / orig.name)
         if img.shape[:2] != (orig.height, orig.width):
-            raise InputError(ws.images_dir / c.name, f"image is {img.shape[1]}x{img.shape[0]} "
-                                                     f"but its camera is {orig.width}x"
-                                                     f"{orig.height}")
-        if (c.width, c.height) != (orig.width, orig.height):
-            img = _resize(img, c.width, c.height)
+            raise InputError(ws.images_dir / orig.name, f"image is {img.shape[1]}x"
+                                                        f"{img.shape[0]} but its camera is "
+                                                        f"{orig.width}x{orig.height}")
+        c = _painted_camera(orig, cfg)
+        if c is not orig:
+            img = resize_box(img, c.width, c.height)
         yield c, img
 
 
@@ -140,7 +142,7 @@ def render_test_views(ws: Workspace, atlas: paint.Atlas, textures: dict[str, np.
         without one (held-out satellite views).
     """
     from o2g_warp import metrics
-    from o2g_warp.images import read_image
+    from o2g_warp.images import read_image, resize_box
 
     if not ws.gt_test_cameras.is_file():
         return {}
@@ -169,7 +171,7 @@ def render_test_views(ws: Workspace, atlas: paint.Atlas, textures: dict[str, np.
         if gt_path.is_file():
             gt = read_image(gt_path)
             if gt.shape[:2] != (cam.height, cam.width):
-                gt = _resize(gt, cam.width, cam.height)
+                gt = resize_box(gt, cam.width, cam.height)
         alt_m = cam.meta.get("altitude_m")
         # Views without a nominal altitude (held-out satellite views) form one group.
         row: dict[str, Any] = {"name": cam.name,
@@ -282,14 +284,32 @@ def _aoi(ws: Workspace) -> tuple[float, float, float, float] | None:
     return GeoFrame.load(ws.geo_json).aoi
 
 
-def _whole_phases(ws: Workspace, cfg: TextureConfig, atlas: paint.Atlas, restorer: Any,
-                  progress: bool, phase: _Phases) -> tuple[paint.OptimiseResult, Any, int, int,
-                                                           float]:
-    """Base and refinement over the whole scene in this process.
+@dataclass
+class _Painted:
+    """What the base and refinement phases give the rest of the stage.
 
-    Returns:
-        Base result, refinement result, satellite and pseudo views used, painted fraction.
+    Attributes:
+        base: The base optimisation.
+        refined: The refinement.
+        cameras: Training cameras in the model.
+        satellite_views: Those that see the mesh.
+        pseudo_views: Pseudo views that see the mesh.
+        painted: Fraction of texels some satellite view painted.
+        tiled: The tiles' plans and task records (``texture.tiles``), else None.
     """
+
+    base: paint.OptimiseResult
+    refined: Any
+    cameras: int
+    satellite_views: int
+    pseudo_views: int
+    painted: float
+    tiled: dict[str, Any] | None = None
+
+
+def _whole_phases(ws: Workspace, cfg: TextureConfig, atlas: paint.Atlas, restorer: Any,
+                  progress: bool, phase: _Phases) -> _Painted:
+    """Base and refinement over the whole scene in this process."""
     with phase("rasterize_satellite", "read and rasterize the satellite views"):
         cams, imgs = load_satellite_views(ws, cfg)
         sat = paint.prepare_views(atlas, cams, imgs, cfg.threads, source=ws.sparse_dir)
@@ -333,17 +353,12 @@ def _whole_phases(ws: Workspace, cfg: TextureConfig, atlas: paint.Atlas, restore
     painted = float((weight > 0).mean())
     del sat, pseudo, tex0, weight
     gc.collect()
-    return base, ref, n_sat, n_pseudo, painted
+    return _Painted(base, ref, len(cams), n_sat, n_pseudo, painted)
 
 
 def _tiled_phases(ws: Workspace, cfg: TextureConfig, atlas: paint.Atlas, restorer: Any,
-                  progress: bool, phase: _Phases
-                  ) -> tuple[paint.OptimiseResult, Any, int, int, float, dict[str, Any]]:
-    """Base and refinement tile by tile on the engine (:mod:`o2g_warp.texture.tiled`).
-
-    Returns:
-        As :func:`_whole_phases`, and the tiles' records for the summary.
-    """
+                  progress: bool, phase: _Phases) -> _Painted:
+    """Base and refinement tile by tile on the engine (:mod:`o2g_warp.texture.tiled`)."""
     from o2g_warp.texture import tiled
 
     with np.load(ws.geometry_atlas) as z:
@@ -360,8 +375,8 @@ def _tiled_phases(ws: Workspace, cfg: TextureConfig, atlas: paint.Atlas, restore
                               views_dir=ws.texture_views_dir, progress=progress)
         save_image(ws.texture_base_image, res.base.texture)
         save_image(ws.texture_image, res.refined.texture)
-    info = {"tiles": res.plans, "tasks": res.tiles}
-    return res.base, res.refined, res.satellite_views, res.pseudo_views, res.painted, info
+    return _Painted(res.base, res.refined, len(cams), res.satellite_views, res.pseudo_views,
+                    res.painted, {"tiles": res.plans, "tasks": res.tiles})
 
 
 def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
@@ -375,14 +390,9 @@ def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
         atlas = paint.load_atlas(ws.geometry_atlas)
         restorer = Restorer(cfg.restorer_model or None, tile=cfg.restorer_tile,
                             overlap=cfg.restorer_overlap, threads=cfg.threads)
-    if cfg.tiles:
-        base, ref, n_sat, n_pseudo, painted, tiled_info = _tiled_phases(
-            ws, cfg, atlas, restorer, progress, phase)
-    else:
-        base, ref, n_sat, n_pseudo, painted = _whole_phases(
-            ws, cfg, atlas, restorer, progress, phase)
-        tiled_info = None
-    n_cams = len(satellite_cameras(ws, cfg))
+    done = (_tiled_phases if cfg.tiles else _whole_phases)(ws, cfg, atlas, restorer, progress,
+                                                           phase)
+    base, ref = done.base, done.refined
     with phase("write_mesh", f"write {ws.texture_mesh.name}"):
         write_obj(ws.texture_mesh, ws.texture_mtl, atlas.vertices, atlas.faces, atlas.uvs,
                   ws.texture_image.name)
@@ -397,9 +407,10 @@ def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
                                                                (k + 1) * cfg.refine_steps]
                                  for k in range(cfg.refine_iterations)}})
     summary: dict[str, Any] = {
-        "satellite_views": n_sat, "satellite_views_dropped": n_cams - n_sat,
-        "pseudo_views": n_pseudo, "texture_size": cfg.texture_size,
-        "texels_painted": painted,
+        "satellite_views": done.satellite_views,
+        "satellite_views_dropped": done.cameras - done.satellite_views,
+        "pseudo_views": done.pseudo_views, "texture_size": cfg.texture_size,
+        "texels_painted": done.painted,
         "base_loss": [base.losses[0], base.losses[-1]] if base.losses else [],
         "step_s_base": base.step_s, "refine_rounds": ref.rounds,
         # Optimisation wall time per phase over all parts of an interrupted run, and
@@ -413,8 +424,8 @@ def _run_texture(ws: Workspace, cfg: TextureConfig, progress: bool,
         "test_views": {k: v for k, v in tests.items() if k != "per_view"},
         "wall_s": time.perf_counter() - t_start,
     }
-    if tiled_info is not None:
-        summary["tiled"] = tiled_info
+    if done.tiled is not None:
+        summary["tiled"] = done.tiled
     summary = _json_safe(summary)
     write_json(ws.texture_metrics, {**summary,
                                     "per_view": _json_safe(tests.get("per_view", []))})

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import tempfile
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
@@ -97,6 +96,8 @@ class TilePlan:
             (rows from the top of the atlas; inside the atlas).
         lo: (3,) world bounding box minimum of the own faces (metres).
         hi: (3,) world bounding box maximum.
+        uv_box: ``(row0, col0, row1, col1)``: the texels the own faces' UVs span (rows
+            from the top, ends exclusive; not clipped to the atlas).
     """
 
     tile: int
@@ -105,6 +106,7 @@ class TilePlan:
     window: tuple[int, int, int]
     lo: np.ndarray
     hi: np.ndarray
+    uv_box: tuple[int, int, int, int]
 
     @property
     def name(self) -> str:
@@ -175,14 +177,14 @@ def plan_tiles(atlas: paint.Atlas, face_tile: np.ndarray, size: int,
         uv = atlas.uvs[atlas.faces[own]].reshape(-1, 2).astype(np.float64)
         col = uv[:, 0] * size
         row = (1.0 - uv[:, 1]) * size
-        c0 = int(np.floor(col.min())) - WINDOW_MARGIN_TX
-        r0 = int(np.floor(row.min())) - WINDOW_MARGIN_TX
-        side = max(int(np.ceil(col.max())) + WINDOW_MARGIN_TX - c0,
-                   int(np.ceil(row.max())) + WINDOW_MARGIN_TX - r0, 8)
+        box = (int(np.floor(row.min())), int(np.floor(col.min())),
+               int(np.ceil(row.max())), int(np.ceil(col.max())))
+        r0, c0 = box[0] - WINDOW_MARGIN_TX, box[1] - WINDOW_MARGIN_TX
+        side = max(box[3] + WINDOW_MARGIN_TX - c0, box[2] + WINDOW_MARGIN_TX - r0, 8)
         # Inside the atlas, so that taps at its edge clamp as they do in the whole atlas.
         side = min(side, size)
         r0, c0 = min(max(r0, 0), size - side), min(max(c0, 0), size - side)
-        plans.append(TilePlan(int(t), own, occ, (r0, c0, side), lo, hi))
+        plans.append(TilePlan(int(t), own, occ, (r0, c0, side), lo, hi, box))
     return plans
 
 
@@ -396,27 +398,12 @@ def owner_map(atlas: paint.Atlas, face_tile: np.ndarray, plans: Sequence[TilePla
     owner[hit] = np.asarray(face_tile, np.int32)[ur.face_id[hit]]
     hid = hidden_faces(atlas)
     owner[hit & hid[np.maximum(ur.face_id, 0)]] = -1
+    m = WINDOW_MARGIN_TX - 1
     for plan in plans:
-        uv = atlas.uvs[atlas.faces[plan.faces]].reshape(-1, 2).astype(np.float64)
-        m = WINDOW_MARGIN_TX - 1
-        c0 = max(int(np.floor(uv[:, 0].min() * size)) - m, 0)
-        c1 = min(int(np.ceil(uv[:, 0].max() * size)) + m, size)
-        r0 = max(int(np.floor((1.0 - uv[:, 1].max()) * size)) - m, 0)
-        r1 = min(int(np.ceil((1.0 - uv[:, 1].min()) * size)) + m, size)
-        blk = owner[r0:r1, c0:c1]
+        r0, c0, r1, c1 = plan.uv_box
+        blk = owner[max(r0 - m, 0):min(r1 + m, size), max(c0 - m, 0):min(c1 + m, size)]
         blk[blk < 0] = plan.tile
     return owner
-
-
-def tile_crops(cam: PinholeCamera, plans: Sequence[TilePlan], pad_px: int
-               ) -> dict[int, tuple[int, int, int, int]]:
-    """Per tile id, the crop box of ``cam`` that sees it (tiles out of view left out)."""
-    out = {}
-    for plan in plans:
-        box = crop_box(cam, plan.lo, plan.hi, pad_px)
-        if box is not None:
-            out[plan.tile] = box
-    return out
 
 
 class CropStore:
@@ -500,10 +487,6 @@ def tile_settings(settings: paint.OptimiseSettings, crops: Sequence[ViewCrop],
     return dataclasses.replace(out, ssim_crop=max(side, 2 * settings.ssim_window))
 
 
-def _settings_dict(settings: paint.OptimiseSettings) -> dict[str, Any]:
-    return asdict(settings)
-
-
 def run_phase(phase: str, plans: Sequence[TilePlan], mesh_urls: dict[int, str],
               store: CropStore, cfg: TextureConfig, settings_of: Callable[[int],
                                                                          paint.OptimiseSettings],
@@ -550,16 +533,13 @@ def run_phase(phase: str, plans: Sequence[TilePlan], mesh_urls: dict[int, str],
         inputs = {"mesh": mesh_urls[plan.tile]}
         crops = []
         for k, (vc, url) in enumerate(views):
-            name = f"v{k}"
-            inputs[name] = url
-            crops.append(asdict(ViewCrop(name, vc.camera, vc.kind, vc.gain_index,
-                                         vc.full_pixels)))
+            inputs[f"v{k}"] = url
+            crops.append(asdict(dataclasses.replace(vc, name=f"v{k}")))
         if starts is not None:
             inputs["start"] = starts[plan.tile]
         params = {"phase": phase, "views": crops, "n_gains": n_gains, "size": plan.window[2],
-                  "settings": _settings_dict(tile_settings(settings_of(plan.tile),
-                                                           [vc for vc, _ in views],
-                                                           n_views)),
+                  "settings": asdict(tile_settings(settings_of(plan.tile),
+                                                   [vc for vc, _ in views], n_views)),
                   "sat_weight": 1.0 if base else cfg.refine_sat_weight,
                   "power": cfg.backproject_power, "min_cos": cfg.backproject_min_cos,
                   "tol_px": cfg.visibility_tol_px}
@@ -625,7 +605,7 @@ def test_view_seams(ws: Any, kind: str = "refined") -> dict[str, float]:
         ``truth_step`` and ``excess``.
     """
     from o2g_warp.cameras import load_cameras
-    from o2g_warp.images import read_image
+    from o2g_warp.images import read_image, resize_box
 
     atlas = paint.load_atlas(ws.geometry_atlas)
     with NPY_READ_LOCK, np.load(ws.geometry_atlas) as z:
@@ -641,11 +621,7 @@ def test_view_seams(ws: Any, kind: str = "refined") -> dict[str, float]:
         c = cam.scaled(scale) if scale != 1.0 else cam
         gt = read_image(gt_p)
         if gt.shape[:2] != render.shape[:2]:
-            from PIL import Image
-
-            gt = np.stack([np.asarray(Image.fromarray(gt[..., k]).resize(
-                (render.shape[1], render.shape[0]), Image.Resampling.BOX)) for k in range(3)],
-                axis=-1)
+            gt = resize_box(gt, render.shape[1], render.shape[0])
         r = raster.rasterize(atlas.vertices, atlas.faces, c, threads=2)
         tile_img = np.where(r.face_id >= 0, face_tile[np.maximum(r.face_id, 0)], -1)
         row = border_step(tile_img, render, gt)
@@ -671,10 +647,10 @@ def describe(plans: Sequence[TilePlan]) -> str:
                      f"window {p.window[2]}^2" for p in plans)
 
 
-def plans_json(plans: Sequence[TilePlan]) -> str:
-    """The plans as JSON (for the manifest)."""
-    return json.dumps([{"tile": p.tile, "faces": len(p.faces), "occluders": len(p.occluders),
-                        "window": list(p.window)} for p in plans])
+def plans_summary(plans: Sequence[TilePlan]) -> list[dict[str, Any]]:
+    """Per tile: faces, occluders and window (for the manifest)."""
+    return [{"tile": p.tile, "faces": len(p.faces), "occluders": len(p.occluders),
+             "window": list(p.window)} for p in plans]
 
 
 @dataclass
@@ -850,6 +826,5 @@ def run_tiled(atlas: paint.Atlas, face_tile: np.ndarray,
                       for p, i in zip(plans, infos, strict=True)}
     finally:
         store.close()
-    return TiledResult(base, ref, n_sat, n_pseudo, painted, records,
-                       json.loads(plans_json(plans)))
+    return TiledResult(base, ref, n_sat, n_pseudo, painted, records, plans_summary(plans))
 

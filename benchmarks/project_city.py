@@ -70,16 +70,17 @@ FIGURES = (
                 "of 748 s, test views and scores 976 s; 16.7-17.5 GB peak"),
 )
 
-TILED_TEXTURE_COST = 1.8
+TILED_TEXTURE_COST = 1.33
 """Core time of the texture stage in tiles over the whole-scene stage's, measured on the
-0.19 km^2 city (texture_tiles_scale2.md; 1.08 on the 0.05 km^2 demo, texture_tiles.md)."""
+0.19 km^2 city (texture_tiles_scale2.md: 1.33 on 2 threads in the recorded run, 1.12 in
+another run of the same code; 1.11 on the 0.05 km^2 demo, texture_tiles.md)."""
 
 TEXTURE_TILES = (
     StageFigure("texture base (one task per tile)", 4.0, TILED_TEXTURE_COST * 2 * 2583 / 4,
                 5.0,
                 "the base's 2583 s on 2 cores per km^2 as core-s, over 4 tiles of 0.25 km^2, "
                 f"times {TILED_TEXTURE_COST:g}: the tiled stage's time over the whole-scene "
-                "stage's on 0.19 km^2 (texture_tiles_scale2.md: 220 s against 121 s, 2 "
+                "stage's on 0.19 km^2 (texture_tiles_scale2.md: 152 s against 114 s, 2 "
                 "threads); peak per task estimated from its arrays (a 4096^2 window with "
                 "gradient and Adam moments, crops of 32 views), not measured"),
     StageFigure("texture refinement (2 rounds of one task per tile)", 4.0,

@@ -132,6 +132,19 @@ def test_sub_mesh_gives_the_whole_mesh_visibility_and_colours(quad) -> None:
             b = raster.texture(win, uv_win, np.where(own, 0, -1).astype(np.int32))
             # float32 UVs in the window's frame move the bilinear weights by rounding.
             np.testing.assert_allclose(b[own], a[own], atol=2e-4)
+            # The crop cut from the whole view's raster, as the stage writes it for the
+            # pseudo views: the task's own raster, in the sub-mesh's face numbering (a
+            # pixel centre on an edge two faces share may go to either).
+            view = paint.PaintView(cam.name, cam, np.zeros((cam.height, cam.width, 3),
+                                                            np.float32), full.face_id,
+                                   raster.interpolate(atlas.uvs, atlas.faces, full),
+                                   full.depth)
+            cut = tiled.crop_raster(view, plan, size, box)
+            np.testing.assert_array_equal(cut["face_id"] >= 0, own)
+            assert (cut["face_id"][own] == culled[0][own]).mean() > 0.99
+            np.testing.assert_allclose(cut["uv"][own], culled[1][own], atol=2e-5)
+            np.testing.assert_array_equal(cut["uv"][~own], 0.0)
+            np.testing.assert_allclose(cut["depth"][own], culled[2][own], rtol=1e-5)
 
 
 def test_assemble_restores_the_owned_texels(quad) -> None:
@@ -212,11 +225,11 @@ def _scores(ws: Workspace) -> dict[str, float]:
 
 
 def test_tiled_stage_matches_the_whole_scene(quad_ws, tmp_path: Path) -> None:
-    """Tiles on threads against the whole-scene path: the same test-view scores within
-    0.3 dB (per-tile gains, per-tile view draws and SSIM windows that end at the crop are
-    the differences); the outputs and the per-tile records are written; no seam above
-    the whole-scene path's own step at the tile borders (which exist there too: the atlas
-    is charted per tile)."""
+    """Tiles on threads against the whole-scene path, both with the fitted gains: the same
+    test-view scores within 0.3 dB (per-tile view draws and SSIM windows that end at the
+    crop are the differences); the outputs and the per-tile records are written; no seam
+    above the whole-scene path's own step at the tile borders (which exist there too: the
+    atlas is charted per tile)."""
     ws0, model = quad_ws
     whole = _run(ws0, model, tmp_path / "whole")
     tiles = _run(ws0, model, tmp_path / "tiles", "tiles=true")
@@ -230,7 +243,8 @@ def test_tiled_stage_matches_the_whole_scene(quad_ws, tmp_path: Path) -> None:
     m = json.loads(tiles.texture_metrics.read_text())
     assert len(m["tiled"]["tiles"]) == 4
     phases = {(t["phase"], t["tile_id"]) for t in m["tiled"]["tasks"]}
-    assert phases == {(ph, f"t{i}") for ph in ("base", "round0", "round1") for i in range(4)}
+    assert phases == {(ph, f"t{i}") for ph in ("gains", "base", "round0", "round1")
+                      for i in range(4)}
     assert m["satellite_views"] == 5 and m["pseudo_views"] == 4
     sw, st = tiled.test_view_seams(whole), tiled.test_view_seams(tiles)
     assert sw["views"] == st["views"] == 4 and st["pairs"] == sw["pairs"] > 50
@@ -266,13 +280,108 @@ def test_engines_agree_and_a_rerun_skips_finished_tiles(quad_ws, tmp_path: Path,
         cli.main(argv)
     ws = Workspace(dst)
     done = sorted(p.parent.name for p in (ws.texture_partial_dir / "tiles").glob("*/*/task.json"))
-    assert done == ["t0", "t0", "t1", "t1", "t2", "t2", "t3", "t3"]
+    assert done == [f"t{i}" for i in range(4) for _ in range(3)]
     monkeypatch.setattr(tiled, "run_phase", real)
     assert cli.main(argv) == 0
     m = json.loads(ws.texture_metrics.read_text())
     status = {(t["phase"], t["status"]) for t in m["tiled"]["tasks"]}
-    assert status == {("base", "skipped"), ("round0", "skipped"), ("round1", "done")}
+    assert status == {("gains", "skipped"), ("base", "skipped"), ("round0", "skipped"),
+                      ("round1", "done")}
     np.testing.assert_array_equal(read_image(ws.texture_image), read_image(a.texture_image))
+
+
+def test_fit_gains_is_the_least_squares_line() -> None:
+    """Summed sums of several parts give np.polyfit's line per image and channel; an image
+    with too few pixels keeps gain 1, bias 0; gains are clamped like the optimiser's."""
+    rng = np.random.default_rng(3)
+    stats = np.zeros((3, 3, 5))
+    want = np.zeros((2, 3, 2))
+    for i in range(2):
+        x = rng.uniform(0.1, 0.9, (500, 3))
+        y = (0.8 + 0.2 * i) * x + 0.05 * i + rng.normal(0, 0.02, x.shape)
+        for part in (slice(0, 200), slice(200, 500)):
+            xs, ys = x[part], y[part]
+            stats[i] += np.stack([np.full(3, len(xs)), xs.sum(0), ys.sum(0),
+                                  (xs * xs).sum(0), (xs * ys).sum(0)], axis=-1)
+        want[i] = [np.polyfit(x[:, c], y[:, c], 1) for c in range(3)]
+    stats[2] = [10, 5, 5, 3, 3]
+    g, b = paint.fit_gains(stats)
+    np.testing.assert_allclose(g[:2], want[..., 0], atol=1e-5)
+    np.testing.assert_allclose(b[:2], want[..., 1], atol=1e-5)
+    assert (g[2] == 1).all() and (b[2] == 0).all()
+    steep = np.array([[[100, 10, 80, 2, 16]] * 3])  # y = 8 x
+    assert paint.fit_gains(steep)[0].max() == 5.0
+
+
+def test_gain_stats_recover_each_views_gain(quad) -> None:
+    """Views whose images are ``g * render + b`` of a texture give back g and b."""
+    atlas, _ = quad
+    tex = smooth_texture(256, seed=2, cells=16)
+    views = paint.prepare_views(atlas, sat_cameras(3), [None] * 3, threads=1)
+    gb = [(0.9, 0.02), (1.1, -0.03), (1.0, 0.0)]
+    for v, (g, b) in zip(views, gb, strict=True):
+        v.target = (g * paint.render_view(tex, v) + b).astype(np.float32)
+    stats = paint.gain_stats(tex, views, 3)
+    assert (stats[:, :, 0] == [[v.mask.sum()] * 3 for v in views]).all()
+    g, b = paint.fit_gains(stats)
+    np.testing.assert_allclose(g, [[x] * 3 for x, _ in gb], atol=1e-4)
+    np.testing.assert_allclose(b, [[y] * 3 for _, y in gb], atol=1e-4)
+
+
+def test_shared_gains_are_one_set_for_every_tile(quad_ws, tmp_path: Path, monkeypatch) -> None:
+    """gains = fit: every tile's base and rounds hold the same gains, which follow the
+    images' own gains (0.9 + 0.05 k); gains = learn: each tile learns its own."""
+    ws0, model = quad_ws
+    real = tiled.run_phase
+    seen: dict[str, list[np.ndarray]] = {}
+
+    def spy(phase, *args, **kw):
+        out = real(phase, *args, **kw)
+        if phase != "gains":
+            seen[phase] = [i["gains"] for i in out[1]]
+        return out
+
+    monkeypatch.setattr(tiled, "run_phase", spy)
+    _run(ws0, model, tmp_path / "shared", "tiles=true")
+    for phase in ("base", "round0", "round1"):
+        for g in seen[phase][1:]:
+            np.testing.assert_array_equal(g, seen[phase][0])
+    g = seen["base"][0].mean(1)
+    np.testing.assert_allclose(g / g[0], [(0.9 + 0.05 * k) / 0.9 for k in range(5)],
+                               rtol=0.03)
+    _run(ws0, model, tmp_path / "per_tile", "tiles=true", "gains=learn")
+    assert not np.array_equal(seen["base"][0], seen["base"][1])
+
+
+def test_cached_rasters_change_nothing(quad_ws, tmp_path: Path, monkeypatch) -> None:
+    """The crops' and pseudo views' rasterizations are made once and read in later
+    phases; the texture is the same bit for bit as with every phase rasterizing the
+    satellite crops anew."""
+    ws0, model = quad_ws
+    calls: dict[str, int] = {"crop": 0, "pseudo": 0}
+    real_crop, real_prep, real_phase = tiled.rasterize_crop, paint.prepare_views, tiled.run_phase
+
+    def crop(*a, **kw):
+        calls["crop"] += 1
+        return real_crop(*a, **kw)
+
+    def prep(atlas, cams, *a, **kw):
+        calls["pseudo"] += len(cams)
+        return real_prep(atlas, cams, *a, **kw)
+
+    monkeypatch.setattr(tiled, "rasterize_crop", crop)
+    monkeypatch.setattr(paint, "prepare_views", prep)
+    cached = _run(ws0, model, tmp_path / "cached", "tiles=true", "gains=learn")
+    once = dict(calls)
+    # The pseudo views are rasterized in round 0 only, and their crops carry their share
+    # of that raster; the satellite crops are rasterized by the base tasks only.
+    assert once["pseudo"] == 4 and once["crop"] > 0
+    calls.update(crop=0, pseudo=0)
+    monkeypatch.setattr(tiled, "run_phase", lambda *a, **kw: real_phase(
+        *a, **{**kw, "rasters": None}))
+    fresh = _run(ws0, model, tmp_path / "fresh", "tiles=true", "gains=learn")
+    assert calls["crop"] == 3 * once["crop"]  # base and both rounds, without the cache
+    np.testing.assert_array_equal(read_image(cached.texture_image), read_image(fresh.texture_image))
 
 
 def test_a_worker_killed_mid_tile_is_survived(quad_ws, tmp_path: Path, monkeypatch) -> None:

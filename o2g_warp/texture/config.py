@@ -26,7 +26,12 @@ class TextureConfig:
         ssim_window: SSIM Gaussian window size (pixels, odd).
         ssim_crop: The SSIM term of each view and step is computed on a random window of
             this side (centred on a pixel that sees the mesh); 0 = whole image.
-        gain_bias: Learn a per-satellite-image colour gain and bias.
+        gain_bias: Give each satellite image a colour gain and bias (per channel).
+        gains: How they are found, with ``gain_bias``: "fit" regresses each image on the
+            back-projected texture over the pixels that see the mesh (pooled over the
+            tiles with ``tiles``, so that neighbouring tiles see every image in the same
+            colours), back-projects again with them and keeps them fixed; "learn"
+            optimises them with the texels (per tile with ``tiles``).
         gain_reg: Weight of the pull of gain towards 1 and bias towards 0.
         refine_iterations: Render -> restore -> optimise rounds (paper: 2).
         refine_steps: Optimisation steps per refinement round.
@@ -96,6 +101,7 @@ class TextureConfig:
     ssim_window: int = 11
     ssim_crop: int = 256
     gain_bias: bool = True
+    gains: str = "fit"
     gain_reg: float = 0.01
     refine_iterations: int = 2
     refine_steps: int = 100
@@ -149,10 +155,22 @@ class TextureConfig:
         if self.engine not in ("threads", "process", "dask", "inline"):
             raise ValueError(f"engine must be threads, process, dask or inline, got "
                              f"{self.engine!r}")
+        if self.gains not in ("fit", "learn"):
+            raise ValueError(f"gains must be fit or learn, got {self.gains!r}")
         if self.workers < 1 or self.tile_pad_px < 0:
             raise ValueError("workers must be >= 1 and tile_pad_px >= 0")
         if self.test_view_scale <= 0:
             raise ValueError(f"test_view_scale must be > 0, got {self.test_view_scale}")
+
+    @property
+    def learns_gains(self) -> bool:
+        """The optimiser learns the images' gains and biases."""
+        return self.gain_bias and self.gains == "learn"
+
+    @property
+    def fits_gains(self) -> bool:
+        """The gains and biases are fitted before the base and kept fixed."""
+        return self.gain_bias and self.gains == "fit"
 
     def footprint(self) -> dict[str, float]:
         """Lower bounds of the bytes the stage holds, by setting."""

@@ -174,11 +174,15 @@ class PaintView:
         return self._wp[key]
 
 
+MIN_COVERAGE = 1e-4
+"""Views that see less than this fraction of their pixels are left out of the loss."""
+
+
 def prepare_views(atlas: Atlas, cameras: Sequence[PinholeCamera],
                   images: Sequence[np.ndarray | None], threads: int = 2,
                   gain_indices: Sequence[int] | None = None,
                   source: str | os.PathLike[str] | None = None,
-                  min_coverage: float = 1e-4) -> list[PaintView]:
+                  min_coverage: float = MIN_COVERAGE) -> list[PaintView]:
     """Rasterize the atlas in every camera (two cameras at a time).
 
     Args:
@@ -643,6 +647,54 @@ def render_view(texture: np.ndarray, view: PaintView, gain: np.ndarray | None = 
         out = raster.texture_torch(torch.from_numpy(np.ascontiguousarray(texture, np.float32)),
                                    g, b, 0, uv_w, fid_w, pixels=view.texel_pixels(texture.shape))
     return out.numpy()
+
+
+def gain_stats(texture: np.ndarray, views: Sequence[PaintView], n_gains: int
+               ) -> np.ndarray:
+    """Sums for a least-squares fit of each satellite image on a texture,
+    ``image ~ gain * render + bias`` per channel, over the pixels that see the mesh.
+
+    Args:
+        texture: (S, S, 3) float32 texture the views are rendered with.
+        views: Prepared views (those with ``gain_index`` < 0 are left out).
+        n_gains: Gain rows.
+
+    Returns:
+        (n_gains, 3, 5) float64: pixel count and the sums of x, y, x^2 and x y (x the
+        render, y the image); sums over tiles add up.
+    """
+    out = np.zeros((n_gains, 3, 5), np.float64)
+    for v in views:
+        if v.gain_index < 0:
+            continue
+        m = v.mask if v.loss_mask is None else v.mask & v.loss_mask
+        x = render_view(texture, v)[m].astype(np.float64)
+        y = np.asarray(v.target, np.float64)[m]
+        out[v.gain_index] += np.stack([np.full(3, float(len(x))), x.sum(0), y.sum(0),
+                                       (x * x).sum(0), (x * y).sum(0)], axis=-1)
+    return out
+
+
+def fit_gains(stats: np.ndarray, min_pixels: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    """Per image and channel the least-squares gain and bias of :func:`gain_stats` sums.
+
+    Args:
+        stats: (N, 3, 5) summed over tiles.
+        min_pixels: Images seen by fewer pixels keep gain 1 and bias 0.
+
+    Returns:
+        gains, biases: (N, 3) float32; the gains clamped to the optimiser's [0.2, 5].
+    """
+    n, sx, sy, sxx, sxy = np.moveaxis(stats, -1, 0)
+    ok = n >= min_pixels
+    nn = np.maximum(n, 1.0)
+    var = sxx / nn - (sx / nn) ** 2
+    cov = sxy / nn - (sx / nn) * (sy / nn)
+    ok &= var > 1e-8
+    g = np.where(ok, cov / np.where(ok, var, 1.0), 1.0)
+    g = np.clip(g, 0.2, 5.0)
+    b = np.where(ok, (sy - g * sx) / nn, 0.0)
+    return g.astype(np.float32), b.astype(np.float32)
 
 
 def psnr(img: np.ndarray, ref: np.ndarray, mask: np.ndarray | None = None) -> float:

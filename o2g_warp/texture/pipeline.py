@@ -317,6 +317,13 @@ def _whole_phases(ws: Workspace, cfg: TextureConfig, atlas: paint.Atlas, restore
         tex0, weight = paint.backproject(atlas, sat, cfg.texture_size, cfg.backproject_power,
                                          cfg.backproject_min_cos, cfg.visibility_tol_px,
                                          threads=cfg.threads)
+        gains = biases = None
+        if cfg.fits_gains:
+            gains, biases = paint.fit_gains(paint.gain_stats(tex0, sat, len(cams)))
+            tex0, weight = paint.backproject(atlas, sat, cfg.texture_size,
+                                             cfg.backproject_power, cfg.backproject_min_cos,
+                                             cfg.visibility_tol_px, gains, biases,
+                                             threads=cfg.threads)
     partial = ws.texture_partial_dir
     key = stage_key(cfgmod.to_dict(cfg),
                     [ws.geometry_atlas, restorer.model_path,
@@ -326,9 +333,9 @@ def _whole_phases(ws: Workspace, cfg: TextureConfig, atlas: paint.Atlas, restore
         done = load_phase(partial, "base", key)
         if done is None:
             settings = paint.OptimiseSettings.from_config(
-                cfg, cfg.sat_steps, cfg.lr, learn_gain=cfg.gain_bias, seed=cfg.seed)
+                cfg, cfg.sat_steps, cfg.lr, learn_gain=cfg.learns_gains, seed=cfg.seed)
             base = paint.optimise(
-                tex0, sat, settings, desc="texture: base", progress=progress,
+                tex0, sat, settings, gains, biases, desc="texture: base", progress=progress,
                 checkpoint=phase_checkpoint(partial, "base", key, cfg.checkpoint_s))
             save_phase(partial, "base", key, base.texture, base.gains, base.biases,
                        base.losses, {"step_s": base.step_s, "wall_s": base.wall_s,

@@ -189,7 +189,7 @@ def round_settings(cfg: TextureConfig, k: int, seed_offset: int = 0,
     """
     s = paint.OptimiseSettings.from_config(
         cfg, cfg.refine_steps, cfg.refine_lr,
-        learn_gain=cfg.gain_bias and cfg.refine_sat_weight > 0,
+        learn_gain=cfg.learns_gains and cfg.refine_sat_weight > 0,
         seed=cfg.seed + 1000 * (k + 1) + seed_offset,
         ssim_weight=cfg.refine_ssim_weight if cfg.refine_ssim_weight >= 0 else None)
     return s if threads is None else dataclasses.replace(s, threads=threads)

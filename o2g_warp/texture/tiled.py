@@ -33,6 +33,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
+import json
 import tempfile
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
@@ -256,6 +258,9 @@ class ViewCrop:
         kind: "sat" (target = image, learnable gain) or "pseudo" (target = restored render).
         gain_index: Row of the satellite gain and bias (-1 for pseudo views).
         full_pixels: Pixels of the whole view the crop was cut from.
+        raster: Key of the crop's rasterization (:func:`raster_key`): the first task that
+            rasterizes the crop writes ``raster_<key>.npz``, later phases read it (input
+            ``r<k>``) instead of rasterizing again. Empty: no cache.
     """
 
     name: str
@@ -263,6 +268,37 @@ class ViewCrop:
     kind: str
     gain_index: int
     full_pixels: int = 0
+    raster: str = ""
+
+
+def raster_key(mesh_url: str, camera: dict[str, Any]) -> str:
+    """Key of one crop's rasterization: the sub-mesh file (content-addressed) and the
+    cropped camera; the same in every phase that sees the crop.
+    """
+    blob = json.dumps({"mesh": mesh_url, "camera": camera}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:20]
+
+
+def _crop_raster(mesh: paint.Atlas, own: np.ndarray, cam: PinholeCamera, vc: ViewCrop,
+                 files: dict[str, Path], out_dir: Path | None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """:func:`rasterize_crop`, read from the crop's cached rasterization when the task was
+    given one (input ``r<k>``), else computed and written to ``out_dir`` for later phases.
+    """
+    cached = files.get("r" + vc.name[1:]) if vc.raster else None
+    if cached is not None:
+        with NPY_READ_LOCK, np.load(cached) as z:
+            if not bool(z["seen"]):
+                return None
+            return (np.asarray(z["face_id"], np.int32), np.asarray(z["uv"], np.float32),
+                    np.asarray(z["depth"], np.float32))
+    seen = rasterize_crop(mesh, own, cam)
+    if vc.raster and out_dir is not None:
+        arrays: dict[str, np.ndarray] = {"seen": np.asarray(seen is not None)}
+        if seen is not None:
+            arrays.update(face_id=seen[0], uv=seen[1], depth=seen[2])
+        save_npz_raw(out_dir / f"raster_{vc.raster}.npz", **arrays)
+    return seen
 
 
 def rasterize_crop(mesh: paint.Atlas, own: np.ndarray, cam: PinholeCamera
@@ -288,18 +324,28 @@ def rasterize_crop(mesh: paint.Atlas, own: np.ndarray, cam: PinholeCamera
 
 
 def _views_of(mesh: paint.Atlas, own: np.ndarray, crops: Sequence[ViewCrop],
-              files: dict[str, Path], sat_weight: float) -> list[paint.PaintView]:
-    """Rasterize the sub-mesh in every cropped camera and keep the pixels of own faces."""
+              files: dict[str, Path], sat_weight: float, out_dir: Path | None = None
+              ) -> list[paint.PaintView]:
+    """Rasterize the sub-mesh in every cropped camera (or take the rasterization the crop
+    file carries, or the cached one, :func:`_crop_raster`) and keep the pixels of own
+    faces.
+    """
     views = []
     for vc in crops:
         cam = PinholeCamera.from_dict(vc.camera, str(files[vc.name]))
         with NPY_READ_LOCK, np.load(files[vc.name]) as z:
             img = np.asarray(z["image"], np.float32)
             lmask = np.asarray(z["loss_mask"], bool) if "loss_mask" in z.files else None
+            given, carried = None, "face_id" in z.files
+            if carried:
+                fid = np.asarray(z["face_id"], np.int32)
+                if (fid >= 0).any():
+                    given = (fid, np.asarray(z["uv"], np.float32),
+                             np.asarray(z["depth"], np.float32))
         if img.shape[:2] != (cam.height, cam.width):
             raise InputError(files[vc.name], f"crop is {img.shape[1]}x{img.shape[0]} but its "
                                              f"camera is {cam.width}x{cam.height}")
-        seen = rasterize_crop(mesh, own, cam)
+        seen = given if carried else _crop_raster(mesh, own, cam, vc, files, out_dir)
         if seen is None:
             continue
         fid, uv, depth = seen
@@ -312,17 +358,23 @@ def _views_of(mesh: paint.Atlas, own: np.ndarray, crops: Sequence[ViewCrop],
 
 def paint_tile(inputs: dict[str, Path], params: dict[str, Any], out_dir: Path
                ) -> dict[str, Any]:
-    """Engine task: paint (phase "base") or refine (phase "round<k>") one tile's window.
+    """Engine task: fit the gains (phase "gains"), paint (phase "base") or refine (phase
+    "round<k>") one tile's window.
 
     Inputs: ``mesh`` (:func:`tile_mesh` arrays), one crop file per view (``image``: the
-    crop's (h, w, 3) float32 target; pseudo views also ``loss_mask``), and for a refinement
-    round ``start``, the previous phase's result. Params: ``phase``, ``views`` (a list of
-    :class:`ViewCrop` dicts), ``n_gains``, ``size`` (window side), ``settings``
-    (:class:`o2g_warp.texture.paint.OptimiseSettings` fields), ``sat_weight`` and the
-    back-projection's ``power``, ``min_cos`` and ``tol_px``.
+    crop's (h, w, 3) float32 target; pseudo views also ``loss_mask``), for a refinement
+    round ``start``, the previous phase's result, and per crop optionally ``r<k>``, its
+    cached rasterization. Params: ``phase``, ``views`` (a list of :class:`ViewCrop`
+    dicts), ``n_gains``, ``size`` (window side), ``settings``
+    (:class:`o2g_warp.texture.paint.OptimiseSettings` fields), ``sat_weight``, the
+    back-projection's ``power``, ``min_cos`` and ``tol_px``, and for the base optionally
+    ``gains`` and ``biases`` ((n_gains, 3) lists), the shared colour of each image, which
+    the back-projection divides out and the optimiser starts from.
 
     Writes ``result.npz``: ``texture`` (side, side, 3), ``gains``, ``biases`` (n_gains, 3)
-    and ``losses``.
+    and ``losses``; phase "gains" writes ``stats`` (:func:`o2g_warp.texture.paint.gain_stats` of the
+    back-projection) instead. Every crop it rasterized is written as
+    ``raster_<key>.npz`` (:attr:`ViewCrop.raster`).
 
     Returns:
         Views used, pixels that see the tile, step time (s), last loss.
@@ -332,18 +384,22 @@ def paint_tile(inputs: dict[str, Path], params: dict[str, Any], out_dir: Path
                            np.asarray(z["faces"], np.int32), np.asarray(z["uvs"], np.float32))
         own = np.asarray(z["own"], bool)
     crops = [ViewCrop(**v) for v in params["views"]]
-    views = _views_of(mesh, own, crops, inputs, float(params["sat_weight"]))
+    views = _views_of(mesh, own, crops, inputs, float(params["sat_weight"]), out_dir)
     side, n_gains = int(params["size"]), int(params["n_gains"])
-    if params["phase"] == "base":
+    if params["phase"] in ("base", "gains"):
         sat = [v for v in views if v.gain_index >= 0]
         if not sat:
             raise InputError(inputs["mesh"], "no satellite view sees this tile")
+        gains = np.asarray(params.get("gains", np.ones((n_gains, 3))), np.float32)
+        biases = np.asarray(params.get("biases", np.zeros((n_gains, 3))), np.float32)
         tex, weight = paint.backproject(mesh, sat, side, float(params["power"]),
                                         float(params["min_cos"]), float(params["tol_px"]),
-                                        threads=1)
+                                        gains=gains, biases=biases, threads=1)
         painted = int((weight > 0).sum())
-        gains = np.ones((n_gains, 3), np.float32)
-        biases = np.zeros((n_gains, 3), np.float32)
+        if params["phase"] == "gains":
+            save_npz_raw(out_dir / "result.npz", stats=paint.gain_stats(tex, sat, n_gains))
+            return {"views": len(views), "painted": painted,
+                    "pixels": int(sum(int(v.mask.sum()) for v in sat))}
     else:
         with NPY_READ_LOCK, np.load(inputs["start"]) as z:
             tex = np.asarray(z["texture"], np.float32)
@@ -437,10 +493,48 @@ class CropStore:
         self._tmp.cleanup()
 
 
+def crop_raster(view: paint.PaintView, plan: TilePlan, size: int,
+                box: tuple[int, int, int, int]) -> dict[str, np.ndarray]:
+    """A tile's crop of a view rasterized with the whole atlas, as :func:`rasterize_crop`
+    gives it for the tile's sub-mesh: face ids of the tile's own faces in the sub-mesh's
+    numbering (-1 elsewhere), UVs in the tile's window (0 elsewhere), depth as is.
+
+    Args:
+        view: The view rasterized with the whole atlas.
+        plan: The tile.
+        size: Atlas side (texels).
+        box: The crop ``(x0, y0, width, height)``.
+
+    Returns:
+        ``face_id`` (h, w) int32, ``uv`` (h, w, 2) float32, ``depth`` (h, w) float32.
+    """
+    x0, y0, w, h = box
+    fid = view.face_id[y0:y0 + h, x0:x0 + w]
+    k = np.searchsorted(plan.faces, np.maximum(fid, 0))
+    k = np.minimum(k, len(plan.faces) - 1)
+    mine = (fid >= 0) & (plan.faces[k] == fid)
+    local = np.where(mine, k, -1).astype(np.int32)
+    r0, c0, side = plan.window
+    full = view.uv[y0:y0 + h, x0:x0 + w].astype(np.float64)
+    uv = np.zeros((h, w, 2), np.float32)
+    uv[..., 0] = np.where(mine, (full[..., 0] * size - c0) / side, 0.0)
+    uv[..., 1] = np.where(mine, 1.0 - ((1.0 - full[..., 1]) * size - r0) / side, 0.0)
+    depth = np.ascontiguousarray(view.depth[y0:y0 + h, x0:x0 + w], np.float32)
+    return {"face_id": local, "uv": uv, "depth": depth}
+
+
 def add_view(store: CropStore, phase: str, cam: PinholeCamera, image: np.ndarray,
              plans: Sequence[TilePlan], pad_px: int, kind: str, gain_index: int,
-             loss_mask: np.ndarray | None = None) -> int:
+             loss_mask: np.ndarray | None = None, raster_of: paint.PaintView | None = None,
+             size: int = 0, pixel_tile: np.ndarray | None = None) -> int:
     """Crop one view for every tile that sees it and store the crops.
+
+    With ``raster_of`` (the view rasterized with the whole atlas of side ``size``) and
+    ``pixel_tile`` ((H, W) tile id of the face each pixel sees, -1 none), the view is
+    cropped only for the tiles it shows, to the box of the pixels that show the tile
+    (padded by ``pad_px``), and each crop carries its rasterization (:func:`crop_raster`),
+    so that the task need not rasterize it. Without them, the crop is the projection of
+    the tile's bounding box.
 
     Returns:
         Tiles the view was cropped for.
@@ -450,10 +544,21 @@ def add_view(store: CropStore, phase: str, cam: PinholeCamera, image: np.ndarray
         box = crop_box(cam, plan.lo, plan.hi, pad_px)
         if box is None:
             continue
+        if raster_of is not None and pixel_tile is not None:
+            rows = np.flatnonzero((pixel_tile == plan.tile).any(axis=1))
+            if not len(rows):
+                continue
+            cols = np.flatnonzero((pixel_tile[rows[0]:rows[-1] + 1] == plan.tile).any(axis=0))
+            bx0, by0 = max(int(cols[0]) - pad_px, 0), max(int(rows[0]) - pad_px, 0)
+            bx1 = min(int(cols[-1]) + 1 + pad_px, cam.width)
+            by1 = min(int(rows[-1]) + 1 + pad_px, cam.height)
+            box = (bx0, by0, bx1 - bx0, by1 - by0)
         x0, y0, w, h = box
         arrays = {"image": np.ascontiguousarray(image[y0:y0 + h, x0:x0 + w], np.float32)}
         if loss_mask is not None:
             arrays["loss_mask"] = np.ascontiguousarray(loss_mask[y0:y0 + h, x0:x0 + w])
+        if raster_of is not None:
+            arrays.update(crop_raster(raster_of, plan, size, box))
         url = store.put(f"{plan.name}_{kind}_{Path(cam.name).stem}", **arrays)
         k = len(store.crops.get((phase, plan.tile), []))
         store.add(phase, plan.tile, ViewCrop(f"v{k}", crop_camera(cam, box).to_dict(), kind,
@@ -491,14 +596,15 @@ def run_phase(phase: str, plans: Sequence[TilePlan], mesh_urls: dict[int, str],
               store: CropStore, cfg: TextureConfig, settings_of: Callable[[int],
                                                                          paint.OptimiseSettings],
               n_gains: int, starts: dict[int, str] | None, engine: EngineConfig,
-              progress: bool = True) -> tuple[list[np.ndarray], list[dict[str, Any]],
-                                              list[TileResult]]:
-    """Run one phase (``"base"`` or ``"round<k>"``) of every tile on the engine.
+              progress: bool = True, rasters: dict[str, str] | None = None,
+              shared: tuple[np.ndarray, np.ndarray] | None = None
+              ) -> tuple[list[np.ndarray], list[dict[str, Any]], list[TileResult]]:
+    """Run one phase (``"gains"``, ``"base"`` or ``"round<k>"``) of every tile on the engine.
 
     Args:
         phase: Phase name; the crops are those stored for it (and the satellite crops,
             stored as phase "sat", in every phase unless ``cfg.refine_sat_weight`` is 0
-            in a round).
+            in a round; "gains" and "base" have only these).
         plans: The tiles.
         mesh_urls: Tile id -> URL of its :func:`tile_mesh` file.
         store: The crops.
@@ -508,16 +614,21 @@ def run_phase(phase: str, plans: Sequence[TilePlan], mesh_urls: dict[int, str],
         starts: Tile id -> URL of the previous phase's ``result.npz`` (rounds).
         engine: Where the tasks run.
         progress: Progress bar.
+        rasters: Crop rasterizations of earlier phases (:attr:`ViewCrop.raster` key ->
+            URL): the tasks read these instead of rasterizing again, and the ones this
+            phase writes are added. None: every task rasterizes its crops.
+        shared: The base's shared (gains, biases), each (n_gains, 3); None: ones and zeros.
 
     Returns:
-        Per tile its window, its result arrays (``gains``, ``biases``, ``losses``) with the
-        task summary, and the engine results.
+        Per tile its window, its result arrays (``gains``, ``biases``, ``losses``; for
+        phase "gains" only ``stats`` and no window) with the task summary, and the engine
+        results.
 
     Raises:
         O2GError: Naming each tile that failed (finished tiles are kept).
     """
     tasks = []
-    base = phase == "base"
+    base = phase in ("base", "gains")
     used = {"sat"} if base or cfg.refine_sat_weight > 0 else set()
     if not base:
         used.add(phase)
@@ -534,7 +645,10 @@ def run_phase(phase: str, plans: Sequence[TilePlan], mesh_urls: dict[int, str],
         crops = []
         for k, (vc, url) in enumerate(views):
             inputs[f"v{k}"] = url
-            crops.append(asdict(dataclasses.replace(vc, name=f"v{k}")))
+            key = raster_key(mesh_urls[plan.tile], vc.camera) if rasters is not None else ""
+            if key in (rasters or {}):
+                inputs[f"r{k}"] = rasters[key]  # type: ignore[index]
+            crops.append(asdict(dataclasses.replace(vc, name=f"v{k}", raster=key)))
         if starts is not None:
             inputs["start"] = starts[plan.tile]
         params = {"phase": phase, "views": crops, "n_gains": n_gains, "size": plan.window[2],
@@ -543,6 +657,8 @@ def run_phase(phase: str, plans: Sequence[TilePlan], mesh_urls: dict[int, str],
                   "sat_weight": 1.0 if base else cfg.refine_sat_weight,
                   "power": cfg.backproject_power, "min_cos": cfg.backproject_min_cos,
                   "tol_px": cfg.visibility_tol_px}
+        if shared is not None:
+            params.update(gains=shared[0].tolist(), biases=shared[1].tolist())
         out = urls.path_to_url(store.work / phase / plan.name)
         tasks.append(TileTask(plan.name, TASK_FUNC, inputs, params, out))
     results = run_tiles(tasks, engine, desc=f"texture: {phase} tiles", raise_on_failure=False,
@@ -553,6 +669,14 @@ def run_phase(phase: str, plans: Sequence[TilePlan], mesh_urls: dict[int, str],
     windows, infos = [], []
     for plan, r in zip(plans, results, strict=True):
         path = store.work / phase / plan.name / "result.npz"
+        if rasters is not None:
+            for f in sorted(path.parent.glob("raster_*.npz")):
+                rasters.setdefault(f.stem.removeprefix("raster_"), urls.path_to_url(f))
+        if phase == "gains":
+            with NPY_READ_LOCK, np.load(path) as z:
+                infos.append({"stats": np.asarray(z["stats"], np.float64),
+                              "summary": r.summary})
+            continue
         with NPY_READ_LOCK, np.load(path) as z:
             windows.append(np.asarray(z["texture"], np.float32))
             infos.append({"gains": np.asarray(z["gains"], np.float32),
@@ -633,6 +757,44 @@ def test_view_seams(ws: Any, kind: str = "refined") -> dict[str, float]:
     return {"views": len(rows), "pairs": int(w.sum()),
             **{k: float(np.average([r[k] for r in rows], weights=w))
                for k in ("render_step", "truth_step", "excess")}}
+
+
+def pseudo_views(atlas: paint.Atlas, cams: Sequence[PinholeCamera], threads: int,
+                 cache: Path, mesh_key: str) -> list[paint.PaintView]:
+    """The pseudo views of ``cams`` rasterized with the whole atlas, as
+    :func:`o2g_warp.texture.paint.prepare_views` gives them, each read from ``cache`` when
+    an earlier round wrote it (the poses and the mesh are the same in every round).
+
+    Args:
+        atlas: The mesh with UVs.
+        cams: Pseudo cameras.
+        threads: Concurrent rasterizations.
+        cache: Folder of the cached rasterizations.
+        mesh_key: Digest of the mesh (part of each file's key).
+
+    Returns:
+        The views that see the mesh (at least ``MIN_COVERAGE`` of their pixels), in order.
+    """
+    def path(cam: PinholeCamera) -> Path:
+        return cache / f"{raster_key(mesh_key, cam.to_dict())}.npz"
+
+    missing = [c for c in cams if not path(c).is_file()]
+    if missing:
+        fresh = paint.prepare_views(atlas, missing, [None] * len(missing), threads,
+                                    gain_indices=[-1] * len(missing), min_coverage=0.0)
+        cache.mkdir(parents=True, exist_ok=True)
+        for v in fresh:
+            save_npz_raw(path(v.camera), face_id=v.face_id, uv=v.uv, depth=v.depth)
+    views = []
+    for cam in cams:
+        with NPY_READ_LOCK, np.load(path(cam)) as z:
+            fid = np.asarray(z["face_id"], np.int32)
+            if (fid >= 0).mean() < paint.MIN_COVERAGE:
+                continue
+            views.append(paint.PaintView(
+                cam.name, cam, np.zeros((cam.height, cam.width, 3), np.float32), fid,
+                np.asarray(z["uv"], np.float32), np.asarray(z["depth"], np.float32), -1))
+    return views
 
 
 def iter_chunks(items: Sequence[Any], n: int) -> Iterator[Sequence[Any]]:
@@ -739,8 +901,10 @@ def run_tiled(atlas: paint.Atlas, face_tile: np.ndarray,
     plans = plan_tiles(atlas, face_tile, size, [*sat_cameras, *pseudo_cameras])
     _log.info(f"o2g texture: {len(plans)} tiles ({describe(plans)})")
     owner = owner_map(atlas, face_tile, plans, size)
+    pixel_face_tile = np.where(hidden_faces(atlas), -1, np.asarray(face_tile, np.int32))
     engine, task_threads = engine_config(cfg)
     store = CropStore(work)
+    rasters: dict[str, str] = {}
     records: list[dict[str, Any]] = []
 
     def record(phase: str, results: Sequence[TileResult]) -> None:
@@ -749,6 +913,10 @@ def run_tiled(atlas: paint.Atlas, face_tile: np.ndarray,
     try:
         mesh_urls = {p.tile: store.put(f"{p.name}_mesh", **tile_mesh(atlas, p, size))
                      for p in plans}
+        digest = hashlib.sha256()
+        for a in (atlas.vertices, atlas.faces, atlas.uvs):
+            digest.update(np.ascontiguousarray(a).tobytes())
+        mesh_key = digest.hexdigest()
         n_sat = 0
         names = {c.name for c in sat_cameras}
         for i, (cam, img) in enumerate(sat_views()):
@@ -759,12 +927,19 @@ def run_tiled(atlas: paint.Atlas, face_tile: np.ndarray,
             raise InputError(None, f"none of the {len(sat_cameras)} satellite cameras sees "
                                    "the mesh; check that cameras and mesh share one world frame")
         n_gains = len(sat_cameras)
+        shared = None
+        if cfg.fits_gains:
+            _, infos, results = run_phase("gains", plans, mesh_urls, store, cfg,
+                                          lambda t: paint.OptimiseSettings(steps=0, lr=0.0),
+                                          n_gains, None, engine, progress, rasters=rasters)
+            record("gains", results)
+            shared = paint.fit_gains(np.sum([i["stats"] for i in infos], axis=0))
         windows, infos, results = run_phase(
             "base", plans, mesh_urls, store, cfg,
             lambda t: dataclasses.replace(paint.OptimiseSettings.from_config(
-                cfg, cfg.sat_steps, cfg.lr, learn_gain=cfg.gain_bias,
+                cfg, cfg.sat_steps, cfg.lr, learn_gain=cfg.learns_gains,
                 seed=cfg.seed + TILE_SEED_STRIDE * t), threads=task_threads),
-            n_gains, None, engine, progress)
+            n_gains, None, engine, progress, rasters=rasters, shared=shared)
         record("base", results)
         tex = assemble(np.zeros((size, size, 3), np.float32), plans, windows, owner)
         tex = paint.fill_holes(tex, owner >= 0)
@@ -788,17 +963,16 @@ def run_tiled(atlas: paint.Atlas, face_tile: np.ndarray,
                                 unit="view", enabled=progress, leave=False)
             seen = 0
             for part_cams in iter_chunks(list(pseudo_cameras), chunk):
-                try:
-                    part = paint.prepare_views(atlas, part_cams, [None] * len(part_cams),
-                                               cfg.threads, gain_indices=[-1] * len(part_cams))
-                except InputError:
-                    part = []
+                part = pseudo_views(atlas, part_cams, cfg.threads, work / "pseudo", mesh_key)
                 if part:
                     set_targets(ref.texture, part, restorer, cfg, k, views_dir, stats)
                 for v in part:
                     seen += 1
+                    tile_of = np.where(v.face_id >= 0, pixel_face_tile[np.maximum(v.face_id, 0)],
+                                       -1)
                     add_view(store, phase, v.camera, v.target, plans, cfg.tile_pad_px,
-                             "pseudo", -1, v.loss_mask)
+                             "pseudo", -1, v.loss_mask, raster_of=v, size=size,
+                             pixel_tile=tile_of)
                 bar.update(len(part_cams))
                 del part
             bar.close()
@@ -808,7 +982,7 @@ def run_tiled(atlas: paint.Atlas, face_tile: np.ndarray,
             windows, infos, results = run_phase(
                 phase, plans, mesh_urls, store, cfg,
                 functools.partial(_round_settings, cfg, k, task_threads),
-                n_gains, starts, engine, progress)
+                n_gains, starts, engine, progress, rasters=rasters)
             record(phase, results)
             ref.texture = paint.fill_holes(assemble(ref.texture, plans, windows, owner),
                                            owner >= 0)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from texture_scene_util import city_mesh, smooth_texture, write_texture_workspace
 
-from o2g_warp import cli
+from o2g_warp import cli, urls
 from o2g_warp.atomic import save_npz
 from o2g_warp.cameras import PinholeCamera
 from o2g_warp.geometry.atlas import build_atlas
@@ -145,6 +145,40 @@ def test_sub_mesh_gives_the_whole_mesh_visibility_and_colours(quad) -> None:
             np.testing.assert_allclose(cut["uv"][own], culled[1][own], atol=2e-5)
             np.testing.assert_array_equal(cut["uv"][~own], 0.0)
             np.testing.assert_allclose(cut["depth"][own], culled[2][own], rtol=1e-5)
+
+
+def test_pseudo_crops_hold_the_pixels_that_show_the_tile(quad, tmp_path: Path) -> None:
+    """With the view's whole-atlas raster, a view is cropped only for the tiles it shows,
+    to the box of their pixels plus the padding, and each crop carries its raster."""
+    atlas, ft = quad
+    size = 256
+    cams = oblique_cameras()
+    plans = tiled.plan_tiles(atlas, ft, size, cams)
+    views = paint.prepare_views(atlas, cams, [None] * len(cams), threads=1)
+    ftile = np.where(tiled.hidden_faces(atlas), -1, ft)
+    store = tiled.CropStore(tmp_path)
+    try:
+        for v in views:
+            tile_of = np.where(v.face_id >= 0, ftile[np.maximum(v.face_id, 0)], -1)
+            before = {p.tile: len(store.crops.get(("r", p.tile), [])) for p in plans}
+            n = tiled.add_view(store, "r", v.camera, v.target, plans, 3, "pseudo", -1,
+                               raster_of=v, size=size, pixel_tile=tile_of)
+            shown = [p for p in plans if (tile_of == p.tile).any()]
+            assert n == len(shown)
+            for p in shown:
+                vc, url = store.crops[("r", p.tile)][before[p.tile]]
+                cam = vc.camera
+                ys, xs = np.nonzero(tile_of == p.tile)
+                x0, y0 = max(xs.min() - 3, 0), max(ys.min() - 3, 0)
+                assert (cam["width"], cam["height"]) == (
+                    min(xs.max() + 4, v.camera.width) - x0,
+                    min(ys.max() + 4, v.camera.height) - y0)
+                with np.load(urls.url_to_path(url)) as z:
+                    fid = z["face_id"]
+                    assert fid.shape == (cam["height"], cam["width"])
+                    assert (fid >= 0).sum() == len(ys)
+    finally:
+        store.close()
 
 
 def test_assemble_restores_the_owned_texels(quad) -> None:

@@ -77,16 +77,39 @@ def digest_inputs(paths: Iterable[str | os.PathLike[str]], root: Path) -> dict[s
     return out
 
 
-def peak_rss_split_mb() -> tuple[float, float]:
-    """Peak resident memory of this process alone, and of the largest of its finished
-    (waited-for) child processes, e.g. engine workers (MiB; 0 without children).
+def own_peak_rss_mb() -> float:
+    """Peak resident memory of this process's own address space (MiB).
 
-    ``ru_maxrss`` of ``RUSAGE_CHILDREN`` is the largest single descendant's peak, not a sum.
+    On Linux this is ``VmHWM`` of ``/proc/self/status``. ``ru_maxrss`` of ``RUSAGE_SELF``
+    is not: it keeps the high-water mark from before the last ``execve``, so a spawned
+    worker reports at least its parent's resident memory at the time it was started (a
+    worker of a 1.6 GB stage reads 1.6 GB however little it holds). Elsewhere it falls
+    back to ``ru_maxrss``.
     """
-    self_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return kb / 1024.0 if sys.platform != "darwin" else kb / (1024.0 * 1024.0)
+
+
+def peak_rss_split_mb() -> tuple[float, float]:
+    """Peak resident memory of this process alone (:func:`own_peak_rss_mb`), and of the
+    largest of its finished (waited-for) child processes, e.g. engine workers (MiB; 0
+    without children).
+
+    ``ru_maxrss`` of ``RUSAGE_CHILDREN`` is the largest single descendant's peak, not a
+    sum, and a spawned child's figure includes this process's resident memory when it was
+    started (see :func:`own_peak_rss_mb`); the engines report each worker's own peak in
+    their task records.
+    """
     child_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     scale = 1.0 / 1024 if sys.platform != "darwin" else 1.0 / (1024 * 1024)
-    return self_kb * scale, child_kb * scale
+    return own_peak_rss_mb(), child_kb * scale
 
 
 def peak_rss_mb() -> float:

@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -165,6 +166,25 @@ def test_manifest_records_the_stage_process_peak_apart_from_its_children(tmp_pat
     assert m["peak_rss_mb"] == max(own, children)
     # the manifest rounds to 0.1 MiB; the peak only grows since
     assert manifest.peak_rss_split_mb()[0] >= own - 0.05
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").is_file(), reason="needs /proc (Linux)")
+def test_a_spawned_worker_reports_its_own_peak_not_its_parents() -> None:
+    """ru_maxrss keeps the high-water mark from before execve, so a worker spawned by a big
+    process reads that process's memory; own_peak_rss_mb reads the worker's own."""
+    import multiprocessing
+    import resource
+
+    big = bytearray(400 * 2**20)
+    big[::4096] = b"x" * len(big[::4096])
+    parent = manifest.own_peak_rss_mb()
+    assert parent >= 400
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        own = pool.apply(manifest.own_peak_rss_mb)
+        inherited = pool.apply(resource.getrusage, (resource.RUSAGE_SELF,)).ru_maxrss / 1024
+    assert own < parent - 300, (own, parent)
+    assert inherited >= parent - 50  # the figure the task records used to carry
+    del big
 
 
 def test_a_new_default_setting_keeps_a_finished_stage_up_to_date(tmp_path) -> None:

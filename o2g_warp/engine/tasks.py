@@ -15,7 +15,6 @@ import hashlib
 import importlib
 import json
 import os
-import resource
 import shutil
 import socket
 import tempfile
@@ -31,6 +30,7 @@ import fsspec
 from o2g_warp import urls
 from o2g_warp.atomic import remove
 from o2g_warp.errors import InputError
+from o2g_warp.manifest import own_peak_rss_mb
 
 DONE = "task.json"
 
@@ -192,7 +192,7 @@ def run_tile(task: TileTask) -> TileResult:
                 fs.put_file(str(p), dst)
         _remove(fs, root)
         fs.mv(staging, root, recursive=True)
-        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        rss = own_peak_rss_mb()
         record = {"key": task.key(), "tile_id": task.tile_id, "func": task.func,
                   "inputs": task.inputs, "seconds": seconds, "worker": worker,
                   "summary": summary}

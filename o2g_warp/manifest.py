@@ -93,7 +93,12 @@ def own_peak_rss_mb() -> float:
                     return int(line.split()[1]) / 1024.0
     except OSError:
         pass
-    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return _maxrss_mb(resource.RUSAGE_SELF)
+
+
+def _maxrss_mb(who: int) -> float:
+    """``ru_maxrss`` of ``who`` in MiB (kilobytes on Linux, bytes on macOS)."""
+    kb = resource.getrusage(who).ru_maxrss
     return kb / 1024.0 if sys.platform != "darwin" else kb / (1024.0 * 1024.0)
 
 
@@ -107,9 +112,7 @@ def peak_rss_split_mb() -> tuple[float, float]:
     started (see :func:`own_peak_rss_mb`); the engines report each worker's own peak in
     their task records.
     """
-    child_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    scale = 1.0 / 1024 if sys.platform != "darwin" else 1.0 / (1024 * 1024)
-    return own_peak_rss_mb(), child_kb * scale
+    return own_peak_rss_mb(), _maxrss_mb(resource.RUSAGE_CHILDREN)
 
 
 def peak_rss_mb() -> float:

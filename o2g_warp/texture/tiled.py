@@ -779,21 +779,26 @@ def pseudo_views(atlas: paint.Atlas, cams: Sequence[PinholeCamera], threads: int
         return cache / f"{raster_key(mesh_key, cam.to_dict())}.npz"
 
     missing = [c for c in cams if not path(c).is_file()]
+    fresh: dict[Path, paint.PaintView] = {}
     if missing:
-        fresh = paint.prepare_views(atlas, missing, [None] * len(missing), threads,
-                                    gain_indices=[-1] * len(missing), min_coverage=0.0)
+        made = paint.prepare_views(atlas, missing, [None] * len(missing), threads,
+                                   gain_indices=[-1] * len(missing), min_coverage=0.0)
         cache.mkdir(parents=True, exist_ok=True)
-        for v in fresh:
-            save_npz_raw(path(v.camera), face_id=v.face_id, uv=v.uv, depth=v.depth)
+        for cam, v in zip(missing, made, strict=True):
+            save_npz_raw(path(cam), face_id=v.face_id, uv=v.uv, depth=v.depth)
+            fresh[path(cam)] = v
     views = []
     for cam in cams:
-        with NPY_READ_LOCK, np.load(path(cam)) as z:
-            fid = np.asarray(z["face_id"], np.int32)
-            if (fid >= 0).mean() < paint.MIN_COVERAGE:
-                continue
-            views.append(paint.PaintView(
-                cam.name, cam, np.zeros((cam.height, cam.width, 3), np.float32), fid,
-                np.asarray(z["uv"], np.float32), np.asarray(z["depth"], np.float32), -1))
+        v = fresh.get(path(cam))
+        if v is None:
+            with NPY_READ_LOCK, np.load(path(cam)) as z:
+                v = paint.PaintView(cam.name, cam, np.zeros((cam.height, cam.width, 3),
+                                                            np.float32),
+                                    np.asarray(z["face_id"], np.int32),
+                                    np.asarray(z["uv"], np.float32),
+                                    np.asarray(z["depth"], np.float32), -1)
+        if v.coverage >= paint.MIN_COVERAGE:
+            views.append(v)
     return views
 
 
